@@ -1,0 +1,397 @@
+//! `toolcal fit plane|circle|cylinder FILE`.
+
+use super::{read_text, xyz, Failure, InputContext, Outcome};
+use anyhow::anyhow;
+use clap::{Args, ValueEnum};
+use serde_json::json;
+use std::io::IsTerminal as _;
+use std::path::PathBuf;
+use toolcal::geometry::circle::{
+    fit_circle_3d, CircleFit, CircleMethod, CircleOptions, SensorNoise,
+};
+use toolcal::geometry::cylinder::{
+    fit_cylinder, fit_cylinder_thesis_ga, intermediate_frame, CylinderFit, CylinderInit,
+    CylinderOptions, ThesisGaOptions,
+};
+use toolcal::geometry::plane::{fit_plane, PlaneFit};
+use toolcal::geometry::{FitOptions, FitWarning, NoiseModel, RobustLossOption};
+use toolcal::math::{rotation_from_axes, sorted_symmetric_eigen, Point3};
+use toolcal::optimize::ga::GaSettings;
+use toolcal::optimize::lm::RobustLoss;
+use toolcal::pointset::parse_points;
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub(crate) enum Shape {
+    Plane,
+    Circle,
+    Cylinder,
+}
+
+#[derive(Debug, Args)]
+pub(crate) struct FitArgs {
+    /// The shape to fit.
+    shape: Shape,
+    /// Point file: CSV with an x,y,z header, or `x y z` lines (mm).
+    file: PathBuf,
+    /// Circle: kasa|pratt|taubin|hyper|lm|lm3d (default hyper).
+    /// Cylinder: lm|ga|ga-intermediate (default lm).
+    #[arg(long)]
+    method: Option<String>,
+    /// Print one JSON object instead of the report.
+    #[arg(long)]
+    json: bool,
+    /// Robust loss: tukey, huber, or tukey:C / huber:K with a threshold in
+    /// robust standard deviations.
+    #[arg(long)]
+    robust: Option<String>,
+    /// Sensor σ in mm for the covariance (default: from the residuals).
+    #[arg(long)]
+    sigma: Option<f64>,
+    /// Circle lm3d: σ across the line of sight to the sensor at the origin, mm.
+    #[arg(long, requires = "depth_sigma")]
+    lateral_sigma: Option<f64>,
+    /// Circle lm3d: σ along the line of sight, mm.
+    #[arg(long, requires = "lateral_sigma")]
+    depth_sigma: Option<f64>,
+    /// Cylinder lm start: auto|pca|search.
+    #[arg(long, default_value = "auto")]
+    init: String,
+    /// GA: seed of the random number generator.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// GA: population size (thesis: 500).
+    #[arg(long, default_value_t = 500)]
+    population: usize,
+    /// GA: generations (thesis: 1000).
+    #[arg(long, default_value_t = 1000)]
+    generations: usize,
+}
+
+fn parse_robust(s: Option<&str>) -> Result<RobustLoss, Failure> {
+    let Some(s) = s else {
+        return Ok(RobustLoss::None);
+    };
+    let (name, value) = match s.split_once(':') {
+        Some((n, v)) => (n, Some(v)),
+        None => (s, None),
+    };
+    let value = value
+        .map(|v| {
+            v.parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite() && *x > 0.0)
+                .ok_or(v)
+        })
+        .transpose()
+        .map_err(|v| {
+            Failure::Usage(anyhow!("--robust threshold {v:?} is not a positive number"))
+        })?;
+    match name {
+        "tukey" => Ok(RobustLoss::Tukey {
+            c: value.unwrap_or(4.685),
+        }),
+        "huber" => Ok(RobustLoss::Huber {
+            k: value.unwrap_or(1.345),
+        }),
+        "none" => Ok(RobustLoss::None),
+        other => Err(Failure::Usage(anyhow!(
+            "unknown robust loss {other:?}; expected tukey, huber or none"
+        ))),
+    }
+}
+
+pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
+    let path = args.file.display().to_string();
+    let text = read_text(&args.file)?;
+    let set = parse_points(&text).input(|| format!("reading points from {path}"))?;
+    for w in &set.warnings {
+        eprintln!("warning: {path}: {w}");
+    }
+    let noise = match args.sigma {
+        Some(s) if s.is_finite() && s > 0.0 => NoiseModel::Sensor { sigma_mm: s },
+        Some(s) => {
+            return Err(Failure::Usage(anyhow!(
+                "--sigma {s} must be a positive number of mm"
+            )))
+        }
+        None => NoiseModel::FromResiduals,
+    };
+    let fit_options = FitOptions {
+        robust: RobustLossOption(parse_robust(args.robust.as_deref())?),
+        noise,
+    };
+    let pts = &set.points;
+    let context = || format!("fitting {path}");
+    let value = match args.shape {
+        Shape::Plane => {
+            let f = fit_plane(pts, noise).input(context)?;
+            report_plane(&f, &path, args.json)
+        }
+        Shape::Circle => {
+            let method = CircleMethod::parse(args.method.as_deref().unwrap_or("hyper"))
+                .map_err(|e| Failure::Usage(e.into()))?;
+            let sensor = match (args.lateral_sigma, args.depth_sigma) {
+                (Some(lateral_mm), Some(depth_mm)) if lateral_mm > 0.0 && depth_mm > 0.0 => {
+                    SensorNoise::LineOfSight {
+                        sensor_origin: [0.0; 3],
+                        lateral_mm,
+                        depth_mm,
+                    }
+                }
+                (None, None) => SensorNoise::Isotropic,
+                _ => {
+                    return Err(Failure::Usage(anyhow!(
+                        "--lateral-sigma and --depth-sigma must be positive"
+                    )))
+                }
+            };
+            let opts = CircleOptions {
+                method,
+                fit: fit_options,
+                sensor,
+                ..Default::default()
+            };
+            let f = fit_circle_3d(pts, &opts).input(context)?;
+            report_circle(&f, &path, args.json)
+        }
+        Shape::Cylinder => {
+            let f = match args.method.as_deref().unwrap_or("lm") {
+                "lm" => {
+                    let init = match args.init.as_str() {
+                        "auto" => CylinderInit::Auto,
+                        "pca" => CylinderInit::Pca,
+                        "search" => CylinderInit::Search,
+                        other => {
+                            return Err(Failure::Usage(anyhow!(
+                                "unknown --init {other:?}; expected auto, pca or search"
+                            )))
+                        }
+                    };
+                    fit_cylinder(
+                        pts,
+                        &CylinderOptions {
+                            fit: fit_options,
+                            init,
+                            direction_hint: None,
+                        },
+                    )
+                    .input(context)?
+                }
+                m @ ("ga" | "ga-intermediate") => {
+                    let ga = GaSettings {
+                        population: args.population,
+                        generations: args.generations,
+                        stall_generations: args.generations,
+                        seed: args.seed,
+                        ..GaSettings::default()
+                    };
+                    // Without a flange frame, the intermediate frame's z is the
+                    // points' principal direction (the thesis used the flange's).
+                    let intermediate = (m == "ga-intermediate").then(|| {
+                        let c = toolcal::math::centroid(pts);
+                        let (_, v) = sorted_symmetric_eigen(&toolcal::math::scatter(pts, &c));
+                        let z = v[2];
+                        let x = v[1];
+                        intermediate_frame(pts, &rotation_from_axes(&x, &z.cross(&x), &z))
+                    });
+                    let opts = ThesisGaOptions {
+                        ga,
+                        intermediate,
+                        ..Default::default()
+                    };
+                    let progress = std::io::stderr().is_terminal() && !args.json;
+                    let total = args.generations;
+                    let r = fit_cylinder_thesis_ga(pts, &opts, |g| {
+                        if progress && (g.generation % 10 == 0 || g.generation == total) {
+                            let done = g.generation * 40 / total.max(1);
+                            eprint!(
+                                "\rGA [{:<40}] {}/{} best {:.6e}",
+                                "#".repeat(done),
+                                g.generation,
+                                total,
+                                g.best
+                            );
+                        }
+                    })
+                    .input(context)?;
+                    if progress {
+                        eprintln!();
+                    }
+                    eprintln!(
+                        "thesis parameters (GA frame): x {:.6} mm, y {:.6} mm, r {:.6} mm, θ {:.6}°, φ {:.6}°, fitness {:.6e}",
+                        r.params.x_mm, r.params.y_mm, r.params.radius_mm, r.params.theta_deg, r.params.phi_deg, r.fitness
+                    );
+                    r.fit
+                }
+                other => {
+                    return Err(Failure::Usage(anyhow!(
+                        "unknown cylinder method {other:?}; expected lm, ga or ga-intermediate"
+                    )))
+                }
+            };
+            report_cylinder(&f, &path, args.json)
+        }
+    };
+    if let Some(v) = value {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?
+        );
+    }
+    Ok(Outcome::Success)
+}
+
+fn print_warnings(warnings: &[FitWarning]) {
+    for w in warnings {
+        println!("  warning: {w}");
+    }
+}
+
+fn p3(p: &Point3) -> [f64; 3] {
+    [p.x, p.y, p.z]
+}
+
+fn sd_diag(m: &[[f64; 3]; 3]) -> [f64; 3] {
+    [
+        m[0][0].max(0.0).sqrt(),
+        m[1][1].max(0.0).sqrt(),
+        m[2][2].max(0.0).sqrt(),
+    ]
+}
+
+fn report_plane(f: &PlaneFit, path: &str, json: bool) -> Option<serde_json::Value> {
+    if json {
+        return Some(json!({
+            "file": path,
+            "point": p3(&f.point),
+            "normal": xyz(&f.normal),
+            "rms": f.residuals.rms,
+            "max_residual": f.residuals.max_abs,
+            "n_points": f.n_points,
+            "residuals": f.residuals.per_point,
+            "covariance": {
+                "normal": toolcal::math::matrix3_rows(&f.normal_covariance),
+                "offset": f.offset_variance,
+                "sigma": f.sigma2.sqrt(),
+            },
+            "method": "tls",
+            "warnings": f.warnings,
+        }));
+    }
+    println!(
+        "plane fit (orthogonal least squares) of {} points from {path}",
+        f.n_points
+    );
+    println!(
+        "  point    {:>12.4} {:>12.4} {:>12.4} mm (centroid)",
+        f.point.x, f.point.y, f.point.z
+    );
+    println!(
+        "  normal   {:>12.8} {:>12.8} {:>12.8}",
+        f.normal.x, f.normal.y, f.normal.z
+    );
+    println!(
+        "  rms {:.4} mm, max {:.4} mm",
+        f.residuals.rms, f.residuals.max_abs
+    );
+    print_warnings(&f.warnings);
+    None
+}
+
+fn report_circle(f: &CircleFit, path: &str, json: bool) -> Option<serde_json::Value> {
+    if json {
+        return Some(json!({
+            "file": path,
+            "center": p3(&f.center),
+            "normal": xyz(&f.normal),
+            "radius": f.radius,
+            "radius_sd": f.radius_sd(),
+            "rms": f.residuals.rms,
+            "max_residual": f.residuals.max_abs,
+            "n_points": f.n_points,
+            "arc_deg": f.arc_deg,
+            "rejected": f.rejected.iter().map(|r| r.index).collect::<Vec<_>>(),
+            "rejections": f.rejected,
+            "residuals": f.residuals.per_point,
+            "covariance": f.covariance,
+            "sigma": f.sigma2.sqrt(),
+            "method": f.method,
+            "warnings": f.warnings,
+        }));
+    }
+    let sc = sd_diag(&f.covariance.center);
+    println!(
+        "circle fit ({}) of {} points from {path}",
+        f.method, f.n_points
+    );
+    println!(
+        "  centre   {:>12.4} {:>12.4} {:>12.4} mm  (1σ {:.4} {:.4} {:.4})",
+        f.center.x, f.center.y, f.center.z, sc[0], sc[1], sc[2]
+    );
+    println!(
+        "  normal   {:>12.8} {:>12.8} {:>12.8}",
+        f.normal.x, f.normal.y, f.normal.z
+    );
+    println!("  radius   {:.4} ± {:.4} mm", f.radius, f.radius_sd());
+    println!(
+        "  rms {:.4} mm, max {:.4} mm, arc {:.1}°, {} rejected",
+        f.residuals.rms,
+        f.residuals.max_abs,
+        f.arc_deg,
+        f.rejected.len()
+    );
+    print_warnings(&f.warnings);
+    None
+}
+
+fn report_cylinder(f: &CylinderFit, path: &str, json: bool) -> Option<serde_json::Value> {
+    if json {
+        return Some(json!({
+            "file": path,
+            "axis_point": p3(&f.axis_point),
+            "axis_direction": xyz(&f.axis_direction),
+            "radius": f.radius,
+            "radius_sd": f.radius_sd(),
+            "axial_extent": f.axial_extent,
+            "rms": f.residuals.rms,
+            "max_residual": f.residuals.max_abs,
+            "n_points": f.n_points,
+            "arc_deg": f.arc_deg,
+            "iterations": f.iterations,
+            "rejected": f.rejected.iter().map(|r| r.index).collect::<Vec<_>>(),
+            "rejections": f.rejected,
+            "residuals": f.residuals.per_point,
+            "covariance": f.covariance,
+            "sigma": f.sigma2.sqrt(),
+            "method": f.method,
+            "warnings": f.warnings,
+        }));
+    }
+    let sp = sd_diag(&f.covariance.axis_point);
+    let m = &f.covariance.matrix;
+    let tilt_sd = (m[0][0] + m[1][1]).max(0.0).sqrt().to_degrees();
+    println!(
+        "cylinder fit ({}) of {} points from {path}",
+        f.method, f.n_points
+    );
+    println!("  axis point {:>12.4} {:>12.4} {:>12.4} mm  (1σ {:.4} {:.4} {:.4}; closest to the centroid)", f.axis_point.x, f.axis_point.y, f.axis_point.z, sp[0], sp[1], sp[2]);
+    println!(
+        "  direction  {:>12.8} {:>12.8} {:>12.8}  (1σ {:.4}°)",
+        f.axis_direction.x, f.axis_direction.y, f.axis_direction.z, tilt_sd
+    );
+    println!("  radius     {:.4} ± {:.4} mm", f.radius, f.radius_sd());
+    println!(
+        "  extent     {:.2} .. {:.2} mm along the axis",
+        f.axial_extent[0], f.axial_extent[1]
+    );
+    println!(
+        "  rms {:.4} mm, max {:.4} mm, arc {:.1}°, {} rejected, {} iterations",
+        f.residuals.rms,
+        f.residuals.max_abs,
+        f.arc_deg,
+        f.rejected.len(),
+        f.iterations
+    );
+    print_warnings(&f.warnings);
+    None
+}

@@ -1,0 +1,97 @@
+//! Command-line definition and dispatch. Results go to stdout, diagnostics
+//! to stderr. Exit codes: 0 success, 1 failure, 2 usage, 3 completed but
+//! outside the validation bounds, 4 input refused (file, value, line).
+
+mod fit;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Calibrate robot-mounted tools for ABB robot cells.
+#[derive(Debug, Parser)]
+#[command(name = "toolcal", version, about, long_about = None)]
+pub(crate) struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Fit a plane, circle or cylinder to a digitized point set.
+    Fit(fit::FitArgs),
+}
+
+/// How a command ended when it did not succeed.
+#[derive(Debug)]
+pub(crate) enum Failure {
+    /// The input was refused (bad file, value, geometry): exit 4.
+    Input(anyhow::Error),
+    /// A setting or argument is invalid: exit 2.
+    Usage(anyhow::Error),
+    /// Anything else: exit 1.
+    Other(anyhow::Error),
+}
+
+impl From<anyhow::Error> for Failure {
+    fn from(e: anyhow::Error) -> Self {
+        Failure::Other(e)
+    }
+}
+
+/// Mark an error as an input problem.
+pub(crate) trait InputContext<T> {
+    /// Convert to [`Failure::Input`] with a context line.
+    fn input<C: std::fmt::Display + Send + Sync + 'static>(
+        self,
+        context: impl FnOnce() -> C,
+    ) -> Result<T, Failure>;
+}
+
+impl<T, E: Into<anyhow::Error>> InputContext<T> for Result<T, E> {
+    fn input<C: std::fmt::Display + Send + Sync + 'static>(
+        self,
+        context: impl FnOnce() -> C,
+    ) -> Result<T, Failure> {
+        self.map_err(|e| Failure::Input(e.into().context(context())))
+    }
+}
+
+/// What a successful command reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Outcome {
+    /// Exit 0.
+    Success,
+    /// Completed, but the result is outside the validation bounds: exit 3.
+    #[allow(dead_code)]
+    OutOfBounds,
+}
+
+pub(crate) fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Fit(args) => fit::run(&args),
+    };
+    match result {
+        Ok(Outcome::Success) => ExitCode::SUCCESS,
+        Ok(Outcome::OutOfBounds) => ExitCode::from(3),
+        Err(f) => {
+            let (code, e) = match f {
+                Failure::Input(e) => (4, e),
+                Failure::Usage(e) => (2, e),
+                Failure::Other(e) => (1, e),
+            };
+            eprintln!("error: {e:#}");
+            ExitCode::from(code)
+        }
+    }
+}
+
+/// Read a text file, as an input error naming the path.
+pub(crate) fn read_text(path: &std::path::Path) -> Result<String, Failure> {
+    std::fs::read_to_string(path).input(|| format!("reading {}", path.display()))
+}
+
+/// `[x, y, z]` for JSON.
+pub(crate) fn xyz(v: &nalgebra::Vector3<f64>) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}

@@ -1,0 +1,790 @@
+//! Cylinder fits: the default geometric Levenberg-Marquardt on the manifold
+//! of lines, and a faithful reproduction of the thesis' GA formulation.
+//!
+//! Pure: no I/O.
+//!
+//! # Default: geometric LM (fitting.md §2.5-2.6)
+//! Residual `d_i = |(p_i − c) × w| − r`. State: unit axis `w`, axis point `c`
+//! (the point closest to the data centroid), radius `r`; data centred on
+//! their centroid. Each step solves for `(α₁, α₂, β₁, β₂, δr)`: two tilts of
+//! `w` in its tangent plane, two shifts of `c` perpendicular to `w`, and the
+//! radius — a retraction with no coordinate singularity for any direction
+//! and no lever arm for any distance from the origin, which is exactly what
+//! the thesis' parametrisation lacked (§6.2). Initialised from PCA when the
+//! point cloud is clearly elongated (`λ₁ ≥ 1.5 λ₂`, i.e. `L ≳ 3r`, a margin
+//! over the `L > 2.45r` limit of §2.6), otherwise by a deterministic
+//! hemisphere search of the algebraic cross-section error (Eberly).
+//!
+//! # Thesis reproduction (§5.3, Eq. 5.3-5.6, Appendix C)
+//! Parameters `(x_c, y_c, r, θ, φ)`: the axis meets `z = 0` at `(x_c, y_c)`,
+//! direction `(cosθ sinφ, sinθ sinφ, cosφ)`; fitness `‖A² + B² − r²‖₂`,
+//! minimised by the GA, optionally in the intermediate frame of §6.2 (Eq. 5.7).
+//! The printed Eq. 5.5/5.6 and A.C.7/A.C.11 carry typos (see `docs/THESIS.md`);
+//! we use the rotation `R_Z(θ)R_Y(φ)` of Eq. A.C.4-A.C.6 that they derive from,
+//! without which the thesis' own Table 5-3 could not have been obtained.
+
+use super::circle::{fit_circle_2d, CircleMethod};
+use super::{
+    angular_coverage_deg, rejections, unit_warning, validate_points, FitError, FitOptions,
+    FitWarning, NoiseModel, Rejection, Residuals,
+};
+use crate::math::{
+    centroid, matrix3_rows, perpendicular_basis, scatter, sorted_symmetric_eigen, Dir3, Iso3,
+    Matrix3, Point2, Point3, Real, Vector3,
+};
+use crate::optimize::ga::{self, GaResult, GaSettings};
+use crate::optimize::lm::{self, Problem, RobustLoss};
+use nalgebra::{SMatrix, SVector};
+use serde::Serialize;
+
+/// A cylinder: an infinite axis line and a radius.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Cylinder {
+    /// A point on the axis, mm.
+    pub axis_point: Point3,
+    /// Unit axis direction.
+    pub axis_direction: Dir3,
+    /// Radius, mm.
+    pub radius: Real,
+}
+
+impl Cylinder {
+    /// Signed distance of `p` from the surface (positive outside).
+    #[must_use]
+    pub fn distance(&self, p: &Point3) -> Real {
+        (p - self.axis_point).cross(&self.axis_direction).norm() - self.radius
+    }
+
+    /// The axis point closest to `p`.
+    #[must_use]
+    pub fn closest_axis_point(&self, p: &Point3) -> Point3 {
+        let w = self.axis_direction.into_inner();
+        self.axis_point + w * w.dot(&(p - self.axis_point))
+    }
+}
+
+/// How the LM fit is started.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum CylinderInit {
+    /// PCA when the cloud is elongated, hemisphere search otherwise. Default.
+    #[default]
+    Auto,
+    /// Principal direction of the points.
+    Pca,
+    /// Deterministic hemisphere search of the algebraic error.
+    Search,
+    /// A given axis direction (e.g. the nominal tool axis).
+    Axis {
+        /// Direction (need not be unit).
+        direction: [Real; 3],
+    },
+}
+
+/// Options of the LM cylinder fit.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct CylinderOptions {
+    /// Robust loss and noise model.
+    pub fit: FitOptions,
+    /// Initialisation. Default: auto.
+    pub init: CylinderInit,
+    /// Orient the axis so that `axis · hint > 0` (e.g. away from the
+    /// flange). Default: the component of largest magnitude is positive.
+    pub direction_hint: Option<Vector3>,
+}
+
+/// Covariance of a cylinder fit.
+#[derive(Debug, Clone, Serialize)]
+pub struct CylinderCovariance {
+    /// Parameter names of `matrix`.
+    pub params: [&'static str; 5],
+    /// Basis vector `u` ⊥ axis used by the tilts and shifts.
+    pub basis_u: [Real; 3],
+    /// Basis vector `v` = axis × u.
+    pub basis_v: [Real; 3],
+    /// `σ̂²(JᵀJ)⁻¹` in `(tilt_u, tilt_v [rad], shift_u, shift_v, r [mm])`.
+    pub matrix: [[Real; 5]; 5],
+    /// Covariance of the unit axis direction, data frame, rad².
+    pub axis_direction: [[Real; 3]; 3],
+    /// Covariance of `axis_point`, data frame, mm².
+    pub axis_point: [[Real; 3]; 3],
+    /// Variance of the radius, mm².
+    pub radius: Real,
+}
+
+/// A fitted cylinder with its quality report.
+#[derive(Debug, Clone, Serialize)]
+pub struct CylinderFit {
+    /// The axis point closest to the data centroid, mm.
+    pub axis_point: Point3,
+    /// Unit axis direction (sign: see [`CylinderOptions::direction_hint`]).
+    pub axis_direction: Dir3,
+    /// Radius, mm.
+    pub radius: Real,
+    /// Extent of the points along the axis relative to `axis_point`, mm.
+    pub axial_extent: [Real; 2],
+    /// Method label (`"lm"`, `"lm(tukey)"`, `"ga"`, …).
+    pub method: String,
+    /// Signed orthogonal distances, mm.
+    pub residuals: Residuals,
+    /// Points a robust loss rejected.
+    pub rejected: Vec<Rejection>,
+    /// Covariance.
+    pub covariance: CylinderCovariance,
+    /// Noise variance used, mm².
+    pub sigma2: Real,
+    /// Angular coverage of the points about the axis, degrees.
+    pub arc_deg: Real,
+    /// LM iterations (GA: generations).
+    pub iterations: usize,
+    /// Number of points.
+    pub n_points: usize,
+    /// Warnings.
+    pub warnings: Vec<FitWarning>,
+}
+
+impl CylinderFit {
+    /// The fitted cylinder.
+    #[must_use]
+    pub fn cylinder(&self) -> Cylinder {
+        Cylinder {
+            axis_point: self.axis_point,
+            axis_direction: self.axis_direction,
+            radius: self.radius,
+        }
+    }
+
+    /// 1σ of the radius, mm.
+    #[must_use]
+    pub fn radius_sd(&self) -> Real {
+        self.covariance.radius.max(0.0).sqrt()
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct CylState {
+    c: Vector3,
+    w: Dir3,
+    r: Real,
+}
+
+/// Geometric residuals on centred points (fitting.md §2.5 Jacobian).
+struct CylProblem<'a> {
+    centred: &'a [Vector3],
+}
+
+impl Problem<5> for CylProblem<'_> {
+    type State = CylState;
+    fn residuals(&self, s: &CylState, r: &mut Vec<Real>, j: &mut Vec<SVector<Real, 5>>) {
+        let (u, v) = perpendicular_basis(&s.w);
+        for x in self.centred {
+            let d = x - s.c;
+            let (si, du, dv) = (d.dot(&s.w), d.dot(&u), d.dot(&v));
+            let rho = du.hypot(dv).max(1e-300);
+            let (a, b) = (du / rho, dv / rho);
+            r.push(rho - s.r);
+            j.push(SVector::<Real, 5>::from_column_slice(&[
+                -si * a,
+                -si * b,
+                -a,
+                -b,
+                -1.0,
+            ]));
+        }
+    }
+    fn retract(&self, s: &CylState, d: &SVector<Real, 5>) -> CylState {
+        let (u, v) = perpendicular_basis(&s.w);
+        let w = Dir3::new_normalize(s.w.into_inner() + u * d[0] + v * d[1]);
+        let c = s.c + u * d[2] + v * d[3];
+        // Keep c the axis point closest to the centroid (the origin here).
+        let c = c - w.into_inner() * c.dot(&w);
+        CylState {
+            c,
+            w,
+            r: s.r + d[4],
+        }
+    }
+}
+
+/// Algebraic (Kasa) error of the cross-section for axis `w` (Eberly's
+/// `G(W)`), and the cross-section circle, on centred points.
+fn cross_section(centred: &[Vector3], w: &Dir3) -> Option<(Real, Vector3, Real)> {
+    let (u, v) = perpendicular_basis(w);
+    let pts: Vec<Point2> = centred
+        .iter()
+        .map(|x| Point2::new(x.dot(&u), x.dot(&v)))
+        .collect();
+    let c = fit_circle_2d(&pts, CircleMethod::Kasa).ok()?;
+    let g = pts
+        .iter()
+        .map(|p| ((p - c.center).norm_squared() - c.radius * c.radius).powi(2))
+        .sum::<Real>();
+    Some((g, u * c.center.x + v * c.center.y, c.radius))
+}
+
+/// Start state for a given axis: cross-section circle by Hyper.
+fn start_for_axis(centred: &[Vector3], w: Dir3) -> Option<CylState> {
+    let (u, v) = perpendicular_basis(&w);
+    let pts: Vec<Point2> = centred
+        .iter()
+        .map(|x| Point2::new(x.dot(&u), x.dot(&v)))
+        .collect();
+    let c = fit_circle_2d(&pts, CircleMethod::Hyper).ok()?;
+    Some(CylState {
+        c: u * c.center.x + v * c.center.y,
+        w,
+        r: c.radius,
+    })
+}
+
+/// Deterministic search over a Fibonacci lattice of the upper hemisphere
+/// (1000 directions), returning the few best by algebraic error.
+fn hemisphere_candidates(centred: &[Vector3], keep: usize) -> Vec<Dir3> {
+    const COUNT: usize = 1000;
+    let golden = std::f64::consts::PI * (3.0 - 5.0_f64.sqrt());
+    let mut scored: Vec<(Real, Dir3)> = (0..COUNT)
+        .filter_map(|i| {
+            let z = 1.0 - (i as Real + 0.5) / COUNT as Real; // (0, 1]
+            let rxy = (1.0 - z * z).sqrt();
+            let t = golden * i as Real;
+            let w = Dir3::new_normalize(Vector3::new(rxy * t.cos(), rxy * t.sin(), z));
+            cross_section(centred, &w).map(|(g, ..)| (g, w))
+        })
+        .collect();
+    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+    scored.into_iter().take(keep).map(|(_, w)| w).collect()
+}
+
+fn canonical_sign(w: Dir3, hint: Option<Vector3>) -> Dir3 {
+    let flip = match hint {
+        Some(h) => w.dot(&h) < 0.0,
+        None => {
+            let i = w.iamax();
+            w[i] < 0.0
+        }
+    };
+    if flip {
+        -w
+    } else {
+        w
+    }
+}
+
+/// Fit a cylinder by geometric LM (the default, fitting.md §2.5).
+///
+/// # Errors
+/// Fewer than 5 distinct points, non-finite input, coplanar or collinear
+/// points, an arc so short that the radius 1σ exceeds 10% of the radius,
+/// or no convergence.
+pub fn fit_cylinder(points: &[Point3], options: &CylinderOptions) -> Result<CylinderFit, FitError> {
+    let dup = validate_points(points, "cylinder", 5)?;
+    let mu = centroid(points);
+    let centred: Vec<Vector3> = points.iter().map(|p| p - mu).collect();
+    let (vals, vecs) = sorted_symmetric_eigen(&scatter(points, &mu));
+    let (l3, l2, l1) = (vals[0].max(0.0), vals[1].max(0.0), vals[2].max(0.0));
+    if l2 <= 1e-12 * l1 {
+        return Err(FitError::Degenerate {
+            model: "cylinder",
+            reason: "points are collinear".into(),
+        });
+    }
+    if l3 <= 1e-12 * l1 {
+        return Err(FitError::Degenerate {
+            model: "cylinder",
+            reason: format!(
+                "points are coplanar (out-of-plane spread {:.3e} mm); a cylinder needs points on a curved surface",
+                l3.sqrt()
+            ),
+        });
+    }
+    let problem = CylProblem { centred: &centred };
+    let settings = lm::Settings::default();
+    let loss = options.fit.robust.0;
+    let starts: Vec<Dir3> = match options.init {
+        CylinderInit::Pca => vec![Dir3::new_unchecked(vecs[2])],
+        CylinderInit::Axis { direction } => vec![Dir3::new_normalize(Vector3::from(direction))],
+        CylinderInit::Search => hemisphere_candidates(&centred, 3),
+        CylinderInit::Auto if l1 >= 1.5 * l2 => vec![Dir3::new_unchecked(vecs[2])],
+        CylinderInit::Auto => hemisphere_candidates(&centred, 3),
+    };
+    let mut best: Option<(lm::Solution<CylState, 5>, Real)> = None;
+    for w in starts {
+        let Some(s0) = start_for_axis(&centred, w) else {
+            continue;
+        };
+        let (sol, scale) = lm::solve_robust(&problem, s0, loss, &settings);
+        let cost = *sol.cost_trace.last().unwrap_or(&Real::INFINITY);
+        if cost.is_finite()
+            && best
+                .as_ref()
+                .is_none_or(|(b, _)| cost < *b.cost_trace.last().unwrap_or(&Real::INFINITY))
+        {
+            best = Some((sol, scale));
+        }
+    }
+    let Some((sol, scale)) = best else {
+        return Err(FitError::Degenerate {
+            model: "cylinder",
+            reason: "no cross-section circle could be fitted".into(),
+        });
+    };
+    if !sol.converged {
+        let rms = (sol.residuals.iter().map(|r| r * r).sum::<Real>() / points.len() as Real).sqrt();
+        return Err(FitError::NotConverged {
+            model: "cylinder",
+            iterations: sol.iterations,
+            rms,
+        });
+    }
+    let mut s = sol.state;
+    if s.r < 0.0 {
+        s.r = -s.r;
+    }
+    let cyl = Cylinder {
+        axis_point: mu + s.c,
+        axis_direction: canonical_sign(s.w, options.direction_hint),
+        radius: s.r,
+    };
+    let mut method = "lm".to_string();
+    if !matches!(loss, RobustLoss::None) {
+        method = format!(
+            "lm({})",
+            if matches!(loss, RobustLoss::Tukey { .. }) {
+                "tukey"
+            } else {
+                "huber"
+            }
+        );
+    }
+    finish_cylinder(
+        points,
+        &cyl,
+        method,
+        &sol.weights,
+        loss,
+        scale,
+        options.fit.noise,
+        sol.iterations,
+        dup,
+    )
+}
+
+/// Residuals, covariance, coverage and warnings of a cylinder on `points`
+/// (shared by the LM fit and the GA reproduction).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn finish_cylinder(
+    points: &[Point3],
+    cyl: &Cylinder,
+    method: String,
+    weights: &[Real],
+    loss: RobustLoss,
+    scale: Real,
+    noise: NoiseModel,
+    iterations: usize,
+    dup: Option<FitWarning>,
+) -> Result<CylinderFit, FitError> {
+    let mu = centroid(points);
+    let axis_point = cyl.closest_axis_point(&mu);
+    let w = cyl.axis_direction;
+    let (u, v) = perpendicular_basis(&w);
+    let per_point: Vec<Real> = points.iter().map(|p| cyl.distance(p)).collect();
+    let weights = if weights.len() == points.len() {
+        weights.to_vec()
+    } else {
+        vec![1.0; points.len()]
+    };
+    let rejected = rejections(&per_point, &weights, loss, scale);
+    let mut keep = vec![true; points.len()];
+    for r in &rejected {
+        keep[r.index] = false;
+    }
+    let mut jtj = SMatrix::<Real, 5, 5>::zeros();
+    let (mut sum_sq, mut t_min, mut t_max) = (0.0, Real::INFINITY, Real::NEG_INFINITY);
+    let mut angles = Vec::with_capacity(points.len());
+    for (i, p) in points.iter().enumerate() {
+        if !keep[i] {
+            continue;
+        }
+        let d = p - axis_point;
+        let (si, du, dv) = (d.dot(&w), d.dot(&u), d.dot(&v));
+        let rho = du.hypot(dv).max(1e-300);
+        let (a, b) = (du / rho, dv / rho);
+        let row = SVector::<Real, 5>::from_column_slice(&[-si * a, -si * b, -a, -b, -1.0]);
+        jtj += row * row.transpose();
+        sum_sq += per_point[i] * per_point[i];
+        t_min = t_min.min(si);
+        t_max = t_max.max(si);
+        angles.push(dv.atan2(du));
+    }
+    let kept = angles.len();
+    let sigma2 = noise.variance(sum_sq, kept.saturating_sub(5));
+    let cov = jtj
+        .try_inverse()
+        .map(|m| m * sigma2)
+        .ok_or_else(|| FitError::Degenerate {
+            model: "cylinder",
+            reason: "the fitted cylinder's information matrix is singular".into(),
+        })?;
+    let tilt = nalgebra::Matrix3x2::from_columns(&[u, v]);
+    let dir_cov = tilt * cov.fixed_view::<2, 2>(0, 0) * tilt.transpose();
+    let pt_cov = tilt * cov.fixed_view::<2, 2>(2, 2) * tilt.transpose();
+    let arc_deg = angular_coverage_deg(&mut angles);
+    let radius_sd = cov[(4, 4)].max(0.0).sqrt();
+    let mut warnings: Vec<FitWarning> = dup.into_iter().collect();
+    if radius_sd > 0.1 * cyl.radius.abs() {
+        return Err(FitError::ArcTooShort {
+            model: "cylinder",
+            arc_deg,
+            radius_mm: cyl.radius,
+            radius_sd_mm: radius_sd,
+        });
+    }
+    if arc_deg < 180.0 {
+        warnings.push(FitWarning::ShortArc {
+            arc_deg,
+            radius_sd_mm: radius_sd,
+        });
+    }
+    if !rejected.is_empty() {
+        warnings.push(FitWarning::RejectedPoints {
+            count: rejected.len(),
+        });
+    }
+    warnings.extend(unit_warning(cyl.radius));
+    let residuals = Residuals::new(per_point, &keep);
+    if let NoiseModel::Sensor { sigma_mm } = noise {
+        if residuals.rms > 3.0 * sigma_mm {
+            warnings.push(FitWarning::ResidualAboveSensor {
+                rms_mm: residuals.rms,
+                sensor_sigma_mm: sigma_mm,
+            });
+        }
+    }
+    let _: Matrix3 = dir_cov;
+    Ok(CylinderFit {
+        axis_point,
+        axis_direction: w,
+        radius: cyl.radius,
+        axial_extent: [t_min, t_max],
+        method,
+        residuals,
+        rejected,
+        covariance: CylinderCovariance {
+            params: [
+                "tilt_u_rad",
+                "tilt_v_rad",
+                "shift_u_mm",
+                "shift_v_mm",
+                "radius_mm",
+            ],
+            basis_u: [u.x, u.y, u.z],
+            basis_v: [v.x, v.y, v.z],
+            matrix: std::array::from_fn(|i| std::array::from_fn(|j| cov[(i, j)])),
+            axis_direction: matrix3_rows(&dir_cov),
+            axis_point: matrix3_rows(&pt_cov),
+            radius: cov[(4, 4)],
+        },
+        sigma2,
+        arc_deg,
+        iterations,
+        n_points: points.len(),
+        warnings,
+    })
+}
+
+// ---------------------------------------------------------------------------
+// Thesis reproduction
+// ---------------------------------------------------------------------------
+
+/// The thesis' five cylinder parameters (§5.3.1), in the frame the GA ran in.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ThesisCylinderParams {
+    /// Axis intersection with `z = 0`, x, mm.
+    pub x_mm: Real,
+    /// Axis intersection with `z = 0`, y, mm.
+    pub y_mm: Real,
+    /// Radius, mm.
+    pub radius_mm: Real,
+    /// Azimuth θ of the axis, degrees.
+    pub theta_deg: Real,
+    /// Polar angle φ of the axis from z, degrees.
+    pub phi_deg: Real,
+}
+
+impl ThesisCylinderParams {
+    /// Axis direction `R_Z(θ)R_Y(φ)·e_z = (cosθ sinφ, sinθ sinφ, cosφ)`.
+    #[must_use]
+    pub fn axis_direction(&self) -> Vector3 {
+        let (t, f) = (self.theta_deg.to_radians(), self.phi_deg.to_radians());
+        Vector3::new(t.cos() * f.sin(), t.sin() * f.sin(), f.cos())
+    }
+
+    /// The thesis parameters of a cylinder, if its axis meets `z = 0`.
+    #[must_use]
+    pub fn from_cylinder(c: &Cylinder) -> Option<Self> {
+        let mut w = c.axis_direction.into_inner();
+        if w.z < 0.0 {
+            w = -w;
+        }
+        if w.z.abs() < 1e-12 {
+            return None;
+        }
+        let t = -c.axis_point.z / w.z;
+        let p = c.axis_point + w * t;
+        Some(Self {
+            x_mm: p.x,
+            y_mm: p.y,
+            radius_mm: c.radius,
+            theta_deg: w.y.atan2(w.x).to_degrees(),
+            phi_deg: w.z.clamp(-1.0, 1.0).acos().to_degrees(),
+        })
+    }
+}
+
+/// Eq. 5.4 with the corrected Eq. 5.5/5.6: `sqrt(Σ (A_i² + B_i² − r²)²)`,
+/// parameters `[x_c, y_c, r, θ, φ]` (mm, mm, mm, rad, rad).
+#[must_use]
+pub fn thesis_cylinder_fitness(points: &[Vector3], g: &[Real]) -> Real {
+    let (xc, yc, r) = (g[0], g[1], g[2]);
+    let (st, ct) = g[3].sin_cos();
+    let (sf, cf) = g[4].sin_cos();
+    let r2 = r * r;
+    let mut sum = 0.0;
+    for p in points {
+        let (x, y) = (p.x - xc, p.y - yc);
+        // Rows 1 and 2 of (R_Z(θ) R_Y(φ))ᵀ, Eq. A.C.8-A.C.9.
+        let a = x * ct * cf + y * st * cf - p.z * sf;
+        let b = -x * st + y * ct;
+        let e = a * a + b * b - r2;
+        sum += e * e;
+    }
+    sum.sqrt()
+}
+
+/// Settings of the thesis GA cylinder fit.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ThesisGaOptions {
+    /// GA settings. Default: population 500, 1000 generations, stall 1000 (§5.5).
+    pub ga: GaSettings,
+    /// Search box `[x, y, r]` in mm and `[θ, φ]` in degrees, as `(low, high)`.
+    /// The thesis does not publish its bounds; the default (`x, y ∈ ±100 mm`,
+    /// `r ∈ [0.1, 100] mm`, `θ ∈ ±180°`, `φ ∈ ±90°`) matches its remark that
+    /// the GA fails beyond about 50 mm of offset (§6.2).
+    pub bounds: [(Real, Real); 5],
+    /// `vision_from_intermediate` of §6.2 (Eq. 5.7); `None` fits in the data
+    /// frame as §5.3 does.
+    pub intermediate: Option<Iso3>,
+}
+
+impl Default for ThesisGaOptions {
+    fn default() -> Self {
+        Self {
+            ga: GaSettings::default(),
+            bounds: [
+                (-100.0, 100.0),
+                (-100.0, 100.0),
+                (0.1, 100.0),
+                (-180.0, 180.0),
+                (-90.0, 90.0),
+            ],
+            intermediate: None,
+        }
+    }
+}
+
+/// The thesis' intermediate frame (§6.2): origin at the centroid of the
+/// points, orientation given (the thesis used the flange frame's).
+#[must_use]
+pub fn intermediate_frame(
+    points: &[Point3],
+    vision_from_frame_rotation: &crate::math::Rot3,
+) -> Iso3 {
+    crate::math::iso_from_parts(vision_from_frame_rotation, &centroid(points).coords)
+}
+
+/// Result of the thesis GA reproduction.
+#[derive(Debug, Clone, Serialize)]
+pub struct ThesisGaFit {
+    /// The five parameters in the frame the GA ran in.
+    pub params: ThesisCylinderParams,
+    /// Best fitness (Eq. 5.4), mm².
+    pub fitness: Real,
+    /// The GA run (trace, settings, seed).
+    pub ga: GaResult,
+    /// The same cylinder in the data frame, with residuals and covariance.
+    pub fit: CylinderFit,
+}
+
+/// Reproduce the thesis' GA cylinder fit.
+///
+/// # Errors
+/// Too few points, non-finite input, invalid GA settings, or a result the
+/// geometric report refuses (e.g. [`FitError::ArcTooShort`]).
+pub fn fit_cylinder_thesis_ga(
+    points: &[Point3],
+    options: &ThesisGaOptions,
+    on_generation: impl FnMut(&ga::GenerationStats),
+) -> Result<ThesisGaFit, FitError> {
+    let dup = validate_points(points, "cylinder", 5)?;
+    let frame_from_vision = options
+        .intermediate
+        .map(|i| i.inverse())
+        .unwrap_or_else(Iso3::identity);
+    let local: Vec<Vector3> = points
+        .iter()
+        .map(|p| (frame_from_vision * p).coords)
+        .collect();
+    let b = options.bounds;
+    let bounds: Vec<(Real, Real)> = vec![
+        b[0],
+        b[1],
+        b[2],
+        (b[3].0.to_radians(), b[3].1.to_radians()),
+        (b[4].0.to_radians(), b[4].1.to_radians()),
+    ];
+    let f = |g: &[Real]| thesis_cylinder_fitness(&local, g);
+    let result = ga::minimize(&f, &bounds, &options.ga, on_generation)
+        .map_err(|e| FitError::InvalidSetting(e.to_string()))?;
+    let g = &result.best;
+    // (θ, φ) and (θ + 180°, −φ) are the same line: report the form with
+    // φ ≥ 0 and θ in (−180°, 180°].
+    let (mut theta, mut phi) = (g[3].to_degrees(), g[4].to_degrees());
+    if phi < 0.0 {
+        phi = -phi;
+        theta += 180.0;
+    }
+    if theta > 180.0 {
+        theta -= 360.0;
+    }
+    let params = ThesisCylinderParams {
+        x_mm: g[0],
+        y_mm: g[1],
+        radius_mm: g[2],
+        theta_deg: theta,
+        phi_deg: phi,
+    };
+    let vision_from_frame = options.intermediate.unwrap_or_else(Iso3::identity);
+    let cyl = Cylinder {
+        axis_point: vision_from_frame * Point3::new(g[0], g[1], 0.0),
+        axis_direction: Dir3::new_normalize(vision_from_frame * params.axis_direction()),
+        radius: g[2].abs(),
+    };
+    let method = if options.intermediate.is_some() {
+        "ga(intermediate frame)"
+    } else {
+        "ga"
+    }
+    .to_string();
+    let fit = finish_cylinder(
+        points,
+        &cyl,
+        method,
+        &[],
+        RobustLoss::None,
+        0.0,
+        NoiseModel::FromResiduals,
+        result.generations,
+        dup,
+    )?;
+    Ok(ThesisGaFit {
+        params,
+        fitness: result.best_fitness,
+        ga: result,
+        fit,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn surface(cyl: &Cylinder, n: usize, length: Real) -> Vec<Point3> {
+        let w = cyl.axis_direction;
+        let (u, v) = perpendicular_basis(&w);
+        (0..n)
+            .map(|i| {
+                let t = length * ((i * 7) % n) as Real / n as Real;
+                let a = std::f64::consts::TAU * (i as Real * 0.618_033_988_7).fract();
+                cyl.axis_point + w.into_inner() * t + (u * a.cos() + v * a.sin()) * cyl.radius
+            })
+            .collect()
+    }
+
+    #[test]
+    fn exact_cylinder_any_direction_far_away() {
+        for dir in [
+            Vector3::new(0.3, 0.2, 0.9),
+            Vector3::new(1.0, 0.0, 0.0),
+            Vector3::new(0.7, 0.7, 0.0001),
+        ] {
+            let truth = Cylinder {
+                axis_point: Point3::new(420.0, -310.0, 1930.0),
+                axis_direction: Dir3::new_normalize(dir),
+                radius: 17.44,
+            };
+            let pts = surface(&truth, 200, 150.0);
+            let f = fit_cylinder(&pts, &CylinderOptions::default()).unwrap();
+            assert!(
+                crate::math::line_angle(&f.axis_direction, &truth.axis_direction) < 1e-10,
+                "{dir:?}"
+            );
+            assert!((f.radius - 17.44).abs() < 1e-9);
+            assert!(truth.distance(&f.axis_point).abs() - 17.44 < 1e-8);
+            assert!(f.residuals.max_abs < 1e-8);
+        }
+    }
+
+    #[test]
+    fn short_cylinder_uses_search() {
+        let truth = Cylinder {
+            axis_point: Point3::new(10.0, 20.0, 500.0),
+            axis_direction: Dir3::new_normalize(Vector3::new(0.2, -0.5, 0.8)),
+            radius: 30.0,
+        };
+        let pts = surface(&truth, 300, 20.0);
+        let f = fit_cylinder(&pts, &CylinderOptions::default()).unwrap();
+        assert!(crate::math::line_angle(&f.axis_direction, &truth.axis_direction) < 1e-8);
+        assert!((f.radius - 30.0).abs() < 1e-8);
+    }
+
+    #[test]
+    fn coplanar_and_collinear_refused() {
+        let flat: Vec<Point3> = (0..50)
+            .map(|i| Point3::new((i % 7) as Real, (i / 7) as Real, 3.0))
+            .collect();
+        assert!(matches!(
+            fit_cylinder(&flat, &CylinderOptions::default()),
+            Err(FitError::Degenerate { .. })
+        ));
+        let line: Vec<Point3> = (0..50).map(|i| Point3::new(i as Real, 0.0, 0.0)).collect();
+        assert!(matches!(
+            fit_cylinder(&line, &CylinderOptions::default()),
+            Err(FitError::Degenerate { .. })
+        ));
+    }
+
+    #[test]
+    fn thesis_params_round_trip() {
+        let p = ThesisCylinderParams {
+            x_mm: 2.6,
+            y_mm: 6.1,
+            radius_mm: 5.0,
+            theta_deg: 30.0,
+            phi_deg: 20.0,
+        };
+        let c = Cylinder {
+            axis_point: Point3::new(2.6, 6.1, 0.0) + p.axis_direction() * 3.0,
+            axis_direction: Dir3::new_normalize(p.axis_direction()),
+            radius: 5.0,
+        };
+        let q = ThesisCylinderParams::from_cylinder(&c).unwrap();
+        assert!(
+            (q.x_mm - 2.6).abs() < 1e-12
+                && (q.theta_deg - 30.0).abs() < 1e-12
+                && (q.phi_deg - 20.0).abs() < 1e-12
+        );
+        let local: Vec<Vector3> = surface(&c, 50, 5.0).iter().map(|p| p.coords).collect();
+        let g = [2.6, 6.1, 5.0, 30f64.to_radians(), 20f64.to_radians()];
+        assert!(thesis_cylinder_fitness(&local, &g) < 1e-9);
+    }
+}

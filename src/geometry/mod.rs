@@ -1,0 +1,349 @@
+//! Geometric estimation: planes, circles and cylinders from digitized points.
+//!
+//! Pure: no I/O. Every fit validates its input (count, finiteness,
+//! degeneracy), returns its parameters with per-point residuals, RMS and
+//! maximum residual, a covariance `σ̂²(JᵀJ)⁻¹` (σ̂ from the residuals, or the
+//! sensor σ when given), the points a robust loss rejected and why, and
+//! warnings for results that look precise but are not.
+//!
+//! Methods and their sources: `docs/FITTING.md`; accuracy is tested against
+//! the closed-form Cramér-Rao bounds of `fitting.md` in `tests/integration`.
+
+pub mod circle;
+pub mod cylinder;
+pub mod plane;
+
+use crate::math::{Point3, Real};
+use crate::optimize::lm::RobustLoss;
+use serde::Serialize;
+
+/// Errors of the fits.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum FitError {
+    /// Fewer (distinct) points than the model needs.
+    #[error("need at least {need} distinct points for a {model} fit, got {got}")]
+    NotEnoughPoints {
+        /// The model.
+        model: &'static str,
+        /// Points given (distinct).
+        got: usize,
+        /// Minimum.
+        need: usize,
+    },
+    /// A coordinate is NaN or infinite.
+    #[error("point {index} has a non-finite coordinate ({x}, {y}, {z})")]
+    NonFinite {
+        /// Zero-based index of the point.
+        index: usize,
+        /// Coordinates as given.
+        x: Real,
+        /// See `x`.
+        y: Real,
+        /// See `x`.
+        z: Real,
+    },
+    /// The points do not determine the model (collinear for a circle,
+    /// coplanar for a cylinder, …).
+    #[error("degenerate input for a {model} fit: {reason}")]
+    Degenerate {
+        /// The model.
+        model: &'static str,
+        /// What is degenerate, with the numbers.
+        reason: String,
+    },
+    /// The arc is too short for the radius to mean anything.
+    #[error(
+        "the points cover only {arc_deg:.1}° of the {model}; the radius would be uncertain by \
+         ±{radius_sd_mm:.3} mm (1σ) on r ≈ {radius_mm:.3} mm — digitize more of the circumference"
+    )]
+    ArcTooShort {
+        /// The model.
+        model: &'static str,
+        /// Angular coverage of the points about the centre or axis, degrees.
+        arc_deg: Real,
+        /// Radius estimate, mm.
+        radius_mm: Real,
+        /// Expected standard deviation of the radius, mm.
+        radius_sd_mm: Real,
+    },
+    /// The optimiser did not converge.
+    #[error("{model} fit did not converge after {iterations} iterations (rms {rms:.4e} mm)")]
+    NotConverged {
+        /// The model.
+        model: &'static str,
+        /// Iterations used.
+        iterations: usize,
+        /// RMS residual at the last iterate.
+        rms: Real,
+    },
+    /// A setting is out of range.
+    #[error("invalid setting: {0}")]
+    InvalidSetting(String),
+}
+
+/// Something about a fit a user should know although it succeeded.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+#[non_exhaustive]
+pub enum FitWarning {
+    /// Points that occur more than once (same coordinates to 1e-9 mm).
+    DuplicatePoints {
+        /// Zero-based indices of the repeats (the later occurrences).
+        indices: Vec<usize>,
+    },
+    /// A radius that suggests the data are not in millimetres.
+    SuspiciousUnits {
+        /// The fitted radius, in the data's units.
+        radius: Real,
+        /// What the value suggests.
+        hint: String,
+    },
+    /// The arc is short: the radius and centre are much less certain than
+    /// the residuals suggest.
+    ShortArc {
+        /// Angular coverage, degrees.
+        arc_deg: Real,
+        /// Expected 1σ of the radius, mm.
+        radius_sd_mm: Real,
+    },
+    /// Points the robust loss rejected.
+    RejectedPoints {
+        /// How many.
+        count: usize,
+    },
+    /// The fit residual is far above the stated sensor σ.
+    ResidualAboveSensor {
+        /// RMS residual, mm.
+        rms_mm: Real,
+        /// Sensor σ given, mm.
+        sensor_sigma_mm: Real,
+    },
+}
+
+impl std::fmt::Display for FitWarning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            FitWarning::DuplicatePoints { indices } => {
+                write!(
+                    f,
+                    "{} duplicate point(s) at index {:?}",
+                    indices.len(),
+                    indices
+                )
+            }
+            FitWarning::SuspiciousUnits { radius, hint } => write!(f, "radius {radius:.6}: {hint}"),
+            FitWarning::ShortArc {
+                arc_deg,
+                radius_sd_mm,
+            } => write!(
+                f,
+                "points cover only {arc_deg:.1}°: radius uncertain by ±{radius_sd_mm:.4} mm (1σ)"
+            ),
+            FitWarning::RejectedPoints { count } => {
+                write!(f, "{count} point(s) rejected as outliers")
+            }
+            FitWarning::ResidualAboveSensor {
+                rms_mm,
+                sensor_sigma_mm,
+            } => write!(
+                f,
+                "rms residual {rms_mm:.4} mm is far above the sensor σ {sensor_sigma_mm:.4} mm: \
+                 wrong shape, moved part or stray points?"
+            ),
+        }
+    }
+}
+
+/// A point a robust loss rejected, with the reason in numbers.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Rejection {
+    /// Zero-based index into the input.
+    pub index: usize,
+    /// Its residual, mm.
+    pub residual_mm: Real,
+    /// The threshold it exceeded, mm.
+    pub threshold_mm: Real,
+}
+
+/// Residual statistics of a fit.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Residuals {
+    /// Signed orthogonal distance of each point from the fitted shape, mm.
+    pub per_point: Vec<Real>,
+    /// RMS over the points kept (not rejected), mm.
+    pub rms: Real,
+    /// Largest absolute residual over the points kept, mm.
+    pub max_abs: Real,
+}
+
+impl Residuals {
+    /// Statistics over the points whose `keep` flag is set.
+    #[must_use]
+    pub fn new(per_point: Vec<Real>, keep: &[bool]) -> Self {
+        let kept: Vec<Real> = per_point
+            .iter()
+            .zip(keep)
+            .filter(|(_, k)| **k)
+            .map(|(r, _)| *r)
+            .collect();
+        let n = kept.len().max(1) as Real;
+        let rms = (kept.iter().map(|r| r * r).sum::<Real>() / n).sqrt();
+        let max_abs = kept.iter().fold(0.0, |m: Real, r| m.max(r.abs()));
+        Self {
+            per_point,
+            rms,
+            max_abs,
+        }
+    }
+}
+
+/// Where the noise level for the covariance comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum NoiseModel {
+    /// σ̂² = Σ r² / (N − p) from the residuals. Default.
+    #[default]
+    FromResiduals,
+    /// A known isotropic sensor σ in mm (0.1 mm for the thesis' FP7000,
+    /// Appendix F / §5.1).
+    Sensor {
+        /// Standard deviation per coordinate, mm.
+        sigma_mm: Real,
+    },
+}
+
+impl NoiseModel {
+    /// The variance to scale `(JᵀJ)⁻¹` with.
+    #[must_use]
+    pub fn variance(&self, sum_sq: Real, dof: usize) -> Real {
+        match *self {
+            NoiseModel::FromResiduals => sum_sq / dof.max(1) as Real,
+            NoiseModel::Sensor { sigma_mm } => sigma_mm * sigma_mm,
+        }
+    }
+}
+
+/// Options shared by all fits.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
+pub struct FitOptions {
+    /// Robust loss. Default: none (plain least squares).
+    pub robust: RobustLossOption,
+    /// Noise level for the covariance. Default: from the residuals.
+    pub noise: NoiseModel,
+}
+
+/// Serializable wrapper so `FitOptions` can derive `Default`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RobustLossOption(pub RobustLoss);
+
+impl Default for RobustLossOption {
+    fn default() -> Self {
+        Self(RobustLoss::None)
+    }
+}
+
+/// Check finiteness and count distinct points; return the duplicate warning.
+///
+/// # Errors
+/// [`FitError::NonFinite`], [`FitError::NotEnoughPoints`].
+pub(crate) fn validate_points(
+    points: &[Point3],
+    model: &'static str,
+    need: usize,
+) -> Result<Option<FitWarning>, FitError> {
+    for (index, p) in points.iter().enumerate() {
+        if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()) {
+            return Err(FitError::NonFinite {
+                index,
+                x: p.x,
+                y: p.y,
+                z: p.z,
+            });
+        }
+    }
+    // Sort indices lexicographically to find exact repeats in O(N log N).
+    let mut idx: Vec<usize> = (0..points.len()).collect();
+    idx.sort_by(|&a, &b| {
+        let (p, q) = (points[a], points[b]);
+        p.x.total_cmp(&q.x)
+            .then(p.y.total_cmp(&q.y))
+            .then(p.z.total_cmp(&q.z))
+            .then(a.cmp(&b))
+    });
+    let mut dups = Vec::new();
+    for w in idx.windows(2) {
+        if (points[w[0]] - points[w[1]]).norm() <= 1e-9 {
+            dups.push(w[0].max(w[1]));
+        }
+    }
+    dups.sort_unstable();
+    dups.dedup();
+    let distinct = points.len() - dups.len();
+    if distinct < need {
+        return Err(FitError::NotEnoughPoints {
+            model,
+            got: distinct,
+            need,
+        });
+    }
+    Ok((!dups.is_empty()).then_some(FitWarning::DuplicatePoints { indices: dups }))
+}
+
+/// Angular coverage (degrees) of 2-D directions: 360° minus the largest gap
+/// between consecutive angles.
+#[must_use]
+pub(crate) fn angular_coverage_deg(angles: &mut [Real]) -> Real {
+    if angles.len() < 2 {
+        return 0.0;
+    }
+    angles.sort_by(Real::total_cmp);
+    let mut gap: Real = angles[0] + std::f64::consts::TAU - angles[angles.len() - 1];
+    for w in angles.windows(2) {
+        gap = gap.max(w[1] - w[0]);
+    }
+    (std::f64::consts::TAU - gap).to_degrees()
+}
+
+/// Warn when a radius suggests metres or inches instead of millimetres.
+/// Robot tools and flanges have radii between about 1 mm and 1 m.
+#[must_use]
+pub(crate) fn unit_warning(radius: Real) -> Option<FitWarning> {
+    if radius < 0.5 {
+        Some(FitWarning::SuspiciousUnits {
+            radius,
+            hint: "below 0.5 mm; millimetres are expected — are the data in metres?".into(),
+        })
+    } else if radius > 5000.0 {
+        Some(FitWarning::SuspiciousUnits {
+            radius,
+            hint: "above 5 m; is this really a circle or cylinder in millimetres?".into(),
+        })
+    } else {
+        None
+    }
+}
+
+/// Rejections from final residuals, weights and the robust scale.
+pub(crate) fn rejections(
+    residuals: &[Real],
+    weights: &[Real],
+    loss: RobustLoss,
+    scale: Real,
+) -> Vec<Rejection> {
+    let Some(t) = loss.rejection_threshold() else {
+        return Vec::new();
+    };
+    let threshold_mm = t * scale;
+    residuals
+        .iter()
+        .zip(weights)
+        .enumerate()
+        .filter(|(_, (r, w))| r.abs() > threshold_mm || **w == 0.0)
+        .map(|(index, (r, _))| Rejection {
+            index,
+            residual_mm: *r,
+            threshold_mm,
+        })
+        .collect()
+}

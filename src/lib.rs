@@ -1,0 +1,27 @@
+//! # toolcal
+//!
+//! Calibration of robot-mounted tools for ABB robot cells, following
+//! Helal (2015), *Robotic tooling calibration with linear and nonlinear
+//! formulations*: the tool is an extra link of the kinematic chain, and its
+//! six geometric errors are identified from digitizer measurements of the
+//! flange (circle fit) and the tool barrel (cylinder fit).
+//!
+//! # Layout
+//! Pure core (no I/O), bottom to top:
+//! * [`math`] — numeric types, `a_from_b` frames, ABB quaternion and Euler ZYX.
+//! * [`optimize`] — Levenberg-Marquardt and the thesis' genetic algorithm.
+//! * [`geometry`] — plane, circle and cylinder fits with covariance.
+//! * [`pointset`] — digitizer export parsing (`&str` in, points out).
+//! * [`cell`] — the virtual cell: synthetic digitizer data from known truth,
+//!   depending only on [`math`] so it cannot share a bug with the fits.
+//!
+//! Shell: the `toolcal` binary (`src/main.rs`, `src/cli/`) — file I/O,
+//! printing and exit codes; the only place that uses `anyhow`.
+//!
+//! See `docs/ARCHITECTURE.md` for the data flow.
+
+pub mod cell;
+pub mod geometry;
+pub mod math;
+pub mod optimize;
+pub mod pointset;

@@ -1,0 +1,359 @@
+//! A small dense Levenberg-Marquardt solver for problems with a handful of
+//! parameters and many residuals, optionally with robust (IRLS) weights.
+//!
+//! Pure: no I/O. The problem supplies residuals with their analytic Jacobian
+//! rows and an on-manifold `retract` (so directions stay unit vectors and no
+//! parametrisation singularity exists); the solver accumulates the `P×P`
+//! normal equations directly, never forming the `N×P` Jacobian, which is why a
+//! 549-point cylinder costs microseconds per iteration.
+//!
+//! Damping follows Marquardt (1963): `(JᵀWJ + λ·diag(JᵀWJ)) δ = −JᵀWr`, λ
+//! divided by 3 on success and multiplied by 4 on failure.
+
+use nalgebra::{SMatrix, SVector};
+
+/// A nonlinear least-squares problem with `P` local parameters.
+pub trait Problem<const P: usize> {
+    /// The model state (e.g. axis point, unit direction and radius).
+    type State: Clone;
+
+    /// Write every residual into `r` and its Jacobian row (with respect to
+    /// the local parameters of [`Problem::retract`]) into `j`. Both vectors
+    /// are cleared by the caller.
+    fn residuals(&self, state: &Self::State, r: &mut Vec<f64>, j: &mut Vec<SVector<f64, P>>);
+
+    /// Apply a local update `delta` to `state`.
+    fn retract(&self, state: &Self::State, delta: &SVector<f64, P>) -> Self::State;
+}
+
+/// Robust loss for iteratively re-weighted least squares.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum RobustLoss {
+    /// Plain least squares.
+    None,
+    /// Huber: quadratic within `k` robust standard deviations, linear outside.
+    Huber {
+        /// Threshold in robust standard deviations. Typical: 1.345.
+        k: f64,
+    },
+    /// Tukey biweight: points beyond `c` robust standard deviations get
+    /// weight zero (they are reported as rejected). Typical: 4.685.
+    Tukey {
+        /// Threshold in robust standard deviations.
+        c: f64,
+    },
+}
+
+impl RobustLoss {
+    /// IRLS weight for a residual already divided by the robust scale.
+    #[must_use]
+    pub fn weight(&self, u: f64) -> f64 {
+        match *self {
+            RobustLoss::None => 1.0,
+            RobustLoss::Huber { k } => {
+                if u.abs() <= k {
+                    1.0
+                } else {
+                    k / u.abs()
+                }
+            }
+            RobustLoss::Tukey { c } => {
+                if u.abs() >= c {
+                    0.0
+                } else {
+                    let t = 1.0 - (u / c).powi(2);
+                    t * t
+                }
+            }
+        }
+    }
+
+    /// The threshold (in robust standard deviations) beyond which a point
+    /// is reported as rejected: Tukey's `c`, or 3 × Huber's `k`.
+    #[must_use]
+    pub fn rejection_threshold(&self) -> Option<f64> {
+        match *self {
+            RobustLoss::None => None,
+            RobustLoss::Huber { k } => Some(3.0 * k),
+            RobustLoss::Tukey { c } => Some(c),
+        }
+    }
+}
+
+/// Solver settings.
+#[derive(Debug, Clone, Copy)]
+pub struct Settings {
+    /// Maximum number of accepted or rejected steps. Default: 100.
+    pub max_iterations: usize,
+    /// Stop when the relative decrease of the cost is below this. Default: 1e-14.
+    pub cost_tolerance: f64,
+    /// Stop when every component of the step is below this (in the
+    /// problem's local units). Default: 1e-12.
+    pub step_tolerance: f64,
+    /// Initial damping. Default: 1e-3.
+    pub initial_lambda: f64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            max_iterations: 100,
+            cost_tolerance: 1e-14,
+            step_tolerance: 1e-12,
+            initial_lambda: 1e-3,
+        }
+    }
+}
+
+/// Outcome of a solve.
+#[derive(Debug, Clone)]
+pub struct Solution<S, const P: usize> {
+    /// The final state.
+    pub state: S,
+    /// Residuals at the final state (unweighted).
+    pub residuals: Vec<f64>,
+    /// Weights used in the last iteration (all 1 without a robust loss).
+    pub weights: Vec<f64>,
+    /// `JᵀWJ` at the final state.
+    pub normal_matrix: SMatrix<f64, P, P>,
+    /// Iterations taken.
+    pub iterations: usize,
+    /// Whether a tolerance was met (as opposed to running out of iterations).
+    pub converged: bool,
+    /// `Σ w r²` per iteration, starting with the initial state.
+    pub cost_trace: Vec<f64>,
+}
+
+fn accumulate<const P: usize>(
+    r: &[f64],
+    j: &[SVector<f64, P>],
+    w: &[f64],
+) -> (SMatrix<f64, P, P>, SVector<f64, P>, f64) {
+    let mut jtj = SMatrix::<f64, P, P>::zeros();
+    let mut jtr = SVector::<f64, P>::zeros();
+    let mut cost = 0.0;
+    for ((ri, ji), wi) in r.iter().zip(j).zip(w) {
+        if *wi == 0.0 {
+            continue;
+        }
+        // Rank-one update of the upper triangle only; mirrored below.
+        for a in 0..P {
+            let wja = wi * ji[a];
+            for b in a..P {
+                jtj[(a, b)] += wja * ji[b];
+            }
+            jtr[a] += wja * ri;
+        }
+        cost += wi * ri * ri;
+    }
+    for a in 0..P {
+        for b in 0..a {
+            jtj[(a, b)] = jtj[(b, a)];
+        }
+    }
+    (jtj, jtr, cost)
+}
+
+fn weighted_cost(r: &[f64], w: &[f64]) -> f64 {
+    r.iter().zip(w).map(|(ri, wi)| wi * ri * ri).sum()
+}
+
+/// Minimise `Σ w_i r_i²` from `start` with fixed weights `w` (all ones if
+/// `None`).
+#[must_use]
+pub fn solve<Pb: Problem<P>, const P: usize>(
+    problem: &Pb,
+    start: Pb::State,
+    weights: Option<&[f64]>,
+    settings: &Settings,
+) -> Solution<Pb::State, P> {
+    let mut r = Vec::new();
+    let mut j = Vec::new();
+    problem.residuals(&start, &mut r, &mut j);
+    let w: Vec<f64> = match weights {
+        Some(w) => w.to_vec(),
+        None => vec![1.0; r.len()],
+    };
+    let mut state = start;
+    let (mut jtj, mut jtr, mut cost) = accumulate(&r, &j, &w);
+    let mut lambda = settings.initial_lambda;
+    let mut cost_trace = vec![cost];
+    let mut converged = false;
+    let mut iterations = 0;
+    let (mut r_new, mut j_new) = (Vec::with_capacity(r.len()), Vec::with_capacity(j.len()));
+    while iterations < settings.max_iterations {
+        iterations += 1;
+        let mut a = jtj;
+        for k in 0..P {
+            // Marquardt scaling; the floor keeps a zero column (an
+            // unidentifiable parameter) from making the system singular.
+            a[(k, k)] += lambda * jtj[(k, k)].max(1e-12);
+        }
+        let Some(chol) = a.cholesky() else {
+            lambda *= 10.0;
+            if lambda > 1e16 {
+                break;
+            }
+            continue;
+        };
+        let delta = -chol.solve(&jtr);
+        if !delta.iter().all(|d| d.is_finite()) {
+            break;
+        }
+        let candidate = problem.retract(&state, &delta);
+        r_new.clear();
+        j_new.clear();
+        problem.residuals(&candidate, &mut r_new, &mut j_new);
+        let new_cost = weighted_cost(&r_new, &w);
+        if new_cost.is_finite() && new_cost <= cost {
+            let decrease = cost - new_cost;
+            state = candidate;
+            std::mem::swap(&mut r, &mut r_new);
+            std::mem::swap(&mut j, &mut j_new);
+            let acc = accumulate(&r, &j, &w);
+            jtj = acc.0;
+            jtr = acc.1;
+            cost = acc.2;
+            cost_trace.push(cost);
+            lambda = (lambda / 3.0).max(1e-12);
+            let small_step = delta.iter().all(|d| d.abs() < settings.step_tolerance);
+            if decrease <= settings.cost_tolerance * cost.max(1e-300) || small_step {
+                converged = true;
+                break;
+            }
+        } else {
+            lambda *= 4.0;
+            if lambda > 1e16 {
+                // No descent direction left: we are at a minimum to machine precision.
+                converged = true;
+                break;
+            }
+        }
+    }
+    Solution {
+        state,
+        residuals: r,
+        weights: w,
+        normal_matrix: jtj,
+        iterations,
+        converged,
+        cost_trace,
+    }
+}
+
+/// Robust scale: 1.4826 × median absolute residual (the residuals of a
+/// consistent fit have median ≈ 0, so the MAD about zero is used).
+#[must_use]
+pub fn robust_scale(residuals: &[f64]) -> f64 {
+    if residuals.is_empty() {
+        return 0.0;
+    }
+    let mut a: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
+    let mid = a.len() / 2;
+    let (_, m, _) = a.select_nth_unstable_by(mid, f64::total_cmp);
+    1.4826 * *m
+}
+
+/// Least squares from `start`, then, with a robust loss, IRLS: re-weight
+/// from the current residuals and a fixed robust scale (from the LS fit),
+/// re-solve, until the weights settle (at most 20 rounds).
+///
+/// Returns the solution and the robust scale used (0 without a loss).
+#[must_use]
+pub fn solve_robust<Pb: Problem<P>, const P: usize>(
+    problem: &Pb,
+    start: Pb::State,
+    loss: RobustLoss,
+    settings: &Settings,
+) -> (Solution<Pb::State, P>, f64) {
+    let mut sol = solve(problem, start, None, settings);
+    if matches!(loss, RobustLoss::None) {
+        return (sol, 0.0);
+    }
+    // A floor on the scale keeps noise-free data from rejecting everything.
+    let scale = robust_scale(&sol.residuals).max(1e-9);
+    for _ in 0..20 {
+        let w: Vec<f64> = sol
+            .residuals
+            .iter()
+            .map(|r| loss.weight(r / scale))
+            .collect();
+        let next = solve(problem, sol.state.clone(), Some(&w), settings);
+        let settled = next
+            .residuals
+            .iter()
+            .zip(&w)
+            .all(|(r, wi)| (loss.weight(r / scale) - wi).abs() < 1e-6);
+        sol = next;
+        if settled {
+            break;
+        }
+    }
+    // Report the weights that match the final residuals.
+    sol.weights = sol
+        .residuals
+        .iter()
+        .map(|r| loss.weight(r / scale))
+        .collect();
+    (sol, scale)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Fit y = a·exp(b·x) to exact data: the solver must reach machine precision.
+    struct Exp {
+        x: Vec<f64>,
+        y: Vec<f64>,
+    }
+    impl Problem<2> for Exp {
+        type State = [f64; 2];
+        fn residuals(&self, s: &[f64; 2], r: &mut Vec<f64>, j: &mut Vec<SVector<f64, 2>>) {
+            for (x, y) in self.x.iter().zip(&self.y) {
+                let e = (s[1] * x).exp();
+                r.push(s[0] * e - y);
+                j.push(SVector::<f64, 2>::new(e, s[0] * x * e));
+            }
+        }
+        fn retract(&self, s: &[f64; 2], d: &SVector<f64, 2>) -> [f64; 2] {
+            [s[0] + d[0], s[1] + d[1]]
+        }
+    }
+
+    #[test]
+    fn converges_on_exact_data() {
+        let x: Vec<f64> = (0..20).map(|i| i as f64 * 0.1).collect();
+        let y = x.iter().map(|x| 2.0 * (-1.3 * x).exp()).collect();
+        let p = Exp { x, y };
+        let s = solve(&p, [1.0, 0.0], None, &Settings::default());
+        assert!(s.converged);
+        assert!(
+            (s.state[0] - 2.0).abs() < 1e-10 && (s.state[1] + 1.3).abs() < 1e-10,
+            "{:?}",
+            s.state
+        );
+    }
+
+    #[test]
+    fn tukey_rejects_gross_outlier() {
+        let x: Vec<f64> = (0..30).map(|i| i as f64 * 0.05).collect();
+        let mut y: Vec<f64> = x.iter().map(|x| 2.0 * (-1.3 * x).exp()).collect();
+        // Deterministic small noise so the robust scale is not zero.
+        for (i, yi) in y.iter_mut().enumerate() {
+            *yi += 1e-3 * ((i * 7919) % 13) as f64 / 13.0 - 5e-4;
+        }
+        y[7] += 5.0;
+        let p = Exp { x, y };
+        let (s, scale) = solve_robust(
+            &p,
+            [1.0, 0.0],
+            RobustLoss::Tukey { c: 4.685 },
+            &Settings::default(),
+        );
+        assert!(scale > 0.0);
+        assert_eq!(s.weights[7], 0.0);
+        assert!((s.state[0] - 2.0).abs() < 2e-3, "{:?}", s.state);
+    }
+}
