@@ -364,6 +364,7 @@ pub fn refine_circle_2d(
         &Circle2Problem { points },
         start,
         loss,
+        1,
         &lm::Settings::default(),
     );
     (sol.state, sol.residuals, sol.weights, scale)
@@ -460,13 +461,36 @@ impl Problem<6> for Circle3Problem<'_> {
                     j.push(j_h);
                 }
                 Some(w) => {
+                    // Mahalanobis-closest point x(θ) = c + R(cos θ u + sin θ v):
+                    // a few 1-D Gauss-Newton steps from the Euclidean foot
+                    // point. At the optimum the whitened residual is
+                    // orthogonal to the whitened tangent, so the Jacobian at
+                    // fixed θ is the exact Gauss-Newton Jacobian (variable
+                    // projection).
+                    let (u, v) = basis;
                     let n = s.normal.into_inner();
-                    let e = w[i] * (qh * e_rho + n * h);
-                    let dq = w[i] * qh;
-                    let dn = w[i] * n;
+                    let w = w[i];
+                    let mut theta = qh.dot(&v).atan2(qh.dot(&u));
+                    for _ in 0..8 {
+                        let (st, ct) = theta.sin_cos();
+                        let d = w * (p - s.center - (u * ct + v * st) * s.radius);
+                        let t = w * ((v * ct - u * st) * s.radius);
+                        let step = d.dot(&t) / t.norm_squared().max(1e-300);
+                        theta += step;
+                        if step.abs() < 1e-12 {
+                            break;
+                        }
+                    }
+                    let (st, ct) = theta.sin_cos();
+                    let radial = u * ct + v * st;
+                    let e = w * (p - s.center - radial * s.radius);
+                    // dx/d(c_u, c_v, c_n, tilt_u, tilt_v, R); tilting the normal
+                    // by α toward u moves u by −α n.
+                    let dx = [u, v, n, -n * (s.radius * ct), -n * (s.radius * st), radial];
+                    let wdx: Vec<Vector3> = dx.iter().map(|d| w * d).collect();
                     for k in 0..3 {
                         r.push(e[k]);
-                        j.push(j_rho * dq[k] + j_h * dn[k]);
+                        j.push(SVector::<Real, 6>::from_fn(|m, _| -wdx[m][k]));
                     }
                 }
             }
@@ -596,44 +620,39 @@ pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<Circl
         normal,
         radius: c2.radius,
     };
+    // Per-point norm of what the robust loss saw, the point's weight, and the scale.
+    let mut norms: Vec<Real> = Vec::new();
     let mut weights = vec![1.0; points.len()];
     let mut scale = 0.0;
-    match options.method {
-        CircleMethod::Lm3d => {
-            method = "hyper+lm3d".into();
-            let whitening: Option<Vec<Matrix3>> = match &options.sensor {
-                SensorNoise::Isotropic => None,
-                s => Some(
-                    points
-                        .iter()
-                        .map(|p| s.whitening(p).expect("anisotropic"))
-                        .collect(),
-                ),
-            };
-            let rows = if whitening.is_some() { 3 } else { 2 };
-            let problem = Circle3Problem { points, whitening };
-            let (sol, sc) = lm::solve_robust(&problem, state, loss, &lm::Settings::default());
-            state = sol.state;
-            scale = sc;
-            weights = sol
-                .weights
-                .chunks(rows)
-                .map(|w| w.iter().copied().fold(1.0, Real::min))
-                .collect();
-        }
-        m if m == CircleMethod::Lm || robust => {
-            method = if m == CircleMethod::Lm {
-                "hyper+lm".into()
-            } else {
-                format!("{}+lm", m.name())
-            };
-            let (c, _, w, sc) = refine_circle_2d(&xy, c2, loss);
-            state.center = c0 + u * c.center.x + v * c.center.y;
-            state.radius = c.radius;
-            weights = w;
-            scale = sc;
-        }
-        _ => {}
+    if options.method == CircleMethod::Lm3d || robust {
+        // Robust fits always refine jointly in 3-D, so that a point off the
+        // flange plane is seen (the 2-D pipeline only sees radial errors).
+        method = if options.method == CircleMethod::Lm3d {
+            "hyper+lm3d".into()
+        } else {
+            format!("{}+lm3d", options.method.name())
+        };
+        let whitening: Option<Vec<Matrix3>> = match &options.sensor {
+            SensorNoise::Isotropic => None,
+            s => Some(
+                points
+                    .iter()
+                    .map(|p| s.whitening(p).expect("anisotropic"))
+                    .collect(),
+            ),
+        };
+        let rows = if whitening.is_some() { 3 } else { 2 };
+        let problem = Circle3Problem { points, whitening };
+        let (sol, sc) = lm::solve_robust(&problem, state, loss, rows, &lm::Settings::default());
+        state = sol.state;
+        scale = sc;
+        norms = lm::group_norms(&sol.residuals, rows);
+        weights = sol.weights.iter().step_by(rows).copied().collect();
+    } else if options.method == CircleMethod::Lm {
+        method = "hyper+lm".into();
+        let (c, ..) = refine_circle_2d(&xy, c2, RobustLoss::None);
+        state.center = c0 + u * c.center.x + v * c.center.y;
+        state.radius = c.radius;
     }
     if robust {
         method = format!(
@@ -653,13 +672,14 @@ pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<Circl
         });
     }
     finish_circle(
-        points, state, method, weights, loss, scale, options, warnings,
+        points, &norms, state, method, weights, loss, scale, options, warnings,
     )
 }
 
 #[allow(clippy::too_many_arguments)]
 fn finish_circle(
     points: &[Point3],
+    norms: &[Real],
     state: Circle3State,
     method: String,
     weights: Vec<Real>,
@@ -677,8 +697,11 @@ fn finish_circle(
         .iter()
         .map(|p| Circle3Problem::rows(&state, (u, v), p))
         .collect();
-    let radial: Vec<Real> = rows.iter().map(|r| r.0).collect();
-    let rejected = rejections(&radial, &weights, loss, scale);
+    let rejected = if norms.len() == points.len() {
+        rejections(norms, &weights, loss, scale)
+    } else {
+        Vec::new()
+    };
     let mut keep = vec![true; points.len()];
     for r in &rejected {
         keep[r.index] = false;

@@ -312,7 +312,7 @@ pub fn fit_cylinder(points: &[Point3], options: &CylinderOptions) -> Result<Cyli
         let Some(s0) = start_for_axis(&centred, w) else {
             continue;
         };
-        let (sol, scale) = lm::solve_robust(&problem, s0, loss, &settings);
+        let (sol, scale) = lm::solve_robust(&problem, s0, loss, 1, &settings);
         let cost = *sol.cost_trace.last().unwrap_or(&Real::INFINITY);
         if cost.is_finite()
             && best

@@ -242,22 +242,59 @@ pub fn solve<Pb: Problem<P>, const P: usize>(
     }
 }
 
-/// Robust scale: 1.4826 × median absolute residual (the residuals of a
-/// consistent fit have median ≈ 0, so the MAD about zero is used).
+/// Median of the chi distribution with `k` degrees of freedom: the median
+/// norm of a `k`-vector of independent unit-variance Gaussian residuals.
+fn chi_median(k: usize) -> f64 {
+    match k {
+        1 => 0.674_489_750_196_081_7,
+        2 => 1.177_410_022_515_474_8,
+        3 => 1.538_172_254_455_279,
+        // Wilson-Hilferty approximation for larger groups.
+        _ => {
+            let k = k as f64;
+            (k * (1.0 - 2.0 / (9.0 * k)).powi(3)).sqrt()
+        }
+    }
+}
+
+/// Norms of consecutive groups of `k` residuals (one group per data point).
 #[must_use]
-pub fn robust_scale(residuals: &[f64]) -> f64 {
-    if residuals.is_empty() {
+pub fn group_norms(residuals: &[f64], k: usize) -> Vec<f64> {
+    residuals
+        .chunks(k)
+        .map(|g| g.iter().map(|r| r * r).sum::<f64>().sqrt())
+        .collect()
+}
+
+/// Robust noise scale from per-point residual norms of groups of `k` rows:
+/// `median(norm) / median(chi_k)` — for `k = 1` the classic
+/// 1.4826 × median absolute residual (about zero: the residuals of a
+/// consistent fit have median ≈ 0).
+#[must_use]
+pub fn robust_scale(residuals: &[f64], k: usize) -> f64 {
+    let mut a = group_norms(residuals, k.max(1));
+    if a.is_empty() {
         return 0.0;
     }
-    let mut a: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
     let mid = a.len() / 2;
     let (_, m, _) = a.select_nth_unstable_by(mid, f64::total_cmp);
-    1.4826 * *m
+    *m / chi_median(k.max(1))
+}
+
+fn group_weights(residuals: &[f64], k: usize, loss: RobustLoss, scale: f64) -> Vec<f64> {
+    group_norms(residuals, k)
+        .into_iter()
+        .flat_map(|n| std::iter::repeat_n(loss.weight(n / scale), k))
+        .collect()
 }
 
 /// Least squares from `start`, then, with a robust loss, IRLS: re-weight
 /// from the current residuals and a fixed robust scale (from the LS fit),
 /// re-solve, until the weights settle (at most 20 rounds).
+///
+/// `rows_per_point` groups consecutive residuals that belong to one data
+/// point (e.g. the radial and out-of-plane residual of a 3-D circle): the
+/// loss sees the group's norm, so a point is kept or rejected as a whole.
 ///
 /// Returns the solution and the robust scale used (0 without a loss).
 #[must_use]
@@ -265,37 +302,30 @@ pub fn solve_robust<Pb: Problem<P>, const P: usize>(
     problem: &Pb,
     start: Pb::State,
     loss: RobustLoss,
+    rows_per_point: usize,
     settings: &Settings,
 ) -> (Solution<Pb::State, P>, f64) {
+    let k = rows_per_point.max(1);
     let mut sol = solve(problem, start, None, settings);
     if matches!(loss, RobustLoss::None) {
         return (sol, 0.0);
     }
     // A floor on the scale keeps noise-free data from rejecting everything.
-    let scale = robust_scale(&sol.residuals).max(1e-9);
+    let scale = robust_scale(&sol.residuals, k).max(1e-9);
     for _ in 0..20 {
-        let w: Vec<f64> = sol
-            .residuals
-            .iter()
-            .map(|r| loss.weight(r / scale))
-            .collect();
+        let w = group_weights(&sol.residuals, k, loss, scale);
         let next = solve(problem, sol.state.clone(), Some(&w), settings);
-        let settled = next
-            .residuals
+        let settled = group_weights(&next.residuals, k, loss, scale)
             .iter()
             .zip(&w)
-            .all(|(r, wi)| (loss.weight(r / scale) - wi).abs() < 1e-6);
+            .all(|(a, b)| (a - b).abs() < 1e-6);
         sol = next;
         if settled {
             break;
         }
     }
     // Report the weights that match the final residuals.
-    sol.weights = sol
-        .residuals
-        .iter()
-        .map(|r| loss.weight(r / scale))
-        .collect();
+    sol.weights = group_weights(&sol.residuals, k, loss, scale);
     (sol, scale)
 }
 
@@ -350,6 +380,7 @@ mod tests {
             &p,
             [1.0, 0.0],
             RobustLoss::Tukey { c: 4.685 },
+            1,
             &Settings::default(),
         );
         assert!(scale > 0.0);

@@ -8,6 +8,7 @@
 
 mod cli;
 mod crlb;
+mod fits;
 mod fixtures;
 mod thesis;
 mod util;
