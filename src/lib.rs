@@ -12,6 +12,8 @@
 //! * [`optimize`] — Levenberg-Marquardt and the thesis' genetic algorithm.
 //! * [`geometry`] — plane, circle and cylinder fits with covariance.
 //! * [`pointset`] — digitizer export parsing (`&str` in, points out).
+//! * [`rapid`] — RAPID literals and records (`tooldata`, `robtarget`, …) with
+//!   precision-aware output.
 //! * [`cell`] — the virtual cell: synthetic digitizer data from known truth,
 //!   depending only on [`math`] so it cannot share a bug with the fits.
 //!
@@ -25,3 +27,4 @@ pub mod geometry;
 pub mod math;
 pub mod optimize;
 pub mod pointset;
+pub mod rapid;
