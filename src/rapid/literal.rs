@@ -68,6 +68,7 @@ impl<'a> Cursor<'a> {
         }
     }
 
+    #[allow(dead_code)] // for the module parser
     pub(crate) fn with_position(text: &'a str, pos: usize, line: usize, column: usize) -> Self {
         Self {
             text,
@@ -77,6 +78,7 @@ impl<'a> Cursor<'a> {
         }
     }
 
+    #[allow(dead_code)] // for the module parser
     pub(crate) fn offset(&self) -> usize {
         self.pos
     }
