@@ -49,19 +49,9 @@ fn barrel() -> (Vec<Point3>, Dir3) {
 fn circles(c: &mut Criterion) {
     let pts = flange();
     let mut g = c.benchmark_group("circle3d_58");
-    for m in [
-        CircleMethod::Kasa,
-        CircleMethod::Hyper,
-        CircleMethod::Lm,
-        CircleMethod::Lm3d,
-    ] {
-        let opts = CircleOptions {
-            method: m,
-            ..Default::default()
-        };
-        g.bench_function(m.name(), |b| {
-            b.iter(|| fit_circle_3d(black_box(&pts), &opts).unwrap())
-        });
+    for m in [CircleMethod::Kasa, CircleMethod::Hyper, CircleMethod::Lm, CircleMethod::Lm3d] {
+        let opts = CircleOptions { method: m, ..Default::default() };
+        g.bench_function(m.name(), |b| b.iter(|| fit_circle_3d(black_box(&pts), &opts).unwrap()));
     }
     g.finish();
 }
@@ -69,9 +59,7 @@ fn circles(c: &mut Criterion) {
 fn cylinders(c: &mut Criterion) {
     let (pts, _) = barrel();
     let opts = CylinderOptions::default();
-    c.bench_function("cylinder_lm_549", |b| {
-        b.iter(|| fit_cylinder(black_box(&pts), &opts).unwrap())
-    });
+    c.bench_function("cylinder_lm_549", |b| b.iter(|| fit_cylinder(black_box(&pts), &opts).unwrap()));
 }
 
 fn thesis_ga(c: &mut Criterion) {
@@ -80,10 +68,7 @@ fn thesis_ga(c: &mut Criterion) {
     let z = axis.into_inner();
     let x = z.cross(&Vector3::z()).normalize();
     let frame = intermediate_frame(&pts, &rotation_from_axes(&x, &z.cross(&x), &z));
-    let opts = ThesisGaOptions {
-        intermediate: Some(frame),
-        ..Default::default()
-    };
+    let opts = ThesisGaOptions { intermediate: Some(frame), ..Default::default() };
     let mut g = c.benchmark_group("cylinder_ga_thesis");
     g.sample_size(10).measurement_time(Duration::from_secs(20));
     g.bench_function("pop500_gen1000_549pts", |b| {

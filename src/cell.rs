@@ -40,11 +40,7 @@ impl Noise {
         match *self {
             Noise::None => p,
             Noise::Isotropic(s) => p + Vector3::new(g(), g(), g()) * s,
-            Noise::LineOfSight {
-                sensor,
-                lateral,
-                depth,
-            } => {
+            Noise::LineOfSight { sensor, lateral, depth } => {
                 let los = Dir3::new_normalize(p - sensor);
                 let (u, v) = perpendicular_basis(&los);
                 p + (u * g() + v * g()) * lateral + los.into_inner() * (g() * depth)
@@ -67,19 +63,13 @@ impl Arc {
     /// The full circumference.
     #[must_use]
     pub fn full() -> Self {
-        Self {
-            span: std::f64::consts::TAU,
-            facing: None,
-        }
+        Self { span: std::f64::consts::TAU, facing: None }
     }
 
     /// An arc of `degrees` facing the sensor at the origin.
     #[must_use]
     pub fn facing_origin(degrees: Real) -> Self {
-        Self {
-            span: degrees.to_radians(),
-            facing: None,
-        }
+        Self { span: degrees.to_radians(), facing: None }
     }
 }
 
@@ -87,11 +77,7 @@ impl Arc {
 fn arc_basis(axis: &Dir3, at: &Point3, arc: &Arc) -> (Vector3, Vector3) {
     let facing = arc.facing.unwrap_or(-at.coords);
     let a = facing - axis.into_inner() * axis.dot(&facing);
-    let a = if a.norm() > 1e-9 {
-        a.normalize()
-    } else {
-        perpendicular_basis(axis).0
-    };
+    let a = if a.norm() > 1e-9 { a.normalize() } else { perpendicular_basis(axis).0 };
     (a, axis.cross(&a))
 }
 
@@ -133,10 +119,7 @@ pub fn cylinder_points<R: Rng + ?Sized>(
         .map(|_| {
             let t = length * (rng.gen::<Real>() - 0.5);
             let phi = arc.span * (rng.gen::<Real>() - 0.5);
-            noise.apply(
-                rng,
-                mid + axis.into_inner() * t + (a * phi.cos() + b * phi.sin()) * radius,
-            )
+            noise.apply(rng, mid + axis.into_inner() * t + (a * phi.cos() + b * phi.sin()) * radius)
         })
         .collect()
 }
@@ -184,6 +167,11 @@ pub struct Scene {
     pub n_barrel: usize,
     /// Repeated digitizations of the tool tip (0 = none).
     pub n_tip: usize,
+    /// A roll feature on the tool (tool frame, mm), e.g. a mark on the
+    /// barrel's +x side.
+    pub roll_point: Point3,
+    /// Repeated digitizations of the roll feature (0 = none).
+    pub n_roll: usize,
     /// Digitizer noise.
     pub noise: Noise,
 }
@@ -199,6 +187,8 @@ pub struct Measurements {
     pub barrel_cylinder: Vec<Point3>,
     /// Repeated digitizations of the tool tip (may be empty).
     pub tool_tip: Vec<Point3>,
+    /// Repeated digitizations of the roll feature (may be empty).
+    pub tool_roll: Vec<Point3>,
 }
 
 impl Scene {
@@ -236,6 +226,8 @@ impl Scene {
             n_alignment: 5,
             n_barrel: 549,
             n_tip: 5,
+            roll_point: Point3::new(30.0, 0.0, -150.0),
+            n_roll: 0,
             noise: Noise::Isotropic(0.1),
         }
     }
@@ -252,16 +244,11 @@ impl Scene {
             flange_z,
             self.flange_radius,
             self.n_flange,
-            Arc {
-                span: std::f64::consts::TAU,
-                facing: Some(flange_x),
-            },
+            Arc { span: std::f64::consts::TAU, facing: Some(flange_x) },
             self.noise,
         );
         let align = vf * Point3::new(self.alignment_radius, 0.0, 0.0);
-        let flange_x_points = (0..self.n_alignment)
-            .map(|_| self.noise.apply(rng, align))
-            .collect();
+        let flange_x_points = (0..self.n_alignment).map(|_| self.noise.apply(rng, align)).collect();
         let tool_z = Dir3::new_normalize(vt.rotation * Vector3::z());
         let [z0, z1] = self.barrel_z;
         let barrel_cylinder = cylinder_points(
@@ -275,15 +262,10 @@ impl Scene {
             self.noise,
         );
         let tip = vt * Point3::origin();
-        let tool_tip = (0..self.n_tip)
-            .map(|_| self.noise.apply(rng, tip))
-            .collect();
-        Measurements {
-            flange_circle,
-            flange_x_points,
-            barrel_cylinder,
-            tool_tip,
-        }
+        let tool_tip = (0..self.n_tip).map(|_| self.noise.apply(rng, tip)).collect();
+        let roll = vt * self.roll_point;
+        let tool_roll = (0..self.n_roll).map(|_| self.noise.apply(rng, roll)).collect();
+        Measurements { flange_circle, flange_x_points, barrel_cylinder, tool_tip, tool_roll }
     }
 }
 
@@ -298,15 +280,7 @@ mod tests {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(0);
         let n = direction(0.3, 0.4);
         let c = Point3::new(250.0, -150.0, 1776.0);
-        for p in circle_points(
-            &mut rng,
-            c,
-            n,
-            63.0,
-            50,
-            Arc::facing_origin(90.0),
-            Noise::None,
-        ) {
+        for p in circle_points(&mut rng, c, n, 63.0, 50, Arc::facing_origin(90.0), Noise::None) {
             assert!(((p - c).norm() - 63.0).abs() < 1e-9 && n.dot(&(p - c)).abs() < 1e-9);
             // The arc faces the origin: within ±45° of the direction to it.
             let to_origin = -c.coords - n.into_inner() * n.dot(&-c.coords);
@@ -322,11 +296,7 @@ mod tests {
     fn noise_has_the_stated_sigma() {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
         let p = Point3::new(0.0, 0.0, 1000.0);
-        let noise = Noise::LineOfSight {
-            sensor: Point3::origin(),
-            lateral: 0.1,
-            depth: 0.3,
-        };
+        let noise = Noise::LineOfSight { sensor: Point3::origin(), lateral: 0.1, depth: 0.3 };
         let m = 20000;
         let (mut sz, mut sx) = (0.0, 0.0);
         for _ in 0..m {

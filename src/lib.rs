@@ -14,6 +14,9 @@
 //! * [`pointset`] — digitizer export parsing (`&str` in, points out).
 //! * [`rapid`] — RAPID literals and records (`tooldata`, `robtarget`, …) with
 //!   precision-aware output.
+//! * [`calibration`] — the tool-calibration engine: frames from features,
+//!   `Δg` identification (LM, the thesis' linear and GA formulations),
+//!   observability, uncertainty; multi-pose TCP, registration, self-calibration rank.
 //! * [`cell`] — the virtual cell: synthetic digitizer data from known truth,
 //!   depending only on [`math`] so it cannot share a bug with the fits.
 //!
@@ -22,6 +25,7 @@
 //!
 //! See `docs/ARCHITECTURE.md` for the data flow.
 
+pub mod calibration;
 pub mod cell;
 pub mod geometry;
 pub mod math;

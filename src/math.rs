@@ -312,9 +312,7 @@ pub fn skew(v: &Vector3) -> Matrix3 {
 #[must_use]
 pub fn centroid(points: &[Point3]) -> Point3 {
     assert!(!points.is_empty(), "centroid of no points");
-    let sum = points
-        .iter()
-        .fold(Vector3::zeros(), |acc, p| acc + p.coords);
+    let sum = points.iter().fold(Vector3::zeros(), |acc, p| acc + p.coords);
     Point3::from(sum / points.len() as Real)
 }
 
@@ -350,20 +348,13 @@ pub fn rotation_from_axes(x: &Vector3, y: &Vector3, z: &Vector3) -> Rot3 {
 /// Build an isometry from a rotation and a translation (mm).
 #[must_use]
 pub fn iso_from_parts(rotation: &Rot3, translation: &Vector3) -> Iso3 {
-    Iso3::from_parts(
-        na::Translation3::from(*translation),
-        UnitQuat::from_rotation_matrix(rotation),
-    )
+    Iso3::from_parts(na::Translation3::from(*translation), UnitQuat::from_rotation_matrix(rotation))
 }
 
 /// Rows of a matrix as nested arrays, for JSON output.
 #[must_use]
 pub fn matrix3_rows(m: &Matrix3) -> [[Real; 3]; 3] {
-    [
-        [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
-        [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
-        [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
-    ]
+    [[m[(0, 0)], m[(0, 1)], m[(0, 2)]], [m[(1, 0)], m[(1, 1)], m[(1, 2)]], [m[(2, 0)], m[(2, 1)], m[(2, 2)]]]
 }
 
 #[cfg(test)]
@@ -375,10 +366,7 @@ mod tests {
     /// Appendix D's flange pose is at the gimbal lock; the round trip must be exact.
     #[test]
     fn appendix_d_pose_round_trip() {
-        let pose = PoseXyzEulerDeg {
-            xyz_mm: [1150.8, 28.7, 1324.9],
-            ezyx_deg: [0.0, 90.0, 0.0],
-        };
+        let pose = PoseXyzEulerDeg { xyz_mm: [1150.8, 28.7, 1324.9], ezyx_deg: [0.0, 90.0, 0.0] };
         let iso = pose.to_iso();
         let r = iso.rotation.to_rotation_matrix();
         let expected = Matrix3::new(0.0, 0.0, 1.0, 0.0, 1.0, 0.0, -1.0, 0.0, 0.0);
@@ -417,15 +405,9 @@ mod tests {
             -0.49992601,
         );
         let o = orthonormalize(&m, 1e-2).unwrap();
-        assert!(
-            o.orthonormality_error > 1e-3 && o.orthonormality_error < 1e-2,
-            "{o:?}"
-        );
+        assert!(o.orthonormality_error > 1e-3 && o.orthonormality_error < 1e-2, "{o:?}");
         assert!(orthonormality_error(o.rotation.matrix()) < 1e-12);
-        assert!(matches!(
-            orthonormalize(&m, 1e-4),
-            Err(FrameError::NotOrthonormal { .. })
-        ));
+        assert!(matches!(orthonormalize(&m, 1e-4), Err(FrameError::NotOrthonormal { .. })));
     }
 
     #[test]
@@ -447,9 +429,7 @@ mod tests {
         let q = UnitQuat::from_quaternion(na::Quaternion::new(0.0, -1.0, 0.0, 0.0));
         assert_eq!(AbbQuaternion::from_unit_quat(&q).0, [0.0, 1.0, 0.0, 0.0]);
         assert!(AbbQuaternion([0.0; 4]).to_unit_quat().is_none());
-        assert!(AbbQuaternion([f64::NAN, 0.0, 0.0, 0.0])
-            .to_unit_quat()
-            .is_none());
+        assert!(AbbQuaternion([f64::NAN, 0.0, 0.0, 0.0]).to_unit_quat().is_none());
     }
 
     proptest! {

@@ -107,33 +107,21 @@ pub fn parse_points(text: &str) -> Result<PointSet, PointSetError> {
         let fields = split_fields(content);
         let looks_like_header = points.is_empty()
             && columns.is_none()
-            && fields
-                .iter()
-                .any(|f| f.chars().any(|c| c.is_ascii_alphabetic()) && f.parse::<f64>().is_err());
+            && fields.iter().any(|f| f.chars().any(|c| c.is_ascii_alphabetic()) && f.parse::<f64>().is_err());
         if looks_like_header {
             let names: Vec<String> = fields.iter().map(|f| column_name(f)).collect();
             let find = |want: &'static str| {
-                names
-                    .iter()
-                    .position(|n| n == want)
-                    .ok_or_else(|| PointSetError::MissingColumn {
-                        line: line_no,
-                        header: truncate(content),
-                        missing: want,
-                    })
+                names.iter().position(|n| n == want).ok_or_else(|| PointSetError::MissingColumn {
+                    line: line_no,
+                    header: truncate(content),
+                    missing: want,
+                })
             };
             let idx = [find("x")?, find("y")?, find("z")?];
-            let ignored: Vec<&str> = fields
-                .iter()
-                .enumerate()
-                .filter(|(k, _)| !idx.contains(k))
-                .map(|(_, f)| *f)
-                .collect();
+            let ignored: Vec<&str> =
+                fields.iter().enumerate().filter(|(k, _)| !idx.contains(k)).map(|(_, f)| *f).collect();
             if !ignored.is_empty() {
-                warnings.push(format!(
-                    "line {line_no}: ignoring column(s) {}",
-                    ignored.join(", ")
-                ));
+                warnings.push(format!("line {line_no}: ignoring column(s) {}", ignored.join(", ")));
             }
             columns = Some(idx);
             continue;
@@ -141,10 +129,7 @@ pub fn parse_points(text: &str) -> Result<PointSet, PointSetError> {
         let idx = columns.unwrap_or([0, 1, 2]);
         let need = idx.iter().copied().max().unwrap_or(2) + 1;
         if fields.len() < need {
-            return Err(PointSetError::TooFewColumns {
-                line: line_no,
-                found: fields.len(),
-            });
+            return Err(PointSetError::TooFewColumns { line: line_no, found: fields.len() });
         }
         if columns.is_none() && fields.len() > 3 && !extra_warned {
             warnings.push(format!(
@@ -162,11 +147,7 @@ pub fn parse_points(text: &str) -> Result<PointSet, PointSetError> {
                 value: truncate(f),
             })?;
             if !v.is_finite() {
-                return Err(PointSetError::NonFinite {
-                    line: line_no,
-                    column: col + 1,
-                    value: truncate(f),
-                });
+                return Err(PointSetError::NonFinite { line: line_no, column: col + 1, value: truncate(f) });
             }
             xyz[k] = v;
         }
@@ -176,11 +157,7 @@ pub fn parse_points(text: &str) -> Result<PointSet, PointSetError> {
     if points.is_empty() {
         return Err(PointSetError::Empty);
     }
-    Ok(PointSet {
-        points,
-        lines,
-        warnings,
-    })
+    Ok(PointSet { points, lines, warnings })
 }
 
 /// Format points as the CSV this module reads (`x,y,z` header, mm, 6
@@ -203,10 +180,7 @@ mod tests {
     fn csv_with_header_and_extra_columns() {
         let s = "id,X [mm],y_mm,z,quality\n1,1.5,2,3,9\n2,4,5,6e1,9\n";
         let p = parse_points(s).unwrap();
-        assert_eq!(
-            p.points,
-            vec![Point3::new(1.5, 2.0, 3.0), Point3::new(4.0, 5.0, 60.0)]
-        );
+        assert_eq!(p.points, vec![Point3::new(1.5, 2.0, 3.0), Point3::new(4.0, 5.0, 60.0)]);
         assert_eq!(p.lines, vec![2, 3]);
         assert_eq!(p.warnings.len(), 1);
     }
@@ -223,42 +197,23 @@ mod tests {
     fn errors_name_the_line() {
         assert_eq!(
             parse_points("1 2 3\n1 two 3\n"),
-            Err(PointSetError::NotANumber {
-                line: 2,
-                column: 2,
-                value: "two".into()
-            })
+            Err(PointSetError::NotANumber { line: 2, column: 2, value: "two".into() })
         );
-        assert!(matches!(
-            parse_points("1 2 3\n1 NaN 3\n"),
-            Err(PointSetError::NonFinite { line: 2, .. })
-        ));
-        assert!(matches!(
-            parse_points("1 2 3\n1 inf 3\n"),
-            Err(PointSetError::NonFinite { line: 2, .. })
-        ));
-        assert_eq!(
-            parse_points("1 2\n"),
-            Err(PointSetError::TooFewColumns { line: 1, found: 2 })
-        );
+        assert!(matches!(parse_points("1 2 3\n1 NaN 3\n"), Err(PointSetError::NonFinite { line: 2, .. })));
+        assert!(matches!(parse_points("1 2 3\n1 inf 3\n"), Err(PointSetError::NonFinite { line: 2, .. })));
+        assert_eq!(parse_points("1 2\n"), Err(PointSetError::TooFewColumns { line: 1, found: 2 }));
         assert_eq!(parse_points("# nothing\n\n"), Err(PointSetError::Empty));
         assert!(matches!(
             parse_points("a,b,c\n1,2,3\n"),
             Err(PointSetError::MissingColumn { missing: "x", .. })
         ));
         // A header in the middle of the data is just a bad line.
-        assert!(matches!(
-            parse_points("1 2 3\nx y z\n"),
-            Err(PointSetError::NotANumber { line: 2, .. })
-        ));
+        assert!(matches!(parse_points("1 2 3\nx y z\n"), Err(PointSetError::NotANumber { line: 2, .. })));
     }
 
     #[test]
     fn round_trip() {
-        let pts = vec![
-            Point3::new(1.25, -2.5, 1800.123456),
-            Point3::new(0.0, 0.0, 0.0),
-        ];
+        let pts = vec![Point3::new(1.25, -2.5, 1800.123456), Point3::new(0.0, 0.0, 0.0)];
         assert_eq!(parse_points(&to_csv(&pts)).unwrap().points, pts);
     }
 

@@ -6,12 +6,10 @@ use clap::{Args, ValueEnum};
 use serde_json::json;
 use std::io::IsTerminal as _;
 use std::path::PathBuf;
-use toolcal::geometry::circle::{
-    fit_circle_3d, CircleFit, CircleMethod, CircleOptions, SensorNoise,
-};
+use toolcal::geometry::circle::{fit_circle_3d, CircleFit, CircleMethod, CircleOptions, SensorNoise};
 use toolcal::geometry::cylinder::{
-    fit_cylinder, fit_cylinder_thesis_ga, intermediate_frame, CylinderFit, CylinderInit,
-    CylinderOptions, ThesisGaOptions,
+    fit_cylinder, fit_cylinder_thesis_ga, intermediate_frame, CylinderFit, CylinderInit, CylinderOptions,
+    ThesisGaOptions,
 };
 use toolcal::geometry::plane::{fit_plane, PlaneFit};
 use toolcal::geometry::{FitOptions, FitWarning, NoiseModel, RobustLossOption};
@@ -76,27 +74,14 @@ fn parse_robust(s: Option<&str>) -> Result<RobustLoss, Failure> {
         None => (s, None),
     };
     let value = value
-        .map(|v| {
-            v.parse::<f64>()
-                .ok()
-                .filter(|x| x.is_finite() && *x > 0.0)
-                .ok_or(v)
-        })
+        .map(|v| v.parse::<f64>().ok().filter(|x| x.is_finite() && *x > 0.0).ok_or(v))
         .transpose()
-        .map_err(|v| {
-            Failure::Usage(anyhow!("--robust threshold {v:?} is not a positive number"))
-        })?;
+        .map_err(|v| Failure::Usage(anyhow!("--robust threshold {v:?} is not a positive number")))?;
     match name {
-        "tukey" => Ok(RobustLoss::Tukey {
-            c: value.unwrap_or(4.685),
-        }),
-        "huber" => Ok(RobustLoss::Huber {
-            k: value.unwrap_or(1.345),
-        }),
+        "tukey" => Ok(RobustLoss::Tukey { c: value.unwrap_or(4.685) }),
+        "huber" => Ok(RobustLoss::Huber { k: value.unwrap_or(1.345) }),
         "none" => Ok(RobustLoss::None),
-        other => Err(Failure::Usage(anyhow!(
-            "unknown robust loss {other:?}; expected tukey, huber or none"
-        ))),
+        other => Err(Failure::Usage(anyhow!("unknown robust loss {other:?}; expected tukey, huber or none"))),
     }
 }
 
@@ -109,17 +94,10 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
     }
     let noise = match args.sigma {
         Some(s) if s.is_finite() && s > 0.0 => NoiseModel::Sensor { sigma_mm: s },
-        Some(s) => {
-            return Err(Failure::Usage(anyhow!(
-                "--sigma {s} must be a positive number of mm"
-            )))
-        }
+        Some(s) => return Err(Failure::Usage(anyhow!("--sigma {s} must be a positive number of mm"))),
         None => NoiseModel::FromResiduals,
     };
-    let fit_options = FitOptions {
-        robust: RobustLossOption(parse_robust(args.robust.as_deref())?),
-        noise,
-    };
+    let fit_options = FitOptions { robust: RobustLossOption(parse_robust(args.robust.as_deref())?), noise };
     let pts = &set.points;
     let context = || format!("fitting {path}");
     let value = match args.shape {
@@ -132,25 +110,14 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                 .map_err(|e| Failure::Usage(e.into()))?;
             let sensor = match (args.lateral_sigma, args.depth_sigma) {
                 (Some(lateral_mm), Some(depth_mm)) if lateral_mm > 0.0 && depth_mm > 0.0 => {
-                    SensorNoise::LineOfSight {
-                        sensor_origin: [0.0; 3],
-                        lateral_mm,
-                        depth_mm,
-                    }
+                    SensorNoise::LineOfSight { sensor_origin: [0.0; 3], lateral_mm, depth_mm }
                 }
                 (None, None) => SensorNoise::Isotropic,
                 _ => {
-                    return Err(Failure::Usage(anyhow!(
-                        "--lateral-sigma and --depth-sigma must be positive"
-                    )))
+                    return Err(Failure::Usage(anyhow!("--lateral-sigma and --depth-sigma must be positive")))
                 }
             };
-            let opts = CircleOptions {
-                method,
-                fit: fit_options,
-                sensor,
-                ..Default::default()
-            };
+            let opts = CircleOptions { method, fit: fit_options, sensor, ..Default::default() };
             let f = fit_circle_3d(pts, &opts).input(context)?;
             report_circle(&f, &path, args.json)
         }
@@ -167,15 +134,8 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                             )))
                         }
                     };
-                    fit_cylinder(
-                        pts,
-                        &CylinderOptions {
-                            fit: fit_options,
-                            init,
-                            direction_hint: None,
-                        },
-                    )
-                    .input(context)?
+                    fit_cylinder(pts, &CylinderOptions { fit: fit_options, init, direction_hint: None })
+                        .input(context)?
                 }
                 m @ ("ga" | "ga-intermediate") => {
                     let ga = GaSettings {
@@ -194,11 +154,7 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                         let x = v[1];
                         intermediate_frame(pts, &rotation_from_axes(&x, &z.cross(&x), &z))
                     });
-                    let opts = ThesisGaOptions {
-                        ga,
-                        intermediate,
-                        ..Default::default()
-                    };
+                    let opts = ThesisGaOptions { ga, intermediate, ..Default::default() };
                     let progress = std::io::stderr().is_terminal() && !args.json;
                     let total = args.generations;
                     let r = fit_cylinder_thesis_ga(pts, &opts, |g| {
@@ -233,10 +189,7 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
         }
     };
     if let Some(v) = value {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?
-        );
+        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
     }
     Ok(Outcome::Success)
 }
@@ -252,11 +205,7 @@ fn p3(p: &Point3) -> [f64; 3] {
 }
 
 fn sd_diag(m: &[[f64; 3]; 3]) -> [f64; 3] {
-    [
-        m[0][0].max(0.0).sqrt(),
-        m[1][1].max(0.0).sqrt(),
-        m[2][2].max(0.0).sqrt(),
-    ]
+    [m[0][0].max(0.0).sqrt(), m[1][1].max(0.0).sqrt(), m[2][2].max(0.0).sqrt()]
 }
 
 fn report_plane(f: &PlaneFit, path: &str, json: bool) -> Option<serde_json::Value> {
@@ -278,22 +227,10 @@ fn report_plane(f: &PlaneFit, path: &str, json: bool) -> Option<serde_json::Valu
             "warnings": f.warnings,
         }));
     }
-    println!(
-        "plane fit (orthogonal least squares) of {} points from {path}",
-        f.n_points
-    );
-    println!(
-        "  point    {:>12.4} {:>12.4} {:>12.4} mm (centroid)",
-        f.point.x, f.point.y, f.point.z
-    );
-    println!(
-        "  normal   {:>12.8} {:>12.8} {:>12.8}",
-        f.normal.x, f.normal.y, f.normal.z
-    );
-    println!(
-        "  rms {:.4} mm, max {:.4} mm",
-        f.residuals.rms, f.residuals.max_abs
-    );
+    println!("plane fit (orthogonal least squares) of {} points from {path}", f.n_points);
+    println!("  point    {:>12.4} {:>12.4} {:>12.4} mm (centroid)", f.point.x, f.point.y, f.point.z);
+    println!("  normal   {:>12.8} {:>12.8} {:>12.8}", f.normal.x, f.normal.y, f.normal.z);
+    println!("  rms {:.4} mm, max {:.4} mm", f.residuals.rms, f.residuals.max_abs);
     print_warnings(&f.warnings);
     None
 }
@@ -320,18 +257,12 @@ fn report_circle(f: &CircleFit, path: &str, json: bool) -> Option<serde_json::Va
         }));
     }
     let sc = sd_diag(&f.covariance.center);
-    println!(
-        "circle fit ({}) of {} points from {path}",
-        f.method, f.n_points
-    );
+    println!("circle fit ({}) of {} points from {path}", f.method, f.n_points);
     println!(
         "  centre   {:>12.4} {:>12.4} {:>12.4} mm  (1σ {:.4} {:.4} {:.4})",
         f.center.x, f.center.y, f.center.z, sc[0], sc[1], sc[2]
     );
-    println!(
-        "  normal   {:>12.8} {:>12.8} {:>12.8}",
-        f.normal.x, f.normal.y, f.normal.z
-    );
+    println!("  normal   {:>12.8} {:>12.8} {:>12.8}", f.normal.x, f.normal.y, f.normal.z);
     println!("  radius   {:.4} ± {:.4} mm", f.radius, f.radius_sd());
     println!(
         "  rms {:.4} mm, max {:.4} mm, arc {:.1}°, {} rejected",
@@ -370,20 +301,17 @@ fn report_cylinder(f: &CylinderFit, path: &str, json: bool) -> Option<serde_json
     let sp = sd_diag(&f.covariance.axis_point);
     let m = &f.covariance.matrix;
     let tilt_sd = (m[0][0] + m[1][1]).max(0.0).sqrt().to_degrees();
+    println!("cylinder fit ({}) of {} points from {path}", f.method, f.n_points);
     println!(
-        "cylinder fit ({}) of {} points from {path}",
-        f.method, f.n_points
+        "  axis point {:>12.4} {:>12.4} {:>12.4} mm  (1σ {:.4} {:.4} {:.4}; closest to the centroid)",
+        f.axis_point.x, f.axis_point.y, f.axis_point.z, sp[0], sp[1], sp[2]
     );
-    println!("  axis point {:>12.4} {:>12.4} {:>12.4} mm  (1σ {:.4} {:.4} {:.4}; closest to the centroid)", f.axis_point.x, f.axis_point.y, f.axis_point.z, sp[0], sp[1], sp[2]);
     println!(
         "  direction  {:>12.8} {:>12.8} {:>12.8}  (1σ {:.4}°)",
         f.axis_direction.x, f.axis_direction.y, f.axis_direction.z, tilt_sd
     );
     println!("  radius     {:.4} ± {:.4} mm", f.radius, f.radius_sd());
-    println!(
-        "  extent     {:.2} .. {:.2} mm along the axis",
-        f.axial_extent[0], f.axial_extent[1]
-    );
+    println!("  extent     {:.2} .. {:.2} mm along the axis", f.axial_extent[0], f.axial_extent[1]);
     println!(
         "  rms {:.4} mm, max {:.4} mm, arc {:.1}°, {} rejected, {} iterations",
         f.residuals.rms,

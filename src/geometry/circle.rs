@@ -21,8 +21,8 @@
 
 use super::plane::fit_plane;
 use super::{
-    angular_coverage_deg, rejections, unit_warning, FitError, FitOptions, FitWarning, NoiseModel,
-    Rejection, Residuals,
+    angular_coverage_deg, rejections, unit_warning, FitError, FitOptions, FitWarning, NoiseModel, Rejection,
+    Residuals,
 };
 use crate::math::{perpendicular_basis, Dir3, Matrix3, Point2, Point3, Real, Vector3};
 use crate::optimize::lm::{self, Problem, RobustLoss};
@@ -86,8 +86,8 @@ impl CircleMethod {
             "lm3d" => Self::Lm3d,
             other => {
                 return Err(FitError::InvalidSetting(format!(
-                "unknown circle method {other:?}; expected kasa, pratt, taubin, hyper, lm or lm3d"
-            )))
+                    "unknown circle method {other:?}; expected kasa, pratt, taubin, hyper, lm or lm3d"
+                )))
             }
         })
     }
@@ -96,27 +96,10 @@ impl CircleMethod {
 /// The algebraic fits' constraint matrix `K` for centred data
 /// (fitting.md §1.1), in the parameter order `(A, B, C, D)`.
 fn constraint(method: CircleMethod, mean_z: Real) -> Matrix4<Real> {
-    let pratt = Matrix4::new(
-        0.0, 0.0, 0.0, -2.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -2.0, 0.0, 0.0, 0.0,
-    );
-    let taubin = Matrix4::new(
-        4.0 * mean_z,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        1.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        1.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-        0.0,
-    );
+    let pratt =
+        Matrix4::new(0.0, 0.0, 0.0, -2.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -2.0, 0.0, 0.0, 0.0);
+    let taubin =
+        Matrix4::new(4.0 * mean_z, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     match method {
         CircleMethod::Pratt => pratt,
         CircleMethod::Taubin => taubin,
@@ -132,34 +115,16 @@ fn constraint(method: CircleMethod, mean_z: Real) -> Matrix4<Real> {
 /// Fewer than 3 points, non-finite input, or collinear points.
 pub fn fit_circle_2d(points: &[Point2], method: CircleMethod) -> Result<Circle2, FitError> {
     if points.len() < 3 {
-        return Err(FitError::NotEnoughPoints {
-            model: "circle",
-            got: points.len(),
-            need: 3,
-        });
+        return Err(FitError::NotEnoughPoints { model: "circle", got: points.len(), need: 3 });
     }
     let n = points.len() as Real;
-    let mean = points
-        .iter()
-        .fold(nalgebra::Vector2::zeros(), |a, p| a + p.coords)
-        / n;
+    let mean = points.iter().fold(nalgebra::Vector2::zeros(), |a, p| a + p.coords) / n;
     // Centre and scale by the RMS distance (mandatory for conditioning, fitting.md §1.1).
-    let rms = (points
-        .iter()
-        .map(|p| (p.coords - mean).norm_squared())
-        .sum::<Real>()
-        / n)
-        .sqrt();
+    let rms = (points.iter().map(|p| (p.coords - mean).norm_squared()).sum::<Real>() / n).sqrt();
     if !rms.is_finite() || rms == 0.0 {
-        return Err(FitError::Degenerate {
-            model: "circle",
-            reason: "all points coincide".into(),
-        });
+        return Err(FitError::Degenerate { model: "circle", reason: "all points coincide".into() });
     }
-    let xy: Vec<(Real, Real)> = points
-        .iter()
-        .map(|p| ((p.x - mean.x) / rms, (p.y - mean.y) / rms))
-        .collect();
+    let xy: Vec<(Real, Real)> = points.iter().map(|p| ((p.x - mean.x) / rms, (p.y - mean.y) / rms)).collect();
     let circle = match method {
         CircleMethod::Kasa => kasa(&xy)?,
         CircleMethod::Pratt | CircleMethod::Taubin => generalized_eigen_fit(&xy, method)?,
@@ -188,23 +153,16 @@ fn kasa(xy: &[(Real, Real)]) -> Result<(Real, Real, Real), FitError> {
     let qr = a.qr();
     let (q, r) = (qr.q(), qr.r());
     if r.diagonal().iter().any(|d| d.abs() < 1e-12) {
-        return Err(FitError::Degenerate {
-            model: "circle",
-            reason: "points are collinear".into(),
-        });
+        return Err(FitError::Degenerate { model: "circle", reason: "points are collinear".into() });
     }
     let sol = r
         .solve_upper_triangular(&(q.transpose() * rhs))
-        .ok_or_else(|| FitError::Degenerate {
-            model: "circle",
-            reason: "points are collinear".into(),
-        })?;
+        .ok_or_else(|| FitError::Degenerate { model: "circle", reason: "points are collinear".into() })?;
     let (b, c, d) = (sol[0], sol[1], sol[2]);
     let r2 = b * b + c * c - 4.0 * d;
     if r2 <= 0.0 {
         return Err(FitError::Degenerate {
-            model: "circle",
-            reason: "no real circle (B²+C²−4D ≤ 0)".into(),
+            model: "circle", reason: "no real circle (B²+C²−4D ≤ 0)".into()
         });
     }
     Ok((-b / 2.0, -c / 2.0, r2.sqrt() / 2.0))
@@ -214,10 +172,7 @@ fn kasa(xy: &[(Real, Real)]) -> Result<(Real, Real, Real), FitError> {
 /// With `Z/√N = U S Vᵀ` and `b = S Vᵀ a` this is `max eig(S⁻¹VᵀKVS⁻¹)`
 /// (Chernov, *Circular and Linear Regression*, §7; fitting.md §1.1). QR first
 /// reduces the N×4 SVD to a 4×4 one.
-fn generalized_eigen_fit(
-    xy: &[(Real, Real)],
-    method: CircleMethod,
-) -> Result<(Real, Real, Real), FitError> {
+fn generalized_eigen_fit(xy: &[(Real, Real)], method: CircleMethod) -> Result<(Real, Real, Real), FitError> {
     let n = xy.len();
     let mean_z = xy.iter().map(|(x, y)| x * x + y * y).sum::<Real>() / n as Real;
     let z = DMatrix::from_fn(n, 4, |i, j| {
@@ -271,11 +226,7 @@ fn generalized_eigen_fit(
             reason: "no real circle (B²+C²−4AD ≤ 0)".into(),
         });
     }
-    Ok((
-        -b / (2.0 * aa),
-        -c / (2.0 * aa),
-        r2.sqrt() / (2.0 * aa.abs()),
-    ))
+    Ok((-b / (2.0 * aa), -c / (2.0 * aa), r2.sqrt() / (2.0 * aa.abs())))
 }
 
 /// Hyper by Chernov's O(N) route (`CircleFitByHyper`, fitting.md §1.1):
@@ -346,10 +297,7 @@ impl Problem<3> for Circle2Problem<'_> {
         }
     }
     fn retract(&self, s: &Circle2, d: &SVector<Real, 3>) -> Circle2 {
-        Circle2 {
-            center: Point2::new(s.center.x + d[0], s.center.y + d[1]),
-            radius: s.radius + d[2],
-        }
+        Circle2 { center: Point2::new(s.center.x + d[0], s.center.y + d[1]), radius: s.radius + d[2] }
     }
 }
 
@@ -360,13 +308,7 @@ pub fn refine_circle_2d(
     start: Circle2,
     loss: RobustLoss,
 ) -> (Circle2, Vec<Real>, Vec<Real>, Real) {
-    let (sol, scale) = lm::solve_robust(
-        &Circle2Problem { points },
-        start,
-        loss,
-        1,
-        &lm::Settings::default(),
-    );
+    let (sol, scale) = lm::solve_robust(&Circle2Problem { points }, start, loss, 1, &lm::Settings::default());
     (sol.state, sol.residuals, sol.weights, scale)
 }
 
@@ -395,11 +337,7 @@ impl SensorNoise {
     fn whitening(&self, p: &Point3) -> Option<Matrix3> {
         match self {
             SensorNoise::Isotropic => None,
-            SensorNoise::LineOfSight {
-                sensor_origin,
-                lateral_mm,
-                depth_mm,
-            } => {
+            SensorNoise::LineOfSight { sensor_origin, lateral_mm, depth_mm } => {
                 let los = (p - Point3::from(*sensor_origin)).normalize();
                 let l = los * los.transpose();
                 // Σ = lat²(I − llᵀ) + dep² llᵀ  →  Σ^{-1/2} = (I − llᵀ)/lat + llᵀ/dep.
@@ -441,8 +379,7 @@ impl Circle3Problem<'_> {
         let qh = q / rho;
         let (qu, qv) = (qh.dot(&u), qh.dot(&v));
         let j_rho = SVector::<Real, 6>::from_column_slice(&[-qu, -qv, 0.0, -h * qu, -h * qv, -1.0]);
-        let j_h =
-            SVector::<Real, 6>::from_column_slice(&[0.0, 0.0, -1.0, d.dot(&u), d.dot(&v), 0.0]);
+        let j_h = SVector::<Real, 6>::from_column_slice(&[0.0, 0.0, -1.0, d.dot(&u), d.dot(&v), 0.0]);
         (rho - s.radius, h, j_rho, j_h, qh)
     }
 }
@@ -501,11 +438,7 @@ impl Problem<6> for Circle3Problem<'_> {
         let n = s.normal.into_inner();
         let center = s.center + u * d[0] + v * d[1] + n * d[2];
         let normal = Dir3::new_normalize(n + u * d[3] + v * d[4]);
-        Circle3State {
-            center,
-            normal,
-            radius: s.radius + d[5],
-        }
+        Circle3State { center, normal, radius: s.radius + d[5] }
     }
 }
 
@@ -586,15 +519,10 @@ impl CircleFit {
 /// that the radius 1σ exceeds 10% of the radius ([`FitError::ArcTooShort`]).
 pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<CircleFit, FitError> {
     let plane = fit_plane(points, NoiseModel::FromResiduals).map_err(|e| match e {
-        FitError::NotEnoughPoints { got, need, .. } => FitError::NotEnoughPoints {
-            model: "circle",
-            got,
-            need,
-        },
-        FitError::Degenerate { reason, .. } => FitError::Degenerate {
-            model: "circle",
-            reason,
-        },
+        FitError::NotEnoughPoints { got, need, .. } => {
+            FitError::NotEnoughPoints { model: "circle", got, need }
+        }
+        FitError::Degenerate { reason, .. } => FitError::Degenerate { model: "circle", reason },
         other => other,
     })?;
     let warnings = plane.warnings.clone();
@@ -607,19 +535,13 @@ pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<Circl
     }
     // Keep (u, v, n) right-handed after a possible flip.
     let v = normal.cross(&u).normalize();
-    let xy: Vec<Point2> = points
-        .iter()
-        .map(|p| Point2::new((p - c0).dot(&u), (p - c0).dot(&v)))
-        .collect();
+    let xy: Vec<Point2> = points.iter().map(|p| Point2::new((p - c0).dot(&u), (p - c0).dot(&v))).collect();
     let loss = options.fit.robust.0;
     let robust = !matches!(loss, RobustLoss::None);
     let c2 = fit_circle_2d(&xy, options.method)?;
     let mut method = options.method.name().to_string();
-    let mut state = Circle3State {
-        center: c0 + u * c2.center.x + v * c2.center.y,
-        normal,
-        radius: c2.radius,
-    };
+    let mut state =
+        Circle3State { center: c0 + u * c2.center.x + v * c2.center.y, normal, radius: c2.radius };
     // Per-point norm of what the robust loss saw, the point's weight, and the scale.
     let mut norms: Vec<Real> = Vec::new();
     let mut weights = vec![1.0; points.len()];
@@ -634,12 +556,7 @@ pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<Circl
         };
         let whitening: Option<Vec<Matrix3>> = match &options.sensor {
             SensorNoise::Isotropic => None,
-            s => Some(
-                points
-                    .iter()
-                    .map(|p| s.whitening(p).expect("anisotropic"))
-                    .collect(),
-            ),
+            s => Some(points.iter().map(|p| s.whitening(p).expect("anisotropic")).collect()),
         };
         let rows = if whitening.is_some() { 3 } else { 2 };
         let problem = Circle3Problem { points, whitening };
@@ -655,25 +572,13 @@ pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<Circl
         state.radius = c.radius;
     }
     if robust {
-        method = format!(
-            "{method}({})",
-            if matches!(loss, RobustLoss::Tukey { .. }) {
-                "tukey"
-            } else {
-                "huber"
-            }
-        );
+        method =
+            format!("{method}({})", if matches!(loss, RobustLoss::Tukey { .. }) { "tukey" } else { "huber" });
     }
     if !(state.radius.is_finite() && state.center.coords.iter().all(|x| x.is_finite())) {
-        return Err(FitError::NotConverged {
-            model: "circle",
-            iterations: 0,
-            rms: Real::NAN,
-        });
+        return Err(FitError::NotConverged { model: "circle", iterations: 0, rms: Real::NAN });
     }
-    finish_circle(
-        points, &norms, state, method, weights, loss, scale, options, warnings,
-    )
+    finish_circle(points, &norms, state, method, weights, loss, scale, options, warnings)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -693,15 +598,9 @@ fn finish_circle(
     let mut jtj = SMatrix::<Real, 6, 6>::zeros();
     let mut sum_sq = 0.0;
     let mut angles = Vec::with_capacity(points.len());
-    let rows: Vec<_> = points
-        .iter()
-        .map(|p| Circle3Problem::rows(&state, (u, v), p))
-        .collect();
-    let rejected = if norms.len() == points.len() {
-        rejections(norms, &weights, loss, scale)
-    } else {
-        Vec::new()
-    };
+    let rows: Vec<_> = points.iter().map(|p| Circle3Problem::rows(&state, (u, v), p)).collect();
+    let rejected =
+        if norms.len() == points.len() { rejections(norms, &weights, loss, scale) } else { Vec::new() };
     let mut keep = vec![true; points.len()];
     for r in &rejected {
         keep[r.index] = false;
@@ -716,17 +615,11 @@ fn finish_circle(
         }
     }
     let kept = keep.iter().filter(|k| **k).count();
-    let sigma2 = options
-        .fit
-        .noise
-        .variance(sum_sq, (2 * kept).saturating_sub(6));
-    let cov = jtj
-        .try_inverse()
-        .map(|m| m * sigma2)
-        .ok_or_else(|| FitError::Degenerate {
-            model: "circle",
-            reason: "the fitted circle's information matrix is singular".into(),
-        })?;
+    let sigma2 = options.fit.noise.variance(sum_sq, (2 * kept).saturating_sub(6));
+    let cov = jtj.try_inverse().map(|m| m * sigma2).ok_or_else(|| FitError::Degenerate {
+        model: "circle",
+        reason: "the fitted circle's information matrix is singular".into(),
+    })?;
     let basis = Matrix3::from_columns(&[u, v, state.normal.into_inner()]);
     let c_cov = basis * cov.fixed_view::<3, 3>(0, 0) * basis.transpose();
     let tilt = nalgebra::Matrix3x2::from_columns(&[u, v]);
@@ -742,24 +635,17 @@ fn finish_circle(
         });
     }
     if arc_deg < 180.0 {
-        warnings.push(FitWarning::ShortArc {
-            arc_deg,
-            radius_sd_mm: radius_sd,
-        });
+        warnings.push(FitWarning::ShortArc { arc_deg, radius_sd_mm: radius_sd });
     }
     if !rejected.is_empty() {
-        warnings.push(FitWarning::RejectedPoints {
-            count: rejected.len(),
-        });
+        warnings.push(FitWarning::RejectedPoints { count: rejected.len() });
     }
     warnings.extend(unit_warning(state.radius));
     let residuals = Residuals::new(per_point, &keep);
     if let NoiseModel::Sensor { sigma_mm } = options.fit.noise {
         if residuals.rms > 3.0 * sigma_mm {
-            warnings.push(FitWarning::ResidualAboveSensor {
-                rms_mm: residuals.rms,
-                sensor_sigma_mm: sigma_mm,
-            });
+            warnings
+                .push(FitWarning::ResidualAboveSensor { rms_mm: residuals.rms, sensor_sigma_mm: sigma_mm });
         }
     }
     let m6: [[Real; 6]; 6] = std::array::from_fn(|i| std::array::from_fn(|j| cov[(i, j)]));
@@ -773,14 +659,7 @@ fn finish_circle(
         residuals,
         rejected,
         covariance: CircleCovariance {
-            params: [
-                "center_u_mm",
-                "center_v_mm",
-                "center_n_mm",
-                "tilt_u_rad",
-                "tilt_v_rad",
-                "radius_mm",
-            ],
+            params: ["center_u_mm", "center_v_mm", "center_n_mm", "tilt_u_rad", "tilt_v_rad", "radius_mm"],
             matrix: m6,
             center: crate::math::matrix3_rows(&c_cov),
             normal: crate::math::matrix3_rows(&n_cov),
@@ -820,17 +699,9 @@ mod tests {
     #[test]
     fn all_algebraic_fits_exact_on_exact_arc_far_away() {
         let pts = circle_points(Point2::new(1800.0, -1500.0), 63.0, 20, 1.2);
-        for m in [
-            CircleMethod::Kasa,
-            CircleMethod::Pratt,
-            CircleMethod::Taubin,
-            CircleMethod::Hyper,
-        ] {
+        for m in [CircleMethod::Kasa, CircleMethod::Pratt, CircleMethod::Taubin, CircleMethod::Hyper] {
             let c = fit_circle_2d(&pts, m).unwrap();
-            assert!(
-                (c.center - Point2::new(1800.0, -1500.0)).norm() < 1e-8,
-                "{m:?} {c:?}"
-            );
+            assert!((c.center - Point2::new(1800.0, -1500.0)).norm() < 1e-8, "{m:?} {c:?}");
             assert!((c.radius - 63.0).abs() < 1e-8);
         }
     }
@@ -848,10 +719,7 @@ mod tests {
         let h = fit_circle_2d(&pts, CircleMethod::Hyper).unwrap();
         for m in [CircleMethod::Pratt, CircleMethod::Taubin] {
             let c = fit_circle_2d(&pts, m).unwrap();
-            assert!(
-                (c.center - h.center).norm() < 1e-3 && (c.radius - h.radius).abs() < 1e-3,
-                "{m:?}"
-            );
+            assert!((c.center - h.center).norm() < 1e-3 && (c.radius - h.radius).abs() < 1e-3, "{m:?}");
         }
         let (g, ..) = refine_circle_2d(&pts, h, RobustLoss::None);
         assert!((g.center - h.center).norm() < 1e-3);
@@ -874,13 +742,9 @@ mod tests {
             }
             // Centred and scaled, as fit_circle_2d hands them over (the SVD
             // form's K assumes centred data).
-            let (mx, my) = pts
-                .iter()
-                .fold((0.0, 0.0), |(a, b), (x, y)| (a + x / 58.0, b + y / 58.0));
-            let scaled: Vec<(Real, Real)> = pts
-                .iter()
-                .map(|(x, y)| ((x - mx) / 40.0, (y - my) / 40.0))
-                .collect();
+            let (mx, my) = pts.iter().fold((0.0, 0.0), |(a, b), (x, y)| (a + x / 58.0, b + y / 58.0));
+            let scaled: Vec<(Real, Real)> =
+                pts.iter().map(|(x, y)| ((x - mx) / 40.0, (y - my) / 40.0)).collect();
             let a = hyper_newton(&scaled).unwrap();
             let b = generalized_eigen_fit(&scaled, CircleMethod::Hyper).unwrap();
             assert!(
@@ -892,22 +756,12 @@ mod tests {
 
     #[test]
     fn collinear_points_refused() {
-        let pts: Vec<Point2> = (0..10)
-            .map(|i| Point2::new(i as Real, 2.0 * i as Real))
-            .collect();
+        let pts: Vec<Point2> = (0..10).map(|i| Point2::new(i as Real, 2.0 * i as Real)).collect();
         for m in [CircleMethod::Kasa, CircleMethod::Hyper] {
-            assert!(
-                matches!(fit_circle_2d(&pts, m), Err(FitError::Degenerate { .. })),
-                "{m:?}"
-            );
+            assert!(matches!(fit_circle_2d(&pts, m), Err(FitError::Degenerate { .. })), "{m:?}");
         }
-        let p3: Vec<Point3> = (0..10)
-            .map(|i| Point3::new(i as Real, 2.0 * i as Real, 1.0))
-            .collect();
-        assert!(matches!(
-            fit_circle_3d(&p3, &CircleOptions::default()),
-            Err(FitError::Degenerate { .. })
-        ));
+        let p3: Vec<Point3> = (0..10).map(|i| Point3::new(i as Real, 2.0 * i as Real, 1.0)).collect();
+        assert!(matches!(fit_circle_3d(&p3, &CircleOptions::default()), Err(FitError::Degenerate { .. })));
     }
 
     #[test]

@@ -25,12 +25,12 @@
 
 use super::circle::{fit_circle_2d, CircleMethod};
 use super::{
-    angular_coverage_deg, rejections, unit_warning, validate_points, FitError, FitOptions,
-    FitWarning, NoiseModel, Rejection, Residuals,
+    angular_coverage_deg, rejections, unit_warning, validate_points, FitError, FitOptions, FitWarning,
+    NoiseModel, Rejection, Residuals,
 };
 use crate::math::{
-    centroid, matrix3_rows, perpendicular_basis, scatter, sorted_symmetric_eigen, Dir3, Iso3,
-    Matrix3, Point2, Point3, Real, Vector3,
+    centroid, matrix3_rows, perpendicular_basis, scatter, sorted_symmetric_eigen, Dir3, Iso3, Matrix3,
+    Point2, Point3, Real, Vector3,
 };
 use crate::optimize::ga::{self, GaResult, GaSettings};
 use crate::optimize::lm::{self, Problem, RobustLoss};
@@ -147,11 +147,7 @@ impl CylinderFit {
     /// The fitted cylinder.
     #[must_use]
     pub fn cylinder(&self) -> Cylinder {
-        Cylinder {
-            axis_point: self.axis_point,
-            axis_direction: self.axis_direction,
-            radius: self.radius,
-        }
+        Cylinder { axis_point: self.axis_point, axis_direction: self.axis_direction, radius: self.radius }
     }
 
     /// 1σ of the radius, mm.
@@ -183,13 +179,7 @@ impl Problem<5> for CylProblem<'_> {
             let rho = du.hypot(dv).max(1e-300);
             let (a, b) = (du / rho, dv / rho);
             r.push(rho - s.r);
-            j.push(SVector::<Real, 5>::from_column_slice(&[
-                -si * a,
-                -si * b,
-                -a,
-                -b,
-                -1.0,
-            ]));
+            j.push(SVector::<Real, 5>::from_column_slice(&[-si * a, -si * b, -a, -b, -1.0]));
         }
     }
     fn retract(&self, s: &CylState, d: &SVector<Real, 5>) -> CylState {
@@ -198,11 +188,7 @@ impl Problem<5> for CylProblem<'_> {
         let c = s.c + u * d[2] + v * d[3];
         // Keep c the axis point closest to the centroid (the origin here).
         let c = c - w.into_inner() * c.dot(&w);
-        CylState {
-            c,
-            w,
-            r: s.r + d[4],
-        }
+        CylState { c, w, r: s.r + d[4] }
     }
 }
 
@@ -210,31 +196,18 @@ impl Problem<5> for CylProblem<'_> {
 /// `G(W)`), and the cross-section circle, on centred points.
 fn cross_section(centred: &[Vector3], w: &Dir3) -> Option<(Real, Vector3, Real)> {
     let (u, v) = perpendicular_basis(w);
-    let pts: Vec<Point2> = centred
-        .iter()
-        .map(|x| Point2::new(x.dot(&u), x.dot(&v)))
-        .collect();
+    let pts: Vec<Point2> = centred.iter().map(|x| Point2::new(x.dot(&u), x.dot(&v))).collect();
     let c = fit_circle_2d(&pts, CircleMethod::Kasa).ok()?;
-    let g = pts
-        .iter()
-        .map(|p| ((p - c.center).norm_squared() - c.radius * c.radius).powi(2))
-        .sum::<Real>();
+    let g = pts.iter().map(|p| ((p - c.center).norm_squared() - c.radius * c.radius).powi(2)).sum::<Real>();
     Some((g, u * c.center.x + v * c.center.y, c.radius))
 }
 
 /// Start state for a given axis: cross-section circle by Hyper.
 fn start_for_axis(centred: &[Vector3], w: Dir3) -> Option<CylState> {
     let (u, v) = perpendicular_basis(&w);
-    let pts: Vec<Point2> = centred
-        .iter()
-        .map(|x| Point2::new(x.dot(&u), x.dot(&v)))
-        .collect();
+    let pts: Vec<Point2> = centred.iter().map(|x| Point2::new(x.dot(&u), x.dot(&v))).collect();
     let c = fit_circle_2d(&pts, CircleMethod::Hyper).ok()?;
-    Some(CylState {
-        c: u * c.center.x + v * c.center.y,
-        w,
-        r: c.radius,
-    })
+    Some(CylState { c: u * c.center.x + v * c.center.y, w, r: c.radius })
 }
 
 /// Deterministic search over a Fibonacci lattice of the upper hemisphere
@@ -283,10 +256,7 @@ pub fn fit_cylinder(points: &[Point3], options: &CylinderOptions) -> Result<Cyli
     let (vals, vecs) = sorted_symmetric_eigen(&scatter(points, &mu));
     let (l3, l2, l1) = (vals[0].max(0.0), vals[1].max(0.0), vals[2].max(0.0));
     if l2 <= 1e-12 * l1 {
-        return Err(FitError::Degenerate {
-            model: "cylinder",
-            reason: "points are collinear".into(),
-        });
+        return Err(FitError::Degenerate { model: "cylinder", reason: "points are collinear".into() });
     }
     if l3 <= 1e-12 * l1 {
         return Err(FitError::Degenerate {
@@ -315,9 +285,7 @@ pub fn fit_cylinder(points: &[Point3], options: &CylinderOptions) -> Result<Cyli
         let (sol, scale) = lm::solve_robust(&problem, s0, loss, 1, &settings);
         let cost = *sol.cost_trace.last().unwrap_or(&Real::INFINITY);
         if cost.is_finite()
-            && best
-                .as_ref()
-                .is_none_or(|(b, _)| cost < *b.cost_trace.last().unwrap_or(&Real::INFINITY))
+            && best.as_ref().is_none_or(|(b, _)| cost < *b.cost_trace.last().unwrap_or(&Real::INFINITY))
         {
             best = Some((sol, scale));
         }
@@ -330,11 +298,7 @@ pub fn fit_cylinder(points: &[Point3], options: &CylinderOptions) -> Result<Cyli
     };
     if !sol.converged {
         let rms = (sol.residuals.iter().map(|r| r * r).sum::<Real>() / points.len() as Real).sqrt();
-        return Err(FitError::NotConverged {
-            model: "cylinder",
-            iterations: sol.iterations,
-            rms,
-        });
+        return Err(FitError::NotConverged { model: "cylinder", iterations: sol.iterations, rms });
     }
     let mut s = sol.state;
     if s.r < 0.0 {
@@ -347,26 +311,9 @@ pub fn fit_cylinder(points: &[Point3], options: &CylinderOptions) -> Result<Cyli
     };
     let mut method = "lm".to_string();
     if !matches!(loss, RobustLoss::None) {
-        method = format!(
-            "lm({})",
-            if matches!(loss, RobustLoss::Tukey { .. }) {
-                "tukey"
-            } else {
-                "huber"
-            }
-        );
+        method = format!("lm({})", if matches!(loss, RobustLoss::Tukey { .. }) { "tukey" } else { "huber" });
     }
-    finish_cylinder(
-        points,
-        &cyl,
-        method,
-        &sol.weights,
-        loss,
-        scale,
-        options.fit.noise,
-        sol.iterations,
-        dup,
-    )
+    finish_cylinder(points, &cyl, method, &sol.weights, loss, scale, options.fit.noise, sol.iterations, dup)
 }
 
 /// Residuals, covariance, coverage and warnings of a cylinder on `points`
@@ -388,11 +335,7 @@ pub(crate) fn finish_cylinder(
     let w = cyl.axis_direction;
     let (u, v) = perpendicular_basis(&w);
     let per_point: Vec<Real> = points.iter().map(|p| cyl.distance(p)).collect();
-    let weights = if weights.len() == points.len() {
-        weights.to_vec()
-    } else {
-        vec![1.0; points.len()]
-    };
+    let weights = if weights.len() == points.len() { weights.to_vec() } else { vec![1.0; points.len()] };
     let rejected = rejections(&per_point, &weights, loss, scale);
     let mut keep = vec![true; points.len()];
     for r in &rejected {
@@ -418,13 +361,10 @@ pub(crate) fn finish_cylinder(
     }
     let kept = angles.len();
     let sigma2 = noise.variance(sum_sq, kept.saturating_sub(5));
-    let cov = jtj
-        .try_inverse()
-        .map(|m| m * sigma2)
-        .ok_or_else(|| FitError::Degenerate {
-            model: "cylinder",
-            reason: "the fitted cylinder's information matrix is singular".into(),
-        })?;
+    let cov = jtj.try_inverse().map(|m| m * sigma2).ok_or_else(|| FitError::Degenerate {
+        model: "cylinder",
+        reason: "the fitted cylinder's information matrix is singular".into(),
+    })?;
     let tilt = nalgebra::Matrix3x2::from_columns(&[u, v]);
     let dir_cov = tilt * cov.fixed_view::<2, 2>(0, 0) * tilt.transpose();
     let pt_cov = tilt * cov.fixed_view::<2, 2>(2, 2) * tilt.transpose();
@@ -440,24 +380,17 @@ pub(crate) fn finish_cylinder(
         });
     }
     if arc_deg < 180.0 {
-        warnings.push(FitWarning::ShortArc {
-            arc_deg,
-            radius_sd_mm: radius_sd,
-        });
+        warnings.push(FitWarning::ShortArc { arc_deg, radius_sd_mm: radius_sd });
     }
     if !rejected.is_empty() {
-        warnings.push(FitWarning::RejectedPoints {
-            count: rejected.len(),
-        });
+        warnings.push(FitWarning::RejectedPoints { count: rejected.len() });
     }
     warnings.extend(unit_warning(cyl.radius));
     let residuals = Residuals::new(per_point, &keep);
     if let NoiseModel::Sensor { sigma_mm } = noise {
         if residuals.rms > 3.0 * sigma_mm {
-            warnings.push(FitWarning::ResidualAboveSensor {
-                rms_mm: residuals.rms,
-                sensor_sigma_mm: sigma_mm,
-            });
+            warnings
+                .push(FitWarning::ResidualAboveSensor { rms_mm: residuals.rms, sensor_sigma_mm: sigma_mm });
         }
     }
     let _: Matrix3 = dir_cov;
@@ -470,13 +403,7 @@ pub(crate) fn finish_cylinder(
         residuals,
         rejected,
         covariance: CylinderCovariance {
-            params: [
-                "tilt_u_rad",
-                "tilt_v_rad",
-                "shift_u_mm",
-                "shift_v_mm",
-                "radius_mm",
-            ],
+            params: ["tilt_u_rad", "tilt_v_rad", "shift_u_mm", "shift_v_mm", "radius_mm"],
             basis_u: [u.x, u.y, u.z],
             basis_v: [v.x, v.y, v.z],
             matrix: std::array::from_fn(|i| std::array::from_fn(|j| cov[(i, j)])),
@@ -580,13 +507,7 @@ impl Default for ThesisGaOptions {
     fn default() -> Self {
         Self {
             ga: GaSettings::default(),
-            bounds: [
-                (-100.0, 100.0),
-                (-100.0, 100.0),
-                (0.1, 100.0),
-                (-180.0, 180.0),
-                (-90.0, 90.0),
-            ],
+            bounds: [(-100.0, 100.0), (-100.0, 100.0), (0.1, 100.0), (-180.0, 180.0), (-90.0, 90.0)],
             intermediate: None,
         }
     }
@@ -595,10 +516,7 @@ impl Default for ThesisGaOptions {
 /// The thesis' intermediate frame (§6.2): origin at the centroid of the
 /// points, orientation given (the thesis used the flange frame's).
 #[must_use]
-pub fn intermediate_frame(
-    points: &[Point3],
-    vision_from_frame_rotation: &crate::math::Rot3,
-) -> Iso3 {
+pub fn intermediate_frame(points: &[Point3], vision_from_frame_rotation: &crate::math::Rot3) -> Iso3 {
     crate::math::iso_from_parts(vision_from_frame_rotation, &centroid(points).coords)
 }
 
@@ -626,14 +544,8 @@ pub fn fit_cylinder_thesis_ga(
     on_generation: impl FnMut(&ga::GenerationStats),
 ) -> Result<ThesisGaFit, FitError> {
     let dup = validate_points(points, "cylinder", 5)?;
-    let frame_from_vision = options
-        .intermediate
-        .map(|i| i.inverse())
-        .unwrap_or_else(Iso3::identity);
-    let local: Vec<Vector3> = points
-        .iter()
-        .map(|p| (frame_from_vision * p).coords)
-        .collect();
+    let frame_from_vision = options.intermediate.map(|i| i.inverse()).unwrap_or_else(Iso3::identity);
+    let local: Vec<Vector3> = points.iter().map(|p| (frame_from_vision * p).coords).collect();
     let b = options.bounds;
     let bounds: Vec<(Real, Real)> = vec![
         b[0],
@@ -656,25 +568,15 @@ pub fn fit_cylinder_thesis_ga(
     if theta > 180.0 {
         theta -= 360.0;
     }
-    let params = ThesisCylinderParams {
-        x_mm: g[0],
-        y_mm: g[1],
-        radius_mm: g[2],
-        theta_deg: theta,
-        phi_deg: phi,
-    };
+    let params =
+        ThesisCylinderParams { x_mm: g[0], y_mm: g[1], radius_mm: g[2], theta_deg: theta, phi_deg: phi };
     let vision_from_frame = options.intermediate.unwrap_or_else(Iso3::identity);
     let cyl = Cylinder {
         axis_point: vision_from_frame * Point3::new(g[0], g[1], 0.0),
         axis_direction: Dir3::new_normalize(vision_from_frame * params.axis_direction()),
         radius: g[2].abs(),
     };
-    let method = if options.intermediate.is_some() {
-        "ga(intermediate frame)"
-    } else {
-        "ga"
-    }
-    .to_string();
+    let method = if options.intermediate.is_some() { "ga(intermediate frame)" } else { "ga" }.to_string();
     let fit = finish_cylinder(
         points,
         &cyl,
@@ -686,12 +588,7 @@ pub fn fit_cylinder_thesis_ga(
         result.generations,
         dup,
     )?;
-    Ok(ThesisGaFit {
-        params,
-        fitness: result.best_fitness,
-        ga: result,
-        fit,
-    })
+    Ok(ThesisGaFit { params, fitness: result.best_fitness, ga: result, fit })
 }
 
 #[cfg(test)]
@@ -712,11 +609,8 @@ mod tests {
 
     #[test]
     fn exact_cylinder_any_direction_far_away() {
-        for dir in [
-            Vector3::new(0.3, 0.2, 0.9),
-            Vector3::new(1.0, 0.0, 0.0),
-            Vector3::new(0.7, 0.7, 0.0001),
-        ] {
+        for dir in [Vector3::new(0.3, 0.2, 0.9), Vector3::new(1.0, 0.0, 0.0), Vector3::new(0.7, 0.7, 0.0001)]
+        {
             let truth = Cylinder {
                 axis_point: Point3::new(420.0, -310.0, 1930.0),
                 axis_direction: Dir3::new_normalize(dir),
@@ -724,10 +618,7 @@ mod tests {
             };
             let pts = surface(&truth, 200, 150.0);
             let f = fit_cylinder(&pts, &CylinderOptions::default()).unwrap();
-            assert!(
-                crate::math::line_angle(&f.axis_direction, &truth.axis_direction) < 1e-10,
-                "{dir:?}"
-            );
+            assert!(crate::math::line_angle(&f.axis_direction, &truth.axis_direction) < 1e-10, "{dir:?}");
             assert!((f.radius - 17.44).abs() < 1e-9);
             assert!(truth.distance(&f.axis_point).abs() - 17.44 < 1e-8);
             assert!(f.residuals.max_abs < 1e-8);
@@ -749,29 +640,15 @@ mod tests {
 
     #[test]
     fn coplanar_and_collinear_refused() {
-        let flat: Vec<Point3> = (0..50)
-            .map(|i| Point3::new((i % 7) as Real, (i / 7) as Real, 3.0))
-            .collect();
-        assert!(matches!(
-            fit_cylinder(&flat, &CylinderOptions::default()),
-            Err(FitError::Degenerate { .. })
-        ));
+        let flat: Vec<Point3> = (0..50).map(|i| Point3::new((i % 7) as Real, (i / 7) as Real, 3.0)).collect();
+        assert!(matches!(fit_cylinder(&flat, &CylinderOptions::default()), Err(FitError::Degenerate { .. })));
         let line: Vec<Point3> = (0..50).map(|i| Point3::new(i as Real, 0.0, 0.0)).collect();
-        assert!(matches!(
-            fit_cylinder(&line, &CylinderOptions::default()),
-            Err(FitError::Degenerate { .. })
-        ));
+        assert!(matches!(fit_cylinder(&line, &CylinderOptions::default()), Err(FitError::Degenerate { .. })));
     }
 
     #[test]
     fn thesis_params_round_trip() {
-        let p = ThesisCylinderParams {
-            x_mm: 2.6,
-            y_mm: 6.1,
-            radius_mm: 5.0,
-            theta_deg: 30.0,
-            phi_deg: 20.0,
-        };
+        let p = ThesisCylinderParams { x_mm: 2.6, y_mm: 6.1, radius_mm: 5.0, theta_deg: 30.0, phi_deg: 20.0 };
         let c = Cylinder {
             axis_point: Point3::new(2.6, 6.1, 0.0) + p.axis_direction() * 3.0,
             axis_direction: Dir3::new_normalize(p.axis_direction()),

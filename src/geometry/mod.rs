@@ -125,28 +125,16 @@ impl std::fmt::Display for FitWarning {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             FitWarning::DuplicatePoints { indices } => {
-                write!(
-                    f,
-                    "{} duplicate point(s) at index {:?}",
-                    indices.len(),
-                    indices
-                )
+                write!(f, "{} duplicate point(s) at index {:?}", indices.len(), indices)
             }
             FitWarning::SuspiciousUnits { radius, hint } => write!(f, "radius {radius:.6}: {hint}"),
-            FitWarning::ShortArc {
-                arc_deg,
-                radius_sd_mm,
-            } => write!(
-                f,
-                "points cover only {arc_deg:.1}°: radius uncertain by ±{radius_sd_mm:.4} mm (1σ)"
-            ),
+            FitWarning::ShortArc { arc_deg, radius_sd_mm } => {
+                write!(f, "points cover only {arc_deg:.1}°: radius uncertain by ±{radius_sd_mm:.4} mm (1σ)")
+            }
             FitWarning::RejectedPoints { count } => {
                 write!(f, "{count} point(s) rejected as outliers")
             }
-            FitWarning::ResidualAboveSensor {
-                rms_mm,
-                sensor_sigma_mm,
-            } => write!(
+            FitWarning::ResidualAboveSensor { rms_mm, sensor_sigma_mm } => write!(
                 f,
                 "rms residual {rms_mm:.4} mm is far above the sensor σ {sensor_sigma_mm:.4} mm: \
                  wrong shape, moved part or stray points?"
@@ -181,20 +169,11 @@ impl Residuals {
     /// Statistics over the points whose `keep` flag is set.
     #[must_use]
     pub fn new(per_point: Vec<Real>, keep: &[bool]) -> Self {
-        let kept: Vec<Real> = per_point
-            .iter()
-            .zip(keep)
-            .filter(|(_, k)| **k)
-            .map(|(r, _)| *r)
-            .collect();
+        let kept: Vec<Real> = per_point.iter().zip(keep).filter(|(_, k)| **k).map(|(r, _)| *r).collect();
         let n = kept.len().max(1) as Real;
         let rms = (kept.iter().map(|r| r * r).sum::<Real>() / n).sqrt();
         let max_abs = kept.iter().fold(0.0, |m: Real, r| m.max(r.abs()));
-        Self {
-            per_point,
-            rms,
-            max_abs,
-        }
+        Self { per_point, rms, max_abs }
     }
 }
 
@@ -254,22 +233,14 @@ pub(crate) fn validate_points(
 ) -> Result<Option<FitWarning>, FitError> {
     for (index, p) in points.iter().enumerate() {
         if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()) {
-            return Err(FitError::NonFinite {
-                index,
-                x: p.x,
-                y: p.y,
-                z: p.z,
-            });
+            return Err(FitError::NonFinite { index, x: p.x, y: p.y, z: p.z });
         }
     }
     // Sort indices lexicographically to find exact repeats in O(N log N).
     let mut idx: Vec<usize> = (0..points.len()).collect();
     idx.sort_by(|&a, &b| {
         let (p, q) = (points[a], points[b]);
-        p.x.total_cmp(&q.x)
-            .then(p.y.total_cmp(&q.y))
-            .then(p.z.total_cmp(&q.z))
-            .then(a.cmp(&b))
+        p.x.total_cmp(&q.x).then(p.y.total_cmp(&q.y)).then(p.z.total_cmp(&q.z)).then(a.cmp(&b))
     });
     let mut dups = Vec::new();
     for w in idx.windows(2) {
@@ -281,11 +252,7 @@ pub(crate) fn validate_points(
     dups.dedup();
     let distinct = points.len() - dups.len();
     if distinct < need {
-        return Err(FitError::NotEnoughPoints {
-            model,
-            got: distinct,
-            need,
-        });
+        return Err(FitError::NotEnoughPoints { model, got: distinct, need });
     }
     Ok((!dups.is_empty()).then_some(FitWarning::DuplicatePoints { indices: dups }))
 }
@@ -340,10 +307,6 @@ pub(crate) fn rejections(
         .zip(weights)
         .enumerate()
         .filter(|(_, (r, w))| r.abs() > threshold_mm || **w == 0.0)
-        .map(|(index, (r, _))| Rejection {
-            index,
-            residual_mm: *r,
-            threshold_mm,
-        })
+        .map(|(index, (r, _))| Rejection { index, residual_mm: *r, threshold_mm })
         .collect()
 }

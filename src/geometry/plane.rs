@@ -4,9 +4,7 @@
 //! Pure: no I/O.
 
 use super::{validate_points, FitError, FitWarning, NoiseModel, Residuals};
-use crate::math::{
-    centroid, scatter, sorted_symmetric_eigen, Dir3, Matrix3, Point3, Real, Vector3,
-};
+use crate::math::{centroid, scatter, sorted_symmetric_eigen, Dir3, Matrix3, Point3, Real, Vector3};
 use serde::Serialize;
 
 /// A fitted plane `{p : n·(p − point) = 0}`.
@@ -146,10 +144,7 @@ pub fn fit_plane_vertical(points: &[Point3]) -> Result<VerticalPlaneFit, FitErro
     })?;
     let (e, f) = (ef.x, ef.y);
     let g = c.z - e * c.x - f * c.y;
-    let rms = (points
-        .iter()
-        .map(|p| (p.z - (e * p.x + f * p.y + g)).powi(2))
-        .sum::<Real>()
+    let rms = (points.iter().map(|p| (p.z - (e * p.x + f * p.y + g)).powi(2)).sum::<Real>()
         / points.len() as Real)
         .sqrt();
     Ok(VerticalPlaneFit {
@@ -190,13 +185,8 @@ mod tests {
 
     #[test]
     fn collinear_is_refused() {
-        let pts: Vec<Point3> = (0..10)
-            .map(|i| Point3::new(i as Real, 2.0 * i as Real, 3.0))
-            .collect();
-        assert!(matches!(
-            fit_plane(&pts, NoiseModel::FromResiduals),
-            Err(FitError::Degenerate { .. })
-        ));
+        let pts: Vec<Point3> = (0..10).map(|i| Point3::new(i as Real, 2.0 * i as Real, 3.0)).collect();
+        assert!(matches!(fit_plane(&pts, NoiseModel::FromResiduals), Err(FitError::Degenerate { .. })));
     }
 
     #[test]
@@ -211,17 +201,9 @@ mod tests {
         let pts = [Point3::new(0.0, 0.0, 0.0), Point3::new(1.0, 0.0, 0.0)];
         assert!(matches!(
             fit_plane(&pts, NoiseModel::FromResiduals),
-            Err(FitError::NotEnoughPoints {
-                got: 2,
-                need: 3,
-                ..
-            })
+            Err(FitError::NotEnoughPoints { got: 2, need: 3, .. })
         ));
-        let pts = [
-            Point3::new(0.0, 0.0, 0.0),
-            Point3::new(1.0, f64::NAN, 0.0),
-            Point3::new(0.0, 1.0, 0.0),
-        ];
+        let pts = [Point3::new(0.0, 0.0, 0.0), Point3::new(1.0, f64::NAN, 0.0), Point3::new(0.0, 1.0, 0.0)];
         assert!(matches!(
             fit_plane(&pts, NoiseModel::FromResiduals),
             Err(FitError::NonFinite { index: 1, .. })

@@ -191,24 +191,16 @@ where
 {
     for (index, &(lower, upper)) in bounds.iter().enumerate() {
         if !(lower.is_finite() && upper.is_finite() && lower <= upper) {
-            return Err(GaError::InvalidBound {
-                index,
-                lower,
-                upper,
-            });
+            return Err(GaError::InvalidBound { index, lower, upper });
         }
     }
     if settings.population < 4 {
         return Err(GaError::InvalidSetting("population must be at least 4"));
     }
     if settings.generations == 0 || settings.subpopulations == 0 {
-        return Err(GaError::InvalidSetting(
-            "generations and subpopulations must be positive",
-        ));
+        return Err(GaError::InvalidSetting("generations and subpopulations must be positive"));
     }
-    if !(0.0..=1.0).contains(&settings.crossover_fraction)
-        || !(0.0..1.0).contains(&settings.elite_fraction)
-    {
+    if !(0.0..=1.0).contains(&settings.crossover_fraction) || !(0.0..1.0).contains(&settings.elite_fraction) {
         return Err(GaError::InvalidSetting("fractions must lie in [0, 1]"));
     }
     let dim = bounds.len();
@@ -220,30 +212,19 @@ where
     let mut evaluations = 0;
     for _ in 0..settings.subpopulations {
         let genes: Vec<Vec<f64>> = (0..n)
-            .map(|_| {
-                bounds
-                    .iter()
-                    .map(|&(l, u)| if u > l { rng.gen_range(l..=u) } else { l })
-                    .collect()
-            })
+            .map(|_| bounds.iter().map(|&(l, u)| if u > l { rng.gen_range(l..=u) } else { l }).collect())
             .collect();
         let fit = evaluate(f, &genes);
         evaluations += n;
-        let mut pop: Vec<Individual> = genes
-            .into_iter()
-            .zip(fit)
-            .map(|(genes, fitness)| Individual { genes, fitness })
-            .collect();
+        let mut pop: Vec<Individual> =
+            genes.into_iter().zip(fit).map(|(genes, fitness)| Individual { genes, fitness }).collect();
         pop.sort_by(|a, b| a.fitness.total_cmp(&b.fitness));
         pops.push(pop);
     }
     let mut scale = vec![settings.mutation_scale; settings.subpopulations];
     let mut trace = Vec::with_capacity(settings.generations);
-    let best_of = |pops: &Vec<Vec<Individual>>| {
-        pops.iter()
-            .map(|p| p[0].fitness)
-            .fold(f64::INFINITY, f64::min)
-    };
+    let best_of =
+        |pops: &Vec<Vec<Individual>>| pops.iter().map(|p| p[0].fitness).fold(f64::INFINITY, f64::min);
     let mut best_history = vec![best_of(&pops)];
     let mut stopped_by = StopReason::Generations;
     let mut generation = 0;
@@ -294,12 +275,7 @@ where
             let fit = evaluate(f, &children);
             evaluations += children.len();
             pop.truncate(elite);
-            pop.extend(
-                children
-                    .into_iter()
-                    .zip(fit)
-                    .map(|(genes, fitness)| Individual { genes, fitness }),
-            );
+            pop.extend(children.into_iter().zip(fit).map(|(genes, fitness)| Individual { genes, fitness }));
             pop.sort_by(|a, b| a.fitness.total_cmp(&b.fitness));
             // Adapt the mutation step: shrink when the generation brought
             // nothing, grow back (up to the initial scale) when it did.
@@ -313,40 +289,23 @@ where
             // Forward migration: the best of subpopulation i replace the
             // worst of subpopulation i+1 (MATLAB's default direction).
             let m = ((settings.migration_fraction * n as f64) as usize).clamp(1, n - 1);
-            let migrants: Vec<Vec<Vec<f64>>> = pops
-                .iter()
-                .map(|p| p[..m].iter().map(|i| i.genes.clone()).collect())
-                .collect();
-            let fits: Vec<Vec<f64>> = pops
-                .iter()
-                .map(|p| p[..m].iter().map(|i| i.fitness).collect())
-                .collect();
+            let migrants: Vec<Vec<Vec<f64>>> =
+                pops.iter().map(|p| p[..m].iter().map(|i| i.genes.clone()).collect()).collect();
+            let fits: Vec<Vec<f64>> =
+                pops.iter().map(|p| p[..m].iter().map(|i| i.fitness).collect()).collect();
             let k = pops.len();
             for s in 0..k {
                 let target = &mut pops[(s + 1) % k];
                 for (j, (g, fv)) in migrants[s].iter().zip(&fits[s]).enumerate() {
-                    target[n - 1 - j] = Individual {
-                        genes: g.clone(),
-                        fitness: *fv,
-                    };
+                    target[n - 1 - j] = Individual { genes: g.clone(), fitness: *fv };
                 }
                 target.sort_by(|a, b| a.fitness.total_cmp(&b.fitness));
             }
         }
         let best = best_of(&pops);
         let count = (pops.len() * n) as f64;
-        let mean = pops
-            .iter()
-            .flatten()
-            .map(|i| i.fitness)
-            .filter(|x| x.is_finite())
-            .sum::<f64>()
-            / count;
-        let stats = GenerationStats {
-            generation,
-            best,
-            mean,
-        };
+        let mean = pops.iter().flatten().map(|i| i.fitness).filter(|x| x.is_finite()).sum::<f64>() / count;
+        let stats = GenerationStats { generation, best, mean };
         on_generation(&stats);
         trace.push(stats);
         best_history.push(best);
@@ -391,16 +350,12 @@ where
 {
     let mut results = Vec::with_capacity(runs);
     for k in 0..runs {
-        let s = GaSettings {
-            seed: settings.seed.wrapping_add(k as u64),
-            ..*settings
-        };
+        let s = GaSettings { seed: settings.seed.wrapping_add(k as u64), ..*settings };
         results.push(minimize(f, bounds, &s, |_| {})?);
     }
     let dim = bounds.len();
-    let mean = (0..dim)
-        .map(|d| results.iter().map(|r| r.best[d]).sum::<f64>() / runs.max(1) as f64)
-        .collect();
+    let mean =
+        (0..dim).map(|d| results.iter().map(|r| r.best[d]).sum::<f64>() / runs.max(1) as f64).collect();
     Ok((mean, results))
 }
 
@@ -409,20 +364,13 @@ mod tests {
     use super::*;
 
     fn sphere(x: &[f64]) -> f64 {
-        x.iter()
-            .enumerate()
-            .map(|(i, v)| (v - i as f64 * 0.5).powi(2))
-            .sum()
+        x.iter().enumerate().map(|(i, v)| (v - i as f64 * 0.5).powi(2)).sum()
     }
 
     #[test]
     fn finds_minimum_and_is_reproducible() {
         let b = vec![(-10.0, 10.0); 4];
-        let s = GaSettings {
-            population: 100,
-            generations: 200,
-            ..Default::default()
-        };
+        let s = GaSettings { population: 100, generations: 200, ..Default::default() };
         let a = minimize(&sphere, &b, &s, |_| {}).unwrap();
         assert!(a.best_fitness < 1e-10, "{}", a.best_fitness);
         let again = minimize(&sphere, &b, &s, |_| {}).unwrap();
@@ -430,21 +378,13 @@ mod tests {
         let other = minimize(&sphere, &b, &GaSettings { seed: 1, ..s }, |_| {}).unwrap();
         assert_ne!(a.best, other.best);
         assert_eq!(a.trace.len(), 200);
-        assert!(
-            a.trace.windows(2).all(|w| w[1].best <= w[0].best),
-            "elitism keeps the best"
-        );
+        assert!(a.trace.windows(2).all(|w| w[1].best <= w[0].best), "elitism keeps the best");
     }
 
     #[test]
     fn stall_limit_stops_early() {
         let flat = |_: &[f64]| 1.0;
-        let s = GaSettings {
-            population: 10,
-            generations: 500,
-            stall_generations: 5,
-            ..Default::default()
-        };
+        let s = GaSettings { population: 10, generations: 500, stall_generations: 5, ..Default::default() };
         let r = minimize(&flat, &[(0.0, 1.0)], &s, |_| {}).unwrap();
         assert_eq!(r.stopped_by, StopReason::Stall);
         assert_eq!(r.generations, 5);
@@ -453,12 +393,7 @@ mod tests {
     #[test]
     fn migration_and_bad_bounds() {
         let b = vec![(-5.0, 5.0); 3];
-        let s = GaSettings {
-            population: 40,
-            generations: 100,
-            subpopulations: 3,
-            ..Default::default()
-        };
+        let s = GaSettings { population: 40, generations: 100, subpopulations: 3, ..Default::default() };
         assert!(minimize(&sphere, &b, &s, |_| {}).unwrap().best_fitness < 1e-6);
         assert!(matches!(
             minimize(&sphere, &[(1.0, 0.0)], &s, |_| {}),
@@ -466,9 +401,6 @@ mod tests {
         ));
         assert!(minimize(&sphere, &[(f64::NAN, 0.0)], &s, |_| {}).is_err());
         let nan = |_: &[f64]| f64::NAN;
-        assert!(minimize(&nan, &b, &s, |_| {})
-            .unwrap()
-            .best_fitness
-            .is_infinite());
+        assert!(minimize(&nan, &b, &s, |_| {}).unwrap().best_fitness.is_infinite());
     }
 }

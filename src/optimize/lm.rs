@@ -97,12 +97,7 @@ pub struct Settings {
 
 impl Default for Settings {
     fn default() -> Self {
-        Self {
-            max_iterations: 100,
-            cost_tolerance: 1e-14,
-            step_tolerance: 1e-12,
-            initial_lambda: 1e-3,
-        }
+        Self { max_iterations: 100, cost_tolerance: 1e-14, step_tolerance: 1e-12, initial_lambda: 1e-3 }
     }
 }
 
@@ -231,15 +226,7 @@ pub fn solve<Pb: Problem<P>, const P: usize>(
             }
         }
     }
-    Solution {
-        state,
-        residuals: r,
-        weights: w,
-        normal_matrix: jtj,
-        iterations,
-        converged,
-        cost_trace,
-    }
+    Solution { state, residuals: r, weights: w, normal_matrix: jtj, iterations, converged, cost_trace }
 }
 
 /// Median of the chi distribution with `k` degrees of freedom: the median
@@ -260,10 +247,7 @@ fn chi_median(k: usize) -> f64 {
 /// Norms of consecutive groups of `k` residuals (one group per data point).
 #[must_use]
 pub fn group_norms(residuals: &[f64], k: usize) -> Vec<f64> {
-    residuals
-        .chunks(k)
-        .map(|g| g.iter().map(|r| r * r).sum::<f64>().sqrt())
-        .collect()
+    residuals.chunks(k).map(|g| g.iter().map(|r| r * r).sum::<f64>().sqrt()).collect()
 }
 
 /// Robust noise scale from per-point residual norms of groups of `k` rows:
@@ -315,10 +299,8 @@ pub fn solve_robust<Pb: Problem<P>, const P: usize>(
     for _ in 0..20 {
         let w = group_weights(&sol.residuals, k, loss, scale);
         let next = solve(problem, sol.state.clone(), Some(&w), settings);
-        let settled = group_weights(&next.residuals, k, loss, scale)
-            .iter()
-            .zip(&w)
-            .all(|(a, b)| (a - b).abs() < 1e-6);
+        let settled =
+            group_weights(&next.residuals, k, loss, scale).iter().zip(&w).all(|(a, b)| (a - b).abs() < 1e-6);
         sol = next;
         if settled {
             break;
@@ -359,11 +341,7 @@ mod tests {
         let p = Exp { x, y };
         let s = solve(&p, [1.0, 0.0], None, &Settings::default());
         assert!(s.converged);
-        assert!(
-            (s.state[0] - 2.0).abs() < 1e-10 && (s.state[1] + 1.3).abs() < 1e-10,
-            "{:?}",
-            s.state
-        );
+        assert!((s.state[0] - 2.0).abs() < 1e-10 && (s.state[1] + 1.3).abs() < 1e-10, "{:?}", s.state);
     }
 
     #[test]
@@ -376,13 +354,8 @@ mod tests {
         }
         y[7] += 5.0;
         let p = Exp { x, y };
-        let (s, scale) = solve_robust(
-            &p,
-            [1.0, 0.0],
-            RobustLoss::Tukey { c: 4.685 },
-            1,
-            &Settings::default(),
-        );
+        let (s, scale) =
+            solve_robust(&p, [1.0, 0.0], RobustLoss::Tukey { c: 4.685 }, 1, &Settings::default());
         assert!(scale > 0.0);
         assert_eq!(s.weights[7], 0.0);
         assert!((s.state[0] - 2.0).abs() < 2e-3, "{:?}", s.state);

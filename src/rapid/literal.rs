@@ -60,22 +60,12 @@ pub(crate) struct Cursor<'a> {
 
 impl<'a> Cursor<'a> {
     pub(crate) fn new(text: &'a str) -> Self {
-        Self {
-            text,
-            pos: 0,
-            line: 1,
-            column: 1,
-        }
+        Self { text, pos: 0, line: 1, column: 1 }
     }
 
     #[allow(dead_code)] // for the module parser
     pub(crate) fn with_position(text: &'a str, pos: usize, line: usize, column: usize) -> Self {
-        Self {
-            text,
-            pos,
-            line,
-            column,
-        }
+        Self { text, pos, line, column }
     }
 
     #[allow(dead_code)] // for the module parser
@@ -104,11 +94,7 @@ impl<'a> Cursor<'a> {
     }
 
     pub(crate) fn error(&self, message: impl Into<String>) -> SyntaxError {
-        SyntaxError {
-            line: self.line,
-            column: self.column,
-            message: message.into(),
-        }
+        SyntaxError { line: self.line, column: self.column, message: message.into() }
     }
 
     /// Skip white space and `!` comments.
@@ -135,16 +121,9 @@ impl<'a> Cursor<'a> {
 }
 
 fn snippet(s: &str) -> String {
-    let t: String = s
-        .chars()
-        .take_while(|c| !c.is_whitespace() && !",;[]".contains(*c))
-        .take(24)
-        .collect();
+    let t: String = s.chars().take_while(|c| !c.is_whitespace() && !",;[]".contains(*c)).take(24).collect();
     if t.is_empty() {
-        s.chars()
-            .next()
-            .map(|c| c.to_string())
-            .unwrap_or_else(|| "end of input".into())
+        s.chars().next().map(|c| c.to_string()).unwrap_or_else(|| "end of input".into())
     } else {
         t
     }
@@ -171,12 +150,7 @@ fn parse_number(cur: &mut Cursor<'_>) -> Result<f64, SyntaxError> {
         }
         return u64::from_str_radix(&digits, 16)
             .map(|v| sign * v as f64)
-            .map_err(|_| {
-                start.error(format!(
-                    "invalid hexadecimal number {:?}",
-                    snippet(start.rest())
-                ))
-            });
+            .map_err(|_| start.error(format!("invalid hexadecimal number {:?}", snippet(start.rest()))));
     }
     let mut text = String::new();
     let mut seen_digit = false;
@@ -194,15 +168,10 @@ fn parse_number(cur: &mut Cursor<'_>) -> Result<f64, SyntaxError> {
         cur.bump();
     }
     if !seen_digit {
-        return Err(start.error(format!(
-            "expected a number, found {:?}",
-            snippet(start.rest())
-        )));
+        return Err(start.error(format!("expected a number, found {:?}", snippet(start.rest()))));
     }
     // Rust's parser accepts "5." and ".5" and exponents, as RAPID does.
-    let v: f64 = text
-        .parse()
-        .map_err(|_| start.error(format!("invalid number {text:?}")))?;
+    let v: f64 = text.parse().map_err(|_| start.error(format!("invalid number {text:?}")))?;
     if !v.is_finite() {
         return Err(start.error(format!("number {text:?} is out of range")));
     }
@@ -243,11 +212,7 @@ pub(crate) fn parse_value_at(cur: &mut Cursor<'_>, depth: usize) -> Result<Value
             cur.skip_trivia();
             if cur.peek() == Some(']') {
                 cur.bump();
-                return Ok(Value {
-                    kind: ValueKind::Agg(items),
-                    line,
-                    column,
-                });
+                return Ok(Value { kind: ValueKind::Agg(items), line, column });
             }
             loop {
                 items.push(parse_value_at(cur, depth + 1)?);
@@ -268,10 +233,7 @@ pub(crate) fn parse_value_at(cur: &mut Cursor<'_>, depth: usize) -> Result<Value
                         })
                     }
                     Some(_) => {
-                        return Err(cur.error(format!(
-                            "expected ',' or ']', found {:?}",
-                            snippet(cur.rest())
-                        )))
+                        return Err(cur.error(format!("expected ',' or ']', found {:?}", snippet(cur.rest()))))
                     }
                 }
             }
@@ -279,11 +241,8 @@ pub(crate) fn parse_value_at(cur: &mut Cursor<'_>, depth: usize) -> Result<Value
         }
         Some('"') => ValueKind::Str(parse_string(cur)?),
         Some(c) if c.is_ascii_alphabetic() => {
-            let word: String = cur
-                .rest()
-                .chars()
-                .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
-                .collect();
+            let word: String =
+                cur.rest().chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
             let kind = match word.to_ascii_uppercase().as_str() {
                 "TRUE" => ValueKind::Bool(true),
                 "FALSE" => ValueKind::Bool(false),
@@ -311,10 +270,7 @@ pub fn parse_value(text: &str) -> Result<Value, SyntaxError> {
         if c == ']' {
             return Err(cur.error("unbalanced ']'"));
         }
-        return Err(cur.error(format!(
-            "unexpected {:?} after the value",
-            snippet(cur.rest())
-        )));
+        return Err(cur.error(format!("unexpected {:?} after the value", snippet(cur.rest()))));
     }
     Ok(v)
 }
@@ -361,16 +317,10 @@ mod tests {
 
     #[test]
     fn strings_bools_aggregates() {
-        assert_eq!(
-            parse_value("\"say \"\"hi\"\"\"").unwrap().kind,
-            ValueKind::Str("say \"hi\"".into())
-        );
+        assert_eq!(parse_value("\"say \"\"hi\"\"\"").unwrap().kind, ValueKind::Str("say \"hi\"".into()));
         assert_eq!(parse_value("true").unwrap().kind, ValueKind::Bool(true));
-        let v =
-            parse_value("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap();
-        let ValueKind::Agg(items) = &v.kind else {
-            panic!()
-        };
+        let v = parse_value("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap();
+        let ValueKind::Agg(items) = &v.kind else { panic!() };
         assert_eq!(items.len(), 3);
         assert_eq!((items[1].line, items[1].column), (1, 7));
     }
@@ -382,14 +332,8 @@ mod tests {
         assert!(e.message.contains('x'));
         let e = parse_value("[1,2").unwrap_err();
         assert!(e.message.contains("unbalanced"), "{e}");
-        assert!(parse_value("[1,2]]")
-            .unwrap_err()
-            .message
-            .contains("unbalanced"));
-        assert!(parse_value("\"abc")
-            .unwrap_err()
-            .message
-            .contains("unterminated"));
+        assert!(parse_value("[1,2]]").unwrap_err().message.contains("unbalanced"));
+        assert!(parse_value("\"abc").unwrap_err().message.contains("unterminated"));
         let deep = "[".repeat(100) + &"]".repeat(100);
         assert!(parse_value(&deep).is_err());
     }

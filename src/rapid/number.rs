@@ -29,9 +29,7 @@ pub(crate) fn format_sig(x: f64, sig: usize) -> String {
     // Round first, then decide fixed vs exponent on the rounded value
     // (that is what %g does: 999999.5 becomes 1E+06).
     let sci = format!("{:.*e}", sig - 1, x);
-    let (mantissa, exp) = sci
-        .split_once('e')
-        .expect("scientific format has an exponent");
+    let (mantissa, exp) = sci.split_once('e').expect("scientific format has an exponent");
     let exp: i32 = exp.parse().expect("integer exponent");
     if exp < -4 || exp >= sig as i32 {
         let m = trim_zeros(mantissa);
@@ -61,9 +59,7 @@ fn trim_zeros(s: &str) -> String {
 #[must_use]
 pub fn controller_resave(x: f64) -> f64 {
     let f = x as f32;
-    format_num(f as f64)
-        .parse()
-        .expect("format_num output parses")
+    format_num(f as f64).parse().expect("format_num output parses")
 }
 
 /// Text of a unit quaternion with 6 significant digits per component whose
@@ -92,19 +88,10 @@ pub fn format_orient(q: [f64; 4]) -> ([String; 4], f64) {
         for b in 0..3 {
             for c in 0..3 {
                 for d in 0..3 {
-                    let v = [
-                        candidates[0][a],
-                        candidates[1][b],
-                        candidates[2][c],
-                        candidates[3][d],
-                    ];
+                    let v = [candidates[0][a], candidates[1][b], candidates[2][c], candidates[3][d]];
                     let err = (v.iter().map(|x| x * x).sum::<f64>().sqrt() - 1.0).abs();
                     // Prefer the plain rounding when it is good enough.
-                    let penalty = if (a, b, c, d) == (0, 0, 0, 0) {
-                        0.0
-                    } else {
-                        1e-9
-                    };
+                    let penalty = if (a, b, c, d) == (0, 0, 0, 0) { 0.0 } else { 1e-9 };
                     if err + penalty < best.1 {
                         best = (v, err + penalty);
                     }

@@ -34,12 +34,7 @@ pub enum RecordError {
     },
 }
 
-fn shape(
-    v: &Value,
-    path: &str,
-    expected: impl Into<String>,
-    found: impl Into<String>,
-) -> RecordError {
+fn shape(v: &Value, path: &str, expected: impl Into<String>, found: impl Into<String>) -> RecordError {
     RecordError::Shape {
         path: path.into(),
         expected: expected.into(),
@@ -52,18 +47,8 @@ fn shape(
 fn agg<'a>(v: &'a Value, path: &str, n: usize) -> Result<&'a [Value], RecordError> {
     match &v.kind {
         ValueKind::Agg(items) if items.len() == n => Ok(items),
-        ValueKind::Agg(items) => Err(shape(
-            v,
-            path,
-            format!("{n} components"),
-            format!("{}", items.len()),
-        )),
-        _ => Err(shape(
-            v,
-            path,
-            format!("an aggregate of {n}"),
-            v.kind_name(),
-        )),
+        ValueKind::Agg(items) => Err(shape(v, path, format!("{n} components"), format!("{}", items.len()))),
+        _ => Err(shape(v, path, format!("an aggregate of {n}"), v.kind_name())),
     }
 }
 
@@ -330,13 +315,7 @@ impl fmt::Display for LoadData {
 
 impl fmt::Display for ToolData {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "[{},{},{}]",
-            if self.robhold { "TRUE" } else { "FALSE" },
-            self.tframe,
-            self.tload
-        )
+        write!(f, "[{},{},{}]", if self.robhold { "TRUE" } else { "FALSE" }, self.tframe, self.tload)
     }
 }
 
@@ -354,11 +333,7 @@ impl fmt::Display for ExtJoint {
 
 impl fmt::Display for RobTarget {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "[{},{},{},{}]",
-            self.trans, self.rot, self.robconf, self.extax
-        )
+        write!(f, "[{},{},{},{}]", self.trans, self.rot, self.robconf, self.extax)
     }
 }
 
@@ -403,10 +378,7 @@ impl Pose {
     #[must_use]
     pub fn from_iso(iso: &Iso3) -> Self {
         let t = iso.translation.vector;
-        Pose {
-            trans: Pos([t.x, t.y, t.z]),
-            rot: Orient::from_unit_quat(&iso.rotation),
-        }
+        Pose { trans: Pos([t.x, t.y, t.z]), rot: Orient::from_unit_quat(&iso.rotation) }
     }
 }
 
@@ -423,10 +395,7 @@ impl Pos {
 pub fn tool0() -> ToolData {
     ToolData {
         robhold: true,
-        tframe: Pose {
-            trans: Pos([0.0; 3]),
-            rot: Orient([1.0, 0.0, 0.0, 0.0]),
-        },
+        tframe: Pose { trans: Pos([0.0; 3]), rot: Orient([1.0, 0.0, 0.0, 0.0]) },
         tload: LoadData {
             mass: 0.001,
             cog: Pos([0.0, 0.0, 0.001]),
@@ -443,25 +412,18 @@ mod tests {
 
     #[test]
     fn tooldata_round_trip_and_errors() {
-        let t = ToolData::parse("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]")
-            .unwrap();
+        let t = ToolData::parse("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap();
         assert_eq!(t.tframe.trans.0, [0.0, 0.0, 370.5]);
         assert_eq!(t.tload.mass, 5.0);
-        assert_eq!(
-            t.to_string(),
-            "[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]"
-        );
-        let e = ToolData::parse("[TRUE,[[0,0,370.5],[1,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]")
-            .unwrap_err();
+        assert_eq!(t.to_string(), "[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]");
+        let e = ToolData::parse("[TRUE,[[0,0,370.5],[1,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap_err();
         assert!(
             e.to_string().contains("tooldata.tframe.rot") && e.to_string().contains("4 components"),
             "{e}"
         );
-        let e = ToolData::parse("[TRUE,[[0,0,\"a\"],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]")
-            .unwrap_err();
+        let e = ToolData::parse("[TRUE,[[0,0,\"a\"],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap_err();
         assert!(
-            e.to_string().contains("tooldata.tframe.trans[3]")
-                && e.to_string().contains("column 13"),
+            e.to_string().contains("tooldata.tframe.trans[3]") && e.to_string().contains("column 13"),
             "{e}"
         );
         assert!(ToolData::parse("[1,[[0,0,0],[1,0,0,0]],[5,[0,0,0],[1,0,0,0],0,0,0]]").is_err());
@@ -469,14 +431,14 @@ mod tests {
 
     #[test]
     fn robtarget_and_jointtarget() {
-        let r = RobTarget::parse("[[1150.8,28.7,1324.9],[0.707107,0,0.707107,0],[0,0,0,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]]").unwrap();
+        let r = RobTarget::parse(
+            "[[1150.8,28.7,1324.9],[0.707107,0,0.707107,0],[0,0,0,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]]",
+        )
+        .unwrap();
         assert!(r.extax.is_unused(0));
         assert_eq!(RobTarget::parse(&r.to_string()).unwrap().trans, r.trans);
         let j = JointTarget::parse("[[0,0,0,0,30,0],[9E9,9E9,9E9,9E9,9E9,9E9]]").unwrap();
-        assert_eq!(
-            j.to_string(),
-            "[[0,0,0,0,30,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]]"
-        );
+        assert_eq!(j.to_string(), "[[0,0,0,0,30,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]]");
     }
 
     proptest! {

@@ -35,11 +35,7 @@ impl Check {
         line.push_str(&format!(" bias/sd={:+.3}", self.bias / self.radius_bound));
         eprintln!("{line}");
         for (q, rms, bound) in &self.ratios {
-            assert!(
-                rms / bound <= 1.10,
-                "{}: {q} RMS {rms:.5} exceeds 1.10 × CRLB {bound:.5}",
-                self.name
-            );
+            assert!(rms / bound <= 1.10, "{}: {q} RMS {rms:.5} exceeds 1.10 × CRLB {bound:.5}", self.name);
         }
         assert!(
             self.bias.abs() < 0.3 * self.radius_bound,
@@ -65,10 +61,7 @@ fn circle_case(arc_deg: f64, method: CircleMethod, trials: usize, seed: u64) -> 
     let nrm = Dir3::new_normalize(Vector3::new(0.25, -0.24, -0.94));
     let mut g = rng(seed);
     let (mut e_c, mut e_ci, mut e_n, mut e_r) = (vec![], vec![], vec![], vec![]);
-    let opts = CircleOptions {
-        method,
-        ..Default::default()
-    };
+    let opts = CircleOptions { method, ..Default::default() };
     for _ in 0..trials {
         let pts = cell::circle_points(
             &mut g,

@@ -11,10 +11,7 @@ use toolcal::math::{line_angle, Dir3, Iso3, Point3, PoseXyzEulerDeg, Vector3};
 use toolcal::optimize::lm::RobustLoss;
 
 fn tukey() -> FitOptions {
-    FitOptions {
-        robust: RobustLossOption(RobustLoss::Tukey { c: 4.685 }),
-        ..Default::default()
-    }
+    FitOptions { robust: RobustLossOption(RobustLoss::Tukey { c: 4.685 }), ..Default::default() }
 }
 
 /// Stray digitized points (the probe slipped off the barrel) are rejected by
@@ -24,51 +21,23 @@ fn tukey() -> FitOptions {
 fn tukey_rejects_stray_points_on_a_cylinder() {
     let axis = cell::direction(0.3, 0.2);
     let mid = Point3::new(100.0, 200.0, 1900.0);
-    let mut pts = cell::cylinder_points(
-        &mut rng(5),
-        mid,
-        axis,
-        17.44,
-        150.0,
-        549,
-        Arc::full(),
-        Noise::Isotropic(0.1),
-    );
+    let mut pts =
+        cell::cylinder_points(&mut rng(5), mid, axis, 17.44, 150.0, 549, Arc::full(), Noise::Isotropic(0.1));
     let clean = fit_cylinder(&pts, &CylinderOptions::default()).unwrap();
     let strays = [10usize, 200, 333, 480];
     for (k, &i) in strays.iter().enumerate() {
         pts[i] += Vector3::new(3.0 + k as f64, -2.0, 4.0);
     }
     let plain = fit_cylinder(&pts, &CylinderOptions::default()).unwrap();
-    let robust = fit_cylinder(
-        &pts,
-        &CylinderOptions {
-            fit: tukey(),
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let robust = fit_cylinder(&pts, &CylinderOptions { fit: tukey(), ..Default::default() }).unwrap();
     let rejected: Vec<usize> = robust.rejected.iter().map(|r| r.index).collect();
     assert_eq!(rejected, strays);
-    assert!(robust
-        .rejected
-        .iter()
-        .all(|r| r.residual_mm.abs() > r.threshold_mm));
-    assert!(robust
-        .warnings
-        .contains(&FitWarning::RejectedPoints { count: 4 }));
-    assert!(
-        (robust.radius - clean.radius).abs() < 0.002,
-        "{} vs {}",
-        robust.radius,
-        clean.radius
-    );
+    assert!(robust.rejected.iter().all(|r| r.residual_mm.abs() > r.threshold_mm));
+    assert!(robust.warnings.contains(&FitWarning::RejectedPoints { count: 4 }));
+    assert!((robust.radius - clean.radius).abs() < 0.002, "{} vs {}", robust.radius, clean.radius);
     let turned = line_angle(&robust.axis_direction, &clean.axis_direction).to_degrees();
     assert!(turned < 0.005, "{turned}° (the axis 1σ is 0.011°)");
-    assert!(
-        plain.residuals.rms > robust.residuals.rms,
-        "stray points inflate the plain fit"
-    );
+    assert!(plain.residuals.rms > robust.residuals.rms, "stray points inflate the plain fit");
     assert_eq!(robust.method, "lm(tukey)");
 }
 
@@ -76,27 +45,11 @@ fn tukey_rejects_stray_points_on_a_cylinder() {
 fn tukey_rejects_stray_points_on_a_circle() {
     let n = Dir3::new_normalize(Vector3::new(0.1, 0.2, -1.0));
     let c = Point3::new(50.0, 6.0, -1800.0);
-    let mut pts = cell::circle_points(
-        &mut rng(6),
-        c,
-        n,
-        63.0,
-        58,
-        Arc::full(),
-        Noise::Isotropic(0.1),
-    );
+    let mut pts = cell::circle_points(&mut rng(6), c, n, 63.0, 58, Arc::full(), Noise::Isotropic(0.1));
     pts[3] += Vector3::new(2.0, 2.0, 0.0);
     pts[40] += n.into_inner() * 3.0;
     for method in [CircleMethod::Hyper, CircleMethod::Lm, CircleMethod::Lm3d] {
-        let f = fit_circle_3d(
-            &pts,
-            &CircleOptions {
-                method,
-                fit: tukey(),
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let f = fit_circle_3d(&pts, &CircleOptions { method, fit: tukey(), ..Default::default() }).unwrap();
         let idx: Vec<usize> = f.rejected.iter().map(|r| r.index).collect();
         assert_eq!(idx, vec![3, 40], "{method:?}: {:?}", f.rejected);
         assert!((f.center - c).norm() < 0.1, "{method:?}");
@@ -131,36 +84,16 @@ fn line_of_sight_weights_reach_the_anisotropic_bound() {
         let proj = nalgebra::Matrix3::identity() - b * b.transpose() / b.norm_squared();
         fisher += a.transpose() * proj * a;
     }
-    let cov = (fisher * (npts as f64 / grid as f64))
-        .try_inverse()
-        .unwrap();
+    let cov = (fisher * (npts as f64 / grid as f64)).try_inverse().unwrap();
     let bound = (cov[(0, 0)] + cov[(1, 1)] + cov[(2, 2)]).sqrt();
-    let noise = Noise::LineOfSight {
-        sensor: Point3::origin(),
-        lateral,
-        depth,
-    };
-    let sensor = SensorNoise::LineOfSight {
-        sensor_origin: [0.0; 3],
-        lateral_mm: lateral,
-        depth_mm: depth,
-    };
+    let noise = Noise::LineOfSight { sensor: Point3::origin(), lateral, depth };
+    let sensor = SensorNoise::LineOfSight { sensor_origin: [0.0; 3], lateral_mm: lateral, depth_mm: depth };
     let mut g = rng(8);
     let (mut iso, mut los) = (vec![], vec![]);
     for _ in 0..1000 {
         let pts = cell::circle_points(&mut g, c, n, r, npts, Arc::full(), noise);
-        iso.push(
-            (fit_circle_3d(&pts, &CircleOptions::default())
-                .unwrap()
-                .center
-                - c)
-                .norm(),
-        );
-        let o = CircleOptions {
-            method: CircleMethod::Lm3d,
-            sensor: sensor.clone(),
-            ..Default::default()
-        };
+        iso.push((fit_circle_3d(&pts, &CircleOptions::default()).unwrap().center - c).norm());
+        let o = CircleOptions { method: CircleMethod::Lm3d, sensor: sensor.clone(), ..Default::default() };
         los.push((fit_circle_3d(&pts, &o).unwrap().center - c).norm());
     }
     eprintln!(
@@ -168,15 +101,8 @@ fn line_of_sight_weights_reach_the_anisotropic_bound() {
         rms(&iso),
         rms(&los)
     );
-    assert!(
-        rms(&los) / bound <= 1.10,
-        "weighted fit {:.4} vs bound {bound:.4}",
-        rms(&los)
-    );
-    assert!(
-        rms(&iso) / bound > 1.10,
-        "the isotropic pipeline is not efficient here"
-    );
+    assert!(rms(&los) / bound <= 1.10, "weighted fit {:.4} vs bound {bound:.4}", rms(&los));
+    assert!(rms(&iso) / bound > 1.10, "the isotropic pipeline is not efficient here");
 }
 
 #[test]
@@ -194,16 +120,8 @@ fn suspicious_units_and_duplicates_are_warned() {
     );
     pts.push(pts[0]);
     let f = fit_circle_3d(&pts, &CircleOptions::default()).unwrap();
-    assert!(
-        f.warnings
-            .iter()
-            .any(|w| matches!(w, FitWarning::SuspiciousUnits { .. })),
-        "{:?}",
-        f.warnings
-    );
-    assert!(f
-        .warnings
-        .contains(&FitWarning::DuplicatePoints { indices: vec![58] }));
+    assert!(f.warnings.iter().any(|w| matches!(w, FitWarning::SuspiciousUnits { .. })), "{:?}", f.warnings);
+    assert!(f.warnings.contains(&FitWarning::DuplicatePoints { indices: vec![58] }));
 }
 
 #[test]
@@ -221,10 +139,7 @@ fn short_cylinder_arc_warns_with_the_uncertainty() {
     );
     let f = fit_cylinder(&pts, &CylinderOptions::default()).unwrap();
     let w = f.warnings.iter().find_map(|w| match w {
-        FitWarning::ShortArc {
-            arc_deg,
-            radius_sd_mm,
-        } => Some((*arc_deg, *radius_sd_mm)),
+        FitWarning::ShortArc { arc_deg, radius_sd_mm } => Some((*arc_deg, *radius_sd_mm)),
         _ => None,
     });
     let (arc, sd) = w.expect("short arc warning");
@@ -232,11 +147,7 @@ fn short_cylinder_arc_warns_with_the_uncertainty() {
 }
 
 fn motion(x: f64, y: f64, z: f64, ez: f64, ey: f64, ex: f64) -> Iso3 {
-    PoseXyzEulerDeg {
-        xyz_mm: [x, y, z],
-        ezyx_deg: [ez, ey, ex],
-    }
-    .to_iso()
+    PoseXyzEulerDeg { xyz_mm: [x, y, z], ezyx_deg: [ez, ey, ex] }.to_iso()
 }
 
 proptest! {

@@ -6,6 +6,12 @@
 //!   failure modes.
 //! * `cli` — the `toolcal` binary: exit codes, stdout/stderr, JSON shape.
 
+// Index loops over fixed-size numeric arrays read more clearly than zipped
+// iterators in these numeric checks.
+#![allow(clippy::needless_range_loop)]
+
+mod calibration_cell;
+mod calibration_thesis;
 mod cli;
 mod crlb;
 mod fits;

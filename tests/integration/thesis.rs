@@ -4,8 +4,8 @@
 use crate::util::rng;
 use toolcal::cell::{self, Arc, Noise};
 use toolcal::geometry::cylinder::{
-    fit_cylinder, fit_cylinder_thesis_ga, intermediate_frame, CylinderOptions,
-    ThesisCylinderParams, ThesisGaOptions,
+    fit_cylinder, fit_cylinder_thesis_ga, intermediate_frame, CylinderOptions, ThesisCylinderParams,
+    ThesisGaOptions,
 };
 use toolcal::math::{line_angle, rotation_from_axes, Dir3, Point3, Vector3};
 use toolcal::optimize::ga::GaSettings;
@@ -26,16 +26,7 @@ fn table_5_2_points() -> Vec<Point3> {
     let w = Dir3::new_normalize(p.axis_direction());
     // Fig. 5-13: points along 0..5 units of the axis; we take 0..20 mm, 300 points.
     let mid = Point3::new(p.x_mm, p.y_mm, 0.0) + w.into_inner() * 10.0;
-    cell::cylinder_points(
-        &mut rng(52),
-        mid,
-        w,
-        p.radius_mm,
-        20.0,
-        300,
-        Arc::full(),
-        Noise::None,
-    )
+    cell::cylinder_points(&mut rng(52), mid, w, p.radius_mm, 20.0, 300, Arc::full(), Noise::None)
 }
 
 /// Table 5-2 → 5-3: the GA reproduction (population 500, 500 generations as
@@ -44,18 +35,12 @@ fn table_5_2_points() -> Vec<Point3> {
 fn table_5_3_ga_recovers_table_5_2() {
     let truth = table_5_2();
     let opts = ThesisGaOptions {
-        ga: GaSettings {
-            generations: 500,
-            ..GaSettings::default()
-        },
+        ga: GaSettings { generations: 500, ..GaSettings::default() },
         ..Default::default()
     };
     let fit = fit_cylinder_thesis_ga(&table_5_2_points(), &opts, |_| {}).unwrap();
     let p = fit.params;
-    eprintln!(
-        "GA Table 5-3 reproduction: {p:?}, fitness {:.3e}",
-        fit.fitness
-    );
+    eprintln!("GA Table 5-3 reproduction: {p:?}, fitness {:.3e}", fit.fitness);
     for (got, want, what) in [
         (p.x_mm, truth.x_mm, "x"),
         (p.y_mm, truth.y_mm, "y"),
@@ -95,58 +80,24 @@ fn section_6_2_far_parallel_failure_and_intermediate_frame() {
     let (r, l, n) = (17.44, 150.0, 549);
     let mid = Point3::new(420.0, -310.0, 1930.0);
     let axis = toolcal::cell::direction(0.5, 1f64.to_radians());
-    let pts = cell::cylinder_points(
-        &mut rng(62),
-        mid,
-        axis,
-        r,
-        l,
-        n,
-        Arc::full(),
-        Noise::Isotropic(0.1),
-    );
-    let ga = GaSettings {
-        generations: 300,
-        ..GaSettings::default()
-    };
+    let pts = cell::cylinder_points(&mut rng(62), mid, axis, r, l, n, Arc::full(), Noise::Isotropic(0.1));
+    let ga = GaSettings { generations: 300, ..GaSettings::default() };
 
-    let plain = fit_cylinder_thesis_ga(
-        &pts,
-        &ThesisGaOptions {
-            ga,
-            ..Default::default()
-        },
-        |_| {},
-    );
+    let plain = fit_cylinder_thesis_ga(&pts, &ThesisGaOptions { ga, ..Default::default() }, |_| {});
     let failed = match &plain {
         Err(_) => true,
-        Ok(f) => {
-            line_angle(&f.fit.axis_direction, &axis).to_degrees() > 1.0 || f.fit.residuals.rms > 1.0
-        }
+        Ok(f) => line_angle(&f.fit.axis_direction, &axis).to_degrees() > 1.0 || f.fit.residuals.rms > 1.0,
     };
-    assert!(
-        failed,
-        "the thesis GA was expected to fail in the data frame: {:?}",
-        plain.map(|f| f.params)
-    );
+    assert!(failed, "the thesis GA was expected to fail in the data frame: {:?}", plain.map(|f| f.params));
     // Even with a ±3000 mm box the intercept (~95 m away at 1° elevation) is out of reach.
     let wide = ThesisGaOptions {
         ga,
-        bounds: [
-            (-3000.0, 3000.0),
-            (-3000.0, 3000.0),
-            (0.1, 100.0),
-            (-180.0, 180.0),
-            (-90.0, 90.0),
-        ],
+        bounds: [(-3000.0, 3000.0), (-3000.0, 3000.0), (0.1, 100.0), (-180.0, 180.0), (-90.0, 90.0)],
         ..Default::default()
     };
     let wide = fit_cylinder_thesis_ga(&pts, &wide, |_| {});
     assert!(wide
-        .map(
-            |f| line_angle(&f.fit.axis_direction, &axis).to_degrees() > 1.0
-                || f.fit.residuals.rms > 1.0
-        )
+        .map(|f| line_angle(&f.fit.axis_direction, &axis).to_degrees() > 1.0 || f.fit.residuals.rms > 1.0)
         .unwrap_or(true));
 
     // Intermediate frame: origin at the centroid, z along a nominal axis 1° off.
@@ -156,11 +107,7 @@ fn section_6_2_far_parallel_failure_and_intermediate_frame() {
     let frame = intermediate_frame(&pts, &rotation_from_axes(&x, &z.cross(&x), &z));
     let inter = fit_cylinder_thesis_ga(
         &pts,
-        &ThesisGaOptions {
-            ga,
-            intermediate: Some(frame),
-            ..Default::default()
-        },
+        &ThesisGaOptions { ga, intermediate: Some(frame), ..Default::default() },
         |_| {},
     )
     .unwrap();
@@ -174,8 +121,5 @@ fn section_6_2_far_parallel_failure_and_intermediate_frame() {
     assert!(angle < 0.1, "{angle}");
     assert!(inter.fit.residuals.rms < 0.15);
     assert!(lm_angle < 0.05);
-    assert!(
-        lm.residuals.rms <= inter.fit.residuals.rms + 1e-12,
-        "LM is the geometric optimum"
-    );
+    assert!(lm.residuals.rms <= inter.fit.residuals.rms + 1e-12, "LM is the geometric optimum");
 }

@@ -1,0 +1,635 @@
+//! From digitized point sets to a calibrated tooldata (thesis Fig. 4-3):
+//! fits → frames from features (Eq. 3.11-3.15, §6.1-6.2) → identification
+//! → uncertainty, observability and validation.
+//!
+//! Pure: takes parsed points and values, returns values.
+//!
+//! # Frames from features
+//! * `vision_from_flange`: origin at the flange circle's centre, z along the
+//!   circle normal oriented toward the tool, x toward the mean of the
+//!   alignment digitizations projected into the flange plane (§6.1).
+//! * Tool z: the barrel axis, oriented away from the flange (§6.2).
+//! * Tool x (roll): from the mean of the roll-feature digitizations, if any;
+//!   otherwise not observable and kept nominal (`δz = 0`).
+//! * TCP: the mean of the tip digitizations, if any; otherwise the point of
+//!   the measured axis in the plane through the nominal TCP perpendicular to
+//!   the nominal tool axis, so the offset along the axis is not observable
+//!   and kept nominal (`Δz = 0`).
+//!
+//! `flange_from_tool_measured = (vision_from_flange)⁻¹ · vision_from_tool`
+//! (Eq. 3.12).
+//!
+//! # Uncertainty
+//! The per-DOF 1σ is first-order propagation of the fit covariances (flange
+//! circle centre and normal, barrel axis) and of the means of repeated
+//! digitizations (σ/√n, σ the larger of the digitizer's and the observed
+//! spread) through this construction, by central differences.
+
+use super::error_model::{Frame, ToolError, DOF_NAMES};
+use super::identify::{self, GaIdentifySettings, IdentifyProblem, LinearSettings};
+use crate::geometry::circle::{fit_circle_3d, CircleFit, CircleOptions};
+use crate::geometry::cylinder::{fit_cylinder, CylinderFit, CylinderOptions};
+use crate::geometry::{FitError, FitOptions, FitWarning};
+use crate::math::{
+    centroid, iso_from_parts, rot_x, rot_y, rotation_from_axes, Dir3, Iso3, Point3, Rot3, Vector3,
+};
+use crate::rapid::{Pose, ToolData};
+use nalgebra::DMatrix;
+use serde::Serialize;
+
+/// Errors of a calibration.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum CalibrationError {
+    /// A fit failed.
+    #[error("{set}: {source}")]
+    Fit {
+        /// The point set (file stem, e.g. `barrel_cylinder`).
+        set: String,
+        /// Why.
+        source: FitError,
+    },
+    /// A point set is empty or its repeated digitizations disagree.
+    #[error("{set}: {reason}")]
+    PointSet {
+        /// The point set.
+        set: String,
+        /// What is wrong, with the numbers.
+        reason: String,
+    },
+    /// The geometry does not make sense for a tool on a flange.
+    #[error("{0}")]
+    Geometry(String),
+    /// The nominal tool is unusable.
+    #[error("nominal tool: {0}")]
+    Nominal(String),
+    /// The identification failed.
+    #[error(transparent)]
+    Identify(#[from] identify::IdentifyError),
+}
+
+/// The digitized point sets of one measurement (vision frame, mm).
+#[derive(Debug, Clone, Copy)]
+pub struct MeasurementSet<'a> {
+    /// Points on the flange rim (`flange_circle.csv`).
+    pub flange_circle: &'a [Point3],
+    /// Repeated digitizations of a point on the flange x axis (`flange_x_point.csv`).
+    pub flange_x_points: &'a [Point3],
+    /// Points on the tool barrel (`barrel_cylinder.csv`).
+    pub barrel_cylinder: &'a [Point3],
+    /// Optional repeated digitizations of the tool tip (`tool_tip.csv`).
+    pub tool_tip: Option<&'a [Point3]>,
+    /// Optional repeated digitizations of a roll feature (`tool_roll_point.csv`).
+    pub tool_roll: Option<&'a [Point3]>,
+}
+
+/// Identification method.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "name", rename_all = "lowercase")]
+pub enum Method {
+    /// Exact least squares on SE(3) (default).
+    Lm,
+    /// The thesis' linear formulation (§4.1).
+    Linear(LinearSettings),
+    /// The thesis' genetic algorithm (§4.2-4.3).
+    Ga(GaIdentifySettings),
+}
+
+impl Method {
+    /// Name for reports.
+    #[must_use]
+    pub fn name(&self) -> &'static str {
+        match self {
+            Method::Lm => "lm",
+            Method::Linear(_) => "linear",
+            Method::Ga(_) => "ga",
+        }
+    }
+}
+
+/// Bounds on the change from nominal beyond which a result is flagged and
+/// write-back refuses without an explicit override.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Bounds {
+    /// Largest acceptable TCP position change, mm. Default: 5.
+    pub position_mm: f64,
+    /// Largest acceptable orientation change, degrees. Default: 2.
+    pub angle_deg: f64,
+}
+
+impl Default for Bounds {
+    fn default() -> Self {
+        Self { position_mm: 5.0, angle_deg: 2.0 }
+    }
+}
+
+/// Settings of a calibration.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CalibrationSettings {
+    /// Digitizer σ per coordinate, mm (FP7000: 0.1, §5.1). Default: 0.1.
+    pub sigma_mm: f64,
+    /// Angle of the roll feature about the tool z axis, from tool x, radians.
+    /// Default: 0.
+    pub roll_feature_angle_rad: f64,
+    /// Largest distance of the tip from the barrel axis before the
+    /// calibration is refused, mm. Default: 2.
+    pub max_tip_axis_mm: f64,
+    /// Largest angle between the barrel axis and the nominal tool axis,
+    /// degrees. Default: 20.
+    pub max_axis_deviation_deg: f64,
+    /// Repeated digitizations whose RMS spread exceeds this multiple of σ
+    /// are refused. Default: 5.
+    pub max_spread_sigmas: f64,
+    /// Validation bounds.
+    pub bounds: Bounds,
+    /// Identification method. Default: LM.
+    pub method: Method,
+    /// Fit options (robust loss) for circle and cylinder. Default: plain LS.
+    #[serde(skip)]
+    pub fit: FitOptions,
+}
+
+impl Default for CalibrationSettings {
+    fn default() -> Self {
+        Self {
+            sigma_mm: 0.1,
+            roll_feature_angle_rad: 0.0,
+            max_tip_axis_mm: 2.0,
+            max_axis_deviation_deg: 20.0,
+            max_spread_sigmas: 5.0,
+            bounds: Bounds::default(),
+            method: Method::Lm,
+            fit: FitOptions::default(),
+        }
+    }
+}
+
+/// Mean of repeated digitizations of one physical point.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PointGroup {
+    /// Mean, mm.
+    pub mean: Point3,
+    /// RMS distance of the digitizations from their mean, mm.
+    pub spread_rms_mm: f64,
+    /// Count.
+    pub n: usize,
+    /// Standard deviation of the mean per coordinate, mm.
+    pub sigma_of_mean_mm: f64,
+}
+
+fn group(set: &str, pts: &[Point3], settings: &CalibrationSettings) -> Result<PointGroup, CalibrationError> {
+    if pts.is_empty() {
+        return Err(CalibrationError::PointSet { set: set.into(), reason: "no points".into() });
+    }
+    let mean = centroid(pts);
+    let n = pts.len();
+    let spread = (pts.iter().map(|p| (p - mean).norm_squared()).sum::<f64>() / n as f64).sqrt();
+    // A 3-D spread of repeated digitizations is about √3 σ.
+    let limit = settings.max_spread_sigmas * settings.sigma_mm * 3f64.sqrt();
+    if n > 1 && spread > limit {
+        return Err(CalibrationError::PointSet {
+            set: set.into(),
+            reason: format!(
+                "the {n} repeated digitizations spread {spread:.3} mm RMS around their mean, more than \
+                 {:.0}σ ({limit:.3} mm): not the same point, or the part moved",
+                settings.max_spread_sigmas
+            ),
+        });
+    }
+    let per_coord = if n > 1 { spread / 3f64.sqrt() * (n as f64 / (n as f64 - 1.0)).sqrt() } else { 0.0 };
+    let sigma = settings.sigma_mm.max(per_coord);
+    Ok(PointGroup { mean, spread_rms_mm: spread, n, sigma_of_mean_mm: sigma / (n as f64).sqrt() })
+}
+
+/// The geometric features the frames are built from (perturbable for the
+/// covariance propagation).
+#[derive(Debug, Clone, Copy)]
+struct Features {
+    flange_center: Point3,
+    flange_normal: Vector3,
+    align: Point3,
+    axis_point: Point3,
+    axis_dir: Vector3,
+    tip: Option<Point3>,
+    roll: Option<Point3>,
+}
+
+/// What the features say about the tool, before identification.
+#[derive(Debug, Clone, Copy)]
+struct Measured {
+    vision_from_flange: Iso3,
+    flange_from_tool: Iso3,
+    observable: [bool; 6],
+}
+
+fn measure(f: &Features, nominal: &Iso3, s: &CalibrationSettings) -> Result<Measured, CalibrationError> {
+    let c = f.flange_center;
+    let mut n = f.flange_normal.normalize();
+    // The tool is in front of the flange: orient the normal toward the barrel.
+    let to_barrel = f.axis_point - c;
+    let along = n.dot(&to_barrel);
+    if along.abs() < 5.0 {
+        return Err(CalibrationError::Geometry(format!(
+            "the barrel axis passes {along:.2} mm from the flange plane; the tool must stand in front of the flange \
+             (wrong point sets, or a flange circle not on the flange?)"
+        )));
+    }
+    if along < 0.0 {
+        n = -n;
+    }
+    let a = f.align - c;
+    let a_in_plane = a - n * n.dot(&a);
+    let dist = a_in_plane.norm();
+    if dist < 5.0 {
+        return Err(CalibrationError::Geometry(format!(
+            "the alignment point is {dist:.2} mm from the flange centre in the flange plane; it must mark the flange \
+             x axis well off the centre (≥ 5 mm) to define it"
+        )));
+    }
+    let x = a_in_plane / dist;
+    let vision_from_flange = iso_from_parts(&rotation_from_axes(&x, &n.cross(&x), &n), &c.coords);
+    let flange_from_vision = vision_from_flange.inverse();
+    let mut w = f.axis_dir.normalize();
+    if w.dot(&to_barrel) < 0.0 {
+        w = -w;
+    }
+    let w_f = flange_from_vision.rotation * w;
+    let c_f = flange_from_vision * f.axis_point;
+    let r_nom = nominal.rotation.to_rotation_matrix();
+    let a_nom = r_nom * Vector3::z();
+    let deviation = crate::math::angle_between(&w_f, &a_nom).to_degrees();
+    if deviation > s.max_axis_deviation_deg {
+        return Err(CalibrationError::Geometry(format!(
+            "the barrel axis is {deviation:.1}° from the nominal tool axis (limit {:.1}°): not this tool, wrong \
+             nominal, or the barrel is not coaxial with the tool",
+            s.max_axis_deviation_deg
+        )));
+    }
+    // Orientation: z from the axis; x from the roll feature or nominal roll.
+    let a_tool = r_nom.inverse() * w_f; // measured axis in the nominal tool frame
+    let (rotation, rz_obs) = match f.roll {
+        Some(roll) => {
+            let r_f = flange_from_vision * roll;
+            let d = r_f - c_f;
+            let radial = d - w_f * w_f.dot(&d);
+            if radial.norm() < 2.0 {
+                return Err(CalibrationError::Geometry(format!(
+                    "the roll feature is {:.2} mm from the barrel axis; it must be off the axis to define the roll",
+                    radial.norm()
+                )));
+            }
+            let wd = Dir3::new_normalize(w_f);
+            let x_t = Rot3::from_axis_angle(&wd, -s.roll_feature_angle_rad) * radial.normalize();
+            (rotation_from_axes(&x_t, &w_f.cross(&x_t), &w_f), true)
+        }
+        None => {
+            // R = R_nom·Ry(δy)·Rx(δx) with R·e_z = w: a = (sin δy cos δx, −sin δx, cos δy cos δx).
+            let dx = (-a_tool.y).clamp(-1.0, 1.0).asin();
+            let dy = a_tool.x.atan2(a_tool.z);
+            (Rot3::from_matrix_unchecked(r_nom.matrix() * rot_y(dy) * rot_x(dx)), false)
+        }
+    };
+    let p_nom = nominal.translation.vector;
+    let (tcp, dz_obs) = match f.tip {
+        Some(tip) => {
+            let t_f = flange_from_vision * tip;
+            let off = t_f - c_f;
+            let off_axis = (off - w_f * w_f.dot(&off)).norm();
+            if off_axis > s.max_tip_axis_mm {
+                return Err(CalibrationError::Geometry(format!(
+                    "the digitized tip is {off_axis:.3} mm off the barrel axis (limit {:.3} mm): wrong point, bent \
+                     tip, or a tool whose TCP is not on its barrel axis (raise max_tip_axis_mm)",
+                    s.max_tip_axis_mm
+                )));
+            }
+            (t_f.coords, true)
+        }
+        None => {
+            // Where the measured axis crosses the plane ⊥ a_nom through the nominal TCP.
+            let t = a_nom.dot(&(p_nom - c_f.coords)) / a_nom.dot(&w_f);
+            ((c_f + w_f * t).coords, false)
+        }
+    };
+    let flange_from_tool = iso_from_parts(&rotation, &tcp);
+    Ok(Measured {
+        vision_from_flange,
+        flange_from_tool,
+        observable: [true, true, dz_obs, true, true, rz_obs],
+    })
+}
+
+/// One fit's summary in the result.
+#[derive(Debug, Clone, Serialize)]
+pub struct FitSummary {
+    /// Method label.
+    pub method: String,
+    /// Points.
+    pub n_points: usize,
+    /// RMS residual, mm.
+    pub rms_mm: f64,
+    /// Max residual, mm.
+    pub max_residual_mm: f64,
+    /// Radius and its 1σ, mm.
+    pub radius_mm: f64,
+    /// 1σ of the radius, mm.
+    pub radius_sd_mm: f64,
+    /// Angular coverage, degrees.
+    pub arc_deg: f64,
+    /// Rejected point indices.
+    pub rejected: Vec<usize>,
+    /// Warnings.
+    pub warnings: Vec<FitWarning>,
+}
+
+impl FitSummary {
+    fn circle(f: &CircleFit) -> Self {
+        Self {
+            method: f.method.clone(),
+            n_points: f.n_points,
+            rms_mm: f.residuals.rms,
+            max_residual_mm: f.residuals.max_abs,
+            radius_mm: f.radius,
+            radius_sd_mm: f.radius_sd(),
+            arc_deg: f.arc_deg,
+            rejected: f.rejected.iter().map(|r| r.index).collect(),
+            warnings: f.warnings.clone(),
+        }
+    }
+    fn cylinder(f: &CylinderFit) -> Self {
+        Self {
+            method: f.method.clone(),
+            n_points: f.n_points,
+            rms_mm: f.residuals.rms,
+            max_residual_mm: f.residuals.max_abs,
+            radius_mm: f.radius,
+            radius_sd_mm: f.radius_sd(),
+            arc_deg: f.arc_deg,
+            rejected: f.rejected.iter().map(|r| r.index).collect(),
+            warnings: f.warnings.clone(),
+        }
+    }
+}
+
+/// The outcome of a calibration.
+#[derive(Debug, Clone, Serialize)]
+pub struct Calibration {
+    /// `Δg`: unobservable components are zero (nominal kept).
+    pub tool_error: ToolError,
+    /// Which of `[dx dy dz rx ry rz]` the inputs determine.
+    pub observable: [bool; 6],
+    /// 1σ per DOF (mm, rad); `None` where not observable.
+    pub stddev: [Option<f64>; 6],
+    /// Covariance of `Δg` (mm, rad), first order.
+    pub covariance: [[f64; 6]; 6],
+    /// Ratio of the best- to the worst-determined direction among the
+    /// observable DOF (angles scaled by the tool length).
+    pub condition: f64,
+    /// The calibrated tooldata (tload kept from the nominal).
+    pub tooldata: ToolData,
+    /// The nominal tooldata.
+    pub nominal: ToolData,
+    /// `flange_from_tool` as measured (before pinning unobservables it equals
+    /// the calibrated one where observable).
+    pub flange_from_tool_measured: Iso3,
+    /// The calibrated `flange_from_tool`.
+    pub flange_from_tool: Iso3,
+    /// The flange frame in the vision frame.
+    pub vision_from_flange: Iso3,
+    /// Method used.
+    pub method: String,
+    /// Method details: iterations, RMSE trace, fitness, condition numbers.
+    pub method_report: serde_json::Value,
+    /// Flange circle fit.
+    pub flange_fit: FitSummary,
+    /// Barrel cylinder fit.
+    pub barrel_fit: FitSummary,
+    /// Alignment point group.
+    pub alignment: PointGroup,
+    /// Tip group, if digitized.
+    pub tip: Option<PointGroup>,
+    /// Roll group, if digitized.
+    pub roll: Option<PointGroup>,
+    /// Whether the change from nominal is within the bounds.
+    pub within_bounds: bool,
+    /// Position change of the TCP, mm, and orientation change, degrees.
+    pub change: (f64, f64),
+    /// Warnings for the operator.
+    pub warnings: Vec<String>,
+}
+
+fn features_of(
+    circle: &CircleFit,
+    align: &PointGroup,
+    cyl: &CylinderFit,
+    tip: Option<&PointGroup>,
+    roll: Option<&PointGroup>,
+) -> Features {
+    Features {
+        flange_center: circle.center,
+        flange_normal: circle.normal.into_inner(),
+        align: align.mean,
+        axis_point: cyl.axis_point,
+        axis_dir: cyl.axis_direction.into_inner(),
+        tip: tip.map(|t| t.mean),
+        roll: roll.map(|r| r.mean),
+    }
+}
+
+/// Perturb the features by `d` (layout: circle c_u,c_v,c_n,t_u,t_v; align
+/// xyz; cylinder t_u,t_v,s_u,s_v; tip xyz; roll xyz).
+fn perturb(f: &Features, circle: &CircleFit, cyl: &CylinderFit, d: &[f64]) -> Features {
+    let (u, v) = (circle.u, circle.v);
+    let n = circle.normal.into_inner();
+    let mut g = *f;
+    g.flange_center = f.flange_center + u * d[0] + v * d[1] + n * d[2];
+    g.flange_normal = (f.flange_normal + u * d[3] + v * d[4]).normalize();
+    g.align = f.align + Vector3::new(d[5], d[6], d[7]);
+    let cu = Vector3::from(cyl.covariance.basis_u);
+    let cv = Vector3::from(cyl.covariance.basis_v);
+    g.axis_dir = (f.axis_dir + cu * d[8] + cv * d[9]).normalize();
+    g.axis_point = f.axis_point + cu * d[10] + cv * d[11];
+    let mut k = 12;
+    if let Some(t) = f.tip {
+        g.tip = Some(t + Vector3::new(d[k], d[k + 1], d[k + 2]));
+        k += 3;
+    }
+    if let Some(r) = f.roll {
+        g.roll = Some(r + Vector3::new(d[k], d[k + 1], d[k + 2]));
+    }
+    g
+}
+
+/// Run a calibration.
+///
+/// # Errors
+/// A fit fails, a point set is inconsistent, the geometry is implausible,
+/// the nominal is unusable, or the identification fails.
+pub fn calibrate(
+    m: &MeasurementSet<'_>,
+    nominal: &ToolData,
+    settings: &CalibrationSettings,
+) -> Result<Calibration, CalibrationError> {
+    let nominal_iso = nominal
+        .tframe
+        .to_iso()
+        .ok_or_else(|| CalibrationError::Nominal("tframe.rot is zero or not finite".into()))?;
+    if nominal.tframe.rot.norm_error() > 1e-3 {
+        return Err(CalibrationError::Nominal(format!(
+            "tframe.rot is not normalised (|‖q‖−1| = {:.2e}); fix the nominal before calibrating against it",
+            nominal.tframe.rot.norm_error()
+        )));
+    }
+    let circle_opts = CircleOptions { fit: settings.fit, ..Default::default() };
+    let circle = fit_circle_3d(m.flange_circle, &circle_opts)
+        .map_err(|source| CalibrationError::Fit { set: "flange_circle".into(), source })?;
+    // Orient the cylinder away from the flange; hint from the flange normal.
+    let cyl_opts = CylinderOptions { fit: settings.fit, ..Default::default() };
+    let cyl = fit_cylinder(m.barrel_cylinder, &cyl_opts)
+        .map_err(|source| CalibrationError::Fit { set: "barrel_cylinder".into(), source })?;
+    let align = group("flange_x_point", m.flange_x_points, settings)?;
+    let tip = m.tool_tip.map(|t| group("tool_tip", t, settings)).transpose()?;
+    let roll = m.tool_roll.map(|r| group("tool_roll_point", r, settings)).transpose()?;
+    let f = features_of(&circle, &align, &cyl, tip.as_ref(), roll.as_ref());
+    let meas = measure(&f, &nominal_iso, settings)?;
+
+    // Identification.
+    let mut problem =
+        IdentifyProblem::new(Frame::from_iso(&nominal_iso), vec![Frame::from_iso(&meas.flange_from_tool)]);
+    problem.observable = meas.observable;
+    let (tool_error, method_report) = match &settings.method {
+        Method::Lm => {
+            let r = identify::solve_lm(&problem)?;
+            (
+                r.error,
+                serde_json::json!({"iterations": r.iterations, "residual_position_mm": r.residual_position_mm, "residual_rotation_rad": r.residual_rotation_rad}),
+            )
+        }
+        Method::Linear(ls) => {
+            let r = identify::solve_linear(&problem, ls)?;
+            (
+                r.error,
+                serde_json::json!({"rmse_trace": r.rmse_trace, "condition_raw": r.condition_raw, "condition_normalized": r.condition_normalized, "normalized": ls.normalize}),
+            )
+        }
+        Method::Ga(gs) => {
+            let r = identify::solve_ga(&problem, gs, |_, _| {})?;
+            let trace: Vec<f64> =
+                r.runs.first().map(|x| x.trace.iter().map(|t| t.best).collect()).unwrap_or_default();
+            (
+                r.error,
+                serde_json::json!({"fitness": r.fitness, "norm": r.norm, "seed": gs.ga.seed, "population": gs.ga.population, "generations": gs.ga.generations, "weights": [gs.weights.0, gs.weights.1], "runs": gs.runs, "best_fitness_trace": trace}),
+            )
+        }
+    };
+
+    // Covariance propagation (closed form through the same construction).
+    let k = 12 + if tip.is_some() { 3 } else { 0 } + if roll.is_some() { 3 } else { 0 };
+    let mut sigma = DMatrix::<f64>::zeros(k, k);
+    for i in 0..5 {
+        for j in 0..5 {
+            sigma[(i, j)] = circle.covariance.matrix[i][j];
+        }
+    }
+    for i in 0..3 {
+        sigma[(5 + i, 5 + i)] = align.sigma_of_mean_mm.powi(2);
+    }
+    for i in 0..4 {
+        for j in 0..4 {
+            sigma[(8 + i, 8 + j)] = cyl.covariance.matrix[i][j];
+        }
+    }
+    let mut off = 12;
+    for g in [tip.as_ref(), roll.as_ref()].into_iter().flatten() {
+        for i in 0..3 {
+            sigma[(off + i, off + i)] = g.sigma_of_mean_mm.powi(2);
+        }
+        off += 3;
+    }
+    let mut jac = DMatrix::<f64>::zeros(6, k);
+    for c in 0..k {
+        let h = 1e-5;
+        let mut d = vec![0.0; k];
+        d[c] = h;
+        let plus = measure(&perturb(&f, &circle, &cyl, &d), &nominal_iso, settings)?;
+        d[c] = -h;
+        let minus = measure(&perturb(&f, &circle, &cyl, &d), &nominal_iso, settings)?;
+        let gp = ToolError::between(&nominal_iso, &plus.flange_from_tool).to_array();
+        let gm = ToolError::between(&nominal_iso, &minus.flange_from_tool).to_array();
+        for r in 0..6 {
+            jac[(r, c)] = if meas.observable[r] { (gp[r] - gm[r]) / (2.0 * h) } else { 0.0 };
+        }
+    }
+    let cov = &jac * sigma * jac.transpose();
+    let covariance: [[f64; 6]; 6] = std::array::from_fn(|i| std::array::from_fn(|j| cov[(i, j)]));
+    let stddev: [Option<f64>; 6] =
+        std::array::from_fn(|i| meas.observable[i].then(|| cov[(i, i)].max(0.0).sqrt()));
+    let lever = nominal_iso.translation.vector.norm().max(1.0);
+    let obs: Vec<usize> = (0..6).filter(|i| meas.observable[*i]).collect();
+    let scaled = DMatrix::from_fn(obs.len(), obs.len(), |i, j| {
+        let s = |k: usize| if k < 3 { 1.0 } else { lever };
+        cov[(obs[i], obs[j])] * s(obs[i]) * s(obs[j])
+    });
+    let eig = scaled.symmetric_eigenvalues();
+    let condition = (eig.max() / eig.min().max(f64::MIN_POSITIVE)).sqrt();
+
+    let calibrated = tool_error.apply_iso(&nominal_iso);
+    let tooldata =
+        ToolData { robhold: nominal.robhold, tframe: Pose::from_iso(&calibrated), tload: nominal.tload };
+    let (dp, dr) = tool_error.magnitudes();
+    let within_bounds = dp <= settings.bounds.position_mm && dr.to_degrees() <= settings.bounds.angle_deg;
+
+    let mut warnings: Vec<String> = Vec::new();
+    for (set, ws) in [("flange_circle", &circle.warnings), ("barrel_cylinder", &cyl.warnings)] {
+        for w in ws {
+            warnings.push(format!("{set}: {w}"));
+        }
+    }
+    for (i, name) in DOF_NAMES.iter().enumerate() {
+        if !meas.observable[i] {
+            let why = if i == 2 {
+                "no tip digitized (tool_tip.csv): the offset along the tool axis is kept nominal"
+            } else {
+                "no roll feature digitized (tool_roll_point.csv): the roll about the tool axis is kept nominal"
+            };
+            warnings.push(format!("{name} not observable: {why}"));
+        }
+    }
+    if !within_bounds {
+        warnings.push(format!(
+            "the change from nominal ({dp:.3} mm, {:.3}°) exceeds the bounds ({} mm, {}°): check the nominal and the \
+             measurement; write-back needs an explicit override",
+            dr.to_degrees(),
+            settings.bounds.position_mm,
+            settings.bounds.angle_deg
+        ));
+    }
+    Ok(Calibration {
+        tool_error,
+        observable: meas.observable,
+        stddev,
+        covariance,
+        condition,
+        tooldata,
+        nominal: *nominal,
+        flange_from_tool_measured: meas.flange_from_tool,
+        flange_from_tool: calibrated,
+        vision_from_flange: meas.vision_from_flange,
+        method: settings.method.name().into(),
+        method_report,
+        flange_fit: FitSummary::circle(&circle),
+        barrel_fit: FitSummary::cylinder(&cyl),
+        alignment: align,
+        tip,
+        roll,
+        within_bounds,
+        change: (dp, dr.to_degrees()),
+        warnings,
+    })
+}
+
+/// `base_from_vision = base_from_flange · (vision_from_flange)⁻¹` (Eq. 3.15
+/// rearranged): registers the digitizer to the robot base from one pose.
+#[must_use]
+pub fn base_from_vision(base_from_flange: &Iso3, vision_from_flange: &Iso3) -> Iso3 {
+    base_from_flange * vision_from_flange.inverse()
+}
