@@ -324,11 +324,24 @@ pub fn solve_linear(
     })
 }
 
-/// Spectral norm (largest singular value) of a 3×3 matrix.
+/// Spectral norm (largest singular value) of a 3×3 matrix: the square root
+/// of the largest eigenvalue of `MᵀM`, in closed form (Smith 1961,
+/// "Eigenvalues of a symmetric 3 × 3 matrix", CACM 4(4)) — the GA evaluates
+/// it 250 000 times per run.
 #[must_use]
 pub fn spectral_norm(m: &Matrix3) -> f64 {
-    let s = (m.transpose() * m).symmetric_eigenvalues();
-    s.max().max(0.0).sqrt()
+    let a = m.transpose() * m;
+    let p1 = a[(0, 1)].powi(2) + a[(0, 2)].powi(2) + a[(1, 2)].powi(2);
+    let q = a.trace() / 3.0;
+    let p2 = (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * p1;
+    if p2 <= f64::MIN_POSITIVE {
+        return q.max(0.0).sqrt();
+    }
+    let p = (p2 / 6.0).sqrt();
+    let b = (a - Matrix3::identity() * q) / p;
+    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+    let largest = q + 2.0 * p * (r.acos() / 3.0).cos();
+    largest.max(0.0).sqrt()
 }
 
 /// Settings of the GA identification.
@@ -462,4 +475,30 @@ pub fn calibrated_frame(problem: &IdentifyProblem, error: &ToolError) -> Frame {
 #[must_use]
 pub fn matrix_from_rows(rows: [[f64; 3]; 3]) -> Matrix3 {
     Matrix3::from_fn(|r, c| rows[r][c])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// The closed form equals the SVD's largest singular value.
+        #[test]
+        fn spectral_norm_matches_svd(v in proptest::collection::vec(-1.0f64..1.0, 9), scale in prop_oneof![Just(1.0), Just(1e-3), Just(1e3)]) {
+            let m = Matrix3::from_iterator(v.into_iter().map(|x| x * scale));
+            let s = m.singular_values().max();
+            prop_assert!((spectral_norm(&m) - s).abs() <= 1e-9 * s.max(1e-300));
+        }
+    }
+
+    #[test]
+    fn spectral_norm_degenerate_cases() {
+        assert_eq!(spectral_norm(&Matrix3::zeros()), 0.0);
+        assert!((spectral_norm(&(Matrix3::identity() * 2.0)) - 2.0).abs() < 1e-12);
+        let d = Matrix3::from_diagonal(&Vector3::new(1e-3, 1e-3, 5e-4));
+        // Two equal largest values: acos near ±1 costs about half the digits,
+        // still ~1e-8 relative — far below the GA's resolution.
+        assert!((spectral_norm(&d) - 1e-3).abs() < 1e-10, "{}", spectral_norm(&d));
+    }
 }

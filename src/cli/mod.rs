@@ -2,6 +2,7 @@
 //! to stderr. Exit codes: 0 success, 1 failure, 2 usage, 3 completed but
 //! outside the validation bounds, 4 input refused (file, value, line).
 
+mod calibrate;
 mod fit;
 
 use clap::{Parser, Subcommand};
@@ -19,6 +20,21 @@ pub(crate) struct Cli {
 enum Command {
     /// Fit a plane, circle or cylinder to a digitized point set.
     Fit(fit::FitArgs),
+    /// Calibrate a tool from a measurement-set directory.
+    Calibrate(calibrate::CalibrateArgs),
+    /// Identify the tool error from measured and nominal frames (Table 6-4 style).
+    Identify(calibrate::IdentifyArgs),
+    /// Multi-pose TCP from flange poses with the tip on a fixed point.
+    Pivot(calibrate::PivotArgs),
+    /// Analyses of the thesis' formulations.
+    #[command(subcommand)]
+    Analyze(Analyze),
+}
+
+#[derive(Debug, Subcommand)]
+enum Analyze {
+    /// Rank of the self-calibration formulation (thesis §4.4, Eq. 4.50).
+    SelfCalibration(calibrate::SelfCalArgs),
 }
 
 /// How a command ended when it did not succeed.
@@ -62,7 +78,6 @@ pub(crate) enum Outcome {
     /// Exit 0.
     Success,
     /// Completed, but the result is outside the validation bounds: exit 3.
-    #[allow(dead_code)]
     OutOfBounds,
 }
 
@@ -70,6 +85,10 @@ pub(crate) fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Fit(args) => fit::run(&args),
+        Command::Calibrate(args) => calibrate::run_calibrate(&args),
+        Command::Identify(args) => calibrate::run_identify(&args),
+        Command::Pivot(args) => calibrate::run_pivot(&args),
+        Command::Analyze(Analyze::SelfCalibration(args)) => calibrate::run_selfcal(&args),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,

@@ -1,0 +1,103 @@
+//! Criterion benchmarks of the calibration engine (issue #3): a full
+//! offline calibration of one measurement set (parse, fits, frames, LM,
+//! covariance), the thesis' GA full-pose identification (population 500 ×
+//! 500 generations) and its linear formulation (4 iterations). Results and
+//! machine: `docs/BENCHMARKS.md`.
+#![allow(missing_docs)] // criterion_group! generates an undocumented fn
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use nalgebra::{Matrix3, Vector3};
+use std::time::Duration;
+use toolcal::calibration::identify::{self, GaIdentifySettings, IdentifyProblem, LinearSettings};
+use toolcal::calibration::{calibrate, CalibrationSettings, Frame, MeasurementSet};
+use toolcal::optimize::ga::GaSettings;
+use toolcal::pointset::parse_points;
+use toolcal::rapid::{Record, ToolData};
+
+fn read(name: &str) -> String {
+    std::fs::read_to_string(format!("{}/fixtures/virtual-cell/{name}", env!("CARGO_MANIFEST_DIR"))).unwrap()
+}
+
+fn table_6_4() -> IdentifyProblem {
+    let m = Frame {
+        rotation: Matrix3::new(
+            0.99973901,
+            0.02287969,
+            0.00313807,
+            0.01369228,
+            -0.49987496,
+            0.86606358,
+            0.01864527,
+            -0.86578654,
+            -0.49992601,
+        ),
+        position: Vector3::new(50.71440250, 331.20808750, -1980.231250),
+    };
+    let n = Frame {
+        rotation: Matrix3::new(
+            0.99963924,
+            0.02683525,
+            0.00171706,
+            0.01393145,
+            -0.48241207,
+            0.87586855,
+            0.02296312,
+            -0.87552865,
+            -0.48254672,
+        ),
+        position: Vector3::new(51.433657, 330.970868, -1980.661388),
+    };
+    let mut p = IdentifyProblem::new(n, vec![m]);
+    p.lever_arm_mm = Vector3::new(0.0, 0.0, 370.5);
+    p
+}
+
+fn offline(c: &mut Criterion) {
+    let texts = [
+        read("flange_circle.csv"),
+        read("flange_x_point.csv"),
+        read("barrel_cylinder.csv"),
+        read("tool_tip.csv"),
+    ];
+    let nominal = ToolData::parse("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap();
+    let settings = CalibrationSettings::default();
+    c.bench_function("calibrate_offline_full", |b| {
+        b.iter(|| {
+            let sets: Vec<_> = texts.iter().map(|t| parse_points(black_box(t)).unwrap().points).collect();
+            let m = MeasurementSet {
+                flange_circle: &sets[0],
+                flange_x_points: &sets[1],
+                barrel_cylinder: &sets[2],
+                tool_tip: Some(&sets[3]),
+                tool_roll: None,
+            };
+            calibrate(&m, &nominal, &settings).unwrap()
+        })
+    });
+}
+
+fn solvers(c: &mut Criterion) {
+    let p = table_6_4();
+    let lin = LinearSettings { max_iterations: 4, tolerance: 0.0, ..Default::default() };
+    c.bench_function("identify_linear_4_iterations", |b| {
+        b.iter(|| identify::solve_linear(black_box(&p), &lin).unwrap())
+    });
+    c.bench_function("identify_lm", |b| b.iter(|| identify::solve_lm(black_box(&p)).unwrap()));
+    let ga = GaIdentifySettings {
+        ga: GaSettings { population: 500, generations: 500, stall_generations: 500, ..GaSettings::default() },
+        ..Default::default()
+    };
+    let mut g = c.benchmark_group("identify_ga");
+    g.sample_size(10).measurement_time(Duration::from_secs(10));
+    g.bench_function("full_pose_pop500_gen500", |b| {
+        b.iter(|| identify::solve_ga(black_box(&p), &ga, |_, _| {}).unwrap())
+    });
+    g.finish();
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default();
+    targets = offline, solvers
+}
+criterion_main!(benches);
