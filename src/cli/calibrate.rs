@@ -89,6 +89,12 @@ pub(crate) struct CalibrateArgs {
     /// Nominal tooldata literal, e.g. "[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]".
     #[arg(long)]
     nominal_tool: Option<String>,
+    /// Read the nominal tooldata from this RAPID module (with --tool).
+    #[arg(long, requires = "tool", conflicts_with = "nominal_tool")]
+    nominal_module: Option<PathBuf>,
+    /// Name of the tooldata in --nominal-module.
+    #[arg(long)]
+    tool: Option<String>,
     /// Flange pose X,Y,Z,EZ,EY,EX (mm, degrees) reported by the controller.
     #[arg(long, allow_hyphen_values = true)]
     flange_pose: Option<String>,
@@ -338,16 +344,46 @@ fn print_calibration(c: &Calibration, dir: &str, flange: Option<&Iso3>) {
     }
 }
 
+fn nominal_from_module(module: &Path, tool: &str) -> Result<ToolData, Failure> {
+    let path = module.display().to_string();
+    let text = read_text(module)?;
+    let m = toolcal::rapid::module::parse_module(&text).input(|| format!("parsing {path}"))?;
+    let d = m
+        .find(tool)
+        .ok_or_else(|| Failure::Input(anyhow!("{path}: no data named {tool} in module {}", m.name)))?;
+    if !d.type_name.eq_ignore_ascii_case("tooldata") {
+        return Err(Failure::Input(anyhow!(
+            "{path}:{}: {tool} is a {}, not a tooldata",
+            d.line,
+            d.type_name
+        )));
+    }
+    let v = d.value.as_ref().ok_or_else(|| {
+        Failure::Input(anyhow!(
+            "{path}:{}: {tool}: {}",
+            d.line,
+            d.value_error.clone().unwrap_or_else(|| "no value".into())
+        ))
+    })?;
+    ToolData::from_value(v, tool).input(|| format!("{path}:{}", d.line))
+}
+
 pub(crate) fn run_calibrate(args: &CalibrateArgs) -> Result<Outcome, Failure> {
     let dir = args.dir.display().to_string();
     let set = load_set(&args.dir, args.no_tip)?;
     let cfg = &set.config;
-    let nominal_text = args.nominal_tool.clone().or_else(|| cfg.tool.nominal.clone()).ok_or_else(|| {
-        Failure::Usage(anyhow!(
-            "no nominal tool: pass --nominal-tool LITERAL or set [tool] nominal in {dir}/measurement.toml"
-        ))
-    })?;
-    let nominal = ToolData::parse(&nominal_text).input(|| format!("nominal tooldata {nominal_text:?}"))?;
+    let nominal = match (&args.nominal_module, &args.tool) {
+        (Some(module), Some(tool)) => nominal_from_module(module, tool)?,
+        _ => {
+            let nominal_text = args.nominal_tool.clone().or_else(|| cfg.tool.nominal.clone()).ok_or_else(|| {
+                Failure::Usage(anyhow!(
+                    "no nominal tool: pass --nominal-tool LITERAL, --nominal-module FILE --tool NAME, or set [tool] \
+                     nominal in {dir}/measurement.toml"
+                ))
+            })?;
+            ToolData::parse(&nominal_text).input(|| format!("nominal tooldata {nominal_text:?}"))?
+        }
+    };
     let flange = match &args.flange_pose {
         Some(s) => Some(parse_pose(s)?),
         None => match &cfg.robot.flange_pose {

@@ -4,6 +4,7 @@
 
 mod calibrate;
 mod fit;
+mod rapid;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -26,6 +27,11 @@ enum Command {
     Identify(calibrate::IdentifyArgs),
     /// Multi-pose TCP from flange poses with the tip on a fixed point.
     Pivot(calibrate::PivotArgs),
+    /// Write the calibrated tooldata as a RAPID module, or update one in place.
+    Export(rapid::ExportArgs),
+    /// RAPID module tools.
+    #[command(subcommand)]
+    Rapid(rapid::RapidCommand),
     /// Analyses of the thesis' formulations.
     #[command(subcommand)]
     Analyze(Analyze),
@@ -89,6 +95,8 @@ pub(crate) fn main() -> ExitCode {
         Command::Identify(args) => calibrate::run_identify(&args),
         Command::Pivot(args) => calibrate::run_pivot(&args),
         Command::Analyze(Analyze::SelfCalibration(args)) => calibrate::run_selfcal(&args),
+        Command::Export(args) => rapid::run_export(&args),
+        Command::Rapid(cmd) => rapid::run_rapid(&cmd),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,

@@ -63,12 +63,10 @@ impl<'a> Cursor<'a> {
         Self { text, pos: 0, line: 1, column: 1 }
     }
 
-    #[allow(dead_code)] // for the module parser
     pub(crate) fn with_position(text: &'a str, pos: usize, line: usize, column: usize) -> Self {
         Self { text, pos, line, column }
     }
 
-    #[allow(dead_code)] // for the module parser
     pub(crate) fn offset(&self) -> usize {
         self.pos
     }

@@ -1,9 +1,12 @@
-//! RAPID text: data literals, typed records and precision-aware output.
+//! RAPID text: data literals, typed records, precision-aware output, and
+//! modules (parse, check, write, update in place).
 //!
 //! Pure: works on `&str` and values; the caller reads and writes files.
 //! Facts: `../shared/reference/rapid-tooldata.md`.
 
+pub mod export;
 pub mod literal;
+pub mod module;
 pub mod number;
 pub mod records;
 

@@ -209,3 +209,191 @@ fn identify_pivot_and_selfcal_commands() {
     assert_eq!(v["rank"], 3);
     assert_eq!(v["unknowns"], 12);
 }
+
+fn temp_dir(tag: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("toolcal-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn calibrate_json(dir: &std::path::Path, extra: &[&str]) -> std::path::PathBuf {
+    let mut args = vec!["calibrate".to_string(), fixture("virtual-cell"), "--json".to_string()];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let out = toolcal().args(&args).output().unwrap();
+    let path = dir.join("result.json");
+    std::fs::write(&path, &out.stdout).unwrap();
+    path
+}
+
+#[test]
+fn export_writes_atomically_and_refuses_to_overwrite() {
+    let dir = temp_dir("export");
+    let result = calibrate_json(&dir, &[]);
+    let out = dir.join("TC_tRivetGun.mod");
+    let run = |extra: &[&str]| {
+        let mut a =
+            vec!["export", result.to_str().unwrap(), "--tool", "tRivetGun", "--out", out.to_str().unwrap()];
+        a.extend_from_slice(extra);
+        toolcal().args(&a).output().unwrap()
+    };
+    let first = run(&[]);
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert!(text.starts_with("MODULE TC_tRivetGun\n") && text.contains("  PERS tooldata tRivetGun:=[TRUE,"));
+    assert!(text.contains("measurement set sha256:"));
+    let again = run(&[]);
+    assert_eq!(again.status.code(), Some(4));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+    assert!(run(&["--force", "--task-pers"]).status.success());
+    assert!(std::fs::read_to_string(&out).unwrap().contains("TASK PERS tooldata tRivetGun"));
+    // No temporary files left behind.
+    let leftovers: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty());
+    // Our checker accepts what we wrote.
+    let check = toolcal().args(["rapid", "check", out.to_str().unwrap()]).output().unwrap();
+    assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stdout));
+    // Bad names are refused before anything is written.
+    let bad = toolcal()
+        .args([
+            "export",
+            result.to_str().unwrap(),
+            "--tool",
+            "tool0",
+            "--out",
+            dir.join("x.mod").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(4));
+    assert!(!dir.join("x.mod").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn export_in_place_preserves_every_other_byte() {
+    let dir = temp_dir("inplace");
+    let result = calibrate_json(&dir, &[]);
+    let module = dir.join("CalibData.mod");
+    let original = std::fs::read_to_string(fixture("rapid/CalibData.mod")).unwrap();
+    std::fs::write(&module, &original).unwrap();
+    let out = toolcal()
+        .args([
+            "export",
+            result.to_str().unwrap(),
+            "--tool",
+            "TRIVETGUN",
+            "--in-place",
+            module.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let updated = std::fs::read_to_string(&module).unwrap();
+    let old_value = "[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&result).unwrap()).unwrap();
+    let new_value = v["tooldata"].as_str().unwrap();
+    assert_eq!(updated, original.replacen(old_value, new_value, 1));
+    assert_eq!(std::fs::read_to_string(dir.join("CalibData.mod.bak")).unwrap(), original);
+    // A second in-place run refuses to overwrite the backup without --force.
+    let again = toolcal()
+        .args([
+            "export",
+            result.to_str().unwrap(),
+            "--tool",
+            "tRivetGun",
+            "--in-place",
+            module.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(again.status.code(), Some(4));
+    // Data that is not a tooldata is refused.
+    let wrong = toolcal()
+        .args([
+            "export",
+            result.to_str().unwrap(),
+            "--tool",
+            "nMaxErr",
+            "--in-place",
+            module.to_str().unwrap(),
+            "--force",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(wrong.status.code(), Some(4));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn export_refuses_out_of_bounds_without_override() {
+    let dir = temp_dir("bounds");
+    let result = calibrate_json(
+        &dir,
+        &["--nominal-tool", "[TRUE,[[8,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]"],
+    );
+    let out = dir.join("t.mod");
+    let refused = toolcal()
+        .args(["export", result.to_str().unwrap(), "--tool", "tGun", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(refused.status.code(), Some(4));
+    assert!(!out.exists());
+    let forced = toolcal()
+        .args([
+            "export",
+            result.to_str().unwrap(),
+            "--tool",
+            "tGun",
+            "--out",
+            out.to_str().unwrap(),
+            "--allow-out-of-bounds",
+        ])
+        .output()
+        .unwrap();
+    assert!(forced.status.success());
+    assert!(std::fs::read_to_string(&out).unwrap().contains("OUTSIDE the validation bounds"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn rapid_check_and_nominal_from_module() {
+    let ok = toolcal().args(["rapid", "check", &fixture("rapid/CalibData.mod"), "--json"]).output().unwrap();
+    assert!(ok.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&ok.stdout).unwrap();
+    assert_eq!(v["tools"][0]["kind"], "task_pers");
+    let bad = toolcal().args(["rapid", "check", &fixture("rapid/Broken.mod")]).output().unwrap();
+    assert_eq!(bad.status.code(), Some(4));
+    let s = String::from_utf8_lossy(&bad.stdout);
+    assert!(s.contains("Broken.mod:2: error") && s.contains("not normalised") && s.contains("mass"), "{s}");
+    let cal = toolcal()
+        .args([
+            "calibrate",
+            &fixture("virtual-cell"),
+            "--nominal-module",
+            &fixture("rapid/CalibData.mod"),
+            "--tool",
+            "tRivetGun",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(cal.status.success(), "{}", String::from_utf8_lossy(&cal.stderr));
+    let missing = toolcal()
+        .args([
+            "calibrate",
+            &fixture("virtual-cell"),
+            "--nominal-module",
+            &fixture("rapid/CalibData.mod"),
+            "--tool",
+            "tNope",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(missing.status.code(), Some(4));
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("tNope"));
+}

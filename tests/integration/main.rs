@@ -16,5 +16,6 @@ mod cli;
 mod crlb;
 mod fits;
 mod fixtures;
+mod rapid;
 mod thesis;
 mod util;
