@@ -98,6 +98,63 @@ fn solvers(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default();
-    targets = offline, solvers
+    targets = offline, solvers, audit_overhead
 }
 criterion_main!(benches);
+
+/// What a calibration session records (the CLI's `session` module writes
+/// the same channels): measured as the cost of the recorder alone.
+fn audit_overhead(c: &mut Criterion) {
+    use toolcal::audit::{schema, Recorder};
+    let dir = std::env::temp_dir().join(format!("toolcal-bench-audit-{}", std::process::id()));
+    let texts = [
+        read("flange_circle.csv"),
+        read("flange_x_point.csv"),
+        read("barrel_cylinder.csv"),
+        read("tool_tip.csv"),
+    ];
+    let sets: Vec<_> = texts.iter().map(|t| parse_points(t).unwrap().points).collect();
+    let nominal = ToolData::parse("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap();
+    let m = MeasurementSet {
+        flange_circle: &sets[0],
+        flange_x_points: &sets[1],
+        barrel_cylinder: &sets[2],
+        tool_tip: Some(&sets[3]),
+        tool_roll: None,
+    };
+    let cal = calibrate(&m, &nominal, &CalibrationSettings::default()).unwrap();
+    let result = serde_json::to_value(&cal).unwrap();
+    let mut bytes = 0u64;
+    for durability in [toolcal::audit::Durability::Process, toolcal::audit::Durability::Disk] {
+        c.bench_function(&format!("audit_session_recording_{durability:?}"), |b| {
+            b.iter(|| {
+                let mut r = Recorder::create(&dir, "bench", durability).unwrap();
+                r.step("session_started", "").unwrap();
+                for (i, t) in texts.iter().enumerate() {
+                    r.attach(&format!("f{i}.csv"), "text/csv", t.as_bytes()).unwrap();
+                }
+                for (i, s) in sets.iter().enumerate() {
+                    let topic: &'static str = ["/vision/a", "/vision/b", "/vision/c", "/vision/d"][i];
+                    r.publish(schema::point_cloud_channel(topic), &schema::point_cloud(0, "vision", s))
+                        .unwrap();
+                }
+                r.step("inputs_recorded", "").unwrap();
+                r.publish(schema::fit_channel("/fit/x"), &result["flange_fit"]).unwrap();
+                r.publish(schema::fit_channel("/fit/y"), &result["barrel_fit"]).unwrap();
+                r.step("fits_done", "").unwrap();
+                r.publish(
+                    schema::TF,
+                    &schema::frame_transforms(0, &[("vision", "flange", cal.vision_from_flange)]),
+                )
+                .unwrap();
+                r.publish(schema::RESULT, &result).unwrap();
+                r.step("calibrated", "").unwrap();
+                let p = r.finish().unwrap();
+                bytes = std::fs::metadata(&p).unwrap().len();
+                std::fs::remove_file(p).unwrap();
+            })
+        });
+    }
+    eprintln!("audit session file: {bytes} bytes");
+    std::fs::remove_dir_all(&dir).ok();
+}

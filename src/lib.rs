@@ -20,11 +20,15 @@
 //! * [`cell`] — the virtual cell: synthetic digitizer data from known truth,
 //!   depending only on [`math`] so it cannot share a bug with the fits.
 //!
+//! * [`audit`] — MCAP session logs: schemas and builders, a validator and a
+//!   reader (pure), and the crash-safe recorder (an I/O shell).
+//!
 //! Shell: the `toolcal` binary (`src/main.rs`, `src/cli/`) — file I/O,
 //! printing and exit codes; the only place that uses `anyhow`.
 //!
 //! See `docs/ARCHITECTURE.md` for the data flow.
 
+pub mod audit;
 pub mod calibration;
 pub mod cell;
 pub mod geometry;

@@ -339,6 +339,14 @@ pub struct FitSummary {
     pub rejected: Vec<usize>,
     /// Warnings.
     pub warnings: Vec<FitWarning>,
+    /// Circle centre or the cylinder's axis point closest to the data centroid, mm.
+    pub point: [f64; 3],
+    /// Circle normal or cylinder axis direction (as fitted, before orienting).
+    pub direction: [f64; 3],
+    /// Cylinder: extent of the points along the axis from `point`, mm; circle: `[0, 0]`.
+    pub axial_extent: [f64; 2],
+    /// The fit's covariance report.
+    pub covariance: serde_json::Value,
 }
 
 impl FitSummary {
@@ -353,6 +361,10 @@ impl FitSummary {
             arc_deg: f.arc_deg,
             rejected: f.rejected.iter().map(|r| r.index).collect(),
             warnings: f.warnings.clone(),
+            point: [f.center.x, f.center.y, f.center.z],
+            direction: [f.normal.x, f.normal.y, f.normal.z],
+            axial_extent: [0.0, 0.0],
+            covariance: serde_json::to_value(&f.covariance).unwrap_or_default(),
         }
     }
     fn cylinder(f: &CylinderFit) -> Self {
@@ -366,6 +378,10 @@ impl FitSummary {
             arc_deg: f.arc_deg,
             rejected: f.rejected.iter().map(|r| r.index).collect(),
             warnings: f.warnings.clone(),
+            point: [f.axis_point.x, f.axis_point.y, f.axis_point.z],
+            direction: [f.axis_direction.x, f.axis_direction.y, f.axis_direction.z],
+            axial_extent: f.axial_extent,
+            covariance: serde_json::to_value(&f.covariance).unwrap_or_default(),
         }
     }
 }

@@ -1,11 +1,13 @@
 //! `toolcal calibrate`, `identify`, `pivot` and `analyze self-calibration`.
 
+use super::session::{self, Recorder};
 use super::{read_text, xyz, Failure, InputContext, Outcome};
 use anyhow::anyhow;
 use clap::Args;
 use serde::Deserialize;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
 use std::io::IsTerminal as _;
 use std::path::{Path, PathBuf};
 use toolcal::calibration::identify::{self, GaIdentifySettings, IdentifyProblem, LinearSettings};
@@ -24,26 +26,26 @@ pub(crate) struct MethodArgs {
     /// Identification method: lm (exact least squares, default), linear
     /// (thesis §4.1), ga (thesis §4.2-4.3).
     #[arg(long, default_value = "lm")]
-    method: String,
+    pub(crate) method: String,
     /// GA fitness weights W1,W2 (Eq. 4.30): 1,0 position only, 0,1
     /// orientation only, 1,1 full pose.
     #[arg(long, default_value = "1,1")]
-    weights: String,
+    pub(crate) weights: String,
     /// GA seed.
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub(crate) seed: u64,
     /// GA population.
     #[arg(long, default_value_t = 500)]
-    population: usize,
+    pub(crate) population: usize,
     /// GA generations.
     #[arg(long, default_value_t = 500)]
-    generations: usize,
+    pub(crate) generations: usize,
     /// GA runs averaged (Eq. 5.8).
     #[arg(long, default_value_t = 1)]
-    runs: usize,
+    pub(crate) runs: usize,
     /// Linear: do not normalise the Jacobian (Eq. 4.24).
     #[arg(long)]
-    no_normalize: bool,
+    pub(crate) no_normalize: bool,
 }
 
 impl MethodArgs {
@@ -85,37 +87,39 @@ pub(crate) struct CalibrateArgs {
     /// Measurement-set directory (flange_circle.csv, flange_x_point.csv,
     /// barrel_cylinder.csv, optional tool_tip.csv, tool_roll_point.csv,
     /// measurement.toml).
-    dir: PathBuf,
+    pub(crate) dir: PathBuf,
     /// Nominal tooldata literal, e.g. "[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]".
     #[arg(long)]
-    nominal_tool: Option<String>,
+    pub(crate) nominal_tool: Option<String>,
     /// Read the nominal tooldata from this RAPID module (with --tool).
     #[arg(long, requires = "tool", conflicts_with = "nominal_tool")]
-    nominal_module: Option<PathBuf>,
+    pub(crate) nominal_module: Option<PathBuf>,
     /// Name of the tooldata in --nominal-module.
     #[arg(long)]
-    tool: Option<String>,
+    pub(crate) tool: Option<String>,
     /// Flange pose X,Y,Z,EZ,EY,EX (mm, degrees) reported by the controller.
     #[arg(long, allow_hyphen_values = true)]
-    flange_pose: Option<String>,
+    pub(crate) flange_pose: Option<String>,
     /// Ignore the tip digitizations even if tool_tip.csv exists.
     #[arg(long)]
-    no_tip: bool,
+    pub(crate) no_tip: bool,
     #[command(flatten)]
-    method: MethodArgs,
+    pub(crate) method: MethodArgs,
     /// Print one JSON object.
     #[arg(long)]
-    json: bool,
+    pub(crate) json: bool,
+    #[command(flatten)]
+    pub(crate) audit: super::session::AuditArgs,
 }
 
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct MeasurementToml {
+pub(crate) struct MeasurementToml {
     sigma_mm: Option<f64>,
     #[serde(default)]
     files: FilesToml,
     #[serde(default)]
-    tool: ToolToml,
+    pub(crate) tool: ToolToml,
     #[serde(default)]
     robot: RobotToml,
     #[serde(default)]
@@ -134,8 +138,8 @@ struct FilesToml {
 
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct ToolToml {
-    name: Option<String>,
+pub(crate) struct ToolToml {
+    pub(crate) name: Option<String>,
     nominal: Option<String>,
     roll_point_angle_deg: Option<f64>,
     max_tip_axis_distance_mm: Option<f64>,
@@ -172,13 +176,15 @@ fn pose_from(v: &[f64]) -> Option<Iso3> {
 
 /// Everything read from a measurement directory.
 pub(crate) struct LoadedSet {
+    /// `(name, bytes)` of every input file, in a fixed order (audit attachments).
+    pub(crate) files: Vec<(String, Vec<u8>)>,
     pub(crate) flange_circle: Vec<toolcal::math::Point3>,
     pub(crate) flange_x: Vec<toolcal::math::Point3>,
     pub(crate) barrel: Vec<toolcal::math::Point3>,
     pub(crate) tip: Option<Vec<toolcal::math::Point3>>,
     pub(crate) roll: Option<Vec<toolcal::math::Point3>>,
     pub(crate) digest: String,
-    config: MeasurementToml,
+    pub(crate) config: MeasurementToml,
 }
 
 fn load_points(
@@ -234,7 +240,7 @@ pub(crate) fn load_set(dir: &Path, no_tip: bool) -> Result<LoadedSet, Failure> {
         h.update(bytes);
     }
     let digest = format!("sha256:{:x}", h.finalize());
-    Ok(LoadedSet { flange_circle, flange_x, barrel, tip, roll, digest, config })
+    Ok(LoadedSet { files, flange_circle, flange_x, barrel, tip, roll, digest, config })
 }
 
 fn iso_json(iso: &Iso3) -> Value {
@@ -368,8 +374,52 @@ fn nominal_from_module(module: &Path, tool: &str) -> Result<ToolData, Failure> {
     ToolData::from_value(v, tool).input(|| format!("{path}:{}", d.line))
 }
 
-pub(crate) fn run_calibrate(args: &CalibrateArgs) -> Result<Outcome, Failure> {
+/// A finished calibration and its JSON report.
+pub(crate) struct SessionOutcome {
+    pub(crate) calibration: Calibration,
+    pub(crate) json: Value,
+    flange: Option<Iso3>,
+    dir: String,
+}
+
+/// The effective configuration of a calibration, recorded for replay
+/// (no secrets exist in it; controller credentials never enter it).
+fn configuration(
+    args: &CalibrateArgs,
+    nominal: &ToolData,
+    flange: Option<&Iso3>,
+) -> BTreeMap<String, String> {
+    let m = &args.method;
+    let mut c = BTreeMap::new();
+    c.insert("method".into(), m.method.clone());
+    c.insert("weights".into(), m.weights.clone());
+    c.insert("seed".into(), m.seed.to_string());
+    c.insert("population".into(), m.population.to_string());
+    c.insert("generations".into(), m.generations.to_string());
+    c.insert("runs".into(), m.runs.to_string());
+    c.insert("no_normalize".into(), m.no_normalize.to_string());
+    c.insert("no_tip".into(), args.no_tip.to_string());
+    c.insert("nominal_tool".into(), nominal.to_string());
+    if let Some(f) = flange {
+        let p = PoseXyzEulerDeg::from_iso(f);
+        let v = [p.xyz_mm[0], p.xyz_mm[1], p.xyz_mm[2], p.ezyx_deg[0], p.ezyx_deg[1], p.ezyx_deg[2]];
+        c.insert("flange_pose".into(), v.iter().map(|x| format!("{x:?}")).collect::<Vec<_>>().join(","));
+    }
+    c.insert("measurement_dir".into(), args.dir.display().to_string());
+    c
+}
+
+fn audit<T>(r: Result<T, toolcal::audit::AuditError>) -> Result<T, Failure> {
+    r.map_err(|e| Failure::Other(anyhow!(e)))
+}
+
+/// Run one calibration session, recording it when `rec` is given.
+pub(crate) fn run_session(
+    args: &CalibrateArgs,
+    mut rec: Option<&mut Recorder>,
+) -> Result<SessionOutcome, Failure> {
     let dir = args.dir.display().to_string();
+    tracing::info!(dir = %dir, method = %args.method.method, "calibration session");
     let set = load_set(&args.dir, args.no_tip)?;
     let cfg = &set.config;
     let nominal = match (&args.nominal_module, &args.tool) {
@@ -417,6 +467,17 @@ pub(crate) fn run_calibrate(args: &CalibrateArgs) -> Result<Outcome, Failure> {
     if let Some(a) = cfg.bounds.angle_deg {
         settings.bounds.angle_deg = a;
     }
+    let tool_name = cfg.tool.name.clone().unwrap_or_else(|| "tool".into());
+    if let Some(r) = rec.as_deref_mut() {
+        audit(session::record_inputs(
+            r,
+            &set,
+            &configuration(args, &nominal, flange.as_ref()),
+            &nominal,
+            &tool_name,
+            flange.as_ref(),
+        ))?;
+    }
     let m = MeasurementSet {
         flange_circle: &set.flange_circle,
         flange_x_points: &set.flange_x,
@@ -424,15 +485,41 @@ pub(crate) fn run_calibrate(args: &CalibrateArgs) -> Result<Outcome, Failure> {
         tool_tip: set.tip.as_deref(),
         tool_roll: set.roll.as_deref(),
     };
-    let c = calibrate(&m, &nominal, &settings).input(|| format!("calibrating {dir}"))?;
-    if args.json {
-        let mut v = calibration_json(&c, &dir, &set.digest, flange.as_ref());
-        v["tool_name"] = json!(cfg.tool.name);
-        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
-    } else {
-        print_calibration(&c, &dir, flange.as_ref());
+    let result = calibrate(&m, &nominal, &settings);
+    let c = match result {
+        Ok(c) => c,
+        Err(e) => {
+            if let Some(r) = rec.as_deref_mut() {
+                audit(session::record_refusal(r, &e.to_string()))?;
+            }
+            return Err(Failure::Input(anyhow!(e).context(format!("calibrating {dir}"))));
+        }
+    };
+    let mut v = calibration_json(&c, &dir, &set.digest, flange.as_ref());
+    v["tool_name"] = json!(cfg.tool.name);
+    v["settings"] = json!(configuration(args, &nominal, flange.as_ref()));
+    if let Some(r) = rec {
+        audit(session::record_calibration(r, &c, &v, &tool_name, flange.as_ref()))?;
     }
-    Ok(if c.within_bounds { Outcome::Success } else { Outcome::OutOfBounds })
+    Ok(SessionOutcome { calibration: c, json: v, flange, dir })
+}
+
+pub(crate) fn run_calibrate(args: &CalibrateArgs) -> Result<Outcome, Failure> {
+    let label =
+        args.dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "session".into());
+    let mut rec = audit(Recorder::create(&args.audit.dir(), &label, args.audit.durability()))?;
+    audit(session::start(&mut rec, "calibrate"))?;
+    let outcome = run_session(args, Some(&mut rec));
+    let path = audit(rec.finish())?;
+    let mut s = outcome?;
+    s.json["audit_file"] = json!(path.display().to_string());
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&s.json).map_err(anyhow::Error::from)?);
+    } else {
+        print_calibration(&s.calibration, &s.dir, s.flange.as_ref());
+        println!("  audit log: {}", path.display());
+    }
+    Ok(if s.calibration.within_bounds { Outcome::Success } else { Outcome::OutOfBounds })
 }
 
 #[derive(Debug, Args)]

@@ -2,9 +2,11 @@
 //! to stderr. Exit codes: 0 success, 1 failure, 2 usage, 3 completed but
 //! outside the validation bounds, 4 input refused (file, value, line).
 
+mod audit;
 mod calibrate;
 mod fit;
 mod rapid;
+pub(crate) mod session;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -32,6 +34,9 @@ enum Command {
     /// RAPID module tools.
     #[command(subcommand)]
     Rapid(rapid::RapidCommand),
+    /// Session audit logs (MCAP).
+    #[command(subcommand)]
+    Audit(audit::AuditCommand),
     /// Analyses of the thesis' formulations.
     #[command(subcommand)]
     Analyze(Analyze),
@@ -96,6 +101,7 @@ pub(crate) fn main() -> ExitCode {
         Command::Pivot(args) => calibrate::run_pivot(&args),
         Command::Analyze(Analyze::SelfCalibration(args)) => calibrate::run_selfcal(&args),
         Command::Export(args) => rapid::run_export(&args),
+        Command::Audit(cmd) => audit::run(&cmd),
         Command::Rapid(cmd) => rapid::run_rapid(&cmd),
     };
     match result {

@@ -39,6 +39,8 @@ pub(crate) struct ExportArgs {
     /// Timestamp for the header (ISO 8601 UTC); default: now. For reproducible output.
     #[arg(long)]
     timestamp: Option<String>,
+    #[command(flatten)]
+    audit: super::session::AuditArgs,
 }
 
 fn field<'a>(v: &'a Value, path: &str, src: &str) -> Result<&'a Value, Failure> {
@@ -127,6 +129,26 @@ pub(crate) fn write_atomic(path: &Path, content: &[u8], force: bool) -> Result<(
 }
 
 pub(crate) fn run_export(args: &ExportArgs) -> Result<Outcome, Failure> {
+    let audit = |r: Result<(), toolcal::audit::AuditError>| r.map_err(|e| Failure::Other(anyhow!(e)));
+    let mut rec = toolcal::audit::Recorder::create(
+        &args.audit.dir(),
+        &format!("export_{}", args.tool),
+        args.audit.durability(),
+    )
+    .map_err(|e| Failure::Other(anyhow!(e)))?;
+    audit(super::session::start(&mut rec, "export"))?;
+    let outcome = export_recorded(args, &mut rec);
+    if let Err(Failure::Input(e) | Failure::Usage(e) | Failure::Other(e)) = &outcome {
+        audit(rec.log(toolcal::audit::schema::LogLevel::Error, &format!("{e:#}")))?;
+        audit(rec.step("refused", &format!("{e:#}")))?;
+    }
+    let path = rec.finish().map_err(|e| Failure::Other(anyhow!(e)))?;
+    eprintln!("audit log: {}", path.display());
+    outcome
+}
+
+fn export_recorded(args: &ExportArgs, rec: &mut toolcal::audit::Recorder) -> Result<Outcome, Failure> {
+    let audit = |r: Result<(), toolcal::audit::AuditError>| r.map_err(|e| Failure::Other(anyhow!(e)));
     let src = args.result.display().to_string();
     let text = if src == "-" {
         let mut s = String::new();
@@ -135,6 +157,7 @@ pub(crate) fn run_export(args: &ExportArgs) -> Result<Outcome, Failure> {
     } else {
         read_text(&args.result)?
     };
+    audit(rec.attach("result.json", "application/json", text.as_bytes()))?;
     let v: Value = serde_json::from_str(&text).input(|| format!("reading {src}"))?;
     let when = match &args.timestamp {
         Some(t) => t.clone(),
@@ -163,6 +186,7 @@ pub(crate) fn run_export(args: &ExportArgs) -> Result<Outcome, Failure> {
         write_atomic(&backup, old.as_bytes(), args.force)?;
         // Overwriting the module itself is what --in-place asks for.
         write_atomic(&out, new.as_bytes(), args.force || out == *existing)?;
+        record_export(rec, &out, &new, &args.tool, &tool)?;
         eprintln!("updated {} in {} (backup {})", args.tool, out.display(), backup.display());
         println!("{}", out.display());
         return Ok(Outcome::Success);
@@ -197,6 +221,24 @@ pub(crate) fn run_export(args: &ExportArgs) -> Result<Outcome, Failure> {
     );
     println!("{}", out.display());
     Ok(Outcome::Success)
+}
+
+fn record_export(
+    rec: &mut toolcal::audit::Recorder,
+    out: &Path,
+    module: &str,
+    name: &str,
+    tool: &ToolData,
+) -> Result<(), Failure> {
+    let e = |r: Result<(), toolcal::audit::AuditError>| r.map_err(|e| Failure::Other(anyhow!(e)));
+    let file =
+        out.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_else(|| "module.mod".into());
+    e(rec.attach(&file, "text/x-rapid", module.as_bytes()))?;
+    e(rec.publish(
+        toolcal::audit::schema::TOOLDATA,
+        &json!({"stage": "exported", "name": name, "value": tool.to_string(), "source": out.display().to_string()}),
+    ))?;
+    e(rec.step("exported", &out.display().to_string()))
 }
 
 #[derive(Debug, Subcommand)]

@@ -2,11 +2,17 @@
 
 use std::process::Command;
 
-fn toolcal() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_toolcal"))
+pub(crate) fn toolcal() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_toolcal"));
+    // Session logs of these tests go to a scratch directory, not ./sessions.
+    c.env(
+        "TOOLCAL_AUDIT_DIR",
+        std::env::temp_dir().join(format!("toolcal-test-sessions-{}", std::process::id())),
+    );
+    c
 }
 
-fn fixture(path: &str) -> String {
+pub(crate) fn fixture(path: &str) -> String {
     format!("{}/fixtures/{path}", env!("CARGO_MANIFEST_DIR"))
 }
 
@@ -210,7 +216,7 @@ fn identify_pivot_and_selfcal_commands() {
     assert_eq!(v["unknowns"], 12);
 }
 
-fn temp_dir(tag: &str) -> std::path::PathBuf {
+pub(crate) fn temp_dir(tag: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("toolcal-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();

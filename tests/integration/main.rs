@@ -10,6 +10,7 @@
 // iterators in these numeric checks.
 #![allow(clippy::needless_range_loop)]
 
+mod audit;
 mod calibration_cell;
 mod calibration_thesis;
 mod cli;

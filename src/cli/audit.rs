@@ -1,0 +1,351 @@
+//! `toolcal audit summary|verify|replay|export|recover FILE`.
+
+use super::calibrate::{run_session, CalibrateArgs, MethodArgs};
+use super::rapid::write_atomic;
+use super::{Failure, InputContext, Outcome};
+use anyhow::anyhow;
+use clap::{Args, Subcommand};
+use serde_json::{json, Value};
+use std::path::PathBuf;
+use toolcal::audit::check::verify;
+use toolcal::audit::{read_log, SessionLog};
+
+#[derive(Debug, Subcommand)]
+pub(crate) enum AuditCommand {
+    /// What happened in a session, in words.
+    Summary(FileArgs),
+    /// Structure, CRCs, schemas, attachment digests, step sequence.
+    Verify(FileArgs),
+    /// Re-run the calibration from the recorded inputs and settings and
+    /// compare the result with the recorded one.
+    Replay(FileArgs),
+    /// Write the recorded inputs, module and result to a directory.
+    Export(ExportArgs),
+    /// Rewrite a crashed or damaged file into a valid one with everything readable.
+    Recover(RecoverArgs),
+}
+
+#[derive(Debug, Args)]
+pub(crate) struct FileArgs {
+    /// Session file (.mcap).
+    file: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+pub(crate) struct ExportArgs {
+    /// Session file (.mcap).
+    file: PathBuf,
+    /// Output directory (created; existing files are not overwritten without --force).
+    #[arg(long)]
+    dir: PathBuf,
+    /// Overwrite existing files.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Debug, Args)]
+pub(crate) struct RecoverArgs {
+    /// Damaged session file.
+    input: PathBuf,
+    /// Output file (must not exist).
+    output: PathBuf,
+}
+
+fn load(path: &PathBuf, validate_crcs: bool) -> Result<SessionLog, Failure> {
+    let bytes = std::fs::read(path).input(|| format!("reading {}", path.display()))?;
+    Ok(read_log(&bytes, validate_crcs))
+}
+
+fn last_result(log: &SessionLog) -> Option<Value> {
+    log.json_on("/calibration/result").pop()
+}
+
+pub(crate) fn run(cmd: &AuditCommand) -> Result<Outcome, Failure> {
+    match cmd {
+        AuditCommand::Summary(a) => summary(a),
+        AuditCommand::Verify(a) => run_verify(a),
+        AuditCommand::Replay(a) => replay(a),
+        AuditCommand::Export(a) => export(a),
+        AuditCommand::Recover(a) => recover(a),
+    }
+}
+
+fn summary(a: &FileArgs) -> Result<Outcome, Failure> {
+    let path = a.file.display().to_string();
+    let log = load(&a.file, false)?;
+    if !log.has_header {
+        return Err(Failure::Input(anyhow!(
+            "{path}: {}",
+            log.stopped.clone().unwrap_or_else(|| "not a session log".into())
+        )));
+    }
+    let steps: Vec<String> =
+        log.json_on("/events").iter().filter_map(|e| e["state"].as_str().map(String::from)).collect();
+    let tool = log.json_on("/rapid/tooldata");
+    let result = last_result(&log);
+    let warnings: Vec<String> = log
+        .json_on("/log")
+        .iter()
+        .filter(|l| l["level"].as_i64().unwrap_or(0) >= 3)
+        .filter_map(|l| l["message"].as_str().map(String::from))
+        .collect();
+    let meta = log.metadata("toolcal").cloned().unwrap_or_default();
+    if a.json {
+        let v = json!({
+            "file": path, "complete": log.complete, "stopped": log.stopped, "toolcal": meta,
+            "configuration": log.metadata("configuration"), "steps": steps,
+            "inputs": log.attachments.iter().map(|x| json!({"name": x.name, "bytes": x.data.len()})).collect::<Vec<_>>(),
+            "tooldata": tool, "result": result, "warnings": warnings, "messages": log.messages.len(),
+        });
+        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+        return Ok(Outcome::Success);
+    }
+    println!("session {path}");
+    println!(
+        "  recorded by toolcal {} ({}) on {} for {}; command {}",
+        meta.get("version").map(String::as_str).unwrap_or("?"),
+        meta.get("build").map(String::as_str).unwrap_or("?"),
+        meta.get("host").map(String::as_str).unwrap_or("?"),
+        meta.get("user").map(String::as_str).unwrap_or("?"),
+        meta.get("command").map(String::as_str).unwrap_or("?"),
+    );
+    if !log.complete {
+        println!("  the file is incomplete: {}", log.stopped.as_deref().unwrap_or("truncated"));
+    }
+    println!("  steps: {}", steps.join(" → "));
+    let inputs: Vec<String> =
+        log.attachments.iter().map(|x| format!("{} ({} bytes)", x.name, x.data.len())).collect();
+    println!("  inputs: {}", if inputs.is_empty() { "none recorded".into() } else { inputs.join(", ") });
+    for t in &tool {
+        println!(
+            "  tooldata {} {}: {}",
+            t["stage"].as_str().unwrap_or("?"),
+            t["name"].as_str().unwrap_or("?"),
+            t["value"].as_str().unwrap_or("?")
+        );
+    }
+    match &result {
+        Some(r) => {
+            let e = &r["tool_error"];
+            println!(
+                "  result ({}): Δx {} Δy {} Δz {} mm, δx {} δy {} δz {} deg; {}",
+                r["method"].as_str().unwrap_or("?"),
+                e["dx_mm"],
+                e["dy_mm"],
+                e["dz_mm"],
+                e["rx_deg"],
+                e["ry_deg"],
+                e["rz_deg"],
+                if r["within_bounds"].as_bool() == Some(true) { "within bounds" } else { "OUTSIDE bounds" }
+            );
+        }
+        None => println!("  no calibration result was recorded"),
+    }
+    println!("  write-back: none (offline calibration)");
+    for w in &warnings {
+        println!("  warning: {w}");
+    }
+    Ok(Outcome::Success)
+}
+
+fn run_verify(a: &FileArgs) -> Result<Outcome, Failure> {
+    let path = a.file.display().to_string();
+    let log = load(&a.file, true)?;
+    let v = verify(&log);
+    if a.json {
+        let mut j = serde_json::to_value(&v).map_err(anyhow::Error::from)?;
+        j["file"] = json!(path);
+        j["ok"] = json!(v.problems.is_empty());
+        println!("{}", serde_json::to_string_pretty(&j).map_err(anyhow::Error::from)?);
+    } else {
+        println!(
+            "{path}: {} message(s) valid against their schemas, {} attachment digest(s) match, steps {}",
+            v.messages_checked,
+            v.attachments_ok,
+            v.steps.join(" → ")
+        );
+        for p in &v.problems {
+            println!("  problem: {p}");
+        }
+        if v.problems.is_empty() {
+            println!("  verified");
+        }
+    }
+    if v.problems.is_empty() {
+        Ok(Outcome::Success)
+    } else {
+        Err(Failure::Input(anyhow!("{path}: {} problem(s)", v.problems.len())))
+    }
+}
+
+fn replay(a: &FileArgs) -> Result<Outcome, Failure> {
+    let path = a.file.display().to_string();
+    let log = load(&a.file, true)?;
+    let cfg = log
+        .metadata("configuration")
+        .cloned()
+        .ok_or_else(|| Failure::Input(anyhow!("{path}: no recorded configuration")))?;
+    let recorded = last_result(&log)
+        .ok_or_else(|| Failure::Input(anyhow!("{path}: no recorded calibration result to compare")))?;
+    let tmp = std::env::temp_dir().join(format!("toolcal-replay-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).input(|| format!("creating {}", tmp.display()))?;
+    for att in &log.attachments {
+        let name = std::path::Path::new(&att.name)
+            .file_name()
+            .ok_or_else(|| Failure::Input(anyhow!("{path}: attachment without a file name")))?;
+        std::fs::write(tmp.join(name), &att.data)
+            .input(|| format!("writing {}", tmp.join(name).display()))?;
+    }
+    let get = |k: &str| cfg.get(k).cloned().unwrap_or_default();
+    let num = |k: &str| get(k).parse::<u64>().unwrap_or(0);
+    let args = CalibrateArgs {
+        dir: tmp.clone(),
+        nominal_tool: Some(get("nominal_tool")),
+        nominal_module: None,
+        tool: None,
+        flange_pose: cfg.get("flange_pose").cloned(),
+        no_tip: get("no_tip") == "true",
+        method: MethodArgs {
+            method: get("method"),
+            weights: get("weights"),
+            seed: num("seed"),
+            population: num("population") as usize,
+            generations: num("generations") as usize,
+            runs: num("runs") as usize,
+            no_normalize: get("no_normalize") == "true",
+        },
+        json: true,
+        audit: super::session::AuditArgs::default(),
+    };
+    let outcome = run_session(&args, None);
+    let _ = std::fs::remove_dir_all(&tmp);
+    let s = outcome?;
+    let keys = ["tool_error", "observable", "stddev", "tooldata", "within_bounds", "change"];
+    let differences: Vec<String> = keys
+        .iter()
+        .filter(|k| s.json[**k] != recorded[**k])
+        .map(|k| format!("{k}: recorded {} vs replayed {}", recorded[*k], s.json[*k]))
+        .collect();
+    let identical = differences.is_empty();
+    if a.json {
+        let v = json!({"file": path, "identical": identical, "differences": differences, "replayed": {"tool_error": s.json["tool_error"], "tooldata": s.json["tooldata"]}});
+        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+    } else if identical {
+        println!(
+            "{path}: replayed from the recorded inputs and settings: identical result ({})",
+            s.json["tooldata"].as_str().unwrap_or("")
+        );
+    } else {
+        println!("{path}: the replayed result DIFFERS:");
+        for d in &differences {
+            println!("  {d}");
+        }
+    }
+    if identical {
+        Ok(Outcome::Success)
+    } else {
+        Err(Failure::Other(anyhow!("{path}: replay differs from the recording")))
+    }
+}
+
+fn export(a: &ExportArgs) -> Result<Outcome, Failure> {
+    let path = a.file.display().to_string();
+    let log = load(&a.file, false)?;
+    if !log.has_header {
+        return Err(Failure::Input(anyhow!("{path}: {}", log.stopped.clone().unwrap_or_default())));
+    }
+    std::fs::create_dir_all(&a.dir).input(|| format!("creating {}", a.dir.display()))?;
+    let mut written = Vec::new();
+    for att in &log.attachments {
+        let name = std::path::Path::new(&att.name)
+            .file_name()
+            .ok_or_else(|| Failure::Input(anyhow!("{path}: attachment without a file name")))?;
+        let out = a.dir.join(name);
+        write_atomic(&out, &att.data, a.force)?;
+        written.push(out);
+    }
+    if let Some(r) = last_result(&log) {
+        let out = a.dir.join("result.json");
+        write_atomic(
+            &out,
+            serde_json::to_string_pretty(&r).map_err(anyhow::Error::from)?.as_bytes(),
+            a.force,
+        )?;
+        written.push(out);
+    }
+    for w in &written {
+        println!("{}", w.display());
+    }
+    Ok(Outcome::Success)
+}
+
+fn recover(a: &RecoverArgs) -> Result<Outcome, Failure> {
+    use std::collections::BTreeMap;
+    let path = a.input.display().to_string();
+    let log = load(&a.input, false)?;
+    if !log.has_header {
+        return Err(Failure::Input(anyhow!(
+            "{path}: nothing recoverable: {}",
+            log.stopped.clone().unwrap_or_default()
+        )));
+    }
+    if a.output.exists() {
+        return Err(Failure::Input(anyhow!("{} exists; choose a new output file", a.output.display())));
+    }
+    let file = std::fs::File::create(&a.output).input(|| format!("creating {}", a.output.display()))?;
+    let err = |e: mcap::McapError| Failure::Other(anyhow!("writing {}: {e}", a.output.display()));
+    let mut w = mcap::WriteOptions::new()
+        .compression_threads(1)
+        .create(std::io::BufWriter::new(file))
+        .map_err(err)?;
+    let mut schema_ids = BTreeMap::new();
+    for (id, s) in &log.schemas {
+        schema_ids.insert(*id, w.add_schema(&s.name, &s.encoding, &s.data).map_err(err)?);
+    }
+    let mut channel_ids = BTreeMap::new();
+    for (id, c) in &log.channels {
+        let sid = schema_ids.get(&c.schema_id).copied().unwrap_or(0);
+        channel_ids
+            .insert(*id, w.add_channel(sid, &c.topic, &c.message_encoding, &BTreeMap::new()).map_err(err)?);
+    }
+    let mut kept = 0;
+    for m in &log.messages {
+        if let Some(cid) = channel_ids.get(&m.channel_id) {
+            let h = mcap::records::MessageHeader {
+                channel_id: *cid,
+                sequence: m.sequence,
+                log_time: m.log_time,
+                publish_time: m.log_time,
+            };
+            w.write_to_known_channel(&h, &m.data).map_err(err)?;
+            kept += 1;
+        }
+    }
+    for (name, md) in &log.metadata {
+        w.write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: md.clone() })
+            .map_err(err)?;
+    }
+    for att in &log.attachments {
+        w.attach(&mcap::Attachment {
+            log_time: att.log_time,
+            create_time: att.log_time,
+            name: att.name.clone(),
+            media_type: att.media_type.clone(),
+            data: att.data.as_slice().into(),
+        })
+        .map_err(err)?;
+    }
+    w.finish().map_err(err)?;
+    println!(
+        "recovered {kept} message(s), {} attachment(s), {} metadata record(s) from {path} into {}{}",
+        log.attachments.len(),
+        log.metadata.len(),
+        a.output.display(),
+        log.stopped.as_ref().map(|s| format!(" (reading stopped: {s})")).unwrap_or_default()
+    );
+    Ok(Outcome::Success)
+}

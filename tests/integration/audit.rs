@@ -1,0 +1,219 @@
+//! MCAP session audit (issue #6 acceptance): channel contents and schema
+//! validity, crash safety with `kill -9`-style aborts at every step followed
+//! by recover and verify, replay, hostile files, recording failures.
+
+use crate::cli::{fixture, temp_dir, toolcal};
+use base64::Engine as _;
+use std::path::{Path, PathBuf};
+use toolcal::audit::check::verify;
+use toolcal::audit::read_log;
+
+fn calibrate_into(dir: &Path, extra: &[&str]) -> (serde_json::Value, PathBuf) {
+    let mut args = vec![
+        "calibrate".to_string(),
+        fixture("virtual-cell"),
+        "--json".into(),
+        "--audit-dir".into(),
+        dir.display().to_string(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let out = toolcal().args(&args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let file = PathBuf::from(v["audit_file"].as_str().unwrap());
+    (v, file)
+}
+
+#[test]
+fn every_channel_is_recorded_and_valid() {
+    let dir = temp_dir("audit-channels");
+    let (result, file) = calibrate_into(&dir, &[]);
+    assert!(file.starts_with(&dir) && file.extension().unwrap() == "mcap");
+    let log = read_log(&std::fs::read(&file).unwrap(), true);
+    assert!(log.complete, "{:?}", log.stopped);
+    let v = verify(&log);
+    assert!(v.problems.is_empty(), "{:?}", v.problems);
+    assert!(v.steps_complete);
+    assert_eq!(v.attachments_ok, 5);
+    let topics: std::collections::BTreeSet<&str> = log.channels.values().map(|c| c.topic.as_str()).collect();
+    for t in [
+        "/tf",
+        "/robot/flange_pose",
+        "/robot/flange_pose_abb",
+        "/vision/flange_circle",
+        "/vision/flange_x_point",
+        "/vision/barrel_cylinder",
+        "/vision/tool_tip",
+        "/scene",
+        "/fit/flange_circle",
+        "/fit/barrel_cylinder",
+        "/calibration/result",
+        "/rapid/tooldata",
+        "/events",
+        "/log",
+    ] {
+        assert!(topics.contains(t), "missing {t}");
+    }
+    let schema_of = |topic: &str| {
+        let c = log.channels.values().find(|c| c.topic == topic).unwrap();
+        log.schemas[&c.schema_id].name.clone()
+    };
+    assert_eq!(schema_of("/tf"), "foxglove.FrameTransforms");
+    assert_eq!(schema_of("/vision/barrel_cylinder"), "foxglove.PointCloud");
+    assert_eq!(schema_of("/scene"), "foxglove.SceneUpdate");
+    assert_eq!(schema_of("/log"), "foxglove.Log");
+    // The barrel cloud holds the 549 input points, in metres.
+    let cloud = &log.json_on("/vision/barrel_cylinder")[0];
+    let bytes = base64::engine::general_purpose::STANDARD.decode(cloud["data"].as_str().unwrap()).unwrap();
+    assert_eq!(bytes.len(), 549 * 24);
+    // The recorded result is the printed one.
+    let rec = &log.json_on("/calibration/result")[0];
+    assert_eq!(rec["tooldata"], result["tooldata"]);
+    assert_eq!(rec["tool_error"], result["tool_error"]);
+    let stages: Vec<String> =
+        log.json_on("/rapid/tooldata").iter().map(|t| t["stage"].as_str().unwrap().to_string()).collect();
+    assert_eq!(stages, vec!["nominal", "calibrated"]);
+    // The frame tree links the base, the flange, the vision frame and both tools.
+    let tf = &log.json_on("/tf")[0]["transforms"];
+    let children: Vec<&str> =
+        tf.as_array().unwrap().iter().map(|t| t["child_frame_id"].as_str().unwrap()).collect();
+    for f in ["flange", "vision", "flange_measured", "tool_nominal", "tool_calibrated"] {
+        assert!(children.contains(&f), "{children:?}");
+    }
+    // Inputs are attached byte for byte.
+    let toml = log.attachments.iter().find(|a| a.name == "measurement.toml").unwrap();
+    assert_eq!(toml.data, std::fs::read(fixture("virtual-cell/measurement.toml")).unwrap());
+    assert!(log.metadata("configuration").unwrap().contains_key("nominal_tool"));
+    assert!(log.metadata("toolcal").unwrap().contains_key("version"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A process killed right after each step leaves a file from which every
+/// completed step can be read; `recover` makes it a valid file again.
+#[test]
+fn abort_at_every_step_then_recover_and_verify() {
+    let steps = ["session_started", "inputs_recorded", "fits_done", "calibrated"];
+    for (k, step) in steps.iter().enumerate() {
+        let dir = temp_dir(&format!("audit-abort-{k}"));
+        let out = toolcal()
+            .args(["calibrate", &fixture("virtual-cell"), "--audit-dir", dir.to_str().unwrap()])
+            .env("TOOLCAL_TEST_ABORT_AFTER", step)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "the process was expected to abort after {step}");
+        let file = std::fs::read_dir(&dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .find(|p| p.extension().is_some_and(|x| x == "mcap"))
+            .unwrap();
+        let log = read_log(&std::fs::read(&file).unwrap(), true);
+        assert!(!log.complete);
+        let v = verify(&log);
+        assert_eq!(v.steps, steps[..=k].to_vec(), "after aborting at {step}");
+        let verify_out = toolcal().args(["audit", "verify", file.to_str().unwrap()]).output().unwrap();
+        assert_eq!(verify_out.status.code(), Some(4));
+        assert!(String::from_utf8_lossy(&verify_out.stdout).contains(&format!("stopped after \"{step}\"")));
+        let recovered = dir.join("recovered.mcap");
+        let rec = toolcal()
+            .args(["audit", "recover", file.to_str().unwrap(), recovered.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(rec.status.success(), "{}", String::from_utf8_lossy(&rec.stderr));
+        let log2 = read_log(&std::fs::read(&recovered).unwrap(), true);
+        assert!(log2.complete, "{:?}", log2.stopped);
+        assert_eq!(log2.messages.len(), log.messages.len());
+        assert_eq!(verify(&log2).steps, steps[..=k].to_vec());
+        if k >= 1 {
+            assert_eq!(log2.attachments.len(), 5, "inputs survive once recorded");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
+
+#[test]
+fn replay_reproduces_the_result() {
+    let dir = temp_dir("audit-replay");
+    for extra in [
+        &[][..],
+        &["--method", "ga", "--population", "60", "--generations", "60", "--seed", "7"][..],
+        &["--method", "linear", "--no-tip"][..],
+    ] {
+        let (_, file) = calibrate_into(&dir, extra);
+        let out = toolcal().args(["audit", "replay", file.to_str().unwrap(), "--json"]).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{extra:?}: {}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["identical"], true);
+    }
+    // Tampering with a recorded input is caught by verify (digest) and by replay.
+    let (_, file) = calibrate_into(&dir, &[]);
+    let mut bytes = std::fs::read(&file).unwrap();
+    let needle = b"-1910.011583";
+    let at = bytes
+        .windows(needle.len())
+        .position(|w| w == needle)
+        .expect("attachment bytes are stored uncompressed");
+    bytes[at + 1] = b'2';
+    let tampered = dir.join("tampered.mcap");
+    std::fs::write(&tampered, &bytes).unwrap();
+    let v = toolcal().args(["audit", "verify", tampered.to_str().unwrap()]).output().unwrap();
+    assert_eq!(v.status.code(), Some(4));
+    let s = String::from_utf8_lossy(&v.stdout);
+    assert!(s.contains("CRC") || s.contains("crc") || s.contains("digest"), "{s}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn hostile_files_get_a_clear_report() {
+    let dir = temp_dir("audit-hostile");
+    let (_, file) = calibrate_into(&dir, &[]);
+    let good = std::fs::read(&file).unwrap();
+    let cases: Vec<(&str, Vec<u8>)> = vec![
+        ("empty", vec![]),
+        ("foreign", b"PK\x03\x04 this is a zip, not a session".to_vec()),
+        ("truncated", good[..good.len() / 3].to_vec()),
+        ("header only", good[..8].to_vec()),
+    ];
+    for (name, bytes) in cases {
+        let p = dir.join(format!("{}.mcap", name.replace(' ', "_")));
+        std::fs::write(&p, &bytes).unwrap();
+        for cmd in ["verify", "summary"] {
+            let out = toolcal().args(["audit", cmd, p.to_str().unwrap()]).output().unwrap();
+            let all =
+                format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+            assert!(!all.contains("panicked"), "{name} {cmd}: {all}");
+            if name != "truncated" {
+                assert_eq!(out.status.code(), Some(4), "{name} {cmd}: {all}");
+            }
+        }
+    }
+    // Random corruption anywhere never panics the reader.
+    for k in 0..200 {
+        let mut b = good.clone();
+        let i = (k * 7919) % b.len();
+        b[i] ^= 0x5a;
+        let log = read_log(&b, true);
+        let _ = verify(&log);
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn an_unwritable_audit_dir_stops_the_session() {
+    let dir = temp_dir("audit-unwritable");
+    let blocker = dir.join("not-a-dir");
+    std::fs::write(&blocker, b"x").unwrap();
+    let out = toolcal()
+        .args(["calibrate", &fixture("virtual-cell"), "--json", "--audit-dir", blocker.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(out.stdout.is_empty(), "no result without a session log");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cannot record the session"));
+    std::fs::remove_dir_all(&dir).ok();
+}
