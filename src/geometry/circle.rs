@@ -21,7 +21,7 @@
 
 use super::plane::fit_plane;
 use super::{
-    angular_coverage_deg, rejections, unit_warning, FitError, FitOptions, FitWarning, NoiseModel, Rejection,
+    angular_coverage_deg, finish_checks, rejections, FitError, FitOptions, FitWarning, NoiseModel, Rejection,
     Residuals,
 };
 use crate::math::{perpendicular_basis, Dir3, Matrix3, Point2, Point3, Real, Vector3};
@@ -626,28 +626,17 @@ fn finish_circle(
     let n_cov = tilt * cov.fixed_view::<2, 2>(3, 3) * tilt.transpose();
     let arc_deg = angular_coverage_deg(&mut angles);
     let radius_sd = cov[(5, 5)].max(0.0).sqrt();
-    if radius_sd > 0.1 * state.radius.abs() {
-        return Err(FitError::ArcTooShort {
-            model: "circle",
-            arc_deg,
-            radius_mm: state.radius,
-            radius_sd_mm: radius_sd,
-        });
-    }
-    if arc_deg < 180.0 {
-        warnings.push(FitWarning::ShortArc { arc_deg, radius_sd_mm: radius_sd });
-    }
-    if !rejected.is_empty() {
-        warnings.push(FitWarning::RejectedPoints { count: rejected.len() });
-    }
-    warnings.extend(unit_warning(state.radius));
     let residuals = Residuals::new(per_point, &keep);
-    if let NoiseModel::Sensor { sigma_mm } = options.fit.noise {
-        if residuals.rms > 3.0 * sigma_mm {
-            warnings
-                .push(FitWarning::ResidualAboveSensor { rms_mm: residuals.rms, sensor_sigma_mm: sigma_mm });
-        }
-    }
+    finish_checks(
+        "circle",
+        arc_deg,
+        state.radius,
+        radius_sd,
+        rejected.len(),
+        residuals.rms,
+        options.fit.noise,
+        &mut warnings,
+    )?;
     let m6: [[Real; 6]; 6] = std::array::from_fn(|i| std::array::from_fn(|j| cov[(i, j)]));
     Ok(CircleFit {
         center: state.center,

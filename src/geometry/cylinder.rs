@@ -25,12 +25,12 @@
 
 use super::circle::{fit_circle_2d, CircleMethod};
 use super::{
-    angular_coverage_deg, rejections, unit_warning, validate_points, FitError, FitOptions, FitWarning,
+    angular_coverage_deg, finish_checks, rejections, validate_points, FitError, FitOptions, FitWarning,
     NoiseModel, Rejection, Residuals,
 };
 use crate::math::{
-    centroid, matrix3_rows, perpendicular_basis, scatter, sorted_symmetric_eigen, Dir3, Iso3, Matrix3,
-    Point2, Point3, Real, Vector3,
+    centroid, matrix3_rows, perpendicular_basis, scatter, sorted_symmetric_eigen, Dir3, Iso3, Point2, Point3,
+    Real, Vector3,
 };
 use crate::optimize::ga::{self, GaResult, GaSettings};
 use crate::optimize::lm::{self, Problem, RobustLoss};
@@ -371,29 +371,17 @@ pub(crate) fn finish_cylinder(
     let arc_deg = angular_coverage_deg(&mut angles);
     let radius_sd = cov[(4, 4)].max(0.0).sqrt();
     let mut warnings: Vec<FitWarning> = dup.into_iter().collect();
-    if radius_sd > 0.1 * cyl.radius.abs() {
-        return Err(FitError::ArcTooShort {
-            model: "cylinder",
-            arc_deg,
-            radius_mm: cyl.radius,
-            radius_sd_mm: radius_sd,
-        });
-    }
-    if arc_deg < 180.0 {
-        warnings.push(FitWarning::ShortArc { arc_deg, radius_sd_mm: radius_sd });
-    }
-    if !rejected.is_empty() {
-        warnings.push(FitWarning::RejectedPoints { count: rejected.len() });
-    }
-    warnings.extend(unit_warning(cyl.radius));
     let residuals = Residuals::new(per_point, &keep);
-    if let NoiseModel::Sensor { sigma_mm } = noise {
-        if residuals.rms > 3.0 * sigma_mm {
-            warnings
-                .push(FitWarning::ResidualAboveSensor { rms_mm: residuals.rms, sensor_sigma_mm: sigma_mm });
-        }
-    }
-    let _: Matrix3 = dir_cov;
+    finish_checks(
+        "cylinder",
+        arc_deg,
+        cyl.radius,
+        radius_sd,
+        rejected.len(),
+        residuals.rms,
+        noise,
+        &mut warnings,
+    )?;
     Ok(CylinderFit {
         axis_point,
         axis_direction: w,

@@ -291,6 +291,41 @@ pub(crate) fn unit_warning(radius: Real) -> Option<FitWarning> {
     }
 }
 
+/// The checks every round fit ends with: refuse an arc so short that the
+/// radius 1σ exceeds 10% of the radius, and warn about short arcs,
+/// rejected points, suspicious units and residuals far above the sensor σ.
+///
+/// # Errors
+/// [`FitError::ArcTooShort`].
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn finish_checks(
+    model: &'static str,
+    arc_deg: Real,
+    radius: Real,
+    radius_sd: Real,
+    rejected: usize,
+    rms: Real,
+    noise: NoiseModel,
+    warnings: &mut Vec<FitWarning>,
+) -> Result<(), FitError> {
+    if radius_sd > 0.1 * radius.abs() {
+        return Err(FitError::ArcTooShort { model, arc_deg, radius_mm: radius, radius_sd_mm: radius_sd });
+    }
+    if arc_deg < 180.0 {
+        warnings.push(FitWarning::ShortArc { arc_deg, radius_sd_mm: radius_sd });
+    }
+    if rejected > 0 {
+        warnings.push(FitWarning::RejectedPoints { count: rejected });
+    }
+    warnings.extend(unit_warning(radius));
+    if let NoiseModel::Sensor { sigma_mm } = noise {
+        if rms > 3.0 * sigma_mm {
+            warnings.push(FitWarning::ResidualAboveSensor { rms_mm: rms, sensor_sigma_mm: sigma_mm });
+        }
+    }
+    Ok(())
+}
+
 /// Rejections from final residuals, weights and the robust scale.
 pub(crate) fn rejections(
     residuals: &[Real],
