@@ -14,6 +14,7 @@
 //! * [`pointset`] — digitizer export parsing (`&str` in, points out).
 //! * [`rapid`] — RAPID literals and records (`tooldata`, `robtarget`, …) with
 //!   precision-aware output.
+//! * [`rws`] — Robot Web Services wire formats and Digest authentication.
 //! * [`calibration`] — the tool-calibration engine: frames from features,
 //!   `Δg` identification (LM, the thesis' linear and GA formulations),
 //!   observability, uncertainty; multi-pose TCP, registration, self-calibration rank.
@@ -36,3 +37,4 @@ pub mod math;
 pub mod optimize;
 pub mod pointset;
 pub mod rapid;
+pub mod rws;

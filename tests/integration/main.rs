@@ -18,5 +18,6 @@ mod crlb;
 mod fits;
 mod fixtures;
 mod rapid;
+mod rws;
 mod thesis;
 mod util;
