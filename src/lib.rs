@@ -14,7 +14,10 @@
 //! * [`pointset`] — digitizer export parsing (`&str` in, points out).
 //! * [`rapid`] — RAPID literals and records (`tooldata`, `robtarget`, …) with
 //!   precision-aware output.
-//! * [`rws`] — Robot Web Services wire formats and Digest authentication.
+//! * [`rws`] — Robot Web Services: wire formats and Digest (pure), the async
+//!   client (shell).
+//! * [`virtual_controller`] — an RWS 1.0 IRC5 simulator: pure state machine
+//!   and an axum shell.
 //! * [`calibration`] — the tool-calibration engine: frames from features,
 //!   `Δg` identification (LM, the thesis' linear and GA formulations),
 //!   observability, uncertainty; multi-pose TCP, registration, self-calibration rank.
@@ -38,3 +41,4 @@ pub mod optimize;
 pub mod pointset;
 pub mod rapid;
 pub mod rws;
+pub mod virtual_controller;

@@ -4,6 +4,7 @@
 
 mod audit;
 mod calibrate;
+mod controller;
 mod fit;
 mod rapid;
 pub(crate) mod session;
@@ -34,6 +35,10 @@ enum Command {
     /// RAPID module tools.
     #[command(subcommand)]
     Rapid(rapid::RapidCommand),
+    /// Run the virtual IRC5 (RWS 1.0) until interrupted; prints its base URL.
+    VirtualController(controller::VcArgs),
+    /// Read the flange pose (tool0, Base) from a controller.
+    Pose(controller::PoseArgs),
     /// Session audit logs (MCAP).
     #[command(subcommand)]
     Audit(audit::AuditCommand),
@@ -102,6 +107,8 @@ pub(crate) fn main() -> ExitCode {
         Command::Analyze(Analyze::SelfCalibration(args)) => calibrate::run_selfcal(&args),
         Command::Export(args) => rapid::run_export(&args),
         Command::Audit(cmd) => audit::run(&cmd),
+        Command::VirtualController(args) => controller::run_vc(&args),
+        Command::Pose(args) => controller::run_pose(&args),
         Command::Rapid(cmd) => rapid::run_rapid(&cmd),
     };
     match result {

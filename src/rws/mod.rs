@@ -5,7 +5,8 @@
 //!   values, panel and execution state, mastership).
 //! * [`digest`] (pure) — HTTP Digest (MD5, `qop=auth`) as the IRC5 uses it.
 //!
-//! The async client and the virtual controller build on these (issue #5).
+//! * [`client`] (I/O shell) — the async client over reqwest.
 
+pub mod client;
 pub mod digest;
 pub mod wire;

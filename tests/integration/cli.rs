@@ -403,3 +403,38 @@ fn rapid_check_and_nominal_from_module() {
     assert_eq!(missing.status.code(), Some(4));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("tNope"));
 }
+
+#[test]
+fn virtual_controller_and_pose_commands() {
+    use std::io::BufRead as _;
+    let mut vc = toolcal()
+        .args(["virtual-controller"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(vc.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let url = line.trim().to_string();
+    assert!(url.starts_with("http://127.0.0.1:"), "{url}");
+    let out = toolcal().args(["pose", "--controller", &url, "--json"]).output().unwrap();
+    let ok = out.status.success();
+    let bad = toolcal()
+        .args(["pose", "--controller", &url, "--rws-json"])
+        .env("TOOLCAL_RWS_PASSWORD", "not-the-password")
+        .output()
+        .unwrap();
+    vc.kill().ok();
+    vc.wait().ok();
+    assert!(ok, "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(
+        (v["x"].as_f64().unwrap() - 1150.8).abs() < 1e-3 && (v["ey"].as_f64().unwrap() - 90.0).abs() < 1e-4,
+        "{v}"
+    );
+    assert_eq!(bad.status.code(), Some(4));
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("refused the credentials") && !err.contains("not-the-password"), "{err}");
+    let remote = toolcal().args(["virtual-controller", "--listen", "0.0.0.0:0"]).output().unwrap();
+    assert_eq!(remote.status.code(), Some(2));
+}

@@ -19,5 +19,6 @@ mod fits;
 mod fixtures;
 mod rapid;
 mod rws;
+mod rws_client;
 mod thesis;
 mod util;

@@ -1,0 +1,116 @@
+//! `toolcal virtual-controller` and `toolcal pose --controller URL`.
+
+use super::{Failure, Outcome};
+use anyhow::anyhow;
+use clap::Args;
+use serde_json::json;
+use std::time::Duration;
+use toolcal::rws::client::{Credentials, Format, RwsClient};
+use toolcal::rws::wire::Coordinate;
+use toolcal::virtual_controller::{Controller, ServerConfig, DEFAULT_MODULES};
+
+#[derive(Debug, Args)]
+pub(crate) struct VcArgs {
+    /// Address to listen on (loopback unless --allow-remote).
+    #[arg(long, default_value = "127.0.0.1:0")]
+    listen: String,
+    /// Accept a non-loopback --listen address.
+    #[arg(long)]
+    allow_remote: bool,
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime, Failure> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| Failure::Other(anyhow!(e)))
+}
+
+/// Credentials from the environment (`TOOLCAL_RWS_USER`, `TOOLCAL_RWS_PASSWORD`),
+/// else ABB's documented default user. Never from the command line.
+pub(crate) fn credentials() -> Credentials {
+    let d = Credentials::default();
+    Credentials {
+        user: std::env::var("TOOLCAL_RWS_USER").unwrap_or(d.user),
+        password: std::env::var("TOOLCAL_RWS_PASSWORD").unwrap_or(d.password),
+    }
+}
+
+pub(crate) fn run_vc(args: &VcArgs) -> Result<Outcome, Failure> {
+    let addr: std::net::SocketAddr = args
+        .listen
+        .parse()
+        .map_err(|_| Failure::Usage(anyhow!("--listen {:?} is not an address:port", args.listen)))?;
+    if !addr.ip().is_loopback() && !args.allow_remote {
+        return Err(Failure::Usage(anyhow!(
+            "--listen {addr} is not a loopback address; pass --allow-remote to serve other hosts"
+        )));
+    }
+    let controller =
+        Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).map_err(|e| Failure::Other(anyhow!(e)))?;
+    let rt = runtime()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(addr)
+            .await
+            .map_err(|e| Failure::Other(anyhow!("binding {addr}: {e}")))?;
+        let local = listener.local_addr().map_err(|e| Failure::Other(anyhow!(e)))?;
+        println!("http://{local}");
+        eprintln!("virtual IRC5 (RWS 1.0) at http://{local}; user \"Default User\"; Ctrl-C stops it");
+        let shutdown = async {
+            let _ = tokio::signal::ctrl_c().await;
+        };
+        toolcal::virtual_controller::server::run(listener, controller, ServerConfig::default(), shutdown)
+            .await
+            .map_err(|e| Failure::Other(anyhow!(e)))
+    })?;
+    Ok(Outcome::Success)
+}
+
+#[derive(Debug, Args)]
+pub(crate) struct PoseArgs {
+    /// Controller base URL, e.g. http://192.168.125.1 (credentials from
+    /// TOOLCAL_RWS_USER / TOOLCAL_RWS_PASSWORD, default ABB's default user).
+    #[arg(long)]
+    controller: String,
+    /// Mechanical unit.
+    #[arg(long, default_value = "ROB_1")]
+    mechunit: String,
+    /// Use ?json=1 instead of XHTML.
+    #[arg(long)]
+    rws_json: bool,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+pub(crate) fn run_pose(args: &PoseArgs) -> Result<Outcome, Failure> {
+    let format = if args.rws_json { Format::Json } else { Format::Xhtml };
+    let client = RwsClient::new(&args.controller, credentials(), format, Duration::from_secs(5))
+        .map_err(|e| Failure::Other(anyhow!(e)))?;
+    let rt = runtime()?;
+    let r = rt.block_on(async {
+        let r = client.robtarget(&args.mechunit, "tool0", "wobj0", Coordinate::Base).await;
+        let _ = client.logout().await;
+        r
+    });
+    let r = r.map_err(|e| Failure::Input(anyhow!(e)))?;
+    let e = r.euler();
+    if args.json {
+        let v = json!({
+            "controller": args.controller, "mechunit": args.mechunit, "tool": "tool0", "wobj": "wobj0", "coordinate": "Base",
+            "x": e.xyz_mm[0], "y": e.xyz_mm[1], "z": e.xyz_mm[2], "ez": e.ezyx_deg[0], "ey": e.ezyx_deg[1], "ex": e.ezyx_deg[2],
+            "quaternion": r.quaternion, "conf": r.conf,
+        });
+        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+    } else {
+        println!("flange pose of {} (tool0, wobj0, Base) from {}", args.mechunit, args.controller);
+        println!("  X {:.3} Y {:.3} Z {:.3} mm", e.xyz_mm[0], e.xyz_mm[1], e.xyz_mm[2]);
+        println!("  EZ {:.4} EY {:.4} EX {:.4} deg", e.ezyx_deg[0], e.ezyx_deg[1], e.ezyx_deg[2]);
+        println!(
+            "  q [{:.7}, {:.7}, {:.7}, {:.7}]",
+            r.quaternion[0], r.quaternion[1], r.quaternion[2], r.quaternion[3]
+        );
+    }
+    Ok(Outcome::Success)
+}

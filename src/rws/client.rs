@@ -1,0 +1,449 @@
+//! The async RWS 1.0 client (I/O shell over reqwest).
+//!
+//! One `reqwest::Client` with a cookie store (it keeps `-http-session-` and
+//! `ABBCX`), connections kept alive, requests serialised by the caller.
+//! Authentication: send; on 401 answer the Digest challenge once and resend;
+//! the session cookies then carry later requests; a later 401 (a controller
+//! restart) repeats the handshake once. Idempotent GETs retry transport
+//! failures twice with backoff; writes are never retried blindly.
+//! Credentials never appear in errors, logs or `Debug` output.
+
+use super::digest;
+use super::wire::{self, Body, Coordinate, Item, JointTarget, Mastership, RobTarget, WireError};
+use std::time::Duration;
+
+/// User and password (from the environment or a config file, never the
+/// command line). `Debug` prints the user only.
+#[derive(Clone)]
+pub struct Credentials {
+    /// User.
+    pub user: String,
+    /// Password.
+    pub password: String,
+}
+
+impl std::fmt::Debug for Credentials {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Credentials").field("user", &self.user).field("password", &"<redacted>").finish()
+    }
+}
+
+impl Default for Credentials {
+    /// ABB's documented default user (rws.md §2.1).
+    fn default() -> Self {
+        Self { user: "Default User".into(), password: "robotics".into() }
+    }
+}
+
+/// Errors of the client: transport, HTTP and controller apart.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RwsError {
+    /// The connection failed or timed out.
+    #[error("{method} {path}: transport error: {message}")]
+    Transport {
+        /// Method.
+        method: &'static str,
+        /// Path (no credentials ever appear in paths).
+        path: String,
+        /// What failed.
+        message: String,
+    },
+    /// Authentication was refused.
+    #[error("{path}: the controller refused the credentials of user {user:?} (HTTP {status})")]
+    Auth {
+        /// Path.
+        path: String,
+        /// User name.
+        user: String,
+        /// HTTP status.
+        status: u16,
+    },
+    /// The controller refused with a return code.
+    #[error("{path}: HTTP {http_status}, controller code {code} {}: {message}", name.unwrap_or("(unknown code)"))]
+    Controller {
+        /// Path.
+        path: String,
+        /// HTTP status.
+        http_status: u16,
+        /// Return code.
+        code: i64,
+        /// Symbolic name.
+        name: Option<&'static str>,
+        /// The controller's message.
+        message: String,
+    },
+    /// An HTTP error without a readable status body (e.g. 503 session cap).
+    #[error("{path}: HTTP {status}{}", if *status == 503 { " (the controller has no free session: log out other clients)" } else { "" })]
+    Http {
+        /// Path.
+        path: String,
+        /// Status.
+        status: u16,
+    },
+    /// The answer could not be read.
+    #[error("{path}: {source}")]
+    Wire {
+        /// Path.
+        path: String,
+        /// Why.
+        source: WireError,
+    },
+}
+
+/// Body format requested.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// XHTML (RWS default).
+    Xhtml,
+    /// `?json=1`.
+    Json,
+}
+
+/// The client.
+pub struct RwsClient {
+    http: reqwest::Client,
+    base: String,
+    credentials: Credentials,
+    format: Format,
+    challenge: tokio::sync::Mutex<Option<(digest::Challenge, u32)>>,
+}
+
+impl std::fmt::Debug for RwsClient {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RwsClient")
+            .field("base", &self.base)
+            .field("user", &self.credentials.user)
+            .finish_non_exhaustive()
+    }
+}
+
+struct Answer {
+    status: u16,
+    content_type: String,
+    body: String,
+}
+
+impl RwsClient {
+    /// A client for `base_url` (e.g. `http://192.168.125.1`).
+    ///
+    /// # Errors
+    /// The HTTP client cannot be built.
+    pub fn new(
+        base_url: &str,
+        credentials: Credentials,
+        format: Format,
+        timeout: Duration,
+    ) -> Result<Self, RwsError> {
+        let http = reqwest::Client::builder()
+            .cookie_store(true)
+            .timeout(timeout)
+            .pool_max_idle_per_host(1)
+            .build()
+            .map_err(|e| RwsError::Transport {
+                method: "-",
+                path: base_url.into(),
+                message: e.to_string(),
+            })?;
+        Ok(Self {
+            http,
+            base: base_url.trim_end_matches('/').to_string(),
+            credentials,
+            format,
+            challenge: tokio::sync::Mutex::new(None),
+        })
+    }
+
+    fn with_format(&self, path: &str) -> String {
+        match self.format {
+            Format::Xhtml => path.to_string(),
+            Format::Json => format!("{path}{}json=1", if path.contains('?') { '&' } else { '?' }),
+        }
+    }
+
+    async fn send_once(
+        &self,
+        method: &'static str,
+        uri: &str,
+        form: Option<&str>,
+        auth: Option<String>,
+    ) -> Result<Answer, reqwest::Error> {
+        let url = format!("{}{uri}", self.base);
+        let mut rb = match method {
+            "POST" => self.http.post(&url),
+            _ => self.http.get(&url),
+        };
+        if let Some(a) = auth {
+            rb = rb.header(reqwest::header::AUTHORIZATION, a);
+        }
+        if let Some(f) = form {
+            rb = rb
+                .header(reqwest::header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+                .body(f.to_string());
+        }
+        let r = rb.send().await?;
+        let status = r.status().as_u16();
+        let content_type = r
+            .headers()
+            .get(reqwest::header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_string();
+        let www = r
+            .headers()
+            .get(reqwest::header::WWW_AUTHENTICATE)
+            .and_then(|v| v.to_str().ok())
+            .map(String::from);
+        let body = r.text().await?;
+        if status == 401 {
+            if let Some(w) = www {
+                if let Ok(c) = digest::parse_challenge(&w) {
+                    *self.challenge.lock().await = Some((c, 0));
+                }
+            }
+        }
+        Ok(Answer { status, content_type, body })
+    }
+
+    async fn authorization(&self, method: &str, uri: &str) -> Option<String> {
+        let mut g = self.challenge.lock().await;
+        let (c, nc) = g.as_mut()?;
+        *nc += 1;
+        let cnonce = format!("{:016x}", rand::random::<u64>());
+        Some(digest::authorization(
+            c,
+            &self.credentials.user,
+            &self.credentials.password,
+            method,
+            uri,
+            *nc,
+            &cnonce,
+        ))
+    }
+
+    async fn send(&self, method: &'static str, path: &str, form: Option<&str>) -> Result<Answer, RwsError> {
+        let uri = self.with_format(path);
+        let transport = |e: reqwest::Error| RwsError::Transport {
+            method,
+            path: path.to_string(),
+            message: e.without_url().to_string(),
+        };
+        let retries = if method == "GET" { 2 } else { 0 };
+        let mut attempt = 0;
+        loop {
+            let first = self.send_once(method, &uri, form, None).await;
+            let answer = match first {
+                Ok(a) if a.status == 401 => {
+                    let auth = self.authorization(method, &uri).await;
+                    let a = self.send_once(method, &uri, form, auth).await.map_err(transport)?;
+                    if a.status == 401 {
+                        return Err(RwsError::Auth {
+                            path: path.to_string(),
+                            user: self.credentials.user.clone(),
+                            status: 401,
+                        });
+                    }
+                    Ok(a)
+                }
+                other => other,
+            };
+            match answer {
+                Ok(a) => return Ok(a),
+                Err(e) if attempt < retries => {
+                    attempt += 1;
+                    tracing::warn!(path, attempt, "RWS GET failed ({}); retrying", e.without_url());
+                    tokio::time::sleep(Duration::from_millis(50 << attempt)).await;
+                }
+                Err(e) => return Err(transport(e)),
+            }
+        }
+    }
+
+    fn parse(&self, path: &str, a: &Answer) -> Result<Option<Body>, RwsError> {
+        if a.body.trim().is_empty() {
+            return Ok(None);
+        }
+        let body = if a.content_type.starts_with("application/json") {
+            wire::parse_json(&a.body)
+        } else {
+            wire::parse_xhtml(&a.body)
+        };
+        match body {
+            Ok(b) => Ok(Some(b)),
+            Err(e) if a.status < 400 => Err(RwsError::Wire { path: path.into(), source: e }),
+            Err(_) => Ok(None),
+        }
+    }
+
+    fn check(&self, path: &str, a: &Answer) -> Result<Option<Vec<Item>>, RwsError> {
+        let body = self.parse(path, a)?;
+        if a.status >= 400 {
+            return Err(match body {
+                Some(Body::Status(s)) => RwsError::Controller {
+                    path: path.into(),
+                    http_status: a.status,
+                    code: s.code,
+                    name: s.name(),
+                    message: s.message,
+                },
+                _ => RwsError::Http { path: path.into(), status: a.status },
+            });
+        }
+        Ok(match body {
+            Some(Body::State(items)) => Some(items),
+            _ => None,
+        })
+    }
+
+    async fn get_items(&self, path: &str) -> Result<Vec<Item>, RwsError> {
+        let a = self.send("GET", path, None).await?;
+        self.check(path, &a)?.ok_or(RwsError::Wire { path: path.into(), source: WireError::Empty })
+    }
+
+    async fn post(&self, path: &str, form: &str) -> Result<(), RwsError> {
+        let a = self.send("POST", path, Some(form)).await?;
+        self.check(path, &a).map(|_| ())
+    }
+
+    /// `GET /rw/motionsystem/mechunits/{mechunit}/robtarget?tool=…&wobj=…&coordinate=…`
+    ///
+    /// # Errors
+    /// Transport, authentication, controller refusal, unreadable answer.
+    pub async fn robtarget(
+        &self,
+        mechunit: &str,
+        tool: &str,
+        wobj: &str,
+        coordinate: Coordinate,
+    ) -> Result<RobTarget, RwsError> {
+        let path = wire::robtarget_path(mechunit, tool, wobj, coordinate);
+        let items = self.get_items(&path).await?;
+        RobTarget::from_items(&items).map_err(|source| RwsError::Wire { path, source })
+    }
+
+    /// `GET /rw/motionsystem/mechunits/{mechunit}/jointtarget`
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn jointtarget(&self, mechunit: &str) -> Result<JointTarget, RwsError> {
+        let path = wire::jointtarget_path(mechunit);
+        let items = self.get_items(&path).await?;
+        JointTarget::from_items(&items).map_err(|source| RwsError::Wire { path, source })
+    }
+
+    /// `GET /rw/system`: the controller's identity fields.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn system(&self) -> Result<Item, RwsError> {
+        let items = self.get_items("/rw/system").await?;
+        items.into_iter().find(|i| i.class == "sys-system-li").ok_or(RwsError::Wire {
+            path: "/rw/system".into(),
+            source: WireError::MissingItem { class: "sys-system-li" },
+        })
+    }
+
+    /// `GET /rw/panel/opmode` → `AUTO`, `MANR`, …
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn opmode(&self) -> Result<String, RwsError> {
+        let items = self.get_items("/rw/panel/opmode").await?;
+        wire::op_mode(&items).map_err(|source| RwsError::Wire { path: "/rw/panel/opmode".into(), source })
+    }
+
+    /// `GET /rw/panel/ctrlstate` → `motoron`, …
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn ctrlstate(&self) -> Result<String, RwsError> {
+        let items = self.get_items("/rw/panel/ctrlstate").await?;
+        wire::ctrl_state(&items)
+            .map_err(|source| RwsError::Wire { path: "/rw/panel/ctrlstate".into(), source })
+    }
+
+    /// `GET /rw/rapid/execution` → `running` or `stopped`.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn execution(&self) -> Result<String, RwsError> {
+        let items = self.get_items("/rw/rapid/execution").await?;
+        wire::exec_state(&items)
+            .map_err(|source| RwsError::Wire { path: "/rw/rapid/execution".into(), source })
+    }
+
+    /// `GET /rw/rapid/symbol/data/RAPID/{task}[/{module}]/{symbol}`: the value as a RAPID literal.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`]; an unknown symbol is a controller error.
+    pub async fn symbol_value(
+        &self,
+        task: &str,
+        module: Option<&str>,
+        symbol: &str,
+    ) -> Result<String, RwsError> {
+        let path = wire::symbol_path(task, module, symbol);
+        let items = self.get_items(&path).await?;
+        wire::symbol_value(&items).map_err(|source| RwsError::Wire { path, source })
+    }
+
+    /// `POST …/{symbol}?action=set`, `value=<literal>`. Never retried.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn set_symbol(
+        &self,
+        task: &str,
+        module: Option<&str>,
+        symbol: &str,
+        literal: &str,
+    ) -> Result<(), RwsError> {
+        let path = format!("{}?action=set", wire::symbol_path(task, module, symbol));
+        self.post(&path, &wire::set_value_form(literal)).await
+    }
+
+    /// `GET /rw/mastership/{domain}`.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn mastership(&self, domain: &str) -> Result<Mastership, RwsError> {
+        let path = format!("/rw/mastership/{}", wire::encode(domain));
+        let items = self.get_items(&path).await?;
+        wire::mastership(&items).map_err(|source| RwsError::Wire { path, source })
+    }
+
+    /// Run `f` while holding mastership of `domain`; mastership is released
+    /// on every path, success or error, and a release failure is reported
+    /// only when `f` succeeded.
+    ///
+    /// # Errors
+    /// The request, `f`, or the release.
+    pub async fn with_mastership<T, F, Fut>(&self, domain: &str, f: F) -> Result<T, RwsError>
+    where
+        F: FnOnce() -> Fut,
+        Fut: std::future::Future<Output = Result<T, RwsError>>,
+    {
+        let d = wire::encode(domain);
+        self.post(&format!("/rw/mastership/{d}?action=request"), "").await?;
+        let result = f().await;
+        let released = self.post(&format!("/rw/mastership/{d}?action=release"), "").await;
+        match (result, released) {
+            (Ok(v), Ok(())) => Ok(v),
+            (Ok(_), Err(e)) => Err(e),
+            (Err(e), _) => Err(e),
+        }
+    }
+
+    /// `GET /logout`: frees the controller session.
+    ///
+    /// # Errors
+    /// Transport failures.
+    pub async fn logout(&self) -> Result<(), RwsError> {
+        let a = self.send("GET", "/logout", None).await?;
+        if a.status >= 400 {
+            return Err(RwsError::Http { path: "/logout".into(), status: a.status });
+        }
+        *self.challenge.lock().await = None;
+        Ok(())
+    }
+}

@@ -1,0 +1,660 @@
+//! The virtual IRC5's state machine: requests in, responses out.
+//!
+//! Pure: no sockets, no clocks. Authentication and sessions are decided by
+//! the server shell (`server.rs`), which hands over the session id; this
+//! module owns the simulated cell (flange pose, joints, tools), the RAPID
+//! task with its modules and symbols, mastership per domain, the panel and
+//! execution state, and renders answers in RWS 1.0 XHTML or `?json=1` JSON.
+//!
+//! Rendering is hand-written strings in the documented shapes (rws.md §1.1,
+//! §1.2, §14 item 12) and never uses the client's parser or serializer, so a
+//! bug cannot pass both.
+
+use crate::math::{AbbQuaternion, Iso3, PoseXyzEulerDeg};
+use crate::rapid::module::{parse_module, DeclKind, Module};
+use crate::rapid::number::format_sig;
+use crate::rapid::{Record, ToolData};
+use std::collections::BTreeMap;
+
+/// One rendered `<li>`: class, title, `(span class, text)` fields.
+type LiItem<'a> = (&'a str, &'a str, Vec<(&'a str, String)>);
+
+/// A session id assigned by the server.
+pub type SessionId = u64;
+
+/// HTTP method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    /// GET.
+    Get,
+    /// POST.
+    Post,
+    /// PUT.
+    Put,
+    /// DELETE.
+    Delete,
+}
+
+/// A request after authentication.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Request {
+    /// Method.
+    pub method: Method,
+    /// Percent-decoded path (no query).
+    pub path: String,
+    /// Decoded query parameters in order.
+    pub query: Vec<(String, String)>,
+    /// Decoded form fields of the body.
+    pub form: Vec<(String, String)>,
+    /// The authenticated session.
+    pub session: SessionId,
+}
+
+impl Request {
+    fn query(&self, k: &str) -> Option<&str> {
+        self.query.iter().find(|(a, _)| a == k).map(|(_, v)| v.as_str())
+    }
+    fn form(&self, k: &str) -> Option<&str> {
+        self.form.iter().find(|(a, _)| a == k).map(|(_, v)| v.as_str())
+    }
+    fn json(&self) -> bool {
+        self.query("json") == Some("1")
+    }
+}
+
+/// A response.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Response {
+    /// HTTP status.
+    pub status: u16,
+    /// Content type (`application/json` exactly for JSON).
+    pub content_type: &'static str,
+    /// Body (empty for 204).
+    pub body: String,
+}
+
+/// Operating mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OpMode {
+    /// Automatic.
+    Auto,
+    /// Manual reduced speed.
+    Manr,
+}
+
+/// Who holds a mastership domain.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Holder {
+    /// A remote (RWS) session.
+    Session(SessionId),
+    /// The FlexPendant (local).
+    Pendant,
+}
+
+/// One data symbol of a task.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Symbol {
+    module: String,
+    name: String,
+    type_name: String,
+    kind: DeclKind,
+    /// Current value as a RAPID literal.
+    value: String,
+}
+
+/// The simulated controller.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    /// `base_from_flange` (tool0 in the base frame).
+    pub base_from_flange: Iso3,
+    /// Joint angles, degrees.
+    pub joints_deg: [f64; 6],
+    /// Operating mode.
+    pub opmode: OpMode,
+    /// Motors on.
+    pub motors_on: bool,
+    /// RAPID running.
+    pub running: bool,
+    /// Mastership per domain (`rapid`, `motion`, `cfg`).
+    pub mastership: BTreeMap<String, Holder>,
+    /// Sessions holding RMMP (manual mode write privilege).
+    pub rmmp: Vec<SessionId>,
+    system_name: String,
+    modules: BTreeMap<String, Module>,
+    symbols: Vec<Symbol>,
+}
+
+/// Controller return codes used here (rws.md §10.3).
+pub mod code {
+    /// Generic failure / not found.
+    pub const FAIL: i64 = -1073414146;
+    /// Invalid argument.
+    pub const INVALIDARG: i64 = -1073445879;
+    /// Mastership held by another client.
+    pub const RESOURCE_HELD: i64 = -1073445862;
+    /// Rejected (no RMMP).
+    pub const REJECT: i64 = -1073445881;
+    /// Unknown symbol.
+    pub const NO_SUCH_SYMBOL: i64 = -1073442816;
+    /// Resource not held.
+    pub const RESOURCE_NOT_HELD: i64 = -1073445880;
+    /// Unknown mechanical unit.
+    pub const NO_SUCH_MECHUNIT: i64 = -1073436668;
+    /// Tool error.
+    pub const TOOL_ERROR: i64 = -1073436672;
+}
+
+const SYSTEM_MODULE: &str = "MODULE BASE(SYSMODULE)\n  PERS tooldata tool0:=[TRUE,[[0,0,0],[1,0,0,0]],[0.001,[0,0,0.001],[1,0,0,0],0,0,0]];\n  PERS wobjdata wobj0:=[FALSE,TRUE,\"\",[[0,0,0],[1,0,0,0]],[[0,0,0],[1,0,0,0]]];\n  PERS loaddata load0:=[0.001,[0,0,0.001],[1,0,0,0],0,0,0];\nENDMODULE\n";
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+fn json_escape(s: &str) -> String {
+    serde_json::to_string(s).expect("strings serialise")
+}
+
+/// Numbers as the controller prints them (~7 significant digits, rws.md §1.3).
+fn num(x: f64) -> String {
+    format_sig(x, 7)
+}
+
+impl Controller {
+    /// An IRB4400 cell at the thesis' measurement pose (Appendix D), AUTO,
+    /// motors on, RAPID stopped, with `modules` loaded into `T_ROB1`.
+    ///
+    /// # Errors
+    /// A module that does not parse (the message names it).
+    pub fn new(system_name: &str, modules: &[&str]) -> Result<Self, String> {
+        let mut c = Self {
+            base_from_flange: PoseXyzEulerDeg { xyz_mm: [1150.8, 28.7, 1324.9], ezyx_deg: [0.0, 90.0, 0.0] }
+                .to_iso(),
+            joints_deg: [0.0, 0.0, 0.0, 0.0, 90.0, 0.0],
+            opmode: OpMode::Auto,
+            motors_on: true,
+            running: false,
+            mastership: BTreeMap::new(),
+            rmmp: Vec::new(),
+            system_name: system_name.into(),
+            modules: BTreeMap::new(),
+            symbols: Vec::new(),
+        };
+        c.load_module(SYSTEM_MODULE)?;
+        for m in modules {
+            c.load_module(m)?;
+        }
+        Ok(c)
+    }
+
+    /// Parse and load a module (replacing one of the same name).
+    ///
+    /// # Errors
+    /// RAPID syntax errors, with line and column.
+    pub fn load_module(&mut self, text: &str) -> Result<String, String> {
+        let m = parse_module(text).map_err(|e| format!("module does not parse: {e}"))?;
+        let name = m.name.clone();
+        self.symbols.retain(|s| !s.module.eq_ignore_ascii_case(&name));
+        for d in &m.declarations {
+            let value = d.value_span.map(|(s, e)| text[s..e].to_string()).unwrap_or_default();
+            self.symbols.push(Symbol {
+                module: name.clone(),
+                name: d.name.clone(),
+                type_name: d.type_name.to_ascii_lowercase(),
+                kind: d.kind,
+                value,
+            });
+        }
+        self.modules.insert(name.to_ascii_uppercase(), m);
+        Ok(name)
+    }
+
+    /// The current value of a symbol (for tests and the cell service).
+    #[must_use]
+    pub fn symbol(&self, name: &str) -> Option<&str> {
+        self.symbols.iter().find(|s| s.name.eq_ignore_ascii_case(name)).map(|s| s.value.as_str())
+    }
+
+    /// A session ended (logout or expiry): it loses mastership and RMMP.
+    pub fn end_session(&mut self, session: SessionId) {
+        self.mastership.retain(|_, h| *h != Holder::Session(session));
+        self.rmmp.retain(|s| *s != session);
+    }
+
+    /// Handle one authenticated request.
+    pub fn handle(&mut self, req: &Request) -> Response {
+        let parts: Vec<&str> = req.path.trim_end_matches('/').split('/').filter(|p| !p.is_empty()).collect();
+        let action = req.query("action");
+        match (req.method, parts.as_slice(), action) {
+            (Method::Get, ["rw", "system"], None) => self.system(req),
+            (Method::Get, ["rw", "panel", "ctrlstate"], None) => {
+                let s = if self.motors_on { "motoron" } else { "motoroff" };
+                self.state(req, "panel", &[("pnl-ctrlstate", "ctrlstate", vec![("ctrlstate", s.into())])])
+            }
+            (Method::Get, ["rw", "panel", "opmode"], None) => {
+                let m = match self.opmode {
+                    OpMode::Auto => "AUTO",
+                    OpMode::Manr => "MANR",
+                };
+                self.state(req, "panel", &[("pnl-opmode", "opmode", vec![("opmode", m.into())])])
+            }
+            (Method::Get, ["rw", "rapid", "execution"], None) => {
+                let s = if self.running { "running" } else { "stopped" };
+                self.state(
+                    req,
+                    "rapid",
+                    &[(
+                        "rap-execution",
+                        "execution",
+                        vec![("ctrlexecstate", s.into()), ("cycle", "forever".into())],
+                    )],
+                )
+            }
+            (Method::Get, ["rw", "motionsystem", "mechunits", unit, "robtarget"], None) => {
+                self.robtarget(req, unit)
+            }
+            (Method::Get, ["rw", "motionsystem", "mechunits", unit, "jointtarget"], None) => {
+                self.jointtarget(req, unit)
+            }
+            (Method::Get, ["rw", "mastership", domain], None) => self.mastership_state(req, domain),
+            (Method::Post, ["rw", "mastership", domain], Some(a @ ("request" | "release"))) => {
+                self.mastership_action(req, domain, a)
+            }
+            (m, ["rw", "rapid", "symbol", "data", "RAPID", rest @ ..], a) => {
+                self.symbol_data(req, m, rest, a)
+            }
+            _ => self.error(
+                req,
+                404,
+                code::FAIL,
+                &format!("rws_resource.cpp[101] resource {} not found", req.path),
+            ),
+        }
+    }
+
+    fn render(&self, req: &Request, title: &str, items: &[LiItem<'_>]) -> String {
+        if req.json() {
+            let mut s = format!(
+                "{{\"_links\":{{\"base\":{{\"href\":\"/rw/{}/\"}}}},\"_embedded\":{{\"_state\":[",
+                title
+            );
+            for (k, (class, t, fields)) in items.iter().enumerate() {
+                if k > 0 {
+                    s.push(',');
+                }
+                s.push_str(&format!("{{\"_type\":{},\"_title\":{}", json_escape(class), json_escape(t)));
+                for (f, v) in fields {
+                    s.push_str(&format!(",{}:{}", json_escape(f), json_escape(v)));
+                    // JSON clients read external axes without the underscore (rws.md §1.2).
+                    if let Some(x) = f.strip_prefix("eax_") {
+                        if *class == "ms-robtargets" {
+                            s.push_str(&format!(",\"eax{x}\":{}", json_escape(v)));
+                        }
+                    }
+                }
+                s.push('}');
+            }
+            s.push_str("]}}");
+            s
+        } else {
+            let mut s = format!(
+                "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<html xmlns=\"http://www.w3.org/1999/xhtml\">\n<head><title>{title}</title><base href=\"/rw/{title}/\"/></head>\n<body>\n<div class=\"state\">\n<a href=\"{}\" rel=\"self\"></a>\n<ul>\n",
+                xml_escape(&req.path)
+            );
+            for (class, t, fields) in items {
+                s.push_str(&format!("<li class=\"{}\" title=\"{}\">", xml_escape(class), xml_escape(t)));
+                for (f, v) in fields {
+                    s.push_str(&format!("<span class=\"{}\">{}</span>", xml_escape(f), xml_escape(v)));
+                }
+                s.push_str("</li>\n");
+            }
+            s.push_str("</ul>\n</div>\n</body>\n</html>\n");
+            s
+        }
+    }
+
+    fn state(&self, req: &Request, title: &str, items: &[LiItem<'_>]) -> Response {
+        Response { status: 200, content_type: self.ctype(req), body: self.render(req, title, items) }
+    }
+
+    fn ctype(&self, req: &Request) -> &'static str {
+        if req.json() {
+            "application/json"
+        } else {
+            "application/xhtml+xml;charset=utf-8"
+        }
+    }
+
+    fn no_content(&self, req: &Request) -> Response {
+        Response { status: 204, content_type: self.ctype(req), body: String::new() }
+    }
+
+    /// An error body (`div.status` or `_embedded.status`, rws.md §10.1).
+    #[must_use]
+    pub fn error(&self, req: &Request, status: u16, code: i64, msg: &str) -> Response {
+        let msg = format!("{msg} code:{code} icode:-1");
+        let body = if req.json() {
+            format!("{{\"_links\":{{\"base\":{{\"href\":\"\"}}}},\"_embedded\":{{\"status\":{{\"code\":{code},\"msg\":{}}}}}}}", json_escape(&msg))
+        } else {
+            format!(
+                "<html xmlns=\"http://www.w3.org/1999/xhtml\"><head><title>rw</title><base href=\"\"/></head><body><div class=\"status\"><span class=\"code\">{code}</span><span class=\"msg\">{}</span></div></body></html>",
+                xml_escape(&msg)
+            )
+        };
+        Response { status, content_type: self.ctype(req), body }
+    }
+
+    fn system(&self, req: &Request) -> Response {
+        self.state(
+            req,
+            "system",
+            &[(
+                "sys-system-li",
+                "system",
+                vec![
+                    ("major", "6".into()),
+                    ("minor", "15".into()),
+                    ("build", "0".into()),
+                    ("name", self.system_name.clone()),
+                    ("rwversion", "6.15.0".into()),
+                    ("rwversionname", "6.15.00.00 (toolcal virtual controller)".into()),
+                    ("sysid", "{toolcal-vc}".into()),
+                ],
+            )],
+        )
+    }
+
+    fn tool(&self, name: &str) -> Option<ToolData> {
+        let s =
+            self.symbols.iter().find(|s| s.name.eq_ignore_ascii_case(name) && s.type_name == "tooldata")?;
+        ToolData::parse(&s.value).ok()
+    }
+
+    fn robtarget(&self, req: &Request, unit: &str) -> Response {
+        if unit != "ROB_1" {
+            return self.error(
+                req,
+                400,
+                code::NO_SUCH_MECHUNIT,
+                &format!("rws_motion.cpp[88] no mechanical unit {unit}"),
+            );
+        }
+        let tool = req.query("tool").unwrap_or("tool0");
+        let Some(t) = self.tool(tool) else {
+            return self.error(
+                req,
+                400,
+                code::TOOL_ERROR,
+                &format!("rws_motion.cpp[95] unknown tool {tool}"),
+            );
+        };
+        if let Some(w) = req.query("wobj") {
+            if !w.eq_ignore_ascii_case("wobj0") {
+                return self.error(
+                    req,
+                    400,
+                    code::INVALIDARG,
+                    &format!("rws_motion.cpp[99] unknown wobj {w}"),
+                );
+            }
+        }
+        // wobj0 is the world frame and world = base in this cell.
+        let pose = match req.query("coordinate").unwrap_or("Base") {
+            "Base" | "Word" | "Wobj" => match t.tframe.to_iso() {
+                Some(tf) => self.base_from_flange * tf,
+                None => {
+                    return self.error(
+                        req,
+                        400,
+                        code::TOOL_ERROR,
+                        "rws_motion.cpp[104] tool orientation unusable",
+                    )
+                }
+            },
+            "Tool" => Iso3::identity(),
+            other => {
+                return self.error(
+                    req,
+                    400,
+                    code::INVALIDARG,
+                    &format!("rws_motion.cpp[110] invalid coordinate {other}"),
+                )
+            }
+        };
+        let q = AbbQuaternion::from_unit_quat(&pose.rotation).0;
+        let p = pose.translation.vector;
+        let mut fields: Vec<(&str, String)> = vec![("x", num(p.x)), ("y", num(p.y)), ("z", num(p.z))];
+        for (k, n) in ["q1", "q2", "q3", "q4"].iter().enumerate() {
+            fields.push((n, num(q[k])));
+        }
+        for n in ["cf1", "cf4", "cf6", "cfx"] {
+            fields.push((n, "0".into()));
+        }
+        for n in ["eax_a", "eax_b", "eax_c", "eax_d", "eax_e", "eax_f"] {
+            fields.push((n, "9E+09".into()));
+        }
+        self.state(req, "motionsystem", &[("ms-robtargets", "ROB_1", fields)])
+    }
+
+    fn jointtarget(&self, req: &Request, unit: &str) -> Response {
+        if unit != "ROB_1" {
+            return self.error(
+                req,
+                400,
+                code::NO_SUCH_MECHUNIT,
+                &format!("rws_motion.cpp[88] no mechanical unit {unit}"),
+            );
+        }
+        let mut fields: Vec<(&str, String)> = Vec::new();
+        for (k, n) in ["rax_1", "rax_2", "rax_3", "rax_4", "rax_5", "rax_6"].iter().enumerate() {
+            fields.push((n, num(self.joints_deg[k])));
+        }
+        for n in ["eax_a", "eax_b", "eax_c", "eax_d", "eax_e", "eax_f"] {
+            fields.push((n, "9E+09".into()));
+        }
+        self.state(req, "motionsystem", &[("ms-jointtarget", "ROB_1", fields)])
+    }
+
+    fn domain_ok(domain: &str) -> bool {
+        matches!(domain, "rapid" | "motion" | "cfg")
+    }
+
+    fn mastership_state(&self, req: &Request, domain: &str) -> Response {
+        if !Self::domain_ok(domain) {
+            return self.error(req, 404, code::FAIL, &format!("rws_mastership.cpp[40] no domain {domain}"));
+        }
+        let (m, me) = match self.mastership.get(domain) {
+            None => ("nomaster", false),
+            Some(Holder::Pendant) => ("local", false),
+            Some(Holder::Session(s)) => ("remote", *s == req.session),
+        };
+        self.state(
+            req,
+            "mastership",
+            &[(
+                "msh-resource",
+                domain,
+                vec![
+                    ("uid", "1".into()),
+                    ("location", String::new()),
+                    ("alias", String::new()),
+                    ("application", "RobAPI2-Client".into()),
+                    ("mastership", m.into()),
+                    ("mastershipheldbyme", if me { "TRUE" } else { "FALSE" }.into()),
+                ],
+            )],
+        )
+    }
+
+    fn mastership_action(&mut self, req: &Request, domain: &str, action: &str) -> Response {
+        if !Self::domain_ok(domain) {
+            return self.error(req, 404, code::FAIL, &format!("rws_mastership.cpp[40] no domain {domain}"));
+        }
+        let me = Holder::Session(req.session);
+        match (action, self.mastership.get(domain).copied()) {
+            ("request", Some(h)) if h != me => self.error(
+                req,
+                403,
+                code::RESOURCE_HELD,
+                "rws_mastership.cpp[77] mastership held by another client",
+            ),
+            ("request", _) if self.opmode == OpMode::Manr && !self.rmmp.contains(&req.session) => {
+                self.error(req, 403, code::REJECT, "rws_mastership.cpp[81] manual mode: request RMMP first")
+            }
+            ("request", _) => {
+                self.mastership.insert(domain.into(), me);
+                self.no_content(req)
+            }
+            ("release", Some(h)) if h == me => {
+                self.mastership.remove(domain);
+                self.no_content(req)
+            }
+            _ => self.error(req, 400, code::RESOURCE_NOT_HELD, "rws_mastership.cpp[95] mastership not held"),
+        }
+    }
+
+    fn find_symbol(&self, path: &[&str]) -> Option<usize> {
+        // [task, symbol] or [task, module, symbol]; an optional ";value" suffix.
+        let strip = |s: &str| s.split(';').next().unwrap_or("").to_string();
+        let (task, module, name) = match path {
+            [t, s] => (strip(t), None, strip(s)),
+            [t, m, s] => (strip(t), Some(strip(m)), strip(s)),
+            _ => return None,
+        };
+        if !task.eq_ignore_ascii_case("T_ROB1") {
+            return None;
+        }
+        self.symbols.iter().position(|s| {
+            s.name.eq_ignore_ascii_case(&name)
+                && module.as_deref().is_none_or(|m| s.module.eq_ignore_ascii_case(m))
+        })
+    }
+
+    fn symbol_data(
+        &mut self,
+        req: &Request,
+        method: Method,
+        path: &[&str],
+        action: Option<&str>,
+    ) -> Response {
+        let Some(i) = self.find_symbol(path) else {
+            return self.error(
+                req,
+                404,
+                code::NO_SUCH_SYMBOL,
+                &format!("rws_resource_rapid_symbol_data.cpp[210] no symbol {}", path.join("/")),
+            );
+        };
+        match (method, action) {
+            (Method::Get, None) => {
+                let s = &self.symbols[i];
+                let title = format!("RAPID/T_ROB1/{}/{}", s.module, s.name);
+                self.state(req, "rapid", &[("rap-data", &title, vec![("value", s.value.clone())])])
+            }
+            (Method::Post, Some("set")) => self.set_symbol(req, i),
+            _ => self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                "rws_resource_rapid_symbol_data.cpp[300] unsupported action",
+            ),
+        }
+    }
+
+    fn set_symbol(&mut self, req: &Request, i: usize) -> Response {
+        let Some(value) = req.form("value") else {
+            return self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                "rws_resource_rapid_symbol_data.cpp[534] no value",
+            );
+        };
+        let s = &self.symbols[i];
+        if s.kind == DeclKind::Const || s.module.eq_ignore_ascii_case("BASE") {
+            return self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                &format!("rws_resource_rapid_symbol_data.cpp[540] {} is read-only", s.name),
+            );
+        }
+        // Mastership: implicit in AUTO when free (rws.md §4.5); refused when held by another.
+        match self.mastership.get("rapid") {
+            Some(h) if *h != Holder::Session(req.session) => {
+                return self.error(
+                    req,
+                    403,
+                    code::RESOURCE_HELD,
+                    "rws_resource_rapid_symbol_data.cpp[534] mastership held by another client",
+                )
+            }
+            _ => {}
+        }
+        if self.opmode == OpMode::Manr && !self.rmmp.contains(&req.session) {
+            return self.error(
+                req,
+                403,
+                code::REJECT,
+                "rws_resource_rapid_symbol_data.cpp[536] manual mode without RMMP",
+            );
+        }
+        let ok = match s.type_name.as_str() {
+            "tooldata" => ToolData::parse(value).is_ok(),
+            "num" | "dnum" => crate::rapid::parse_value(value)
+                .is_ok_and(|v| matches!(v.kind, crate::rapid::ValueKind::Num(_))),
+            "bool" => crate::rapid::parse_value(value)
+                .is_ok_and(|v| matches!(v.kind, crate::rapid::ValueKind::Bool(_))),
+            "string" => crate::rapid::parse_value(value)
+                .is_ok_and(|v| matches!(v.kind, crate::rapid::ValueKind::Str(_))),
+            _ => crate::rapid::parse_value(value).is_ok(),
+        };
+        if !ok {
+            return self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                &format!("rws_resource_rapid_symbol_data.cpp[560] {value:?} is not a valid {}", s.type_name),
+            );
+        }
+        self.symbols[i].value = value.to_string();
+        self.no_content(req)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn get(c: &mut Controller, path: &str, query: &[(&str, &str)], session: SessionId) -> Response {
+        c.handle(&Request {
+            method: Method::Get,
+            path: path.into(),
+            query: query.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect(),
+            form: vec![],
+            session,
+        })
+    }
+
+    #[test]
+    fn robtarget_of_tool0_is_appendix_d() {
+        let mut c = Controller::new("IRB4400", &[]).unwrap();
+        let r = get(
+            &mut c,
+            "/rw/motionsystem/mechunits/ROB_1/robtarget",
+            &[("tool", "tool0"), ("wobj", "wobj0"), ("coordinate", "Base")],
+            1,
+        );
+        assert_eq!(r.status, 200);
+        assert!(
+            r.body.contains("<span class=\"x\">1150.8</span>")
+                && r.body.contains("<span class=\"q1\">0.7071068</span>"),
+            "{}",
+            r.body
+        );
+        let r = get(&mut c, "/rw/motionsystem/mechunits/ROB_1/robtarget", &[("coordinate", "World")], 1);
+        assert_eq!(r.status, 400, "RW 6.16 answers World with 400");
+        let r = get(&mut c, "/rw/motionsystem/mechunits/ROB_1/robtarget", &[("json", "1")], 1);
+        assert_eq!(r.content_type, "application/json");
+        assert!(r.body.contains("\"eax_a\":\"9E+09\"") && r.body.contains("\"eaxa\":\"9E+09\""));
+    }
+}

@@ -1,0 +1,17 @@
+//! The virtual controller: an RWS 1.0 IRC5 simulator ("virtual controller"
+//! is ABB's term) for tests, demos and integrators.
+//!
+//! * [`controller`] (pure) — the simulated cell and RAPID task, request →
+//!   response, rendered in the documented XHTML and JSON shapes.
+//! * [`server`] (I/O shell) — axum, Digest authentication, session cookies,
+//!   the session cap, logout.
+
+pub mod controller;
+pub mod server;
+
+pub use controller::Controller;
+pub use server::{Handle, ServerConfig};
+
+/// The robot-side RAPID modules of `rapid/`, loaded into `T_ROB1` by default.
+pub const DEFAULT_MODULES: [&str; 2] =
+    [include_str!("../../rapid/TcToolData.mod"), include_str!("../../rapid/TcExchange.mod")];

@@ -1,0 +1,309 @@
+//! The virtual controller's HTTP shell: Digest authentication with the
+//! IRC5's realm, the two session cookies, a session cap answered with 503,
+//! `/logout`; everything else goes to the pure [`Controller`].
+//!
+//! Entry point takes a built listener and a shutdown future, so tests bind
+//! `127.0.0.1:0` and need no sleeps (house style, after mini-redis).
+//! The controller state sits behind a `std::sync::Mutex` that is never held
+//! across an `.await`.
+
+use super::controller::{Controller, Method, Request, Response, SessionId};
+use crate::rws::digest;
+use axum::body::{Body, Bytes};
+use axum::http::{header, HeaderMap, HeaderValue, Method as HttpMethod, StatusCode, Uri};
+use axum::response::IntoResponse;
+use axum::Router;
+use std::collections::{HashMap, HashSet};
+use std::future::Future;
+use std::sync::{Arc, Mutex};
+
+/// Server settings.
+#[derive(Clone)]
+pub struct ServerConfig {
+    /// User name (ABB default: `Default User`).
+    pub user: String,
+    /// Password (ABB default: `robotics`). Never logged.
+    pub password: String,
+    /// Digest realm of an IRC5.
+    pub realm: String,
+    /// Digest opaque value.
+    pub opaque: String,
+    /// Maximum concurrent sessions (about 70 on RW6).
+    pub max_sessions: usize,
+}
+
+impl std::fmt::Debug for ServerConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ServerConfig")
+            .field("user", &self.user)
+            .field("password", &"<redacted>")
+            .field("realm", &self.realm)
+            .field("max_sessions", &self.max_sessions)
+            .finish()
+    }
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            user: "Default User".into(),
+            password: "robotics".into(),
+            realm: "validusers@robapi.abb".into(),
+            opaque: "799d5".into(),
+            max_sessions: 70,
+        }
+    }
+}
+
+struct Shared {
+    controller: Controller,
+    config: ServerConfig,
+    /// `-http-session-` value → (session id, ABBCX value).
+    sessions: HashMap<String, (SessionId, String)>,
+    nonces: HashSet<String>,
+    next: u64,
+}
+
+type State = Arc<Mutex<Shared>>;
+
+fn cookies(headers: &HeaderMap) -> HashMap<String, String> {
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|kv| kv.trim().split_once('=').map(|(k, v)| (k.to_string(), v.to_string())))
+        .collect()
+}
+
+fn percent_decode(s: &str) -> String {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        if b[i] == b'%' && i + 2 < b.len() {
+            if let (Some(h), Some(l)) = (
+                b.get(i + 1).and_then(|c| (*c as char).to_digit(16)),
+                b.get(i + 2).and_then(|c| (*c as char).to_digit(16)),
+            ) {
+                out.push((h * 16 + l) as u8);
+                i += 3;
+                continue;
+            }
+        }
+        out.push(b[i]);
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+fn challenge(s: &mut Shared) -> axum::response::Response {
+    s.next += 1;
+    let nonce = base64::Engine::encode(
+        &base64::engine::general_purpose::STANDARD,
+        format!("{:016x}:{}:{:x}:{}", rand::random::<u64>(), s.config.realm, s.next, 0),
+    );
+    s.nonces.insert(nonce.clone());
+    let h = format!(
+        "Digest realm=\"{}\", domain=\"/\", qop=\"auth\", nonce=\"{nonce}\", opaque=\"{}\", algorithm=\"MD5\", stale=\"FALSE\"",
+        s.config.realm, s.config.opaque
+    );
+    let mut r = (StatusCode::UNAUTHORIZED, "<html><body><div class=\"status\"><span class=\"code\">-1073445873</span><span class=\"msg\">not logged on</span></div></body></html>").into_response();
+    r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_str(&h).expect("ascii header"));
+    r
+}
+
+/// Check a Digest `Authorization` header against an issued nonce.
+fn digest_ok(s: &Shared, auth: &str, method: &str, uri: &str) -> bool {
+    let Some(p) = digest::parse_authorization(auth) else { return false };
+    let get = |k: &str| p.get(k).map(String::as_str).unwrap_or("");
+    if get("username") != s.config.user
+        || get("realm") != s.config.realm
+        || !s.nonces.contains(get("nonce"))
+        || get("uri") != uri
+    {
+        return false;
+    }
+    let Ok(nc) = u32::from_str_radix(get("nc"), 16) else { return false };
+    let want = digest::expected_response(
+        &s.config.user,
+        &s.config.realm,
+        &s.config.password,
+        method,
+        uri,
+        get("nonce"),
+        nc,
+        get("cnonce"),
+    );
+    want == get("response")
+}
+
+async fn handle(
+    axum::extract::State(state): axum::extract::State<State>,
+    method: HttpMethod,
+    uri: Uri,
+    headers: HeaderMap,
+    body: Bytes,
+) -> axum::response::Response {
+    let path_and_query =
+        uri.path_and_query().map(|p| p.as_str().to_string()).unwrap_or_else(|| uri.path().to_string());
+    let mut s = match state.lock() {
+        Ok(g) => g,
+        Err(p) => p.into_inner(),
+    };
+    let c = cookies(&headers);
+    let mut new_cookies: Option<(String, String)> = None;
+    let session = match (c.get("-http-session-"), c.get("ABBCX")) {
+        (Some(sid), Some(abbcx)) if s.sessions.get(sid).is_some_and(|(_, a)| a == abbcx) => s.sessions[sid].0,
+        _ => {
+            let auth = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).unwrap_or("");
+            if !digest_ok(&s, auth, method.as_str(), &path_and_query) {
+                return challenge(&mut s);
+            }
+            if s.sessions.len() >= s.config.max_sessions {
+                return (StatusCode::SERVICE_UNAVAILABLE, "too many sessions").into_response();
+            }
+            s.next += 1;
+            let id = s.next;
+            let sid =
+                format!("{id}::http.session::{:016x}{:016x}", rand::random::<u64>(), rand::random::<u64>());
+            let abbcx = (id % 100).to_string();
+            s.sessions.insert(sid.clone(), (id, abbcx.clone()));
+            new_cookies = Some((sid, abbcx));
+            id
+        }
+    };
+    let mut response = if uri.path() == "/logout" {
+        s.controller.end_session(session);
+        s.sessions.retain(|_, (id, _)| *id != session);
+        Response {
+            status: 200,
+            content_type: "application/xhtml+xml;charset=utf-8",
+            body: "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<html xmlns=\"http://www.w3.org/1999/xhtml\"><head><title>logout</title></head><body><div class=\"state\"></div></body></html>\n".into(),
+        }
+    } else {
+        let method = match method {
+            HttpMethod::GET => Method::Get,
+            HttpMethod::POST => Method::Post,
+            HttpMethod::PUT => Method::Put,
+            HttpMethod::DELETE => Method::Delete,
+            _ => return (StatusCode::METHOD_NOT_ALLOWED, "").into_response(),
+        };
+        let query: Vec<(String, String)> = form_urlencoded::parse(uri.query().unwrap_or("").as_bytes())
+            .map(|(a, b)| (a.into_owned(), b.into_owned()))
+            .collect();
+        let form: Vec<(String, String)> =
+            form_urlencoded::parse(&body).map(|(a, b)| (a.into_owned(), b.into_owned())).collect();
+        let req = Request { method, path: percent_decode(uri.path()), query, form, session };
+        s.controller.handle(&req)
+    };
+    drop(s);
+    if response.status == 204 {
+        response.body.clear();
+    }
+    let mut r = (
+        StatusCode::from_u16(response.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR),
+        Body::from(response.body),
+    )
+        .into_response();
+    r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static(response.content_type));
+    if let Some((sid, abbcx)) = new_cookies {
+        for c in [format!("-http-session-={sid}; Path=/; httponly"), format!("ABBCX={abbcx}; Path=/")] {
+            if let Ok(v) = HeaderValue::from_str(&c) {
+                r.headers_mut().append(header::SET_COOKIE, v);
+            }
+        }
+    }
+    r
+}
+
+/// Serve until `shutdown` completes.
+///
+/// # Errors
+/// The listener fails.
+pub async fn run(
+    listener: tokio::net::TcpListener,
+    controller: Controller,
+    config: ServerConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let state: State = Arc::new(Mutex::new(Shared {
+        controller,
+        config,
+        sessions: HashMap::new(),
+        nonces: HashSet::new(),
+        next: 0,
+    }));
+    let app = Router::new().fallback(handle).with_state(state);
+    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+}
+
+/// A running virtual controller handle for tests and the demo: its base URL
+/// and a way to reach into the simulated cell (e.g. to let the "FlexPendant"
+/// take mastership).
+pub struct Handle {
+    /// `http://127.0.0.1:PORT`.
+    pub base_url: String,
+    state: State,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<std::io::Result<()>>>,
+}
+
+impl std::fmt::Debug for Handle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Handle").field("base_url", &self.base_url).finish_non_exhaustive()
+    }
+}
+
+impl Handle {
+    /// Start on `127.0.0.1:0`.
+    ///
+    /// # Errors
+    /// Binding fails.
+    pub async fn start(controller: Controller, config: ServerConfig) -> std::io::Result<Self> {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let base_url = format!("http://{}", listener.local_addr()?);
+        let state: State = Arc::new(Mutex::new(Shared {
+            controller,
+            config,
+            sessions: HashMap::new(),
+            nonces: HashSet::new(),
+            next: 0,
+        }));
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let app = Router::new().fallback(handle).with_state(state.clone());
+        let task = tokio::spawn(async move {
+            axum::serve(listener, app)
+                .with_graceful_shutdown(async {
+                    let _ = rx.await;
+                })
+                .await
+        });
+        Ok(Self { base_url, state, stop: Some(tx), task: Some(task) })
+    }
+
+    /// Run `f` on the simulated controller (no `.await` inside).
+    pub fn with_controller<T>(&self, f: impl FnOnce(&mut Controller) -> T) -> T {
+        let mut g = match self.state.lock() {
+            Ok(g) => g,
+            Err(p) => p.into_inner(),
+        };
+        f(&mut g.controller)
+    }
+
+    /// Number of open sessions.
+    #[must_use]
+    pub fn sessions(&self) -> usize {
+        self.state.lock().map(|g| g.sessions.len()).unwrap_or(0)
+    }
+
+    /// Stop and wait for the server.
+    pub async fn stop(mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        if let Some(t) = self.task.take() {
+            let _ = t.await;
+        }
+    }
+}

@@ -1,0 +1,197 @@
+//! The RWS client against the virtual controller on port 0 (issue #5):
+//! XHTML and JSON, authentication, sessions, mastership, refusals; plus raw
+//! HTTP checks of the virtual controller's wire format.
+
+use std::time::Duration;
+use toolcal::rws::client::{Credentials, Format, RwsClient, RwsError};
+use toolcal::rws::wire::Coordinate;
+use toolcal::virtual_controller::controller::{Holder, OpMode};
+use toolcal::virtual_controller::{Controller, Handle, ServerConfig, DEFAULT_MODULES};
+
+async fn start(config: ServerConfig) -> Handle {
+    Handle::start(Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).unwrap(), config).await.unwrap()
+}
+
+fn client(h: &Handle, format: Format, password: &str) -> RwsClient {
+    let creds = Credentials { user: "Default User".into(), password: password.into() };
+    RwsClient::new(&h.base_url, creds, format, Duration::from_secs(5)).unwrap()
+}
+
+#[tokio::test]
+async fn flange_pose_in_xhtml_and_json() {
+    let h = start(ServerConfig::default()).await;
+    for f in [Format::Xhtml, Format::Json] {
+        let c = client(&h, f, "robotics");
+        let r = c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await.unwrap();
+        let e = r.euler();
+        assert!((e.xyz_mm[0] - 1150.8).abs() < 1e-3 && (e.xyz_mm[2] - 1324.9).abs() < 1e-3, "{e:?}");
+        assert!((e.ezyx_deg[1] - 90.0).abs() < 1e-4, "{e:?}");
+        // The calibrated tool's TCP, through the same resource.
+        let t = c.robtarget("ROB_1", "tRivetGun", "wobj0", Coordinate::World).await.unwrap();
+        assert!((t.position_mm[0] - (1150.8 + 370.5)).abs() < 1e-3, "{t:?}");
+        let j = c.jointtarget("ROB_1").await.unwrap();
+        assert_eq!(j.robax_deg[4], 90.0);
+        assert_eq!(c.opmode().await.unwrap(), "AUTO");
+        assert_eq!(c.ctrlstate().await.unwrap(), "motoron");
+        assert_eq!(c.execution().await.unwrap(), "stopped");
+        assert_eq!(c.system().await.unwrap().field("name"), Some("IRB4400-toolcal"));
+        c.logout().await.unwrap();
+    }
+    assert_eq!(h.sessions(), 0, "logout frees the sessions");
+    h.stop().await;
+}
+
+#[tokio::test]
+async fn symbols_read_write_and_refusals() {
+    let h = start(ServerConfig::default()).await;
+    let c = client(&h, Format::Json, "robotics");
+    let v = c.symbol_value("T_ROB1", Some("TcToolData"), "tRivetGun").await.unwrap();
+    assert_eq!(v, "[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]");
+    let new = "[TRUE,[[-0.600342,-0.677263,370.94],[0.999953,-0.00974629,-5.75518E-05,-5.60944E-07]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
+    c.with_mastership("rapid", || c.set_symbol("T_ROB1", Some("TcToolData"), "tRivetGun", new))
+        .await
+        .unwrap();
+    assert_eq!(c.symbol_value("T_ROB1", None, "tRivetGun").await.unwrap(), new, "read-back, module omitted");
+    assert!(!c.mastership("rapid").await.unwrap().held_by_me, "released");
+    // A value of the wrong type, a CONST, an unknown symbol.
+    let e = c.set_symbol("T_ROB1", None, "tRivetGun", "[TRUE,[[0,0]]]").await.unwrap_err();
+    assert!(
+        matches!(e, RwsError::Controller { http_status: 400, name: Some("SYS_CTRL_E_INVALIDARG"), .. }),
+        "{e}"
+    );
+    let e = c.set_symbol("T_ROB1", Some("TcExchange"), "tcTimeout", "1").await.unwrap_err();
+    assert!(matches!(e, RwsError::Controller { http_status: 400, .. }), "{e}");
+    let e = c.symbol_value("T_ROB1", None, "tNope").await.unwrap_err();
+    assert!(
+        matches!(e, RwsError::Controller { http_status: 404, name: Some("SYS_CTRL_E_NO_SUCH_SYMBOL"), .. }),
+        "{e}"
+    );
+    h.stop().await;
+}
+
+#[tokio::test]
+async fn mastership_held_and_manual_mode() {
+    let h = start(ServerConfig::default()).await;
+    let c = client(&h, Format::Xhtml, "robotics");
+    h.with_controller(|vc| vc.mastership.insert("rapid".into(), Holder::Pendant));
+    let e = c.set_symbol("T_ROB1", None, "tcRequest", "5").await.unwrap_err();
+    assert!(
+        matches!(e, RwsError::Controller { http_status: 403, name: Some("SYS_CTRL_E_RESOURCE_HELD"), .. }),
+        "{e}"
+    );
+    let e = c.with_mastership("rapid", || async { Ok(()) }).await.unwrap_err();
+    assert!(matches!(e, RwsError::Controller { http_status: 403, .. }));
+    assert_eq!(c.mastership("rapid").await.unwrap().mastership, "local");
+    h.with_controller(|vc| {
+        vc.mastership.clear();
+        vc.opmode = OpMode::Manr;
+    });
+    let e = c.set_symbol("T_ROB1", None, "tcRequest", "5").await.unwrap_err();
+    assert!(
+        matches!(e, RwsError::Controller { http_status: 403, name: Some("SYS_CTRL_E_REJECT"), .. }),
+        "{e}"
+    );
+    // Mastership is released on the error path of the guarded closure.
+    h.with_controller(|vc| vc.opmode = OpMode::Auto);
+    let r: Result<(), RwsError> =
+        c.with_mastership("rapid", || async { Err(RwsError::Http { path: "/x".into(), status: 500 }) }).await;
+    assert!(r.is_err());
+    assert_eq!(h.with_controller(|vc| vc.mastership.get("rapid").copied()), None);
+    h.stop().await;
+}
+
+#[tokio::test]
+async fn authentication_and_session_cap() {
+    let h = start(ServerConfig { max_sessions: 2, ..ServerConfig::default() }).await;
+    let bad = client(&h, Format::Xhtml, "wrong-password-123");
+    let e = bad.opmode().await.unwrap_err();
+    assert!(matches!(e, RwsError::Auth { status: 401, .. }), "{e}");
+    assert!(!format!("{e} {e:?} {bad:?}").contains("wrong-password-123"), "credentials never appear");
+    let a = client(&h, Format::Xhtml, "robotics");
+    let b = client(&h, Format::Xhtml, "robotics");
+    a.opmode().await.unwrap();
+    b.opmode().await.unwrap();
+    let third = client(&h, Format::Xhtml, "robotics");
+    let e = third.opmode().await.unwrap_err();
+    assert!(matches!(e, RwsError::Http { status: 503, .. }), "{e}");
+    a.logout().await.unwrap();
+    third.opmode().await.unwrap();
+    h.stop().await;
+}
+
+/// The virtual controller's wire format, checked without the client.
+#[tokio::test]
+async fn raw_http_wire_format() {
+    let h = start(ServerConfig::default()).await;
+    let http = reqwest::Client::builder().cookie_store(true).build().unwrap();
+    let url = format!("{}/rw/panel/opmode?json=1", h.base_url);
+    let r = http.get(&url).send().await.unwrap();
+    assert_eq!(r.status(), 401);
+    let www = r.headers()["www-authenticate"].to_str().unwrap().to_string();
+    for want in [
+        "Digest realm=\"validusers@robapi.abb\"",
+        "qop=\"auth\"",
+        "algorithm=\"MD5\"",
+        "opaque=\"799d5\"",
+        "nonce=\"",
+    ] {
+        assert!(www.contains(want), "{www}");
+    }
+    let ch = toolcal::rws::digest::parse_challenge(&www).unwrap();
+    let auth = toolcal::rws::digest::authorization(
+        &ch,
+        "Default User",
+        "robotics",
+        "GET",
+        "/rw/panel/opmode?json=1",
+        1,
+        "0a4f113b",
+    );
+    let r = http.get(&url).header("authorization", auth).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "application/json");
+    let cookies: Vec<String> =
+        r.headers().get_all("set-cookie").iter().map(|v| v.to_str().unwrap().to_string()).collect();
+    assert!(
+        cookies.iter().any(|c| c.starts_with("-http-session-=") && c.contains("::http.session::")),
+        "{cookies:?}"
+    );
+    assert!(cookies.iter().any(|c| c.starts_with("ABBCX=")), "{cookies:?}");
+    let v: serde_json::Value = serde_json::from_str(&r.text().await.unwrap()).unwrap();
+    assert_eq!(v["_embedded"]["_state"][0]["_type"], "pnl-opmode");
+    assert_eq!(v["_embedded"]["_state"][0]["opmode"], "AUTO");
+    // Later requests ride on the cookies; a write answers 204 with no body.
+    let r = http
+        .post(format!("{}/rw/rapid/symbol/data/RAPID/T_ROB1/tcRequest?action=set", h.base_url))
+        .header("content-type", "application/x-www-form-urlencoded")
+        .body("value=7")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    assert!(r.text().await.unwrap().is_empty());
+    // XHTML by default, with the documented classes.
+    let r =
+        http.get(format!("{}/rw/rapid/symbol/data/RAPID/T_ROB1/tcRequest", h.base_url)).send().await.unwrap();
+    let body = r.text().await.unwrap();
+    assert!(body.contains("<li class=\"rap-data\" title=\"RAPID/T_ROB1/TcExchange/tcRequest\"><span class=\"value\">7</span>"), "{body}");
+    // An unknown resource: 404 with a div.status.
+    let r = http.get(format!("{}/rw/nothing", h.base_url)).send().await.unwrap();
+    assert_eq!(r.status(), 404);
+    assert!(r
+        .text()
+        .await
+        .unwrap()
+        .contains("<div class=\"status\"><span class=\"code\">-1073414146</span>"));
+    // Hostile paths never panic the server.
+    for p in [
+        "/rw/rapid/symbol/data/RAPID/../../etc/passwd",
+        "/rw/%ff%fe",
+        "/rw/motionsystem/mechunits/ROB_1/robtarget?coordinate=%00",
+        "/rw/rapid/symbol/data/RAPID/T_ROB1/a/b/c/d",
+    ] {
+        let r = http.get(format!("{}{p}", h.base_url)).send().await.unwrap();
+        assert!(r.status().is_client_error(), "{p}: {}", r.status());
+    }
+    h.stop().await;
+}
