@@ -207,6 +207,9 @@ fn replay(a: &FileArgs) -> Result<Outcome, Failure> {
         nominal_tool: Some(get("nominal_tool")),
         nominal_module: None,
         tool: None,
+        controller: None,
+        task: "T_ROB1".into(),
+        module: None,
         flange_pose: cfg.get("flange_pose").cloned(),
         no_tip: get("no_tip") == "true",
         method: MethodArgs {

@@ -94,9 +94,19 @@ pub(crate) struct CalibrateArgs {
     /// Read the nominal tooldata from this RAPID module (with --tool).
     #[arg(long, requires = "tool", conflicts_with = "nominal_tool")]
     pub(crate) nominal_module: Option<PathBuf>,
-    /// Name of the tooldata in --nominal-module.
+    /// Name of the tooldata in --nominal-module or on --controller.
     #[arg(long)]
     pub(crate) tool: Option<String>,
+    /// Read the flange pose and the current tooldata of --tool (the nominal)
+    /// from this controller (credentials: TOOLCAL_RWS_USER / TOOLCAL_RWS_PASSWORD).
+    #[arg(long, requires = "tool", conflicts_with_all = ["nominal_tool", "nominal_module", "flange_pose"])]
+    pub(crate) controller: Option<String>,
+    /// RAPID task of --tool on the controller.
+    #[arg(long, default_value = "T_ROB1")]
+    pub(crate) task: String,
+    /// RAPID module of --tool on the controller (default: search the task).
+    #[arg(long)]
+    pub(crate) module: Option<String>,
     /// Flange pose X,Y,Z,EZ,EY,EX (mm, degrees) reported by the controller.
     #[arg(long, allow_hyphen_values = true)]
     pub(crate) flange_pose: Option<String>,
@@ -406,6 +416,11 @@ fn configuration(
         c.insert("flange_pose".into(), v.iter().map(|x| format!("{x:?}")).collect::<Vec<_>>().join(","));
     }
     c.insert("measurement_dir".into(), args.dir.display().to_string());
+    if let Some(u) = &args.controller {
+        // The nominal and flange pose above are what the controller reported;
+        // replay uses them without contacting it.
+        c.insert("controller".into(), u.clone());
+    }
     c
 }
 
@@ -422,21 +437,31 @@ pub(crate) fn run_session(
     tracing::info!(dir = %dir, method = %args.method.method, "calibration session");
     let set = load_set(&args.dir, args.no_tip)?;
     let cfg = &set.config;
-    let nominal = match (&args.nominal_module, &args.tool) {
-        (Some(module), Some(tool)) => nominal_from_module(module, tool)?,
+    let from_controller = match (&args.controller, &args.tool) {
+        (Some(url), Some(tool)) => {
+            Some(super::controller::read_cell(url, &args.task, args.module.as_deref(), tool)?)
+        }
+        _ => None,
+    };
+    let nominal = match (&from_controller, &args.nominal_module, &args.tool) {
+        (Some(c), _, _) => {
+            ToolData::parse(&c.tooldata).input(|| format!("the controller's tooldata {:?}", c.tooldata))?
+        }
+        (None, Some(module), Some(tool)) => nominal_from_module(module, tool)?,
         _ => {
             let nominal_text = args.nominal_tool.clone().or_else(|| cfg.tool.nominal.clone()).ok_or_else(|| {
                 Failure::Usage(anyhow!(
-                    "no nominal tool: pass --nominal-tool LITERAL, --nominal-module FILE --tool NAME, or set [tool] \
-                     nominal in {dir}/measurement.toml"
+                    "no nominal tool: pass --nominal-tool LITERAL, --nominal-module FILE --tool NAME, --controller URL \
+                     --tool NAME, or set [tool] nominal in {dir}/measurement.toml"
                 ))
             })?;
             ToolData::parse(&nominal_text).input(|| format!("nominal tooldata {nominal_text:?}"))?
         }
     };
-    let flange = match &args.flange_pose {
-        Some(s) => Some(parse_pose(s)?),
-        None => match &cfg.robot.flange_pose {
+    let flange = match (&from_controller, &args.flange_pose) {
+        (Some(c), _) => Some(c.base_from_flange),
+        (None, Some(s)) => Some(parse_pose(s)?),
+        (None, None) => match &cfg.robot.flange_pose {
             Some(v) => Some(pose_from(v).ok_or_else(|| {
                 Failure::Input(anyhow!(
                     "{dir}/measurement.toml: robot.flange_pose must be six numbers X,Y,Z,EZ,EY,EX"
@@ -467,7 +492,7 @@ pub(crate) fn run_session(
     if let Some(a) = cfg.bounds.angle_deg {
         settings.bounds.angle_deg = a;
     }
-    let tool_name = cfg.tool.name.clone().unwrap_or_else(|| "tool".into());
+    let tool_name = args.tool.clone().or_else(|| cfg.tool.name.clone()).unwrap_or_else(|| "tool".into());
     if let Some(r) = rec.as_deref_mut() {
         audit(session::record_inputs(
             r,
@@ -476,6 +501,7 @@ pub(crate) fn run_session(
             &nominal,
             &tool_name,
             flange.as_ref(),
+            from_controller.as_ref(),
         ))?;
     }
     let m = MeasurementSet {

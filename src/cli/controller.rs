@@ -56,11 +56,18 @@ pub(crate) fn run_vc(args: &VcArgs) -> Result<Outcome, Failure> {
             .map_err(|e| Failure::Other(anyhow!("binding {addr}: {e}")))?;
         let local = listener.local_addr().map_err(|e| Failure::Other(anyhow!(e)))?;
         println!("http://{local}");
-        eprintln!("virtual IRC5 (RWS 1.0) at http://{local}; user \"Default User\"; Ctrl-C stops it");
+        eprintln!("virtual IRC5 (RWS 1.0) at http://{local}; Ctrl-C stops it");
         let shutdown = async {
             let _ = tokio::signal::ctrl_c().await;
         };
-        toolcal::virtual_controller::server::run(listener, controller, ServerConfig::default(), shutdown)
+        // The simulator's own credentials come from the environment too.
+        let d = ServerConfig::default();
+        let config = ServerConfig {
+            user: std::env::var("TOOLCAL_VC_USER").unwrap_or(d.user.clone()),
+            password: std::env::var("TOOLCAL_VC_PASSWORD").unwrap_or(d.password.clone()),
+            ..d
+        };
+        toolcal::virtual_controller::server::run(listener, controller, config, shutdown)
             .await
             .map_err(|e| Failure::Other(anyhow!(e)))
     })?;
@@ -113,4 +120,58 @@ pub(crate) fn run_pose(args: &PoseArgs) -> Result<Outcome, Failure> {
         );
     }
     Ok(Outcome::Success)
+}
+
+/// What a calibration reads from the controller.
+pub(crate) struct CellReading {
+    pub(crate) url: String,
+    pub(crate) base_from_flange: toolcal::math::Iso3,
+    pub(crate) tooldata: String,
+    pub(crate) identity: std::collections::BTreeMap<String, String>,
+    pub(crate) exchanges: Vec<toolcal::rws::client::Exchange>,
+}
+
+/// Read the flange pose (tool0, wobj0, Base) and the current value of the
+/// tool, plus the controller's identity; log out on every path.
+pub(crate) fn read_cell(
+    url: &str,
+    task: &str,
+    module: Option<&str>,
+    tool: &str,
+) -> Result<CellReading, Failure> {
+    let client = RwsClient::new(url, credentials(), Format::Xhtml, Duration::from_secs(5))
+        .map_err(|e| Failure::Other(anyhow!(e)))?;
+    let rt = runtime()?;
+    let result = rt.block_on(async {
+        let r = async {
+            let system = client.system().await?;
+            let opmode = client.opmode().await?;
+            let pose = client.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await?;
+            let tooldata = client.symbol_value(task, module, tool).await?;
+            Ok::<_, toolcal::rws::client::RwsError>((system, opmode, pose, tooldata))
+        }
+        .await;
+        let _ = client.logout().await;
+        r
+    });
+    let (system, opmode, pose, tooldata) =
+        result.map_err(|e| Failure::Input(anyhow!(e).context(format!("reading the cell from {url}"))))?;
+    let mut identity = std::collections::BTreeMap::new();
+    identity.insert("url".to_string(), url.to_string());
+    for k in ["name", "rwversion", "rwversionname", "sysid"] {
+        if let Some(v) = system.field(k) {
+            identity.insert(k.to_string(), v.to_string());
+        }
+    }
+    identity.insert("opmode".into(), opmode);
+    identity.insert("task".into(), task.to_string());
+    identity.insert("tool".into(), tool.to_string());
+    tracing::info!(url, tool, "read the flange pose and the nominal tooldata from the controller");
+    Ok(CellReading {
+        url: url.to_string(),
+        base_from_flange: pose.to_iso(),
+        tooldata,
+        identity,
+        exchanges: client.take_exchanges(),
+    })
 }

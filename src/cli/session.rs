@@ -144,8 +144,19 @@ pub(crate) fn record_inputs(
     nominal: &ToolData,
     tool_name: &str,
     flange: Option<&Iso3>,
+    controller: Option<&super::controller::CellReading>,
 ) -> Result<(), AuditError> {
     rec.metadata("configuration", configuration.clone())?;
+    if let Some(c) = controller {
+        rec.metadata("controller", c.identity.clone())?;
+        for x in &c.exchanges {
+            rec.publish(schema::RWS, &serde_json::to_value(x).unwrap_or_default())?;
+        }
+        rec.publish(
+            schema::TOOLDATA,
+            &json!({"stage": "read_before", "name": tool_name, "value": c.tooldata, "source": c.url}),
+        )?;
+    }
     for (name, bytes) in &set.files {
         rec.attach(name, media_type(name), bytes)?;
     }
@@ -169,7 +180,8 @@ pub(crate) fn record_inputs(
         rec.publish(
             schema::FLANGE_POSE_ABB,
             &json!({"x": p.xyz_mm[0], "y": p.xyz_mm[1], "z": p.xyz_mm[2], "ez": p.ezyx_deg[0], "ey": p.ezyx_deg[1], "ex": p.ezyx_deg[2],
-                    "q1": q[0], "q2": q[1], "q3": q[2], "q4": q[3], "source": "measurement set / command line"}),
+                    "q1": q[0], "q2": q[1], "q3": q[2], "q4": q[3],
+                    "source": controller.map(|c| c.url.clone()).unwrap_or_else(|| "measurement set / command line".into())}),
         )?;
     }
     rec.publish(

@@ -100,8 +100,25 @@ pub enum Format {
     Json,
 }
 
+/// One request as the audit log records it: never credentials, cookies or
+/// nonces (the path carries none).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Exchange {
+    /// Method.
+    pub method: &'static str,
+    /// Path and query as sent.
+    pub path: String,
+    /// HTTP status of the final answer (0 = transport failure).
+    pub status: u16,
+    /// Controller return code of an error body, as text (empty if none).
+    pub controller_code: String,
+    /// Wall time, ms.
+    pub duration_ms: f64,
+}
+
 /// The client.
 pub struct RwsClient {
+    exchanges: std::sync::Mutex<Vec<Exchange>>,
     http: reqwest::Client,
     base: String,
     credentials: Credentials,
@@ -146,6 +163,7 @@ impl RwsClient {
                 message: e.to_string(),
             })?;
         Ok(Self {
+            exchanges: std::sync::Mutex::new(Vec::new()),
             http,
             base: base_url.trim_end_matches('/').to_string(),
             credentials,
@@ -221,7 +239,47 @@ impl RwsClient {
         ))
     }
 
+    /// The requests made so far (drained), for the session log.
+    pub fn take_exchanges(&self) -> Vec<Exchange> {
+        self.exchanges.lock().map(|mut v| std::mem::take(&mut *v)).unwrap_or_default()
+    }
+
     async fn send(&self, method: &'static str, path: &str, form: Option<&str>) -> Result<Answer, RwsError> {
+        let t = std::time::Instant::now();
+        let r = self.send_inner(method, path, form).await;
+        let (status, controller_code) = match &r {
+            Ok(a) => {
+                let code = if a.status >= 400 {
+                    match self.parse(path, a) {
+                        Ok(Some(Body::Status(s))) => s.code.to_string(),
+                        _ => String::new(),
+                    }
+                } else {
+                    String::new()
+                };
+                (a.status, code)
+            }
+            Err(RwsError::Auth { status, .. }) => (*status, String::new()),
+            Err(_) => (0, String::new()),
+        };
+        if let Ok(mut v) = self.exchanges.lock() {
+            v.push(Exchange {
+                method,
+                path: self.with_format(path),
+                status,
+                controller_code,
+                duration_ms: t.elapsed().as_secs_f64() * 1e3,
+            });
+        }
+        r
+    }
+
+    async fn send_inner(
+        &self,
+        method: &'static str,
+        path: &str,
+        form: Option<&str>,
+    ) -> Result<Answer, RwsError> {
         let uri = self.with_format(path);
         let transport = |e: reqwest::Error| RwsError::Transport {
             method,

@@ -217,3 +217,81 @@ fn an_unwritable_audit_dir_stops_the_session() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot record the session"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A calibration that reads the cell from a controller records the
+/// controller's identity, the value read before, every RWS exchange — and
+/// never the password, the session cookies or Digest material; it replays
+/// offline.
+#[test]
+fn controller_session_is_recorded_without_secrets() {
+    use std::io::BufRead as _;
+    let password = "Zq8-unique-secret-7741";
+    let mut vc = toolcal()
+        .args(["virtual-controller"])
+        .env("TOOLCAL_VC_PASSWORD", password)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut url = String::new();
+    std::io::BufReader::new(vc.stdout.take().unwrap()).read_line(&mut url).unwrap();
+    let url = url.trim().to_string();
+    let dir = temp_dir("audit-controller");
+    let out = toolcal()
+        .args([
+            "calibrate",
+            &fixture("virtual-cell"),
+            "--controller",
+            &url,
+            "--tool",
+            "tRivetGun",
+            "--json",
+            "--audit-dir",
+            dir.to_str().unwrap(),
+        ])
+        .env("TOOLCAL_RWS_PASSWORD", password)
+        .output()
+        .unwrap();
+    vc.kill().ok();
+    vc.wait().ok();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(
+        (v["flange_pose"]["xyz_mm"][0].as_f64().unwrap() - 1150.8).abs() < 1e-3,
+        "the pose came from the controller"
+    );
+    let file = PathBuf::from(v["audit_file"].as_str().unwrap());
+    let bytes = std::fs::read(&file).unwrap();
+    let log = read_log(&bytes, true);
+    assert!(verify(&log).problems.is_empty(), "{:?}", verify(&log).problems);
+    let exchanges = log.json_on("/rws/exchange");
+    assert!(exchanges.len() >= 4, "{exchanges:?}");
+    assert!(exchanges
+        .iter()
+        .any(|e| e["path"].as_str().unwrap().contains("robtarget") && e["status"] == 200));
+    assert!(exchanges.iter().any(|e| e["path"] == "/logout"));
+    assert_eq!(log.metadata("controller").unwrap()["name"], "IRB4400-toolcal");
+    let stages: Vec<String> =
+        log.json_on("/rapid/tooldata").iter().map(|t| t["stage"].as_str().unwrap().to_string()).collect();
+    assert_eq!(stages, vec!["read_before", "nominal", "calibrated"]);
+    // Search the raw file and, since chunks are compressed, everything decoded.
+    let mut text = String::from_utf8_lossy(&bytes).into_owned();
+    for m in &log.messages {
+        text.push_str(&String::from_utf8_lossy(&m.data));
+    }
+    for a in &log.attachments {
+        text.push_str(&String::from_utf8_lossy(&a.data));
+    }
+    for (name, md) in &log.metadata {
+        text.push_str(&format!("{name} {md:?}"));
+    }
+    assert!(text.contains("/rw/motionsystem/mechunits/ROB_1/robtarget"), "the decoded text is searched");
+    for secret in [password, "http.session", "ABBCX", "Digest ", "cnonce", "response="] {
+        assert!(!text.contains(secret), "the session file contains {secret:?}");
+    }
+    assert!(!String::from_utf8_lossy(&out.stderr).contains(password));
+    // Replay needs no controller: the nominal and pose it read are recorded.
+    let replay = toolcal().args(["audit", "replay", file.to_str().unwrap(), "--json"]).output().unwrap();
+    assert!(replay.status.success(), "{}", String::from_utf8_lossy(&replay.stdout));
+    std::fs::remove_dir_all(&dir).ok();
+}
