@@ -102,9 +102,52 @@ struct Symbol {
     value: String,
 }
 
+/// A fault the simulator injects (rws.md §14; issue #5 fault injection).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Fault {
+    /// Delay the answer by this many milliseconds.
+    Latency(u64),
+    /// Answer with this HTTP status (and a `div.status` body).
+    Status(u16),
+    /// Answer 200 with a body that is not XHTML/JSON.
+    Malformed,
+    /// Answer with the real body cut in half.
+    Truncated,
+    /// Close the connection before handling (nothing applied).
+    DropBefore,
+    /// Handle the request (a write is applied), then close the connection
+    /// without answering.
+    DropAfter,
+    /// The controller restarts: every session is invalidated.
+    Restart,
+    /// The FlexPendant takes RAPID mastership before the request is handled.
+    MastershipTaken,
+    /// Send the answer in small pieces with a pause between them (ms).
+    SlowDrip(u64),
+}
+
+/// When a fault applies.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FaultRule {
+    /// Applies to paths containing this text (empty = every path).
+    pub path_contains: String,
+    /// Applies to this method only (None = any).
+    pub method: Option<Method>,
+    /// The fault.
+    pub fault: Fault,
+    /// Probability per matching request, drawn from the controller's seeded
+    /// generator (1.0 = always).
+    pub probability: f64,
+    /// How many more times it may fire (None = unlimited).
+    pub remaining: Option<u32>,
+}
+
 /// The simulated controller.
 #[derive(Debug, Clone)]
 pub struct Controller {
+    /// Injected faults, checked in order; the first that fires wins.
+    pub faults: Vec<FaultRule>,
+    rng: rand_xoshiro::Xoshiro256PlusPlus,
     /// `base_from_flange` (tool0 in the base frame).
     pub base_from_flange: Iso3,
     /// Joint angles, degrees.
@@ -167,6 +210,8 @@ impl Controller {
     /// A module that does not parse (the message names it).
     pub fn new(system_name: &str, modules: &[&str]) -> Result<Self, String> {
         let mut c = Self {
+            faults: Vec::new(),
+            rng: <rand_xoshiro::Xoshiro256PlusPlus as rand::SeedableRng>::seed_from_u64(0),
             base_from_flange: PoseXyzEulerDeg { xyz_mm: [1150.8, 28.7, 1324.9], ezyx_deg: [0.0, 90.0, 0.0] }
                 .to_iso(),
             joints_deg: [0.0, 0.0, 0.0, 0.0, 90.0, 0.0],
@@ -212,6 +257,34 @@ impl Controller {
     #[must_use]
     pub fn symbol(&self, name: &str) -> Option<&str> {
         self.symbols.iter().find(|s| s.name.eq_ignore_ascii_case(name)).map(|s| s.value.as_str())
+    }
+
+    /// Reseed the fault generator (faults are deterministic under a seed).
+    pub fn seed_faults(&mut self, seed: u64) {
+        self.rng = <rand_xoshiro::Xoshiro256PlusPlus as rand::SeedableRng>::seed_from_u64(seed);
+    }
+
+    /// The fault, if any, for a request with this method and path.
+    pub fn take_fault(&mut self, method: Method, path: &str) -> Option<Fault> {
+        for i in 0..self.faults.len() {
+            let r = &self.faults[i];
+            if r.remaining == Some(0)
+                || !path.contains(&r.path_contains)
+                || r.method.is_some_and(|m| m != method)
+            {
+                continue;
+            }
+            let p = r.probability;
+            if p < 1.0 && rand::Rng::gen::<f64>(&mut self.rng) >= p {
+                continue;
+            }
+            let r = &mut self.faults[i];
+            if let Some(n) = r.remaining.as_mut() {
+                *n -= 1;
+            }
+            return Some(r.fault);
+        }
+        None
     }
 
     /// A session ended (logout or expiry): it loses mastership and RMMP.

@@ -7,7 +7,7 @@
 //! The controller state sits behind a `std::sync::Mutex` that is never held
 //! across an `.await`.
 
-use super::controller::{Controller, Method, Request, Response, SessionId};
+use super::controller::{Controller, Fault, Holder, Method, Request, Response, SessionId};
 use crate::rws::digest;
 use axum::body::{Body, Bytes};
 use axum::http::{header, HeaderMap, HeaderValue, Method as HttpMethod, StatusCode, Uri};
@@ -147,64 +147,126 @@ async fn handle(
 ) -> axum::response::Response {
     let path_and_query =
         uri.path_and_query().map(|p| p.as_str().to_string()).unwrap_or_else(|| uri.path().to_string());
-    let mut s = match state.lock() {
-        Ok(g) => g,
-        Err(p) => p.into_inner(),
-    };
-    let c = cookies(&headers);
-    let mut new_cookies: Option<(String, String)> = None;
-    let session = match (c.get("-http-session-"), c.get("ABBCX")) {
-        (Some(sid), Some(abbcx)) if s.sessions.get(sid).is_some_and(|(_, a)| a == abbcx) => s.sessions[sid].0,
-        _ => {
-            let auth = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).unwrap_or("");
-            if !digest_ok(&s, auth, method.as_str(), &path_and_query) {
-                return challenge(&mut s);
-            }
-            if s.sessions.len() >= s.config.max_sessions {
-                return (StatusCode::SERVICE_UNAVAILABLE, "too many sessions").into_response();
-            }
-            s.next += 1;
-            let id = s.next;
-            let sid =
-                format!("{id}::http.session::{:016x}{:016x}", rand::random::<u64>(), rand::random::<u64>());
-            let abbcx = (id % 100).to_string();
-            s.sessions.insert(sid.clone(), (id, abbcx.clone()));
-            new_cookies = Some((sid, abbcx));
-            id
-        }
-    };
-    let mut response = if uri.path() == "/logout" {
-        s.controller.end_session(session);
-        s.sessions.retain(|_, (id, _)| *id != session);
-        Response {
-            status: 200,
-            content_type: "application/xhtml+xml;charset=utf-8",
-            body: "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<html xmlns=\"http://www.w3.org/1999/xhtml\"><head><title>logout</title></head><body><div class=\"state\"></div></body></html>\n".into(),
-        }
-    } else {
-        let method = match method {
-            HttpMethod::GET => Method::Get,
-            HttpMethod::POST => Method::Post,
-            HttpMethod::PUT => Method::Put,
-            HttpMethod::DELETE => Method::Delete,
-            _ => return (StatusCode::METHOD_NOT_ALLOWED, "").into_response(),
+    // The lock is taken and released inside this block: never held across an .await.
+    let (mut response, new_cookies, fault) = {
+        let mut s = match state.lock() {
+            Ok(g) => g,
+            Err(p) => p.into_inner(),
         };
-        let query: Vec<(String, String)> = form_urlencoded::parse(uri.query().unwrap_or("").as_bytes())
-            .map(|(a, b)| (a.into_owned(), b.into_owned()))
-            .collect();
-        let form: Vec<(String, String)> =
-            form_urlencoded::parse(&body).map(|(a, b)| (a.into_owned(), b.into_owned())).collect();
-        let req = Request { method, path: percent_decode(uri.path()), query, form, session };
-        s.controller.handle(&req)
+        let vc_method = match method {
+            HttpMethod::GET => Some(Method::Get),
+            HttpMethod::POST => Some(Method::Post),
+            HttpMethod::PUT => Some(Method::Put),
+            HttpMethod::DELETE => Some(Method::Delete),
+            _ => None,
+        };
+        let fault = vc_method.and_then(|m| s.controller.take_fault(m, uri.path()));
+        match fault {
+            Some(Fault::Restart) => {
+                // Every session is gone; remote mastership and RMMP with them.
+                let ids: Vec<SessionId> = s.sessions.values().map(|(id, _)| *id).collect();
+                for id in ids {
+                    s.controller.end_session(id);
+                }
+                s.sessions.clear();
+                s.nonces.clear();
+            }
+            Some(Fault::MastershipTaken) => {
+                s.controller.mastership.insert("rapid".into(), Holder::Pendant);
+            }
+            Some(Fault::DropBefore) => return aborted(),
+            _ => {}
+        }
+        let c = cookies(&headers);
+        let mut new_cookies: Option<(String, String)> = None;
+        let session = match (c.get("-http-session-"), c.get("ABBCX")) {
+            (Some(sid), Some(abbcx)) if s.sessions.get(sid).is_some_and(|(_, a)| a == abbcx) => {
+                s.sessions[sid].0
+            }
+            _ => {
+                let auth = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).unwrap_or("");
+                if !digest_ok(&s, auth, method.as_str(), &path_and_query) {
+                    return challenge(&mut s);
+                }
+                if s.sessions.len() >= s.config.max_sessions {
+                    return (StatusCode::SERVICE_UNAVAILABLE, "too many sessions").into_response();
+                }
+                s.next += 1;
+                let id = s.next;
+                let sid = format!(
+                    "{id}::http.session::{:016x}{:016x}",
+                    rand::random::<u64>(),
+                    rand::random::<u64>()
+                );
+                let abbcx = (id % 100).to_string();
+                s.sessions.insert(sid.clone(), (id, abbcx.clone()));
+                new_cookies = Some((sid, abbcx));
+                id
+            }
+        };
+        let response = if uri.path() == "/logout" {
+            s.controller.end_session(session);
+            s.sessions.retain(|_, (id, _)| *id != session);
+            Response {
+                status: 200,
+                content_type: "application/xhtml+xml;charset=utf-8",
+                body: "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<html xmlns=\"http://www.w3.org/1999/xhtml\"><head><title>logout</title></head><body><div class=\"state\"></div></body></html>\n".into(),
+            }
+        } else {
+            let method = match method {
+                HttpMethod::GET => Method::Get,
+                HttpMethod::POST => Method::Post,
+                HttpMethod::PUT => Method::Put,
+                HttpMethod::DELETE => Method::Delete,
+                _ => return (StatusCode::METHOD_NOT_ALLOWED, "").into_response(),
+            };
+            let query: Vec<(String, String)> = form_urlencoded::parse(uri.query().unwrap_or("").as_bytes())
+                .map(|(a, b)| (a.into_owned(), b.into_owned()))
+                .collect();
+            let form: Vec<(String, String)> =
+                form_urlencoded::parse(&body).map(|(a, b)| (a.into_owned(), b.into_owned())).collect();
+            let req = Request { method, path: percent_decode(uri.path()), query, form, session };
+            match fault {
+                Some(Fault::Status(code)) => {
+                    s.controller.error(&req, code, super::controller::code::FAIL, "injected fault")
+                }
+                _ => s.controller.handle(&req),
+            }
+        };
+        (response, new_cookies, fault)
     };
-    drop(s);
     if response.status == 204 {
         response.body.clear();
     }
-    let mut r = (
-        StatusCode::from_u16(response.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR),
-        Body::from(response.body),
-    )
+    match fault {
+        Some(Fault::Latency(ms)) => tokio::time::sleep(std::time::Duration::from_millis(ms)).await,
+        Some(Fault::DropAfter) => return aborted(),
+        Some(Fault::Malformed) => {
+            response.body = "<html><body><div class=\"state\"><ul><li class=\"rap-".into()
+        }
+        Some(Fault::Truncated) => {
+            let mut cut = response.body.len() / 2;
+            while !response.body.is_char_boundary(cut) {
+                cut -= 1;
+            }
+            response.body.truncate(cut);
+        }
+        _ => {}
+    }
+    let body = match fault {
+        Some(Fault::SlowDrip(ms)) => {
+            let chunks: Vec<Bytes> =
+                response.body.into_bytes().chunks(16).map(Bytes::copy_from_slice).collect();
+            let stream = futures_util::stream::unfold(chunks.into_iter(), move |mut it| async move {
+                let next = it.next()?;
+                tokio::time::sleep(std::time::Duration::from_millis(ms)).await;
+                Some((Ok::<_, std::io::Error>(next), it))
+            });
+            Body::from_stream(stream)
+        }
+        _ => Body::from(response.body),
+    };
+    let mut r = (StatusCode::from_u16(response.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR), body)
         .into_response();
     r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static(response.content_type));
     if let Some((sid, abbcx)) = new_cookies {
@@ -214,6 +276,17 @@ async fn handle(
             }
         }
     }
+    r
+}
+
+/// A response whose body fails at once: hyper closes the connection
+/// without a complete answer (a dropped connection, as the client sees it).
+fn aborted() -> axum::response::Response {
+    let stream = futures_util::stream::once(async {
+        Err::<Bytes, _>(std::io::Error::other("injected connection drop"))
+    });
+    let mut r = (StatusCode::OK, Body::from_stream(stream)).into_response();
+    r.headers_mut().insert(header::CONTENT_LENGTH, HeaderValue::from_static("100"));
     r
 }
 

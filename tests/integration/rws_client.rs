@@ -195,3 +195,98 @@ async fn raw_http_wire_format() {
     }
     h.stop().await;
 }
+
+use toolcal::virtual_controller::controller::{Fault, FaultRule, Method};
+
+fn rule(path: &str, method: Option<Method>, fault: Fault, remaining: Option<u32>) -> FaultRule {
+    FaultRule { path_contains: path.into(), method, fault, probability: 1.0, remaining }
+}
+
+/// Each injected fault ends in a typed error or a recovered success —
+/// never a half-applied write reported as success.
+#[tokio::test]
+async fn injected_faults() {
+    let h = start(ServerConfig::default()).await;
+    let c = client(&h, Format::Xhtml, "robotics");
+    c.opmode().await.unwrap();
+    // A write whose answer is lost after it was applied: an error, and the
+    // read-back shows what happened.
+    h.with_controller(|vc| vc.faults.push(rule("tcRequest", Some(Method::Post), Fault::DropAfter, Some(1))));
+    let e = c.set_symbol("T_ROB1", None, "tcRequest", "41").await.unwrap_err();
+    assert!(matches!(e, RwsError::Transport { .. }), "{e}");
+    assert_eq!(c.symbol_value("T_ROB1", None, "tcRequest").await.unwrap(), "41");
+    let posts = c.take_exchanges().iter().filter(|x| x.method == "POST").count();
+    assert_eq!(posts, 1, "a write is never retried");
+    // A dropped GET is retried; a dropped write before applying is not applied.
+    h.with_controller(|vc| vc.faults.push(rule("opmode", None, Fault::DropBefore, Some(1))));
+    assert_eq!(c.opmode().await.unwrap(), "AUTO");
+    h.with_controller(|vc| vc.faults.push(rule("tcRequest", Some(Method::Post), Fault::DropBefore, Some(1))));
+    assert!(c.set_symbol("T_ROB1", None, "tcRequest", "42").await.is_err());
+    assert_eq!(c.symbol_value("T_ROB1", None, "tcRequest").await.unwrap(), "41");
+    // Truncated, malformed, 5xx: typed errors.
+    h.with_controller(|vc| vc.faults.push(rule("robtarget", None, Fault::Truncated, Some(1))));
+    assert!(matches!(
+        c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await.unwrap_err(),
+        RwsError::Wire { .. }
+    ));
+    h.with_controller(|vc| vc.faults.push(rule("robtarget", None, Fault::Malformed, Some(1))));
+    assert!(matches!(
+        c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await.unwrap_err(),
+        RwsError::Wire { .. }
+    ));
+    h.with_controller(|vc| vc.faults.push(rule("robtarget", None, Fault::Status(500), Some(1))));
+    let e = c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await.unwrap_err();
+    assert!(matches!(e, RwsError::Controller { http_status: 500, .. }), "{e}");
+    // A controller restart invalidates the session: the client logs in again.
+    h.with_controller(|vc| vc.faults.push(rule("execution", None, Fault::Restart, Some(1))));
+    assert_eq!(c.execution().await.unwrap(), "stopped");
+    // Mastership taken by the pendant just before a write.
+    h.with_controller(|vc| {
+        vc.faults.push(rule("tcReply", Some(Method::Post), Fault::MastershipTaken, Some(1)))
+    });
+    let e = c.set_symbol("T_ROB1", None, "tcReply", "1").await.unwrap_err();
+    assert!(
+        matches!(e, RwsError::Controller { http_status: 403, name: Some("SYS_CTRL_E_RESOURCE_HELD"), .. }),
+        "{e}"
+    );
+    h.with_controller(|vc| vc.mastership.clear());
+    // Slow drip still arrives; latency beyond the timeout is a transport error.
+    h.with_controller(|vc| vc.faults.push(rule("jointtarget", None, Fault::SlowDrip(2), Some(1))));
+    assert_eq!(c.jointtarget("ROB_1").await.unwrap().robax_deg[4], 90.0);
+    let quick =
+        RwsClient::new(&h.base_url, Credentials::default(), Format::Xhtml, Duration::from_millis(150))
+            .unwrap();
+    quick.opmode().await.unwrap();
+    h.with_controller(|vc| vc.faults.push(rule("ctrlstate", None, Fault::Latency(400), None)));
+    let e = quick.ctrlstate().await.unwrap_err();
+    assert!(matches!(e, RwsError::Transport { .. }), "{e}");
+    h.stop().await;
+}
+
+/// Probabilistic faults are deterministic under a seed.
+#[tokio::test]
+async fn faults_are_deterministic_under_a_seed() {
+    let mut runs = Vec::new();
+    for _ in 0..2 {
+        let h = start(ServerConfig::default()).await;
+        h.with_controller(|vc| {
+            vc.seed_faults(42);
+            vc.faults.push(FaultRule {
+                path_contains: "opmode".into(),
+                method: None,
+                fault: Fault::Status(503),
+                probability: 0.5,
+                remaining: None,
+            });
+        });
+        let c = client(&h, Format::Json, "robotics");
+        let mut outcomes = Vec::new();
+        for _ in 0..20 {
+            outcomes.push(c.opmode().await.is_ok());
+        }
+        runs.push(outcomes);
+        h.stop().await;
+    }
+    assert_eq!(runs[0], runs[1]);
+    assert!(runs[0].iter().any(|x| *x) && runs[0].iter().any(|x| !*x));
+}
