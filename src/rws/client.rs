@@ -189,6 +189,8 @@ impl RwsClient {
         let url = format!("{}{uri}", self.base);
         let mut rb = match method {
             "POST" => self.http.post(&url),
+            "PUT" => self.http.put(&url),
+            "DELETE" => self.http.delete(&url),
             _ => self.http.get(&url),
         };
         if let Some(a) = auth {
@@ -490,6 +492,137 @@ impl RwsClient {
             (Ok(_), Err(e)) => Err(e),
             (Err(e), _) => Err(e),
         }
+    }
+
+    /// `POST /rw/rapid/modules/{module}?action=set-syncpers&task={task}`:
+    /// copy the current PERS values into the module text, so a written tool
+    /// survives a program reset or reload (rws.md §4.6).
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn set_syncpers(&self, task: &str, module: &str) -> Result<(), RwsError> {
+        self.post(
+            &format!(
+                "/rw/rapid/modules/{}?action=set-syncpers&task={}",
+                wire::encode(module),
+                wire::encode(task)
+            ),
+            "",
+        )
+        .await
+    }
+
+    /// `GET /rw/rapid/modules/{module}?task={task}&resource=module-text`.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn module_text(&self, task: &str, module: &str) -> Result<String, RwsError> {
+        let path = format!(
+            "/rw/rapid/modules/{}?task={}&resource=module-text",
+            wire::encode(module),
+            wire::encode(task)
+        );
+        let items = self.get_items(&path).await?;
+        items
+            .iter()
+            .find(|i| i.class == "rap-module-text")
+            .and_then(|i| i.field("module-text").map(String::from))
+            .ok_or(RwsError::Wire { path, source: WireError::MissingItem { class: "rap-module-text" } })
+    }
+
+    /// `GET /rw/rapid/modules?task={task}`: `(name, type)` of each module.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn modules(&self, task: &str) -> Result<Vec<(String, String)>, RwsError> {
+        let items = self.get_items(&format!("/rw/rapid/modules?task={}", wire::encode(task))).await?;
+        Ok(items
+            .iter()
+            .filter(|i| i.class == "rap-module-info-li")
+            .map(|i| (i.field("name").unwrap_or("").to_string(), i.field("type").unwrap_or("").to_string()))
+            .collect())
+    }
+
+    /// `GET /rw/rapid/symbol/properties/RAPID/{task}[/{module}]/{symbol}`.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn symbol_properties(
+        &self,
+        task: &str,
+        module: Option<&str>,
+        symbol: &str,
+    ) -> Result<Item, RwsError> {
+        let path =
+            wire::symbol_path(task, module, symbol).replacen("/symbol/data/", "/symbol/properties/", 1);
+        let items = self.get_items(&path).await?;
+        items
+            .into_iter()
+            .find(|i| i.class == "rap-sympropvar")
+            .ok_or(RwsError::Wire { path, source: WireError::MissingItem { class: "rap-sympropvar" } })
+    }
+
+    /// `PUT /fileservice/{path}` (e.g. `$HOME/TcToolData.mod`). Never retried.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn upload(&self, controller_path: &str, text: &str) -> Result<(), RwsError> {
+        let path = format!(
+            "/fileservice/{}",
+            controller_path
+                .split('/')
+                .map(|p| if p.starts_with('$') { p.to_string() } else { wire::encode(p) })
+                .collect::<Vec<_>>()
+                .join("/")
+        );
+        let a = self.send("PUT", &path, Some(text)).await?;
+        self.check(&path, &a).map(|_| ())
+    }
+
+    /// `POST /rw/rapid/tasks/{task}?action=loadmod`, `modulepath=…&replace=…`.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn loadmod(&self, task: &str, modulepath: &str, replace: bool) -> Result<(), RwsError> {
+        let form = format!("modulepath={}&replace={replace}", wire::encode(modulepath));
+        self.post(&format!("/rw/rapid/tasks/{}?action=loadmod", wire::encode(task)), &form).await
+    }
+
+    /// `POST /rw/rapid/tasks/{task}?action=unloadmod`, `module=…`.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn unloadmod(&self, task: &str, module: &str) -> Result<(), RwsError> {
+        self.post(
+            &format!("/rw/rapid/tasks/{}?action=unloadmod", wire::encode(task)),
+            &format!("module={}", wire::encode(module)),
+        )
+        .await
+    }
+
+    /// RMMP: `POST /users/rmmp` (`privilege=modify`), then `GET /users/rmmp/poll`
+    /// until granted, denied or `attempts` polls (at least every 10 s, rws.md §2.6).
+    /// Returns the final status (`GRANTED`, `DENIED`, `PENDING`).
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn request_rmmp(&self, attempts: usize, interval: Duration) -> Result<String, RwsError> {
+        self.post("/users/rmmp", "privilege=modify").await?;
+        let mut status = String::from("PENDING");
+        for _ in 0..attempts.max(1) {
+            let items = self.get_items("/users/rmmp/poll").await?;
+            status = items
+                .iter()
+                .find(|i| i.class == "user-rmmp-poll")
+                .and_then(|i| i.field("status"))
+                .unwrap_or("")
+                .to_string();
+            if status != "PENDING" {
+                break;
+            }
+            tokio::time::sleep(interval).await;
+        }
+        Ok(status)
     }
 
     /// `GET /logout`: frees the controller session.

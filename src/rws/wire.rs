@@ -221,7 +221,8 @@ pub fn parse_xhtml(body: &str) -> Result<Body, WireError> {
                 match tag.as_slice() {
                     b"span" => {
                         if let Some(c) = span.take() {
-                            let value = text.trim().to_string();
+                            // Kept exactly: module text and string values are significant to the byte.
+                            let value = text.clone();
                             if in_status {
                                 status.insert(c, value);
                             } else if let Some(&i) = open.last() {

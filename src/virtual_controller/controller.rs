@@ -46,6 +46,8 @@ pub struct Request {
     pub query: Vec<(String, String)>,
     /// Decoded form fields of the body.
     pub form: Vec<(String, String)>,
+    /// The raw body (file uploads).
+    pub body: Vec<u8>,
     /// The authenticated session.
     pub session: SessionId,
 }
@@ -142,6 +144,18 @@ pub struct FaultRule {
     pub remaining: Option<u32>,
 }
 
+/// How the simulated FlexPendant answers an RMMP request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RmmpPolicy {
+    /// Granted at once. Default.
+    #[default]
+    Grant,
+    /// Denied.
+    Deny,
+    /// Left pending (the operator never answers).
+    Pending,
+}
+
 /// The simulated controller.
 #[derive(Debug, Clone)]
 pub struct Controller {
@@ -163,7 +177,13 @@ pub struct Controller {
     /// Sessions holding RMMP (manual mode write privilege).
     pub rmmp: Vec<SessionId>,
     system_name: String,
-    modules: BTreeMap<String, Module>,
+    /// Upper-case module name → (parsed module, current source text, change count).
+    modules: BTreeMap<String, (Module, String, u32)>,
+    /// The file service: upper-case controller path (`$HOME/X.MOD`) → (path as given, bytes).
+    files: BTreeMap<String, (String, Vec<u8>)>,
+    /// How the simulated FlexPendant answers RMMP requests.
+    pub rmmp_policy: RmmpPolicy,
+    rmmp_requests: BTreeMap<SessionId, &'static str>,
     symbols: Vec<Symbol>,
 }
 
@@ -222,6 +242,9 @@ impl Controller {
             rmmp: Vec::new(),
             system_name: system_name.into(),
             modules: BTreeMap::new(),
+            files: BTreeMap::new(),
+            rmmp_policy: RmmpPolicy::Grant,
+            rmmp_requests: BTreeMap::new(),
             symbols: Vec::new(),
         };
         c.load_module(SYSTEM_MODULE)?;
@@ -249,7 +272,8 @@ impl Controller {
                 value,
             });
         }
-        self.modules.insert(name.to_ascii_uppercase(), m);
+        let count = self.modules.get(&name.to_ascii_uppercase()).map(|m| m.2 + 1).unwrap_or(0);
+        self.modules.insert(name.to_ascii_uppercase(), (m, text.to_string(), count));
         Ok(name)
     }
 
@@ -332,6 +356,19 @@ impl Controller {
             (Method::Post, ["rw", "mastership", domain], Some(a @ ("request" | "release"))) => {
                 self.mastership_action(req, domain, a)
             }
+            (Method::Get, ["rw", "rapid", "symbol", "properties", "RAPID", rest @ ..], None) => {
+                self.properties(req, rest)
+            }
+            (Method::Get, ["rw", "rapid", "modules"], None) => self.module_list(req),
+            (Method::Get, ["rw", "rapid", "modules", m], None) => self.module_text(req, m),
+            (Method::Post, ["rw", "rapid", "modules", m], Some("set-syncpers")) => self.set_syncpers(req, m),
+            (Method::Post, ["rw", "rapid", "tasks", "T_ROB1"], Some("loadmod")) => self.loadmod(req),
+            (Method::Post, ["rw", "rapid", "tasks", "T_ROB1"], Some("unloadmod")) => self.unloadmod(req),
+            (Method::Put, ["fileservice", rest @ ..], None) => self.upload(req, rest),
+            (Method::Get, ["fileservice", rest @ ..], None) => self.download(req, rest),
+            (Method::Delete, ["fileservice", rest @ ..], None) => self.delete_file(req, rest),
+            (Method::Post, ["users", "rmmp"], None) => self.rmmp_request(req),
+            (Method::Get, ["users", "rmmp", "poll"], None) => self.rmmp_poll(req),
             (m, ["rw", "rapid", "symbol", "data", "RAPID", rest @ ..], a) => {
                 self.symbol_data(req, m, rest, a)
             }
@@ -633,6 +670,293 @@ impl Controller {
         }
     }
 
+    /// Writes need RAPID mastership (implicit in AUTO when free) and, in
+    /// manual mode, RMMP (rws.md §4.5).
+    fn write_allowed(&self, req: &Request) -> Option<Response> {
+        if let Some(h) = self.mastership.get("rapid") {
+            if *h != Holder::Session(req.session) {
+                return Some(self.error(
+                    req,
+                    403,
+                    code::RESOURCE_HELD,
+                    "rws_component_rapid.cpp[426] mastership held by another client",
+                ));
+            }
+        }
+        if self.opmode == OpMode::Manr && !self.rmmp.contains(&req.session) {
+            return Some(self.error(
+                req,
+                403,
+                code::REJECT,
+                "rws_component_rapid.cpp[430] manual mode without RMMP",
+            ));
+        }
+        None
+    }
+
+    fn properties(&self, req: &Request, path: &[&str]) -> Response {
+        let Some(i) = self.find_symbol(path) else {
+            return self.error(
+                req,
+                404,
+                code::NO_SUCH_SYMBOL,
+                &format!("rws_symbol_properties.cpp[77] no symbol {}", path.join("/")),
+            );
+        };
+        let s = &self.symbols[i];
+        let symtyp = match s.kind {
+            DeclKind::Const => "con",
+            DeclKind::Var => "var",
+            _ => "per",
+        };
+        let ro = s.kind == DeclKind::Const || s.module.eq_ignore_ascii_case("BASE");
+        let title = format!("RAPID/T_ROB1/{}/{}", s.module, s.name);
+        self.state(
+            req,
+            "rapid",
+            &[(
+                "rap-sympropvar",
+                &title,
+                vec![
+                    ("symburl", title.clone()),
+                    ("symtyp", symtyp.into()),
+                    ("named", "TRUE".into()),
+                    ("dattyp", s.type_name.clone()),
+                    ("ndim", "0".into()),
+                    ("local", if s.kind == DeclKind::LocalPers { "TRUE" } else { "FALSE" }.into()),
+                    ("ro", if ro { "TRUE" } else { "FALSE" }.into()),
+                    ("taskvar", if s.kind == DeclKind::TaskPers { "TRUE" } else { "FALSE" }.into()),
+                ],
+            )],
+        )
+    }
+
+    fn module_list(&self, req: &Request) -> Response {
+        let items: Vec<(String, Vec<(&str, String)>)> = self
+            .modules
+            .values()
+            .map(|(m, _, _)| {
+                let kind = if m.attributes.iter().any(|a| a == "SYSMODULE") { "SysMod" } else { "ProgMod" };
+                (format!("T_ROB1/{}", m.name), vec![("name", m.name.clone()), ("type", kind.to_string())])
+            })
+            .collect();
+        let li: Vec<LiItem<'_>> =
+            items.iter().map(|(t, f)| ("rap-module-info-li", t.as_str(), f.clone())).collect();
+        self.state(req, "rapid", &li)
+    }
+
+    fn module_text(&self, req: &Request, name: &str) -> Response {
+        match self.modules.get(&name.to_ascii_uppercase()) {
+            Some((m, text, count)) => {
+                let title = format!("T_ROB1/{}", m.name);
+                self.state(
+                    req,
+                    "rapid",
+                    &[(
+                        "rap-module-text",
+                        &title,
+                        vec![("module-text", text.clone()), ("change-count", count.to_string())],
+                    )],
+                )
+            }
+            None => self.error(
+                req,
+                404,
+                code::FAIL,
+                &format!("rws_resource_rapid_module.cpp[120] no module {name}"),
+            ),
+        }
+    }
+
+    /// Copy the current PERS values into the module's text (rws.md §4.6).
+    fn set_syncpers(&mut self, req: &Request, name: &str) -> Response {
+        if let Some(r) = self.write_allowed(req) {
+            return r;
+        }
+        let key = name.to_ascii_uppercase();
+        let Some((m, text, count)) = self.modules.get(&key).cloned() else {
+            return self.error(
+                req,
+                400,
+                code::NO_SUCH_SYMBOL,
+                &format!("rws_resource_rapid_module.cpp[130] no module {name}"),
+            );
+        };
+        let mut edits: Vec<(usize, usize, String)> = m
+            .declarations
+            .iter()
+            .filter(|d| d.kind.usable_as_motion_tool() && !d.array)
+            .filter_map(|d| {
+                let (s, e) = d.value_span?;
+                let v = self.symbols.iter().find(|x| {
+                    x.module.eq_ignore_ascii_case(&m.name) && x.name.eq_ignore_ascii_case(&d.name)
+                })?;
+                Some((s, e, v.value.clone()))
+            })
+            .collect();
+        edits.sort_by(|a, b| b.0.cmp(&a.0));
+        let mut new = text.clone();
+        for (s, e, v) in edits {
+            new.replace_range(s..e, &v);
+        }
+        match parse_module(&new) {
+            Ok(parsed) => {
+                self.modules.insert(key, (parsed, new, count + 1));
+                self.no_content(req)
+            }
+            Err(e) => {
+                self.error(req, 500, code::FAIL, &format!("set-syncpers produced an unreadable module: {e}"))
+            }
+        }
+    }
+
+    fn file_key(parts: &[&str]) -> Option<String> {
+        if parts.is_empty() || parts.iter().any(|p| *p == ".." || *p == ".") {
+            return None;
+        }
+        let first = parts[0].to_ascii_uppercase();
+        if !matches!(first.as_str(), "$HOME" | "$TEMP" | "$RAMDISK") {
+            return None;
+        }
+        Some(
+            std::iter::once(first)
+                .chain(parts[1..].iter().map(|p| p.to_ascii_uppercase()))
+                .collect::<Vec<_>>()
+                .join("/"),
+        )
+    }
+
+    fn upload(&mut self, req: &Request, parts: &[&str]) -> Response {
+        let Some(key) = Self::file_key(parts) else {
+            return self.error(
+                req,
+                400,
+                -1073438716,
+                &format!("rws_fileservice.cpp[60] invalid path {}", parts.join("/")),
+            );
+        };
+        let existed = self.files.insert(key, (parts.join("/"), req.body.clone())).is_some();
+        Response {
+            status: if existed { 200 } else { 201 },
+            content_type: self.ctype(req),
+            body: String::new(),
+        }
+    }
+
+    fn download(&self, req: &Request, parts: &[&str]) -> Response {
+        match Self::file_key(parts).and_then(|k| self.files.get(&k)) {
+            Some((_, bytes)) => Response {
+                status: 200,
+                content_type: "application/octet-stream",
+                body: String::from_utf8_lossy(bytes).into_owned(),
+            },
+            None => self.error(
+                req,
+                404,
+                -1073438708,
+                &format!("rws_fileservice.cpp[80] no file {}", parts.join("/")),
+            ),
+        }
+    }
+
+    fn delete_file(&mut self, req: &Request, parts: &[&str]) -> Response {
+        match Self::file_key(parts).and_then(|k| self.files.remove(&k)) {
+            Some(_) => self.no_content(req),
+            None => self.error(
+                req,
+                404,
+                -1073438708,
+                &format!("rws_fileservice.cpp[90] no file {}", parts.join("/")),
+            ),
+        }
+    }
+
+    fn loadmod(&mut self, req: &Request) -> Response {
+        if let Some(r) = self.write_allowed(req) {
+            return r;
+        }
+        if self.running {
+            return self.error(req, 400, -1073442809, "rws_task.cpp[200] RAPID is running");
+        }
+        let path = req.form("modulepath").unwrap_or("");
+        let parts: Vec<&str> = path.split('/').filter(|p| !p.is_empty()).collect();
+        let Some((_, bytes)) = Self::file_key(&parts).and_then(|k| self.files.get(&k)).cloned() else {
+            return self.error(req, 400, -1073438708, &format!("rws_task.cpp[210] no file {path}"));
+        };
+        // Controller files are Latin-1.
+        let text: String = match String::from_utf8(bytes) {
+            Ok(t) => t,
+            Err(e) => e.into_bytes().iter().map(|b| *b as char).collect(),
+        };
+        let replace = req.form("replace").is_some_and(|r| r.eq_ignore_ascii_case("true"));
+        match parse_module(&text) {
+            Ok(m) if self.modules.contains_key(&m.name.to_ascii_uppercase()) && !replace => self.error(
+                req,
+                400,
+                -1073442813,
+                &format!("rws_task.cpp[220] module {} already loaded", m.name),
+            ),
+            Ok(_) => match self.load_module(&text) {
+                Ok(_) => self.no_content(req),
+                Err(e) => self.error(req, 400, code::FAIL, &e),
+            },
+            Err(e) => {
+                self.error(req, 400, code::FAIL, &format!("rws_task.cpp[230] RAPID error in {path}: {e}"))
+            }
+        }
+    }
+
+    fn unloadmod(&mut self, req: &Request) -> Response {
+        if let Some(r) = self.write_allowed(req) {
+            return r;
+        }
+        let name = req.form("module").unwrap_or("");
+        if name.eq_ignore_ascii_case("BASE") || self.modules.remove(&name.to_ascii_uppercase()).is_none() {
+            return self.error(
+                req,
+                400,
+                code::NO_SUCH_SYMBOL,
+                &format!("rws_task.cpp[240] no module {name}"),
+            );
+        }
+        self.symbols.retain(|s| !s.module.eq_ignore_ascii_case(name));
+        self.no_content(req)
+    }
+
+    fn rmmp_request(&mut self, req: &Request) -> Response {
+        let status = match self.rmmp_policy {
+            RmmpPolicy::Grant => {
+                if !self.rmmp.contains(&req.session) {
+                    self.rmmp.push(req.session);
+                }
+                "GRANTED"
+            }
+            RmmpPolicy::Deny => "DENIED",
+            RmmpPolicy::Pending => "PENDING",
+        };
+        self.rmmp_requests.insert(req.session, status);
+        Response { status: 202, content_type: self.ctype(req), body: String::new() }
+    }
+
+    fn rmmp_poll(&self, req: &Request) -> Response {
+        match self.rmmp_requests.get(&req.session) {
+            Some(status) => self.state(
+                req,
+                "users",
+                &[("user-rmmp-poll", "poll", vec![("code", "0".into()), ("status", status.to_string())])],
+            ),
+            None => self.state(
+                req,
+                "users",
+                &[(
+                    "user-rmmp-poll",
+                    "poll",
+                    vec![("code", "-1073445870".into()), ("status", "NO SUCH REQUEST".into())],
+                )],
+            ),
+        }
+    }
+
     fn set_symbol(&mut self, req: &Request, i: usize) -> Response {
         let Some(value) = req.form("value") else {
             return self.error(
@@ -651,25 +975,8 @@ impl Controller {
                 &format!("rws_resource_rapid_symbol_data.cpp[540] {} is read-only", s.name),
             );
         }
-        // Mastership: implicit in AUTO when free (rws.md §4.5); refused when held by another.
-        match self.mastership.get("rapid") {
-            Some(h) if *h != Holder::Session(req.session) => {
-                return self.error(
-                    req,
-                    403,
-                    code::RESOURCE_HELD,
-                    "rws_resource_rapid_symbol_data.cpp[534] mastership held by another client",
-                )
-            }
-            _ => {}
-        }
-        if self.opmode == OpMode::Manr && !self.rmmp.contains(&req.session) {
-            return self.error(
-                req,
-                403,
-                code::REJECT,
-                "rws_resource_rapid_symbol_data.cpp[536] manual mode without RMMP",
-            );
+        if let Some(r) = self.write_allowed(req) {
+            return r;
         }
         let ok = match s.type_name.as_str() {
             "tooldata" => ToolData::parse(value).is_ok(),
@@ -704,6 +1011,7 @@ mod tests {
             path: path.into(),
             query: query.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect(),
             form: vec![],
+            body: vec![],
             session,
         })
     }

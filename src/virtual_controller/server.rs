@@ -225,7 +225,14 @@ async fn handle(
                 .collect();
             let form: Vec<(String, String)> =
                 form_urlencoded::parse(&body).map(|(a, b)| (a.into_owned(), b.into_owned())).collect();
-            let req = Request { method, path: percent_decode(uri.path()), query, form, session };
+            let req = Request {
+                method,
+                path: percent_decode(uri.path()),
+                query,
+                form,
+                body: body.to_vec(),
+                session,
+            };
             match fault {
                 Some(Fault::Status(code)) => {
                     s.controller.error(&req, code, super::controller::code::FAIL, "injected fault")

@@ -290,3 +290,70 @@ async fn faults_are_deterministic_under_a_seed() {
     assert_eq!(runs[0], runs[1]);
     assert!(runs[0].iter().any(|x| *x) && runs[0].iter().any(|x| !*x));
 }
+
+/// A written tool persists into the module text; modules upload and load
+/// through the file service (the `rapid/` modules among them); RMMP in
+/// manual mode follows the pendant's policy.
+#[tokio::test]
+async fn syncpers_files_modules_and_rmmp() {
+    use toolcal::virtual_controller::controller::RmmpPolicy;
+    let h = start(ServerConfig::default()).await;
+    let c = client(&h, Format::Xhtml, "robotics");
+    let new = "[TRUE,[[1,2,370.9],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
+    c.set_symbol("T_ROB1", Some("TcToolData"), "tRivetGun", new).await.unwrap();
+    assert!(!c.module_text("T_ROB1", "TcToolData").await.unwrap().contains(new), "not yet in the text");
+    c.set_syncpers("T_ROB1", "TcToolData").await.unwrap();
+    let text = c.module_text("T_ROB1", "TcToolData").await.unwrap();
+    let original = include_str!("../../rapid/TcToolData.mod");
+    assert_eq!(
+        text,
+        original.replacen("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]", new, 1),
+        "only the value changed"
+    );
+    let p = c.symbol_properties("T_ROB1", None, "tRivetGun").await.unwrap();
+    assert_eq!(
+        (p.field("symtyp"), p.field("dattyp"), p.field("ro")),
+        (Some("per"), Some("tooldata"), Some("FALSE"))
+    );
+    let p = c.symbol_properties("T_ROB1", None, "tcTimeout").await.unwrap();
+    assert_eq!(p.field("symtyp"), Some("con"));
+    let mods = c.modules("T_ROB1").await.unwrap();
+    assert!(
+        mods.iter().any(|(n, t)| n == "TcExchange" && t == "ProgMod")
+            && mods.iter().any(|(n, t)| n == "BASE" && t == "SysMod"),
+        "{mods:?}"
+    );
+    // The robot-side modules of rapid/ load through the file service.
+    c.upload("$HOME/TcExchange.mod", include_str!("../../rapid/TcExchange.mod")).await.unwrap();
+    let e = c.loadmod("T_ROB1", "$HOME/TcExchange.mod", false).await.unwrap_err();
+    assert!(matches!(e, RwsError::Controller { name: Some("SYS_CTRL_E_MOD_AMBNAME"), .. }), "{e}");
+    c.loadmod("T_ROB1", "$HOME/TcExchange.mod", true).await.unwrap();
+    c.upload("$HOME/Extra.mod", "MODULE Extra\n  PERS num nExtra:=3;\nENDMODULE\n").await.unwrap();
+    c.loadmod("T_ROB1", "$home/Extra.mod", false).await.unwrap();
+    assert_eq!(c.symbol_value("T_ROB1", Some("Extra"), "nExtra").await.unwrap(), "3");
+    c.unloadmod("T_ROB1", "Extra").await.unwrap();
+    assert!(c.symbol_value("T_ROB1", None, "nExtra").await.is_err());
+    let e = c.loadmod("T_ROB1", "$HOME/missing.mod", false).await.unwrap_err();
+    assert!(matches!(e, RwsError::Controller { name: Some("SYS_CTRL_E_FILE_NOT_FOUND"), .. }), "{e}");
+    c.upload("$HOME/Bad.mod", "MODULE Bad\n  PROC x()\nENDMODULE\n").await.unwrap();
+    assert!(c
+        .loadmod("T_ROB1", "$HOME/Bad.mod", false)
+        .await
+        .unwrap_err()
+        .to_string()
+        .contains("PROC without ENDPROC"));
+    assert!(c.upload("$HOME/../../etc/x", "x").await.is_err(), "no path escapes");
+    // Manual mode: a write needs RMMP; the pendant grants, denies or never answers.
+    h.with_controller(|vc| vc.opmode = OpMode::Manr);
+    assert!(c.set_symbol("T_ROB1", None, "tcRequest", "9").await.is_err());
+    h.with_controller(|vc| vc.rmmp_policy = RmmpPolicy::Deny);
+    assert_eq!(c.request_rmmp(3, Duration::from_millis(1)).await.unwrap(), "DENIED");
+    h.with_controller(|vc| vc.rmmp_policy = RmmpPolicy::Pending);
+    assert_eq!(c.request_rmmp(3, Duration::from_millis(1)).await.unwrap(), "PENDING");
+    h.with_controller(|vc| vc.rmmp_policy = RmmpPolicy::Grant);
+    assert_eq!(c.request_rmmp(3, Duration::from_millis(1)).await.unwrap(), "GRANTED");
+    c.set_symbol("T_ROB1", None, "tcRequest", "9").await.unwrap();
+    c.logout().await.unwrap();
+    assert!(h.with_controller(|vc| vc.rmmp.is_empty()), "logout drops RMMP");
+    h.stop().await;
+}
