@@ -794,7 +794,7 @@ impl Controller {
                 Some((s, e, v.value.clone()))
             })
             .collect();
-        edits.sort_by(|a, b| b.0.cmp(&a.0));
+        edits.sort_by_key(|e| std::cmp::Reverse(e.0));
         let mut new = text.clone();
         for (s, e, v) in edits {
             new.replace_range(s..e, &v);
