@@ -625,6 +625,15 @@ impl RwsClient {
         Ok(status)
     }
 
+    /// `GET /rw/elog/{domain}?lang=en&limit=N`: the newest event-log messages.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn elog(&self, domain: u32, limit: usize) -> Result<Vec<Item>, RwsError> {
+        let items = self.get_items(&format!("/rw/elog/{domain}?lang=en&limit={limit}")).await?;
+        Ok(items.into_iter().filter(|i| i.class == "elog-message-li").collect())
+    }
+
     /// `GET /logout`: frees the controller session.
     ///
     /// # Errors

@@ -48,6 +48,9 @@ pub struct Request {
     pub form: Vec<(String, String)>,
     /// The raw body (file uploads).
     pub body: Vec<u8>,
+    /// The server's clock, `YYYY-MM-DD T HH:MM:SS` (event-log time stamps;
+    /// the state machine has no clock of its own).
+    pub now: String,
     /// The authenticated session.
     pub session: SessionId,
 }
@@ -184,6 +187,8 @@ pub struct Controller {
     /// How the simulated FlexPendant answers RMMP requests.
     pub rmmp_policy: RmmpPolicy,
     rmmp_requests: BTreeMap<SessionId, &'static str>,
+    /// Event log domain 0: (sequence, msgtype 1/2/3, code, time, title, description).
+    elog: Vec<(u32, u8, i64, String, String, String)>,
     symbols: Vec<Symbol>,
 }
 
@@ -245,6 +250,7 @@ impl Controller {
             files: BTreeMap::new(),
             rmmp_policy: RmmpPolicy::Grant,
             rmmp_requests: BTreeMap::new(),
+            elog: Vec::new(),
             symbols: Vec::new(),
         };
         c.load_module(SYSTEM_MODULE)?;
@@ -281,6 +287,43 @@ impl Controller {
     #[must_use]
     pub fn symbol(&self, name: &str) -> Option<&str> {
         self.symbols.iter().find(|s| s.name.eq_ignore_ascii_case(name)).map(|s| s.value.as_str())
+    }
+
+    fn log_event(&mut self, req: &Request, msgtype: u8, code: i64, title: &str, desc: &str) {
+        let seq = self.elog.last().map(|e| e.0 + 1).unwrap_or(1);
+        self.elog.push((seq, msgtype, code, req.now.clone(), title.into(), desc.into()));
+        if self.elog.len() > 1000 {
+            self.elog.remove(0);
+        }
+    }
+
+    fn elog_list(&self, req: &Request) -> Response {
+        let limit = req.query("limit").and_then(|l| l.parse::<usize>().ok()).unwrap_or(50);
+        let fifo = req.query("order") == Some("fifo");
+        let mut entries: Vec<_> = self.elog.iter().collect();
+        if !fifo {
+            entries.reverse();
+        }
+        let rows: Vec<(String, Vec<(&str, String)>)> = entries
+            .iter()
+            .take(limit)
+            .map(|(seq, t, code, ts, title, desc)| {
+                (
+                    format!("/rw/elog/0/{seq}"),
+                    vec![
+                        ("msgtype", t.to_string()),
+                        ("code", code.to_string()),
+                        ("src-name", "RAPID".to_string()),
+                        ("tstamp", ts.clone()),
+                        ("title", title.clone()),
+                        ("desc", desc.clone()),
+                    ],
+                )
+            })
+            .collect();
+        let li: Vec<LiItem<'_>> =
+            rows.iter().map(|(t, f)| ("elog-message-li", t.as_str(), f.clone())).collect();
+        self.state(req, "elog", &li)
     }
 
     /// Reseed the fault generator (faults are deterministic under a seed).
@@ -368,6 +411,7 @@ impl Controller {
             (Method::Get, ["fileservice", rest @ ..], None) => self.download(req, rest),
             (Method::Delete, ["fileservice", rest @ ..], None) => self.delete_file(req, rest),
             (Method::Post, ["users", "rmmp"], None) => self.rmmp_request(req),
+            (Method::Get, ["rw", "elog", "0"], None) => self.elog_list(req),
             (Method::Get, ["users", "rmmp", "poll"], None) => self.rmmp_poll(req),
             (m, ["rw", "rapid", "symbol", "data", "RAPID", rest @ ..], a) => {
                 self.symbol_data(req, m, rest, a)
@@ -997,6 +1041,8 @@ impl Controller {
             );
         }
         self.symbols[i].value = value.to_string();
+        let what = format!("{}/{} set by a remote client", self.symbols[i].module, self.symbols[i].name);
+        self.log_event(req, 1, 10052, "Data changed", &what);
         self.no_content(req)
     }
 }
@@ -1012,6 +1058,7 @@ mod tests {
             query: query.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect(),
             form: vec![],
             body: vec![],
+            now: "2026-12-12 T 12:00:00".into(),
             session,
         })
     }
@@ -1037,5 +1084,44 @@ mod tests {
         let r = get(&mut c, "/rw/motionsystem/mechunits/ROB_1/robtarget", &[("json", "1")], 1);
         assert_eq!(r.content_type, "application/json");
         assert!(r.body.contains("\"eax_a\":\"9E+09\"") && r.body.contains("\"eaxa\":\"9E+09\""));
+    }
+}
+
+#[cfg(test)]
+mod fuzz {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn method() -> impl Strategy<Value = Method> {
+        prop_oneof![Just(Method::Get), Just(Method::Post), Just(Method::Put), Just(Method::Delete)]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(512))]
+
+        /// Any request — hostile paths with `..`, odd query strings, form
+        /// bodies with broken literals — gets an answer, never a panic, and
+        /// error answers carry a status body.
+        #[test]
+        fn handle_never_panics(
+            m in method(),
+            segs in proptest::collection::vec(prop_oneof![
+                Just("rw".to_string()), Just("rapid".to_string()), Just("symbol".to_string()), Just("data".to_string()),
+                Just("RAPID".to_string()), Just("T_ROB1".to_string()), Just("..".to_string()), Just("fileservice".to_string()),
+                Just("$HOME".to_string()), Just("modules".to_string()), Just("tasks".to_string()), Just("mastership".to_string()),
+                "[a-zA-Z0-9_;$.%]{0,12}",
+            ], 0..8),
+            q in proptest::collection::vec(("[a-z]{1,8}", "[ -~]{0,16}"), 0..4),
+            f in proptest::collection::vec(("[a-z]{1,8}", "[\\[\\],0-9.eE+\\-\"TRUEFALS ]{0,40}"), 0..3),
+            body in proptest::collection::vec(any::<u8>(), 0..64),
+        ) {
+            let mut c = Controller::new("fuzz", &[]).unwrap();
+            let req = Request { method: m, path: format!("/{}", segs.join("/")), query: q, form: f, body, now: String::new(), session: 1 };
+            let r = c.handle(&req);
+            prop_assert!((200..600).contains(&r.status));
+            if r.status >= 400 {
+                prop_assert!(r.body.contains("status"));
+            }
+        }
     }
 }

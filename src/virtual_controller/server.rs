@@ -225,12 +225,21 @@ async fn handle(
                 .collect();
             let form: Vec<(String, String)> =
                 form_urlencoded::parse(&body).map(|(a, b)| (a.into_owned(), b.into_owned())).collect();
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs() as i64)
+                .unwrap_or(0);
+            let now = crate::rapid::export::utc_from_unix(secs)
+                .replace('T', " T ")
+                .trim_end_matches('Z')
+                .to_string();
             let req = Request {
                 method,
                 path: percent_decode(uri.path()),
                 query,
                 form,
                 body: body.to_vec(),
+                now,
                 session,
             };
             match fault {
