@@ -523,14 +523,21 @@ impl Controller {
         ToolData::parse(&s.value).ok()
     }
 
-    fn robtarget(&self, req: &Request, unit: &str) -> Response {
-        if unit != "ROB_1" {
-            return self.error(
+    /// The cell has one mechanical unit, `ROB_1`.
+    fn check_mechunit(&self, req: &Request, unit: &str) -> Option<Response> {
+        (unit != "ROB_1").then(|| {
+            self.error(
                 req,
                 400,
                 code::NO_SUCH_MECHUNIT,
                 &format!("rws_motion.cpp[88] no mechanical unit {unit}"),
-            );
+            )
+        })
+    }
+
+    fn robtarget(&self, req: &Request, unit: &str) -> Response {
+        if let Some(r) = self.check_mechunit(req, unit) {
+            return r;
         }
         let tool = req.query("tool").unwrap_or("tool0");
         let Some(t) = self.tool(tool) else {
@@ -590,13 +597,8 @@ impl Controller {
     }
 
     fn jointtarget(&self, req: &Request, unit: &str) -> Response {
-        if unit != "ROB_1" {
-            return self.error(
-                req,
-                400,
-                code::NO_SUCH_MECHUNIT,
-                &format!("rws_motion.cpp[88] no mechanical unit {unit}"),
-            );
+        if let Some(r) = self.check_mechunit(req, unit) {
+            return r;
         }
         let mut fields: Vec<(&str, String)> = Vec::new();
         for (k, n) in ["rax_1", "rax_2", "rax_3", "rax_4", "rax_5", "rax_6"].iter().enumerate() {

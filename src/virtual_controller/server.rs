@@ -66,6 +66,18 @@ struct Shared {
 
 type State = Arc<Mutex<Shared>>;
 
+impl Shared {
+    fn new_state(controller: Controller, config: ServerConfig) -> State {
+        Arc::new(Mutex::new(Shared {
+            controller,
+            config,
+            sessions: HashMap::new(),
+            nonces: HashSet::new(),
+            next: 0,
+        }))
+    }
+}
+
 fn cookies(headers: &HeaderMap) -> HashMap<String, String> {
     headers
         .get_all(header::COOKIE)
@@ -316,13 +328,7 @@ pub async fn run(
     config: ServerConfig,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    let state: State = Arc::new(Mutex::new(Shared {
-        controller,
-        config,
-        sessions: HashMap::new(),
-        nonces: HashSet::new(),
-        next: 0,
-    }));
+    let state = Shared::new_state(controller, config);
     let app = Router::new().fallback(handle).with_state(state);
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await
 }
@@ -352,13 +358,7 @@ impl Handle {
     pub async fn start(controller: Controller, config: ServerConfig) -> std::io::Result<Self> {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let base_url = format!("http://{}", listener.local_addr()?);
-        let state: State = Arc::new(Mutex::new(Shared {
-            controller,
-            config,
-            sessions: HashMap::new(),
-            nonces: HashSet::new(),
-            next: 0,
-        }));
+        let state = Shared::new_state(controller, config);
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let app = Router::new().fallback(handle).with_state(state.clone());
         let task = tokio::spawn(async move {
