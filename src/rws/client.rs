@@ -634,6 +634,35 @@ impl RwsClient {
         Ok(items.into_iter().filter(|i| i.class == "elog-message-li").collect())
     }
 
+    /// The controller's TCP calibration (`POST /rw/rapid/tasks/{task}/motion/calib`,
+    /// `method=TCP&type=POSE`): from 4 to 10 flange poses with the tip on a
+    /// fixed point, the TCP and the max/min/mean error — a cross-check of
+    /// toolcal's own solution.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn calib_tcp(
+        &self,
+        task: &str,
+        flange_poses: &[crate::math::Iso3],
+        tolerance_mm: f64,
+    ) -> Result<Item, RwsError> {
+        let mut form = format!("method=TCP&type=POSE&tolerance={tolerance_mm}");
+        for (k, p) in flange_poses.iter().enumerate().take(10) {
+            let q = crate::math::AbbQuaternion::from_unit_quat(&p.rotation).0;
+            let t = p.translation.vector;
+            let lit = format!("[{},{},{},{},{},{},{}]", t.x, t.y, t.z, q[0], q[1], q[2], q[3]);
+            form.push_str(&format!("&point{}={}", k + 1, wire::encode(&lit)));
+        }
+        let path = format!("/rw/rapid/tasks/{}/motion/calib", wire::encode(task));
+        let a = self.send("POST", &path, Some(&form)).await?;
+        let items = self.check(&path, &a)?.unwrap_or_default();
+        items
+            .into_iter()
+            .find(|i| i.class == "rap-calib-tcp")
+            .ok_or(RwsError::Wire { path, source: WireError::MissingItem { class: "rap-calib-tcp" } })
+    }
+
     /// `GET /logout`: frees the controller session.
     ///
     /// # Errors

@@ -412,6 +412,7 @@ impl Controller {
             (Method::Delete, ["fileservice", rest @ ..], None) => self.delete_file(req, rest),
             (Method::Post, ["users", "rmmp"], None) => self.rmmp_request(req),
             (Method::Get, ["rw", "elog", "0"], None) => self.elog_list(req),
+            (Method::Post, ["rw", "rapid", "tasks", "T_ROB1", "motion", "calib"], _) => self.calib_tcp(req),
             (Method::Get, ["users", "rmmp", "poll"], None) => self.rmmp_poll(req),
             (m, ["rw", "rapid", "symbol", "data", "RAPID", rest @ ..], a) => {
                 self.symbol_data(req, m, rest, a)
@@ -967,6 +968,119 @@ impl Controller {
         }
         self.symbols.retain(|s| !s.module.eq_ignore_ascii_case(name));
         self.no_content(req)
+    }
+
+    /// The controller's TCP calibration service (rws.md §3.3,
+    /// rapid-tooldata.md §10.1): `method=TCP`, `type=POSE`, `tolerance`,
+    /// `point1..point10` as flange poses `[x,y,z,q1,q2,q3,q4]`. Solved its own
+    /// way — pairwise differences `(R_i − R_j) t = P_j − P_i`, which eliminate
+    /// the fixed point — so that it cross-checks toolcal's pivot solver
+    /// rather than repeating it.
+    fn calib_tcp(&self, req: &Request) -> Response {
+        use nalgebra::{DMatrix, DVector};
+        if req.form("method") != Some("TCP") || req.form("type") != Some("POSE") {
+            return self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                "rws_calib.cpp[40] method=TCP and type=POSE are required",
+            );
+        }
+        let Some(tol) = req.form("tolerance").and_then(|t| t.parse::<f64>().ok()) else {
+            return self.error(req, 400, code::INVALIDARG, "rws_calib.cpp[44] tolerance is required");
+        };
+        let mut poses = Vec::new();
+        for k in 1..=10 {
+            let Some(p) = req.form(&format!("point{k}")) else { continue };
+            let pose = crate::rapid::parse_value(p).ok().and_then(|v| match v.kind {
+                crate::rapid::ValueKind::Agg(items) if items.len() == 7 => {
+                    let n: Vec<f64> = items
+                        .iter()
+                        .filter_map(
+                            |i| if let crate::rapid::ValueKind::Num(x) = i.kind { Some(x) } else { None },
+                        )
+                        .collect();
+                    let q = AbbQuaternion([n.get(3)?.to_owned(), *n.get(4)?, *n.get(5)?, *n.get(6)?])
+                        .to_unit_quat()?;
+                    (n.len() == 7)
+                        .then(|| Iso3::from_parts(crate::math::Vector3::new(n[0], n[1], n[2]).into(), q))
+                }
+                _ => None,
+            });
+            match pose {
+                Some(p) => poses.push(p),
+                None => {
+                    return self.error(
+                        req,
+                        400,
+                        code::INVALIDARG,
+                        &format!("rws_calib.cpp[60] point{k} is not [x,y,z,q1,q2,q3,q4]"),
+                    )
+                }
+            }
+        }
+        if poses.len() < 4 {
+            return self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                &format!("rws_calib.cpp[70] {} points; at least 4 are needed", poses.len()),
+            );
+        }
+        let pairs: Vec<(usize, usize)> =
+            (0..poses.len()).flat_map(|i| (i + 1..poses.len()).map(move |j| (i, j))).collect();
+        let mut a = DMatrix::<f64>::zeros(3 * pairs.len(), 3);
+        let mut b = DVector::<f64>::zeros(3 * pairs.len());
+        for (row, (i, j)) in pairs.iter().enumerate() {
+            let d = poses[*i].rotation.to_rotation_matrix().matrix()
+                - poses[*j].rotation.to_rotation_matrix().matrix();
+            let rhs = poses[*j].translation.vector - poses[*i].translation.vector;
+            for r in 0..3 {
+                for c in 0..3 {
+                    a[(3 * row + r, c)] = d[(r, c)];
+                }
+                b[3 * row + r] = rhs[r];
+            }
+        }
+        let Ok(t) = a.svd(true, true).solve(&b, 1e-9) else {
+            return self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                "rws_calib.cpp[80] the poses do not determine the TCP",
+            );
+        };
+        let tcp = crate::math::Point3::new(t[0], t[1], t[2]);
+        let tips: Vec<crate::math::Point3> = poses.iter().map(|p| p * tcp).collect();
+        let mean = tips.iter().fold(crate::math::Vector3::zeros(), |s, p| s + p.coords) / tips.len() as f64;
+        let errs: Vec<f64> = tips.iter().map(|p| (p.coords - mean).norm()).collect();
+        let max = errs.iter().copied().fold(0.0, f64::max);
+        if max > tol {
+            return self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                &format!("rws_calib.cpp[90] max error {max:.3} mm above the tolerance {tol}"),
+            );
+        }
+        let min = errs.iter().copied().fold(f64::INFINITY, f64::min);
+        let avg = errs.iter().sum::<f64>() / errs.len() as f64;
+        self.state(
+            req,
+            "rapid",
+            &[(
+                "rap-calib-tcp",
+                "tcp",
+                vec![
+                    ("x", num(t[0])),
+                    ("y", num(t[1])),
+                    ("z", num(t[2])),
+                    ("max-err", num(max)),
+                    ("min-err", num(min)),
+                    ("mean-err", num(avg)),
+                ],
+            )],
+        )
     }
 
     fn rmmp_request(&mut self, req: &Request) -> Response {

@@ -357,3 +357,28 @@ async fn syncpers_files_modules_and_rmmp() {
     assert!(h.with_controller(|vc| vc.rmmp.is_empty()), "logout drops RMMP");
     h.stop().await;
 }
+
+/// The controller's TCP service and toolcal's pivot solver agree
+/// (independent formulations of the same least squares).
+#[tokio::test]
+async fn controller_tcp_service_cross_checks_the_pivot() {
+    let h = start(ServerConfig::default()).await;
+    let c = client(&h, Format::Json, "robotics");
+    let text =
+        std::fs::read_to_string(format!("{}/fixtures/pivot/poses.txt", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let poses = toolcal::calibration::pivot::parse_poses(&text).unwrap();
+    let ours = toolcal::calibration::pivot::solve_pivot(&poses).unwrap();
+    let flange: Vec<_> = poses.iter().map(|p| p.base_from_flange).collect();
+    let theirs = c.calib_tcp("T_ROB1", &flange, 1.0).await.unwrap();
+    for (k, f) in ["x", "y", "z"].iter().enumerate() {
+        let v: f64 = theirs.field(f).unwrap().parse().unwrap();
+        assert!(
+            (v - ours.tcp_in_flange[k]).abs() < 0.01,
+            "{f}: controller {v} vs toolcal {}",
+            ours.tcp_in_flange[k]
+        );
+    }
+    let e = c.calib_tcp("T_ROB1", &flange[..3], 1.0).await.unwrap_err();
+    assert!(matches!(e, RwsError::Controller { http_status: 400, .. }), "{e}");
+    h.stop().await;
+}
