@@ -764,3 +764,96 @@ pub(crate) fn run_selfcal(args: &SelfCalArgs) -> Result<Outcome, Failure> {
     }
     Ok(Outcome::Success)
 }
+
+#[derive(Debug, Args)]
+pub(crate) struct RegisterArgs {
+    /// Measurement sets of the same tool at different robot poses, each with
+    /// `[robot] flange_pose` in its measurement.toml.
+    #[arg(required = true, num_args = 1..)]
+    dirs: Vec<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Vision-to-base registration from several robot poses (thesis Eq. 3.15):
+/// one `base_from_vision` per pose, their least-squares mean, how far each
+/// disagrees (a test of the assumption that the robot itself is
+/// calibrated), and the TCP in base at each pose.
+pub(crate) fn run_register(args: &RegisterArgs) -> Result<Outcome, Failure> {
+    use toolcal::calibration::registration::{register, PosePair};
+    let mut pairs = Vec::new();
+    let mut rows = Vec::new();
+    for dir in &args.dirs {
+        let a = CalibrateArgs {
+            dir: dir.clone(),
+            nominal_tool: None,
+            nominal_module: None,
+            tool: None,
+            controller: None,
+            task: "T_ROB1".into(),
+            module: None,
+            flange_pose: None,
+            no_tip: false,
+            method: MethodArgs {
+                method: "lm".into(),
+                weights: "1,1".into(),
+                seed: 0,
+                population: 500,
+                generations: 500,
+                runs: 1,
+                no_normalize: false,
+            },
+            json: true,
+            audit: super::session::AuditArgs::default(),
+        };
+        let s = run_session(&a, None)?;
+        let flange = s.flange.ok_or_else(|| {
+            Failure::Input(anyhow!(
+                "{}: no flange pose ([robot] flange_pose in measurement.toml)",
+                dir.display()
+            ))
+        })?;
+        pairs.push(PosePair {
+            base_from_flange: flange,
+            vision_from_flange: s.calibration.vision_from_flange,
+        });
+        rows.push((dir.display().to_string(), flange, s.calibration));
+    }
+    let reg = register(&pairs);
+    let per_pose: Vec<Value> = rows
+        .iter()
+        .enumerate()
+        .map(|(k, (dir, flange, c))| {
+            let tcp = flange * c.flange_from_tool;
+            json!({
+                "dir": dir,
+                "flange_pose": PoseXyzEulerDeg::from_iso(flange),
+                "tcp_in_base": xyz(&tcp.translation.vector),
+                "translation_deviation_mm": reg.translation_deviation_mm[k],
+                "rotation_deviation_deg": reg.rotation_deviation_deg[k],
+                "tool_error": error_json(&c.tool_error),
+            })
+        })
+        .collect();
+    if args.json {
+        let v = json!({"base_from_vision": iso_json(&reg.base_from_vision), "poses": per_pose});
+        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+    } else {
+        let t = reg.base_from_vision.translation.vector;
+        println!("vision-to-base registration from {} pose(s)", rows.len());
+        println!("  base_from_vision: translation {:.3} {:.3} {:.3} mm", t.x, t.y, t.z);
+        for (k, (dir, _, _)) in rows.iter().enumerate() {
+            let p = &per_pose[k]["tcp_in_base"];
+            println!(
+                "  {dir}: deviation {:.3} mm, {:.4}°; TCP in base {:.3} {:.3} {:.3} mm",
+                reg.translation_deviation_mm[k],
+                reg.rotation_deviation_deg[k],
+                p[0].as_f64().unwrap_or(0.0),
+                p[1].as_f64().unwrap_or(0.0),
+                p[2].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    Ok(Outcome::Success)
+}

@@ -28,6 +28,8 @@ enum Command {
     Calibrate(calibrate::CalibrateArgs),
     /// Identify the tool error from measured and nominal frames (Table 6-4 style).
     Identify(calibrate::IdentifyArgs),
+    /// Vision-to-base registration from measurement sets at several robot poses.
+    Register(calibrate::RegisterArgs),
     /// Multi-pose TCP from flange poses with the tip on a fixed point.
     Pivot(calibrate::PivotArgs),
     /// Write the calibrated tooldata as a RAPID module, or update one in place.
@@ -104,6 +106,7 @@ pub(crate) fn main() -> ExitCode {
         Command::Calibrate(args) => calibrate::run_calibrate(&args),
         Command::Identify(args) => calibrate::run_identify(&args),
         Command::Pivot(args) => calibrate::run_pivot(&args),
+        Command::Register(args) => calibrate::run_register(&args),
         Command::Analyze(Analyze::SelfCalibration(args)) => calibrate::run_selfcal(&args),
         Command::Export(args) => rapid::run_export(&args),
         Command::Audit(cmd) => audit::run(&cmd),

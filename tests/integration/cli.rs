@@ -438,3 +438,36 @@ fn virtual_controller_and_pose_commands() {
     let remote = toolcal().args(["virtual-controller", "--listen", "0.0.0.0:0"]).output().unwrap();
     assert_eq!(remote.status.code(), Some(2));
 }
+
+#[test]
+fn register_two_robot_poses() {
+    let out = toolcal()
+        .args(["register", &fixture("virtual-cell"), &fixture("virtual-cell-pose2"), "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let poses = v["poses"].as_array().unwrap();
+    assert_eq!(poses.len(), 2);
+    // Both estimates of base_from_vision agree within what the flange frame's
+    // orientation noise allows at a 2 m lever arm.
+    for p in poses {
+        assert!(p["translation_deviation_mm"].as_f64().unwrap() < 5.0, "{p}");
+        assert!(p["rotation_deviation_deg"].as_f64().unwrap() < 0.2, "{p}");
+    }
+    let tcp0 = &poses[0]["tcp_in_base"];
+    assert!((tcp0[0].as_f64().unwrap() - (1150.8 + 370.9)).abs() < 1.0, "{tcp0}");
+    let dir = temp_dir("register");
+    for f in ["flange_circle.csv", "flange_x_point.csv", "barrel_cylinder.csv"] {
+        std::fs::copy(fixture(&format!("virtual-cell/{f}")), dir.join(f)).unwrap();
+    }
+    std::fs::write(
+        dir.join("measurement.toml"),
+        "[tool]\nnominal = \"[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]\"\n",
+    )
+    .unwrap();
+    let out = toolcal().args(["register", dir.to_str().unwrap()]).output().unwrap();
+    assert_eq!(out.status.code(), Some(4));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no flange pose"));
+    std::fs::remove_dir_all(&dir).ok();
+}

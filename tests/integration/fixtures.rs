@@ -29,3 +29,24 @@ fn virtual_cell_fixture_is_reproducible() {
     check("virtual-cell", "barrel_cylinder.csv", &format!("{header}{}", to_csv(&m.barrel_cylinder)));
     check("virtual-cell", "tool_tip.csv", &format!("{header}{}", to_csv(&m.tool_tip)));
 }
+
+/// A second measurement of the same cell with the robot moved: the digitizer
+/// stays where it was, so `base_from_vision` is the same for both sets
+/// (`toolcal register` checks exactly that).
+#[test]
+fn virtual_cell_second_pose_fixture_is_reproducible() {
+    use toolcal::math::PoseXyzEulerDeg;
+    let first = Scene::thesis_like();
+    let base_from_flange_1 =
+        PoseXyzEulerDeg { xyz_mm: [1150.8, 28.7, 1324.9], ezyx_deg: [0.0, 90.0, 0.0] }.to_iso();
+    let base_from_vision = base_from_flange_1 * first.vision_from_flange.inverse();
+    let base_from_flange_2 =
+        PoseXyzEulerDeg { xyz_mm: [1100.0, 128.7, 1224.9], ezyx_deg: [10.0, 80.0, 5.0] }.to_iso();
+    let scene = Scene { vision_from_flange: base_from_vision.inverse() * base_from_flange_2, ..first };
+    let m = scene.measure(&mut rng(2016));
+    let header = "# toolcal virtual cell, second robot pose: Scene::thesis_like() moved to X,Y,Z,EZ,EY,EX = 1100,128.7,1224.9,10,80,5, seed 2016, sigma 0.1 mm\n";
+    check("virtual-cell-pose2", "flange_circle.csv", &format!("{header}{}", to_csv(&m.flange_circle)));
+    check("virtual-cell-pose2", "flange_x_point.csv", &format!("{header}{}", to_csv(&m.flange_x_points)));
+    check("virtual-cell-pose2", "barrel_cylinder.csv", &format!("{header}{}", to_csv(&m.barrel_cylinder)));
+    check("virtual-cell-pose2", "tool_tip.csv", &format!("{header}{}", to_csv(&m.tool_tip)));
+}
