@@ -17,6 +17,122 @@ pub(crate) struct VcArgs {
     /// Accept a non-loopback --listen address.
     #[arg(long)]
     allow_remote: bool,
+    /// Cell, RAPID and fault settings (TOML; see docs/RWS.md).
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
+}
+
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct VcToml {
+    system_name: Option<String>,
+    opmode: Option<String>,
+    motors_on: Option<bool>,
+    rmmp_policy: Option<String>,
+    flange_pose: Option<Vec<f64>>,
+    joints_deg: Option<[f64; 6]>,
+    max_sessions: Option<usize>,
+    seed: Option<u64>,
+    #[serde(default)]
+    modules: Vec<std::path::PathBuf>,
+    #[serde(default)]
+    faults: Vec<FaultToml>,
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FaultToml {
+    #[serde(default)]
+    path: String,
+    method: Option<String>,
+    fault: String,
+    value: Option<u64>,
+    probability: Option<f64>,
+    count: Option<u32>,
+}
+
+/// Build the simulated controller and server settings from `vc.toml`.
+fn from_config(path: &std::path::Path) -> Result<(Controller, ServerConfig), Failure> {
+    use super::InputContext as _;
+    use toolcal::virtual_controller::controller::{Fault, FaultRule, Method, OpMode, RmmpPolicy};
+    let text = super::read_text(path)?;
+    let c: VcToml = toml::from_str(&text).input(|| format!("reading {}", path.display()))?;
+    let bad = |what: String| Failure::Input(anyhow!("{}: {what}", path.display()));
+    let mut extra = Vec::new();
+    for m in &c.modules {
+        let p = path.parent().unwrap_or(std::path::Path::new(".")).join(m);
+        extra.push(super::read_text(&p)?);
+    }
+    let mut modules: Vec<&str> = DEFAULT_MODULES.to_vec();
+    modules.extend(extra.iter().map(String::as_str));
+    let mut vc =
+        Controller::new(c.system_name.as_deref().unwrap_or("IRB4400-toolcal"), &modules).map_err(bad)?;
+    match c.opmode.as_deref().map(str::to_ascii_uppercase).as_deref() {
+        None | Some("AUTO") => vc.opmode = OpMode::Auto,
+        Some("MANR") => vc.opmode = OpMode::Manr,
+        Some(o) => return Err(bad(format!("opmode {o:?}: expected AUTO or MANR"))),
+    }
+    vc.motors_on = c.motors_on.unwrap_or(true);
+    vc.rmmp_policy = match c.rmmp_policy.as_deref() {
+        None | Some("grant") => RmmpPolicy::Grant,
+        Some("deny") => RmmpPolicy::Deny,
+        Some("pending") => RmmpPolicy::Pending,
+        Some(o) => return Err(bad(format!("rmmp_policy {o:?}: expected grant, deny or pending"))),
+    };
+    if let Some(p) = &c.flange_pose {
+        if p.len() != 6 || p.iter().any(|x| !x.is_finite()) {
+            return Err(bad("flange_pose must be six numbers X,Y,Z,EZ,EY,EX".into()));
+        }
+        vc.base_from_flange =
+            toolcal::math::PoseXyzEulerDeg { xyz_mm: [p[0], p[1], p[2]], ezyx_deg: [p[3], p[4], p[5]] }
+                .to_iso();
+    }
+    if let Some(j) = c.joints_deg {
+        vc.joints_deg = j;
+    }
+    vc.seed_faults(c.seed.unwrap_or(0));
+    for (k, f) in c.faults.iter().enumerate() {
+        let v = f.value.unwrap_or(0);
+        let fault = match f.fault.as_str() {
+            "latency" => Fault::Latency(v),
+            "status" => Fault::Status(
+                u16::try_from(v)
+                    .ok()
+                    .filter(|s| (400..600).contains(s))
+                    .ok_or_else(|| bad(format!("faults[{k}]: status {v} is not 400..599")))?,
+            ),
+            "malformed" => Fault::Malformed,
+            "truncated" => Fault::Truncated,
+            "drop_before" => Fault::DropBefore,
+            "drop_after" => Fault::DropAfter,
+            "restart" => Fault::Restart,
+            "mastership_taken" => Fault::MastershipTaken,
+            "slow_drip" => Fault::SlowDrip(v),
+            o => return Err(bad(format!("faults[{k}]: unknown fault {o:?}"))),
+        };
+        let method = match f.method.as_deref().map(str::to_ascii_uppercase).as_deref() {
+            None => None,
+            Some("GET") => Some(Method::Get),
+            Some("POST") => Some(Method::Post),
+            Some("PUT") => Some(Method::Put),
+            Some("DELETE") => Some(Method::Delete),
+            Some(o) => return Err(bad(format!("faults[{k}]: method {o:?}"))),
+        };
+        let probability = f.probability.unwrap_or(1.0);
+        if !(0.0..=1.0).contains(&probability) {
+            return Err(bad(format!("faults[{k}]: probability {probability} is not in [0, 1]")));
+        }
+        vc.faults.push(FaultRule {
+            path_contains: f.path.clone(),
+            method,
+            fault,
+            probability,
+            remaining: f.count,
+        });
+    }
+    let config =
+        ServerConfig { max_sessions: c.max_sessions.unwrap_or(70).max(1), ..ServerConfig::default() };
+    Ok((vc, config))
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime, Failure> {
@@ -47,8 +163,13 @@ pub(crate) fn run_vc(args: &VcArgs) -> Result<Outcome, Failure> {
             "--listen {addr} is not a loopback address; pass --allow-remote to serve other hosts"
         )));
     }
-    let controller =
-        Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).map_err(|e| Failure::Other(anyhow!(e)))?;
+    let (controller, base_config) = match &args.config {
+        Some(p) => from_config(p)?,
+        None => (
+            Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).map_err(|e| Failure::Other(anyhow!(e)))?,
+            ServerConfig::default(),
+        ),
+    };
     let rt = runtime()?;
     rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(addr)
@@ -61,7 +182,7 @@ pub(crate) fn run_vc(args: &VcArgs) -> Result<Outcome, Failure> {
             let _ = tokio::signal::ctrl_c().await;
         };
         // The simulator's own credentials come from the environment too.
-        let d = ServerConfig::default();
+        let d = base_config;
         let config = ServerConfig {
             user: std::env::var("TOOLCAL_VC_USER").unwrap_or(d.user.clone()),
             password: std::env::var("TOOLCAL_VC_PASSWORD").unwrap_or(d.password.clone()),

@@ -172,23 +172,6 @@ async fn handle(
             HttpMethod::DELETE => Some(Method::Delete),
             _ => None,
         };
-        let fault = vc_method.and_then(|m| s.controller.take_fault(m, uri.path()));
-        match fault {
-            Some(Fault::Restart) => {
-                // Every session is gone; remote mastership and RMMP with them.
-                let ids: Vec<SessionId> = s.sessions.values().map(|(id, _)| *id).collect();
-                for id in ids {
-                    s.controller.end_session(id);
-                }
-                s.sessions.clear();
-                s.nonces.clear();
-            }
-            Some(Fault::MastershipTaken) => {
-                s.controller.mastership.insert("rapid".into(), Holder::Pendant);
-            }
-            Some(Fault::DropBefore) => return aborted(),
-            _ => {}
-        }
         let c = cookies(&headers);
         let mut new_cookies: Option<(String, String)> = None;
         let session = match (c.get("-http-session-"), c.get("ABBCX")) {
@@ -216,6 +199,26 @@ async fn handle(
                 id
             }
         };
+        // Faults fire on authenticated requests only, so a handshake never
+        // swallows one.
+        let fault = vc_method.and_then(|m| s.controller.take_fault(m, uri.path()));
+        match fault {
+            Some(Fault::Restart) => {
+                // Every session is gone; remote mastership and RMMP with them.
+                let ids: Vec<SessionId> = s.sessions.values().map(|(id, _)| *id).collect();
+                for id in ids {
+                    s.controller.end_session(id);
+                }
+                s.sessions.clear();
+                s.nonces.clear();
+                return challenge(&mut s);
+            }
+            Some(Fault::MastershipTaken) => {
+                s.controller.mastership.insert("rapid".into(), Holder::Pendant);
+            }
+            Some(Fault::DropBefore) => return aborted(),
+            _ => {}
+        }
         let response = if uri.path() == "/logout" {
             s.controller.end_session(session);
             s.sessions.retain(|_, (id, _)| *id != session);

@@ -471,3 +471,38 @@ fn register_two_robot_poses() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no flange pose"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn virtual_controller_config_file() {
+    use std::io::BufRead as _;
+    let mut vc = toolcal()
+        .args(["virtual-controller", "--config", &fixture("vc/faulty.toml")])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut url = String::new();
+    std::io::BufReader::new(vc.stdout.take().unwrap()).read_line(&mut url).unwrap();
+    let url = url.trim().to_string();
+    let first = toolcal().args(["pose", "--controller", &url]).output().unwrap();
+    let second = toolcal().args(["pose", "--controller", &url, "--json"]).output().unwrap();
+    vc.kill().ok();
+    vc.wait().ok();
+    assert_eq!(first.status.code(), Some(4), "the configured 503 fires once");
+    assert!(String::from_utf8_lossy(&first.stderr).contains("HTTP 503"));
+    let v: serde_json::Value = serde_json::from_slice(&second.stdout).unwrap();
+    assert!(
+        (v["x"].as_f64().unwrap() - 1100.0).abs() < 1e-3 && (v["ez"].as_f64().unwrap() - 10.0).abs() < 1e-4,
+        "{v}"
+    );
+    let dir = temp_dir("vc-config");
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "opmode = \"SIDEWAYS\"\n").unwrap();
+    let out = toolcal().args(["virtual-controller", "--config", bad.to_str().unwrap()]).output().unwrap();
+    assert_eq!(out.status.code(), Some(4));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("SIDEWAYS"));
+    std::fs::write(&bad, "[[faults]]\nfault = \"gremlins\"\n").unwrap();
+    let out = toolcal().args(["virtual-controller", "--config", bad.to_str().unwrap()]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("gremlins"));
+    std::fs::remove_dir_all(&dir).ok();
+}
