@@ -224,18 +224,8 @@ fn an_unwritable_audit_dir_stops_the_session() {
 /// offline.
 #[test]
 fn controller_session_is_recorded_without_secrets() {
-    use std::io::BufRead as _;
     let password = "Zq8-unique-secret-7741";
-    let mut vc = toolcal()
-        .args(["virtual-controller"])
-        .env("TOOLCAL_VC_PASSWORD", password)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut url = String::new();
-    std::io::BufReader::new(vc.stdout.take().unwrap()).read_line(&mut url).unwrap();
-    let url = url.trim().to_string();
+    let (vc, url) = crate::cli::spawn_vc(&[], &[("TOOLCAL_VC_PASSWORD", password)]);
     let dir = temp_dir("audit-controller");
     let out = toolcal()
         .args([
@@ -252,8 +242,7 @@ fn controller_session_is_recorded_without_secrets() {
         .env("TOOLCAL_RWS_PASSWORD", password)
         .output()
         .unwrap();
-    vc.kill().ok();
-    vc.wait().ok();
+    drop(vc);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(

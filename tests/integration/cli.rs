@@ -12,6 +12,34 @@ pub(crate) fn toolcal() -> Command {
     c
 }
 
+/// A child process that is killed when the test ends, pass or panic, so a
+/// failing test never leaves a virtual controller running.
+pub(crate) struct Child(pub(crate) std::process::Child);
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Start `toolcal virtual-controller` with extra args and env; return it and its URL.
+pub(crate) fn spawn_vc(args: &[&str], env: &[(&str, &str)]) -> (Child, String) {
+    use std::io::BufRead as _;
+    let mut cmd = toolcal();
+    cmd.arg("virtual-controller")
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let mut child = Child(cmd.spawn().unwrap());
+    let mut line = String::new();
+    std::io::BufReader::new(child.0.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    (child, line.trim().to_string())
+}
+
 pub(crate) fn fixture(path: &str) -> String {
     format!("{}/fixtures/{path}", env!("CARGO_MANIFEST_DIR"))
 }
@@ -406,16 +434,7 @@ fn rapid_check_and_nominal_from_module() {
 
 #[test]
 fn virtual_controller_and_pose_commands() {
-    use std::io::BufRead as _;
-    let mut vc = toolcal()
-        .args(["virtual-controller"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufReader::new(vc.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let url = line.trim().to_string();
+    let (vc, url) = spawn_vc(&[], &[]);
     assert!(url.starts_with("http://127.0.0.1:"), "{url}");
     let out = toolcal().args(["pose", "--controller", &url, "--json"]).output().unwrap();
     let ok = out.status.success();
@@ -424,8 +443,7 @@ fn virtual_controller_and_pose_commands() {
         .env("TOOLCAL_RWS_PASSWORD", "not-the-password")
         .output()
         .unwrap();
-    vc.kill().ok();
-    vc.wait().ok();
+    drop(vc);
     assert!(ok, "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(
@@ -474,20 +492,10 @@ fn register_two_robot_poses() {
 
 #[test]
 fn virtual_controller_config_file() {
-    use std::io::BufRead as _;
-    let mut vc = toolcal()
-        .args(["virtual-controller", "--config", &fixture("vc/faulty.toml")])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut url = String::new();
-    std::io::BufReader::new(vc.stdout.take().unwrap()).read_line(&mut url).unwrap();
-    let url = url.trim().to_string();
+    let (vc, url) = spawn_vc(&["--config", &fixture("vc/faulty.toml")], &[]);
     let first = toolcal().args(["pose", "--controller", &url]).output().unwrap();
     let second = toolcal().args(["pose", "--controller", &url, "--json"]).output().unwrap();
-    vc.kill().ok();
-    vc.wait().ok();
+    drop(vc);
     assert_eq!(first.status.code(), Some(4), "the configured 503 fires once");
     assert!(String::from_utf8_lossy(&first.stderr).contains("HTTP 503"));
     let v: serde_json::Value = serde_json::from_slice(&second.stdout).unwrap();
