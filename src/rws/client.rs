@@ -120,6 +120,8 @@ pub struct Exchange {
 pub struct RwsClient {
     exchanges: std::sync::Mutex<Vec<Exchange>>,
     http: reqwest::Client,
+    /// The cookie jar, shared with the WebSocket handshake of subscriptions.
+    jar: std::sync::Arc<reqwest::cookie::Jar>,
     base: String,
     credentials: Credentials,
     format: Format,
@@ -137,6 +139,7 @@ impl std::fmt::Debug for RwsClient {
 
 struct Answer {
     status: u16,
+    location: Option<String>,
     content_type: String,
     body: String,
 }
@@ -152,8 +155,9 @@ impl RwsClient {
         format: Format,
         timeout: Duration,
     ) -> Result<Self, RwsError> {
+        let jar = std::sync::Arc::new(reqwest::cookie::Jar::default());
         let http = reqwest::Client::builder()
-            .cookie_store(true)
+            .cookie_provider(jar.clone())
             .timeout(timeout)
             .pool_max_idle_per_host(1)
             .build()
@@ -165,6 +169,7 @@ impl RwsClient {
         Ok(Self {
             exchanges: std::sync::Mutex::new(Vec::new()),
             http,
+            jar,
             base: base_url.trim_end_matches('/').to_string(),
             credentials,
             format,
@@ -214,6 +219,8 @@ impl RwsClient {
             .get(reqwest::header::WWW_AUTHENTICATE)
             .and_then(|v| v.to_str().ok())
             .map(String::from);
+        let location =
+            r.headers().get(reqwest::header::LOCATION).and_then(|v| v.to_str().ok()).map(String::from);
         let body = r.text().await?;
         if status == 401 {
             if let Some(w) = www {
@@ -222,7 +229,7 @@ impl RwsClient {
                 }
             }
         }
-        Ok(Answer { status, content_type, body })
+        Ok(Answer { status, location, content_type, body })
     }
 
     async fn authorization(&self, method: &str, uri: &str) -> Option<String> {
@@ -663,6 +670,66 @@ impl RwsClient {
             .ok_or(RwsError::Wire { path, source: WireError::MissingItem { class: "rap-calib-tcp" } })
     }
 
+    /// `POST /subscription` for these resources (e.g.
+    /// `/rw/rapid/symbol/data/RAPID/T_ROB1/user/tcp;value`), then open the
+    /// group's WebSocket (`Location`, subprotocol `robapi2_subscription`)
+    /// with this session's cookies (rws.md §9). Priority 1 (medium) for all.
+    ///
+    /// # Errors
+    /// Transport, authentication, controller refusal (e.g. 503 past two
+    /// groups per client), or a refused WebSocket handshake.
+    pub async fn subscribe(&self, resources: &[&str]) -> Result<Subscription, RwsError> {
+        let mut form = form_urlencoded::Serializer::new(String::new());
+        for (i, r) in resources.iter().enumerate() {
+            let id = (i + 1).to_string();
+            form.append_pair("resources", &id);
+            form.append_pair(&id, r);
+            form.append_pair(&format!("{id}-p"), "1");
+        }
+        let form = form.finish();
+        let a = self.send("POST", "/subscription", Some(&form)).await?;
+        if a.status >= 400 {
+            // The 201 body only repeats the Location link; errors carry a status.
+            self.check("/subscription", &a)?;
+        }
+        let Some(location) = a.location else {
+            return Err(RwsError::Wire {
+                path: "/subscription".into(),
+                source: WireError::MissingItem { class: "Location" },
+            });
+        };
+        let ws_error =
+            |message: String| RwsError::Transport { method: "WS", path: location.clone(), message };
+        let group = location.rsplit('/').next().unwrap_or("").to_string();
+        let mut request =
+            tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(location.as_str())
+                .map_err(|e| ws_error(e.to_string()))?;
+        request.headers_mut().insert(
+            "Sec-WebSocket-Protocol",
+            reqwest::header::HeaderValue::from_static("robapi2_subscription"),
+        );
+        let base: reqwest::Url = reqwest::Url::parse(&self.base).map_err(|e| ws_error(e.to_string()))?;
+        if let Some(c) = reqwest::cookie::CookieStore::cookies(&*self.jar, &base) {
+            request.headers_mut().insert(reqwest::header::COOKIE, c);
+        }
+        let (socket, _) =
+            tokio_tungstenite::connect_async(request).await.map_err(|e| ws_error(e.to_string()))?;
+        Ok(Subscription { socket, location, group })
+    }
+
+    /// `DELETE /subscription/{group}`: ends a subscription on the controller
+    /// (the WebSocket is closed first).
+    ///
+    /// # Errors
+    /// Transport or controller refusal.
+    pub async fn unsubscribe(&self, mut subscription: Subscription) -> Result<(), RwsError> {
+        // The socket may already be gone; the DELETE is what frees the group.
+        let _ = subscription.socket.close(None).await;
+        let path = format!("/subscription/{}", subscription.group);
+        let a = self.send("DELETE", &path, None).await?;
+        self.check(&path, &a).map(|_| ())
+    }
+
     /// `GET /logout`: frees the controller session.
     ///
     /// # Errors
@@ -674,5 +741,46 @@ impl RwsClient {
         }
         *self.challenge.lock().await = None;
         Ok(())
+    }
+}
+
+/// An open subscription group: its WebSocket, read with [`Subscription::next`].
+pub struct Subscription {
+    socket: tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>,
+    location: String,
+    group: String,
+}
+
+impl std::fmt::Debug for Subscription {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Subscription").field("location", &self.location).finish_non_exhaustive()
+    }
+}
+
+impl Subscription {
+    /// The next event message, or `None` once the controller closed the socket.
+    /// Pings are answered by the socket layer; non-text frames are skipped.
+    ///
+    /// # Errors
+    /// A broken socket or an unreadable event message.
+    pub async fn next(&mut self) -> Result<Option<Vec<wire::SubscriptionEvent>>, RwsError> {
+        use futures_util::StreamExt;
+        loop {
+            let Some(m) = self.socket.next().await else { return Ok(None) };
+            let m = m.map_err(|e| RwsError::Transport {
+                method: "WS",
+                path: self.location.clone(),
+                message: e.to_string(),
+            })?;
+            match m {
+                tokio_tungstenite::tungstenite::Message::Text(t) => {
+                    return wire::parse_events(t.as_str())
+                        .map(Some)
+                        .map_err(|source| RwsError::Wire { path: self.location.clone(), source });
+                }
+                tokio_tungstenite::tungstenite::Message::Close(_) => return Ok(None),
+                _ => {}
+            }
+        }
     }
 }

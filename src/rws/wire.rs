@@ -651,3 +651,105 @@ mod tests {
         }
     }
 }
+
+/// One change notified on a subscription WebSocket (`li.*-ev`): the resource
+/// it concerns and, for RAPID data, the new value.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SubscriptionEvent {
+    /// Event class, e.g. `rap-value-ev`.
+    pub class: String,
+    /// The resource (`a rel="self" href`), e.g. `/rw/rapid/symbol/data/RAPID/T_ROB1/user/tcp;value`.
+    pub resource: String,
+    /// `span.value` when the event carries one.
+    pub value: Option<String>,
+}
+
+/// Parse a subscription event message (rws.md §9): an XHTML document whose
+/// `li` items have classes ending in `-ev`, each with an `a rel="self"` link.
+///
+/// # Errors
+/// Malformed XML, or a message with no event item.
+pub fn parse_events(body: &str) -> Result<Vec<SubscriptionEvent>, WireError> {
+    let mut reader = Reader::from_str(body);
+    let mut events: Vec<SubscriptionEvent> = Vec::new();
+    let mut in_li = false;
+    let mut in_value = false;
+    let attr = |e: &quick_xml::events::BytesStart<'_>, name: &[u8]| -> Option<String> {
+        e.attributes()
+            .flatten()
+            .find(|a| a.key.as_ref() == name)
+            .and_then(|a| a.unescape_value().ok().map(|v| v.into_owned()))
+    };
+    loop {
+        let ev = reader
+            .read_event()
+            .map_err(|e| WireError::Xml { position: reader.buffer_position(), message: e.to_string() })?;
+        match ev {
+            quick_xml::events::Event::Start(e) | quick_xml::events::Event::Empty(e) => {
+                let tag = e.local_name().as_ref().to_ascii_lowercase();
+                match tag.as_slice() {
+                    b"li" => {
+                        let class = attr(&e, b"class").unwrap_or_default();
+                        in_li = class.ends_with("-ev");
+                        if in_li {
+                            events.push(SubscriptionEvent { class, resource: String::new(), value: None });
+                        }
+                    }
+                    b"a" if in_li && attr(&e, b"rel").as_deref() == Some("self") => {
+                        if let Some(last) = events.last_mut() {
+                            last.resource = attr(&e, b"href").unwrap_or_default();
+                        }
+                    }
+                    b"span" if in_li && attr(&e, b"class").as_deref() == Some("value") => {
+                        in_value = true;
+                        if let Some(last) = events.last_mut() {
+                            last.value = Some(String::new());
+                        }
+                    }
+                    _ => {}
+                }
+            }
+            quick_xml::events::Event::Text(t) if in_value => {
+                let s = t.unescape().map_err(|e| WireError::Xml {
+                    position: reader.buffer_position(),
+                    message: e.to_string(),
+                })?;
+                if let Some(v) = events.last_mut().and_then(|e| e.value.as_mut()) {
+                    v.push_str(&s);
+                }
+            }
+            quick_xml::events::Event::End(e) => match e.local_name().as_ref() {
+                b"span" => in_value = false,
+                b"li" => in_li = false,
+                _ => {}
+            },
+            quick_xml::events::Event::Eof => break,
+            _ => {}
+        }
+    }
+    if events.is_empty() {
+        return Err(WireError::MissingItem { class: "*-ev" });
+    }
+    Ok(events)
+}
+
+#[cfg(test)]
+mod event_tests {
+    use super::*;
+
+    #[test]
+    fn value_event_round_trips_and_garbage_is_refused() {
+        let body = "<html><body><div class=\"state\"><a href=\"subscription/3\" rel=\"group\"></a><ul>\
+            <li class=\"rap-value-ev\"><a href=\"/rw/rapid/symbol/data/RAPID/T_ROB1/user/reg1;value\" rel=\"self\"/>\
+            <span class=\"value\">&lt;1&gt;</span></li></ul></div></body></html>";
+        let e = parse_events(body).unwrap();
+        assert_eq!(e.len(), 1);
+        assert_eq!(e[0].resource, "/rw/rapid/symbol/data/RAPID/T_ROB1/user/reg1;value");
+        assert_eq!(e[0].value.as_deref(), Some("<1>"));
+        assert!(matches!(parse_events("<html><body></body></html>"), Err(WireError::MissingItem { .. })));
+        assert!(matches!(parse_events("<html><li class=\"x-ev\"><span"), Err(WireError::Xml { .. })));
+        for cut in 0..body.len() {
+            let _ = parse_events(&body[..cut]); // truncated input: an error, never a panic
+        }
+    }
+}

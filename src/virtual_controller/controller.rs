@@ -187,6 +187,9 @@ pub struct Controller {
     /// How the simulated FlexPendant answers RMMP requests.
     pub rmmp_policy: RmmpPolicy,
     rmmp_requests: BTreeMap<SessionId, &'static str>,
+    /// Value changes of PERS data since the last `take_events`:
+    /// (task, symbol name, new value).
+    events: Vec<(String, String, String)>,
     /// Event log domain 0: (sequence, msgtype 1/2/3, code, time, title, description).
     elog: Vec<(u32, u8, i64, String, String, String)>,
     symbols: Vec<Symbol>,
@@ -250,6 +253,7 @@ impl Controller {
             files: BTreeMap::new(),
             rmmp_policy: RmmpPolicy::Grant,
             rmmp_requests: BTreeMap::new(),
+            events: Vec::new(),
             elog: Vec::new(),
             symbols: Vec::new(),
         };
@@ -324,6 +328,24 @@ impl Controller {
         let li: Vec<LiItem<'_>> =
             rows.iter().map(|(t, f)| ("elog-message-li", t.as_str(), f.clone())).collect();
         self.state(req, "elog", &li)
+    }
+
+    /// PERS value changes since the last call, for subscriptions:
+    /// `(task, symbol, value)`.
+    pub fn take_events(&mut self) -> Vec<(String, String, String)> {
+        std::mem::take(&mut self.events)
+    }
+
+    /// The single-line XHTML event a subscriber of `resource` receives for a
+    /// new `value` (rws.md §9, §11.3: one line, the `rel="self"` link naming
+    /// the subscribed resource, then the `value` span).
+    #[must_use]
+    pub fn value_event(group: u64, resource: &str, value: &str) -> String {
+        format!(
+            "<?xml version=\"1.0\" encoding=\"utf-8\"?><html xmlns=\"http://www.w3.org/1999/xhtml\"><head><title>event</title></head><body><div class=\"state\"><a href=\"subscription/{group}\" rel=\"group\"></a><ul><li class=\"rap-value-ev\"><a href=\"{}\" rel=\"self\"/><span class=\"value\">{}</span></li></ul></div></body></html>",
+            xml_escape(resource),
+            xml_escape(value)
+        )
     }
 
     /// Reseed the fault generator (faults are deterministic under a seed).
@@ -1157,6 +1179,7 @@ impl Controller {
             );
         }
         self.symbols[i].value = value.to_string();
+        self.events.push(("T_ROB1".into(), self.symbols[i].name.clone(), value.to_string()));
         let what = format!("{}/{} set by a remote client", self.symbols[i].module, self.symbols[i].name);
         self.log_event(req, 1, 10052, "Data changed", &what);
         self.no_content(req)

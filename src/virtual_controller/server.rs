@@ -55,7 +55,16 @@ impl Default for ServerConfig {
     }
 }
 
+/// A subscription group: its owner and subscribed resource paths.
+struct Group {
+    session: SessionId,
+    resources: Vec<String>,
+}
+
 struct Shared {
+    /// PERS value changes fanned out to WebSocket subscribers: (task, symbol, value).
+    events: tokio::sync::broadcast::Sender<(String, String, String)>,
+    groups: HashMap<u64, Group>,
     controller: Controller,
     config: ServerConfig,
     /// `-http-session-` value → (session id, ABBCX value).
@@ -69,6 +78,8 @@ type State = Arc<Mutex<Shared>>;
 impl Shared {
     fn new_state(controller: Controller, config: ServerConfig) -> State {
         Arc::new(Mutex::new(Shared {
+            events: tokio::sync::broadcast::channel(256).0,
+            groups: HashMap::new(),
             controller,
             config,
             sessions: HashMap::new(),
@@ -219,6 +230,18 @@ async fn handle(
             Some(Fault::DropBefore) => return aborted(),
             _ => {}
         }
+        if uri.path() == "/subscription" && method == HttpMethod::POST {
+            return subscribe(&mut s, session, &headers, &body, new_cookies);
+        }
+        if let Some(n) = uri.path().strip_prefix("/subscription/").and_then(|n| n.parse::<u64>().ok()) {
+            if method == HttpMethod::DELETE {
+                let ok = s.groups.get(&n).is_some_and(|g| g.session == session);
+                if ok {
+                    s.groups.remove(&n);
+                }
+                return (if ok { StatusCode::OK } else { StatusCode::NOT_FOUND }, "").into_response();
+            }
+        }
         let response = if uri.path() == "/logout" {
             s.controller.end_session(session);
             s.sessions.retain(|_, (id, _)| *id != session);
@@ -264,6 +287,10 @@ async fn handle(
                 _ => s.controller.handle(&req),
             }
         };
+        for e in s.controller.take_events() {
+            // No subscriber is not an error.
+            let _ = s.events.send(e);
+        }
         (response, new_cookies, fault)
     };
     if response.status == 204 {
@@ -310,6 +337,126 @@ async fn handle(
     r
 }
 
+/// `POST /subscription`: `resources=1&1=/rw/…&1-p=1…` (keys in any order,
+/// ids from 0 or 1) → 201 with `Location: ws://HOST/poll/N` and an XHTML
+/// body linking it with a non-self-closing `<a … rel="self">` (rws.md §9).
+fn subscribe(
+    s: &mut Shared,
+    session: SessionId,
+    headers: &HeaderMap,
+    body: &[u8],
+    new_cookies: Option<(String, String)>,
+) -> axum::response::Response {
+    let form: Vec<(String, String)> =
+        form_urlencoded::parse(body).map(|(a, b)| (a.into_owned(), b.into_owned())).collect();
+    let ids: Vec<&str> = form.iter().filter(|(k, _)| k == "resources").map(|(_, v)| v.as_str()).collect();
+    let resources: Vec<String> =
+        ids.iter().filter_map(|id| form.iter().find(|(k, _)| k == id).map(|(_, v)| v.clone())).collect();
+    if resources.is_empty() {
+        return (StatusCode::BAD_REQUEST, "<html><body><div class=\"status\"><span class=\"code\">-1073445879</span><span class=\"msg\">no resources</span></div></body></html>").into_response();
+    }
+    let owned = s.groups.values().filter(|g| g.session == session).count();
+    if owned >= 2 {
+        return (StatusCode::SERVICE_UNAVAILABLE, "two subscription groups per client").into_response();
+    }
+    s.next += 1;
+    let n = s.next;
+    s.groups.insert(n, Group { session, resources });
+    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("127.0.0.1");
+    let url = format!("ws://{host}/poll/{n}");
+    let body = format!(
+        "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<html xmlns=\"http://www.w3.org/1999/xhtml\"><head><title>subscription</title></head><body><div class=\"state\"><a href=\"{url}\" rel=\"self\"></a></div></body></html>\n"
+    );
+    let mut r = (StatusCode::CREATED, body).into_response();
+    if let Ok(v) = HeaderValue::from_str(&url) {
+        r.headers_mut().insert(header::LOCATION, v);
+    }
+    r.headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static("application/xhtml+xml;charset=utf-8"));
+    if let Some((sid, abbcx)) = new_cookies {
+        for c in [format!("-http-session-={sid}; Path=/; httponly"), format!("ABBCX={abbcx}; Path=/")] {
+            if let Ok(v) = HeaderValue::from_str(&c) {
+                r.headers_mut().append(header::SET_COOKIE, v);
+            }
+        }
+    }
+    r
+}
+
+/// Whether a subscribed resource (`/rw/rapid/symbol/data/RAPID/{task}[/{module}]/{symbol};value`)
+/// names this symbol.
+fn subscribed(resource: &str, task: &str, symbol: &str) -> bool {
+    let path = resource.split(';').next().unwrap_or("");
+    let parts: Vec<&str> = path.split('/').filter(|p| !p.is_empty()).collect();
+    matches!(parts.as_slice(), ["rw", "rapid", "symbol", "data", "RAPID", t, .., sym] if t.eq_ignore_ascii_case(task) && sym.eq_ignore_ascii_case(symbol))
+}
+
+/// `GET /poll/N`: the WebSocket of a subscription group (subprotocol
+/// `robapi2_subscription`, authenticated by the session cookies).
+async fn poll(
+    axum::extract::State(state): axum::extract::State<State>,
+    axum::extract::Path(n): axum::extract::Path<u64>,
+    headers: HeaderMap,
+    ws: axum::extract::ws::WebSocketUpgrade,
+) -> axum::response::Response {
+    let (resources, mut rx) = {
+        let s = match state.lock() {
+            Ok(g) => g,
+            Err(p) => p.into_inner(),
+        };
+        let c = cookies(&headers);
+        let session = match (c.get("-http-session-"), c.get("ABBCX")) {
+            (Some(sid), Some(abbcx)) => s.sessions.get(sid).filter(|(_, a)| a == abbcx).map(|(id, _)| *id),
+            _ => None,
+        };
+        let Some(session) = session else {
+            return (StatusCode::UNAUTHORIZED, "subscribe with the session cookies").into_response();
+        };
+        match s.groups.get(&n) {
+            Some(g) if g.session == session => (g.resources.clone(), s.events.subscribe()),
+            _ => return (StatusCode::NOT_FOUND, "no such subscription group").into_response(),
+        }
+    };
+    let ws = ws.protocols(["robapi2_subscription"]);
+    if ws.selected_protocol().is_none() {
+        return (StatusCode::BAD_REQUEST, "Unsupported Sec-WebSocket-Protocol").into_response();
+    }
+    ws.on_upgrade(move |mut socket| async move {
+        use axum::extract::ws::Message;
+        loop {
+            tokio::select! {
+                e = rx.recv() => {
+                    let (task, symbol, value) = match e {
+                        Ok(e) => e,
+                        // A slow reader lost events: keep going, as a real IRC5 does.
+                        Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                        Err(tokio::sync::broadcast::error::RecvError::Closed) => break,
+                    };
+                    let alive = match state.lock() {
+                        Ok(g) => g.groups.contains_key(&n),
+                        Err(p) => p.into_inner().groups.contains_key(&n),
+                    };
+                    if !alive {
+                        break;
+                    }
+                    for r in resources.iter().filter(|r| subscribed(r, &task, &symbol)) {
+                        let text = Controller::value_event(n, r, &value);
+                        if socket.send(Message::Text(text.into())).await.is_err() {
+                            return;
+                        }
+                    }
+                }
+                m = socket.recv() => match m {
+                    // The client closed or the connection dropped.
+                    None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return,
+                    Some(Ok(_)) => {}
+                },
+            }
+        }
+        let _ = socket.send(Message::Close(None)).await;
+    })
+}
+
 /// A response whose body fails at once: hyper closes the connection
 /// without a complete answer (a dropped connection, as the client sees it).
 fn aborted() -> axum::response::Response {
@@ -332,7 +479,7 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let state = Shared::new_state(controller, config);
-    let app = Router::new().fallback(handle).with_state(state);
+    let app = Router::new().route("/poll/{n}", axum::routing::get(poll)).fallback(handle).with_state(state);
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await
 }
 
@@ -363,7 +510,10 @@ impl Handle {
         let base_url = format!("http://{}", listener.local_addr()?);
         let state = Shared::new_state(controller, config);
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        let app = Router::new().fallback(handle).with_state(state.clone());
+        let app = Router::new()
+            .route("/poll/{n}", axum::routing::get(poll))
+            .fallback(handle)
+            .with_state(state.clone());
         let task = tokio::spawn(async move {
             axum::serve(listener, app)
                 .with_graceful_shutdown(async {

@@ -382,3 +382,76 @@ async fn controller_tcp_service_cross_checks_the_pivot() {
     assert!(matches!(e, RwsError::Controller { http_status: 400, .. }), "{e}");
     h.stop().await;
 }
+
+/// rws.md §9: a subscription group's WebSocket notifies a PERS change made by
+/// another client; groups are per session, capped at two, and end on DELETE.
+#[tokio::test]
+async fn subscription_notifies_tooldata_changes() {
+    let h = start(ServerConfig::default()).await;
+    let watcher = client(&h, Format::Xhtml, "robotics");
+    let writer = client(&h, Format::Json, "robotics");
+    let resource = "/rw/rapid/symbol/data/RAPID/T_ROB1/TcToolData/tRivetGun;value";
+    let mut sub = watcher.subscribe(&[resource]).await.unwrap();
+    let new = "[TRUE,[[0,0,371],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
+    writer
+        .with_mastership("rapid", || writer.set_symbol("T_ROB1", Some("TcToolData"), "tRivetGun", new))
+        .await
+        .unwrap();
+    let events =
+        tokio::time::timeout(Duration::from_secs(5), sub.next()).await.expect("an event").unwrap().unwrap();
+    assert_eq!(events.len(), 1, "{events:?}");
+    assert_eq!(events[0].class, "rap-value-ev");
+    assert_eq!(events[0].resource, resource);
+    assert_eq!(events[0].value.as_deref(), Some(new));
+
+    // A write to another symbol is not notified on this group: the next
+    // event is the later write to tRivetGun, not the tcRequest one.
+    let newer = "[TRUE,[[0,0,372],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
+    writer
+        .with_mastership("rapid", || async {
+            writer.set_symbol("T_ROB1", Some("TcExchange"), "tcRequest", "1").await?;
+            writer.set_symbol("T_ROB1", Some("TcToolData"), "tRivetGun", newer).await
+        })
+        .await
+        .unwrap();
+    let again = tokio::time::timeout(Duration::from_secs(5), sub.next())
+        .await
+        .expect("second event")
+        .unwrap()
+        .unwrap();
+    assert_eq!(again.len(), 1, "{again:?}");
+    assert_eq!(again[0].value.as_deref(), Some(newer));
+
+    // Two groups per client; the third is refused with 503.
+    let second = watcher.subscribe(&[resource]).await.unwrap();
+    let e = watcher.subscribe(&[resource]).await.unwrap_err();
+    assert!(matches!(e, RwsError::Http { status: 503, .. }), "{e}");
+    // A subscription with no resource is refused with the controller's code.
+    let e = writer.subscribe(&[]).await.unwrap_err();
+    assert!(matches!(e, RwsError::Controller { http_status: 400, .. }), "{e}");
+
+    watcher.unsubscribe(sub).await.unwrap();
+    watcher.unsubscribe(second).await.unwrap();
+    // Freed: a new group is accepted again.
+    let third = watcher.subscribe(&[resource]).await.unwrap();
+    watcher.unsubscribe(third).await.unwrap();
+    watcher.logout().await.unwrap();
+    writer.logout().await.unwrap();
+    h.stop().await;
+}
+
+/// The WebSocket handshake is refused without the session cookies.
+#[tokio::test]
+async fn subscription_socket_requires_the_session() {
+    let h = start(ServerConfig::default()).await;
+    let c = client(&h, Format::Xhtml, "robotics");
+    let sub = c.subscribe(&["/rw/rapid/symbol/data/RAPID/T_ROB1/TcToolData/tRivetGun;value"]).await.unwrap();
+    let url = format!("{}/poll/1", h.base_url.replace("http://", "ws://"));
+    let mut request =
+        tokio_tungstenite::tungstenite::client::IntoClientRequest::into_client_request(url.as_str()).unwrap();
+    request.headers_mut().insert("Sec-WebSocket-Protocol", "robapi2_subscription".parse().unwrap());
+    let e = tokio_tungstenite::connect_async(request).await.unwrap_err();
+    assert!(e.to_string().contains("401"), "{e}");
+    c.unsubscribe(sub).await.unwrap();
+    h.stop().await;
+}
