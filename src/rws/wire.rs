@@ -150,6 +150,21 @@ pub fn code_name(code: i64) -> Option<&'static str> {
     RETURN_CODES.iter().find(|(c, _)| *c == code).map(|(_, n)| *n)
 }
 
+/// An attribute's unescaped value (a malformed escape reads as absent).
+fn attr(e: &quick_xml::events::BytesStart<'_>, name: &[u8]) -> Option<String> {
+    e.attributes()
+        .flatten()
+        .find(|a| a.key.as_ref() == name)
+        .and_then(|a| a.unescape_value().ok().map(|v| v.into_owned()))
+}
+
+/// The next XML event, with the byte position of a syntax error.
+fn next_event<'a>(reader: &mut Reader<&'a [u8]>) -> Result<Event<'a>, WireError> {
+    reader
+        .read_event()
+        .map_err(|e| WireError::Xml { position: reader.buffer_position(), message: e.to_string() })
+}
+
 /// Parse an XHTML answer (`div.state > ul > li.<class>[title] > span.<field>`,
 /// or `div.status` with `span.code`, `span.msg`). Nested lists become
 /// further items in document order.
@@ -167,16 +182,8 @@ pub fn parse_xhtml(body: &str) -> Result<Body, WireError> {
     let mut in_status = false;
     let mut status: BTreeMap<String, String> = BTreeMap::new();
     let mut depth_status = 0usize;
-    let attr = |e: &quick_xml::events::BytesStart<'_>, name: &[u8]| -> Option<String> {
-        e.attributes()
-            .flatten()
-            .find(|a| a.key.as_ref() == name)
-            .and_then(|a| a.unescape_value().ok().map(|v| v.into_owned()))
-    };
     loop {
-        let ev = reader
-            .read_event()
-            .map_err(|e| WireError::Xml { position: reader.buffer_position(), message: e.to_string() })?;
+        let ev = next_event(&mut reader)?;
         match ev {
             Event::Start(e) => {
                 let tag = e.local_name().as_ref().to_ascii_lowercase();
@@ -674,16 +681,8 @@ pub fn parse_events(body: &str) -> Result<Vec<SubscriptionEvent>, WireError> {
     let mut events: Vec<SubscriptionEvent> = Vec::new();
     let mut in_li = false;
     let mut in_value = false;
-    let attr = |e: &quick_xml::events::BytesStart<'_>, name: &[u8]| -> Option<String> {
-        e.attributes()
-            .flatten()
-            .find(|a| a.key.as_ref() == name)
-            .and_then(|a| a.unescape_value().ok().map(|v| v.into_owned()))
-    };
     loop {
-        let ev = reader
-            .read_event()
-            .map_err(|e| WireError::Xml { position: reader.buffer_position(), message: e.to_string() })?;
+        let ev = next_event(&mut reader)?;
         match ev {
             quick_xml::events::Event::Start(e) | quick_xml::events::Event::Empty(e) => {
                 let tag = e.local_name().as_ref().to_ascii_lowercase();
