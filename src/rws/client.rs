@@ -574,15 +574,49 @@ impl RwsClient {
     /// # Errors
     /// As [`RwsClient::robtarget`].
     pub async fn upload(&self, controller_path: &str, text: &str) -> Result<(), RwsError> {
-        let path = format!(
-            "/fileservice/{}",
-            controller_path
-                .split('/')
-                .map(|p| if p.starts_with('$') { p.to_string() } else { wire::encode(p) })
-                .collect::<Vec<_>>()
-                .join("/")
-        );
+        let path = fileservice_path(controller_path);
         let a = self.send("PUT", &path, Some(text)).await?;
+        self.check(&path, &a).map(|_| ())
+    }
+
+    /// `DELETE /fileservice/{path}`: a file, or a directory with its contents.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn delete_file(&self, controller_path: &str) -> Result<(), RwsError> {
+        let path = fileservice_path(controller_path.trim_end_matches('/'));
+        let a = self.send("DELETE", &path, None).await?;
+        self.check(&path, &a).map(|_| ())
+    }
+
+    /// `GET /fileservice/{dir}`: the directory's entries (rws.md §7).
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`]; 404 `SYS_CTRL_E_DIR_NOT_EXIST` for a missing directory.
+    pub async fn list_dir(&self, controller_dir: &str) -> Result<Vec<DirEntry>, RwsError> {
+        let path = fileservice_path(controller_dir.trim_end_matches('/'));
+        let a = self.send("GET", &path, None).await?;
+        let items = self.check(&path, &a)?.unwrap_or_default();
+        Ok(items
+            .into_iter()
+            .filter(|i| i.class == "fs-dir" || i.class == "fs-file")
+            .map(|i| DirEntry {
+                is_dir: i.class == "fs-dir",
+                size: i.field("fs-size").and_then(|v| v.parse().ok()),
+                name: i.title.unwrap_or_default(),
+            })
+            .collect())
+    }
+
+    /// `POST /fileservice/{parent}` with `fs-action=create&fs-newname={name}`;
+    /// `name` may be `a/b` (both are created).
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn create_dir(&self, controller_parent: &str, name: &str) -> Result<(), RwsError> {
+        let path = fileservice_path(controller_parent.trim_end_matches('/'));
+        let form = format!("fs-action=create&fs-newname={}", wire::encode(name));
+        let a = self.send("POST", &path, Some(&form)).await?;
         self.check(&path, &a).map(|_| ())
     }
 
@@ -783,4 +817,28 @@ impl Subscription {
             }
         }
     }
+}
+
+/// `/fileservice/…` for a controller path such as `$HOME/toolcal/x.mod`:
+/// environment variables kept, other segments percent-encoded.
+fn fileservice_path(controller_path: &str) -> String {
+    format!(
+        "/fileservice/{}",
+        controller_path
+            .split('/')
+            .map(|p| if p.starts_with('$') { p.to_string() } else { wire::encode(p) })
+            .collect::<Vec<_>>()
+            .join("/")
+    )
+}
+
+/// One entry of a controller directory.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DirEntry {
+    /// Name as the controller shows it.
+    pub name: String,
+    /// A directory (`fs-dir`) rather than a file (`fs-file`).
+    pub is_dir: bool,
+    /// File size in bytes, when given.
+    pub size: Option<u64>,
 }

@@ -182,12 +182,14 @@ pub fn parse_xhtml(body: &str) -> Result<Body, WireError> {
     let mut in_status = false;
     let mut status: BTreeMap<String, String> = BTreeMap::new();
     let mut depth_status = 0usize;
+    let mut saw_state = false;
     loop {
         let ev = next_event(&mut reader)?;
         match ev {
             Event::Start(e) => {
                 let tag = e.local_name().as_ref().to_ascii_lowercase();
                 match tag.as_slice() {
+                    b"div" if attr(&e, b"class").as_deref() == Some("state") => saw_state = true,
                     b"div" if attr(&e, b"class").as_deref() == Some("status") => {
                         in_status = true;
                         depth_status = 1;
@@ -265,7 +267,8 @@ pub fn parse_xhtml(body: &str) -> Result<Body, WireError> {
             message: status.get("msg").cloned().unwrap_or_default(),
         }));
     }
-    if items.is_empty() {
+    // An empty `div.state` is a valid empty state (an empty directory).
+    if items.is_empty() && !saw_state {
         return Err(WireError::Empty);
     }
     Ok(Body::State(items))
@@ -336,8 +339,8 @@ pub fn parse_json(body: &str) -> Result<Body, WireError> {
     let mut items = Vec::new();
     if let Some(states) = states {
         json_items(states, &mut items);
-    }
-    if items.is_empty() {
+    } else {
+        // An empty `_state` array is a valid empty state (an empty directory).
         return Err(WireError::Empty);
     }
     Ok(Body::State(items))

@@ -184,6 +184,9 @@ pub struct Controller {
     modules: BTreeMap<String, (Module, String, u32)>,
     /// The file service: upper-case controller path (`$HOME/X.MOD`) → (path as given, bytes).
     files: BTreeMap<String, (String, Vec<u8>)>,
+    /// Directories below the roots (`$HOME`, `$TEMP`, `$RAMDISK`, always
+    /// present): upper-cased key → the name as created.
+    dirs: BTreeMap<String, String>,
     /// How the simulated FlexPendant answers RMMP requests.
     pub rmmp_policy: RmmpPolicy,
     rmmp_requests: BTreeMap<SessionId, &'static str>,
@@ -251,6 +254,7 @@ impl Controller {
             system_name: system_name.into(),
             modules: BTreeMap::new(),
             files: BTreeMap::new(),
+            dirs: BTreeMap::new(),
             rmmp_policy: RmmpPolicy::Grant,
             rmmp_requests: BTreeMap::new(),
             events: Vec::new(),
@@ -431,6 +435,7 @@ impl Controller {
             (Method::Post, ["rw", "rapid", "tasks", "T_ROB1"], Some("unloadmod")) => self.unloadmod(req),
             (Method::Put, ["fileservice", rest @ ..], None) => self.upload(req, rest),
             (Method::Get, ["fileservice", rest @ ..], None) => self.download(req, rest),
+            (Method::Post, ["fileservice", rest @ ..], None) => self.file_action(req, rest),
             (Method::Delete, ["fileservice", rest @ ..], None) => self.delete_file(req, rest),
             (Method::Post, ["users", "rmmp"], None) => self.rmmp_request(req),
             (Method::Get, ["rw", "elog", "0"], None) => self.elog_list(req),
@@ -904,6 +909,14 @@ impl Controller {
                 &format!("rws_fileservice.cpp[60] invalid path {}", parts.join("/")),
             );
         };
+        if !self.dir_exists(key.rsplit_once('/').map_or("", |(d, _)| d)) || self.dir_exists(&key) {
+            return self.error(
+                req,
+                404,
+                -1073438713,
+                &format!("rws_fileservice.cpp[64] no directory for {}", parts.join("/")),
+            );
+        }
         let existed = self.files.insert(key, (parts.join("/"), req.body.clone())).is_some();
         Response {
             status: if existed { 200 } else { 201 },
@@ -912,7 +925,103 @@ impl Controller {
         }
     }
 
+    /// A root or a created directory.
+    fn dir_exists(&self, key: &str) -> bool {
+        matches!(key, "$HOME" | "$TEMP" | "$RAMDISK") || self.dirs.contains_key(key)
+    }
+
+    /// `GET /fileservice/{dir}`: `fs-dir` and `fs-file` items (rws.md §7).
+    fn list_dir(&self, req: &Request, key: &str) -> Response {
+        let prefix = format!("{key}/");
+        let child = |k: &str| k.strip_prefix(&prefix).is_some_and(|rest| !rest.contains('/'));
+        let name = |shown: &str| shown.rsplit('/').next().unwrap_or(shown).to_string();
+        let date = "2026-01-01 T 00:00:00".to_string();
+        let mut items: Vec<LiItem<'_>> = Vec::new();
+        let dir_names: Vec<String> =
+            self.dirs.iter().filter(|(k, _)| child(k)).map(|(_, v)| name(v)).collect();
+        let file_names: Vec<(String, usize)> =
+            self.files.iter().filter(|(k, _)| child(k)).map(|(_, (v, b))| (name(v), b.len())).collect();
+        for d in &dir_names {
+            items.push((
+                "fs-dir",
+                d.as_str(),
+                vec![("fs-cdate", date.clone()), ("fs-mdate", date.clone()), ("fs-readonly", "false".into())],
+            ));
+        }
+        for (f, size) in &file_names {
+            items.push((
+                "fs-file",
+                f.as_str(),
+                vec![
+                    ("fs-cdate", date.clone()),
+                    ("fs-mdate", date.clone()),
+                    ("fs-size", size.to_string()),
+                    ("fs-readonly", "false".into()),
+                ],
+            ));
+        }
+        self.state(req, "fileservice", &items)
+    }
+
+    /// `POST /fileservice/{dir}` with `fs-action=create&fs-newname=a/b`:
+    /// creates the directory and any missing parents (201). Other actions
+    /// are not served (400).
+    fn file_action(&mut self, req: &Request, parts: &[&str]) -> Response {
+        let Some(parent) = Self::file_key(parts).filter(|k| self.dir_exists(k)) else {
+            return self.error(
+                req,
+                404,
+                -1073438713,
+                &format!("rws_fileservice.cpp[120] no directory {}", parts.join("/")),
+            );
+        };
+        if req.form("fs-action") != Some("create") {
+            return self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                "rws_fileservice.cpp[121] only fs-action=create is served",
+            );
+        }
+        let newname = req.form("fs-newname").unwrap_or("");
+        let names: Vec<&str> = newname.split('/').collect();
+        let valid = |n: &str| {
+            !n.is_empty()
+                && n != "."
+                && n != ".."
+                && !n.starts_with('$')
+                && !n.contains(['\\', ':', '*', '?', '"', '<', '>', '|'])
+        };
+        if newname.starts_with('/') || !names.iter().all(|n| valid(n)) {
+            return self.error(
+                req,
+                400,
+                code::INVALIDARG,
+                &format!("rws_fileservice.cpp[122] invalid directory name {newname:?}"),
+            );
+        }
+        let mut key = parent;
+        let mut shown = parts.join("/");
+        for n in names {
+            key = format!("{key}/{}", n.to_ascii_uppercase());
+            shown = format!("{shown}/{n}");
+            if self.files.contains_key(&key) {
+                return self.error(
+                    req,
+                    409,
+                    code::INVALIDARG,
+                    &format!("rws_fileservice.cpp[123] {shown} is a file"),
+                );
+            }
+            self.dirs.entry(key.clone()).or_insert_with(|| shown.clone());
+        }
+        Response { status: 201, content_type: self.ctype(req), body: String::new() }
+    }
+
     fn download(&self, req: &Request, parts: &[&str]) -> Response {
+        if let Some(k) = Self::file_key(parts).filter(|k| self.dir_exists(k)) {
+            return self.list_dir(req, &k);
+        }
         match Self::file_key(parts).and_then(|k| self.files.get(&k)) {
             Some((_, bytes)) => Response {
                 status: 200,
@@ -929,6 +1038,13 @@ impl Controller {
     }
 
     fn delete_file(&mut self, req: &Request, parts: &[&str]) -> Response {
+        if let Some(k) = Self::file_key(parts).filter(|k| self.dirs.contains_key(k)) {
+            // A directory goes with everything below it (rws.md §7).
+            let below = format!("{k}/");
+            self.dirs.retain(|d, _| *d != k && !d.starts_with(&below));
+            self.files.retain(|f, _| !f.starts_with(&below));
+            return self.no_content(req);
+        }
         match Self::file_key(parts).and_then(|k| self.files.remove(&k)) {
             Some(_) => self.no_content(req),
             None => self.error(

@@ -455,3 +455,39 @@ async fn subscription_socket_requires_the_session() {
     c.unsubscribe(sub).await.unwrap();
     h.stop().await;
 }
+
+/// rws.md §7: directory listing and creation on the file service; uploads
+/// need an existing parent; deleting a directory takes its contents.
+#[tokio::test]
+async fn fileservice_directories() {
+    let h = start(ServerConfig::default()).await;
+    for f in [Format::Xhtml, Format::Json] {
+        let c = client(&h, f, "robotics");
+        let e = c.upload("$HOME/toolcal/tools/tRivetGun.mod", "MODULE x\nENDMODULE\n").await.unwrap_err();
+        assert!(matches!(e, RwsError::Controller { http_status: 404, code: -1073438713, .. }), "{e}");
+        c.create_dir("$HOME", "toolcal/tools").await.unwrap();
+        assert!(c.list_dir("$HOME/toolcal/tools").await.unwrap().is_empty(), "new and empty");
+        c.upload("$HOME/toolcal/tools/tRivetGun.mod", "MODULE x\nENDMODULE\n").await.unwrap();
+        let home = c.list_dir("$HOME").await.unwrap();
+        assert!(home.iter().any(|d| d.is_dir && d.name == "toolcal"), "{home:?}");
+        let tools = c.list_dir("$HOME/toolcal/tools/").await.unwrap();
+        assert_eq!(
+            tools,
+            vec![toolcal::rws::client::DirEntry {
+                name: "tRivetGun.mod".into(),
+                is_dir: false,
+                size: Some(19)
+            }]
+        );
+        for bad in ["/abs", "../up", "a//b", "$TEMP"] {
+            let e = c.create_dir("$HOME", bad).await.unwrap_err();
+            assert!(matches!(e, RwsError::Controller { http_status: 400, .. }), "{bad}: {e}");
+        }
+        let e = c.list_dir("$HOME/nothere").await.unwrap_err();
+        assert!(matches!(e, RwsError::Controller { http_status: 404, .. }), "{e}");
+        c.delete_file("$HOME/toolcal").await.unwrap();
+        assert!(c.list_dir("$HOME/toolcal/tools").await.is_err(), "gone with its contents");
+        c.logout().await.unwrap();
+    }
+    h.stop().await;
+}
