@@ -491,3 +491,90 @@ async fn fileservice_directories() {
     }
     h.stop().await;
 }
+
+/// Every client call in issue #5's list against every kind of broken answer:
+/// a 5xx is always an error naming the status; a lost, truncated or
+/// malformed answer is either recovered (GETs retry) or an error that names
+/// the resource; nothing panics, the session survives and no mastership is
+/// left held.
+#[tokio::test]
+async fn every_call_under_every_fault() {
+    use std::future::Future;
+    use std::pin::Pin;
+    type Call = for<'a> fn(&'a RwsClient) -> Pin<Box<dyn Future<Output = Result<(), RwsError>> + 'a>>;
+    macro_rules! call {
+        ($c:ident => $e:expr) => {{
+            fn f<'a>($c: &'a RwsClient) -> Pin<Box<dyn Future<Output = Result<(), RwsError>> + 'a>> {
+                Box::pin(async move { $e.map(|_| ()) })
+            }
+            f as Call
+        }};
+    }
+    let calls: Vec<(&str, Option<Method>, Call)> = vec![
+        ("robtarget", None, call!(c => c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await)),
+        ("jointtarget", None, call!(c => c.jointtarget("ROB_1").await)),
+        ("/rw/system", None, call!(c => c.system().await)),
+        ("opmode", None, call!(c => c.opmode().await)),
+        ("ctrlstate", None, call!(c => c.ctrlstate().await)),
+        ("execution", None, call!(c => c.execution().await)),
+        ("tRivetGun", None, call!(c => c.symbol_value("T_ROB1", Some("TcToolData"), "tRivetGun").await)),
+        (
+            "tcRequest",
+            Some(Method::Post),
+            call!(c => c.with_mastership("rapid", || c.set_symbol("T_ROB1", None, "tcRequest", "7")).await),
+        ),
+        ("mastership/rapid", Some(Method::Get), call!(c => c.mastership("rapid").await)),
+        ("modules/TcToolData", None, call!(c => c.module_text("T_ROB1", "TcToolData").await)),
+        ("/rw/rapid/modules", None, call!(c => c.modules("T_ROB1").await)),
+        (
+            "properties",
+            None,
+            call!(c => c.symbol_properties("T_ROB1", Some("TcToolData"), "tRivetGun").await),
+        ),
+        (
+            "modules/TcToolData",
+            Some(Method::Post),
+            call!(c => c.with_mastership("rapid", || c.set_syncpers("T_ROB1", "TcToolData")).await),
+        ),
+        (
+            "fileservice",
+            Some(Method::Put),
+            call!(c => c.upload("$HOME/F.mod", "MODULE F\nENDMODULE\n").await),
+        ),
+        ("fileservice", Some(Method::Get), call!(c => c.list_dir("$HOME").await)),
+        ("fileservice", Some(Method::Post), call!(c => c.create_dir("$HOME", "d").await)),
+        ("elog", None, call!(c => c.elog(0, 10).await)),
+    ];
+    let faults =
+        [Fault::Status(500), Fault::Malformed, Fault::Truncated, Fault::DropBefore, Fault::DropAfter];
+    let h = start(ServerConfig::default()).await;
+    for format in [Format::Xhtml, Format::Json] {
+        let c = client(&h, format, "robotics");
+        c.opmode().await.unwrap();
+        for (path, method, f) in &calls {
+            f(&c).await.unwrap_or_else(|e| panic!("{path} without a fault: {e}"));
+            for fault in &faults {
+                h.with_controller(|vc| vc.faults.push(rule(path, *method, *fault, Some(1))));
+                let r = f(&c).await;
+                h.with_controller(|vc| vc.faults.clear());
+                match (&r, fault) {
+                    (Ok(()), Fault::Status(_)) => panic!("{path}: a 500 reported as success"),
+                    (Err(e), Fault::Status(_)) => assert!(e.to_string().contains("500"), "{path}: {e}"),
+                    (Ok(()), _) => {}
+                    (Err(e), _) => {
+                        let text = e.to_string();
+                        let named = text.contains(path) || text.contains(&path.replace('/', ""));
+                        assert!(named || text.contains("mastership"), "{path} {fault:?}: {text}");
+                    }
+                }
+                assert_eq!(c.opmode().await.unwrap(), "AUTO", "{path} {fault:?}: the session survives");
+                assert!(
+                    !c.mastership("rapid").await.unwrap().held_by_me,
+                    "{path} {fault:?}: mastership released"
+                );
+            }
+        }
+        c.logout().await.unwrap();
+    }
+    h.stop().await;
+}
