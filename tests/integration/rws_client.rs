@@ -543,6 +543,22 @@ async fn every_call_under_every_fault() {
         ),
         ("fileservice", Some(Method::Get), call!(c => c.list_dir("$HOME").await)),
         ("fileservice", Some(Method::Post), call!(c => c.create_dir("$HOME", "d").await)),
+        (
+            "tasks/T_ROB1",
+            Some(Method::Post),
+            call!(c => c.with_mastership("rapid", || c.loadmod("T_ROB1", "$HOME/F.mod", true)).await),
+        ),
+        (
+            "motion/calib",
+            None,
+            call!(c => {
+                let text = std::fs::read_to_string(format!("{}/fixtures/pivot/poses.txt", env!("CARGO_MANIFEST_DIR")))
+                    .expect("pivot fixture");
+                let poses = toolcal::calibration::pivot::parse_poses(&text).expect("pivot fixture parses");
+                let flange: Vec<_> = poses.iter().map(|p| p.base_from_flange).collect();
+                c.calib_tcp("T_ROB1", &flange, 1.0).await
+            }),
+        ),
         ("elog", None, call!(c => c.elog(0, 10).await)),
     ];
     let faults =
