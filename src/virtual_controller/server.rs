@@ -171,7 +171,7 @@ async fn handle(
     let path_and_query =
         uri.path_and_query().map(|p| p.as_str().to_string()).unwrap_or_else(|| uri.path().to_string());
     // The lock is taken and released inside this block: never held across an .await.
-    let (mut response, new_cookies, fault) = {
+    let (mut response, location, new_cookies, fault) = {
         let mut s = match state.lock() {
             Ok(g) => g,
             Err(p) => p.into_inner(),
@@ -230,68 +230,66 @@ async fn handle(
             Some(Fault::DropBefore) => return aborted(),
             _ => {}
         }
-        if uri.path() == "/subscription" && method == HttpMethod::POST {
-            return subscribe(&mut s, session, &headers, &body, new_cookies);
-        }
-        if let Some(n) = uri.path().strip_prefix("/subscription/").and_then(|n| n.parse::<u64>().ok()) {
-            if method == HttpMethod::DELETE {
-                let ok = s.groups.get(&n).is_some_and(|g| g.session == session);
-                if ok {
-                    s.groups.remove(&n);
-                }
-                return (if ok { StatusCode::OK } else { StatusCode::NOT_FOUND }, "").into_response();
+        let Some(method) = vc_method else {
+            return (StatusCode::METHOD_NOT_ALLOWED, "").into_response();
+        };
+        let query: Vec<(String, String)> = form_urlencoded::parse(uri.query().unwrap_or("").as_bytes())
+            .map(|(a, b)| (a.into_owned(), b.into_owned()))
+            .collect();
+        let form: Vec<(String, String)> =
+            form_urlencoded::parse(&body).map(|(a, b)| (a.into_owned(), b.into_owned())).collect();
+        let secs = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs() as i64)
+            .unwrap_or(0);
+        let now =
+            crate::rapid::export::utc_from_unix(secs).replace('T', " T ").trim_end_matches('Z').to_string();
+        let req = Request {
+            method,
+            path: percent_decode(uri.path()),
+            query,
+            form,
+            body: body.to_vec(),
+            now,
+            session,
+        };
+        let group = uri.path().strip_prefix("/subscription/").and_then(|n| n.parse::<u64>().ok());
+        let (response, location) = if let Some(Fault::Status(code)) = fault {
+            (s.controller.error(&req, code, super::controller::code::FAIL, "injected fault"), None)
+        } else if uri.path() == "/subscription" && method == Method::Post {
+            subscribe(&mut s, &req, &headers)
+        } else if let (Some(n), Method::Delete) = (group, method) {
+            let ok = s.groups.get(&n).is_some_and(|g| g.session == session);
+            if ok {
+                s.groups.remove(&n);
             }
-        }
-        let response = if uri.path() == "/logout" {
+            let r = if ok {
+                Response {
+                    status: 200,
+                    content_type: "application/xhtml+xml;charset=utf-8",
+                    body: String::new(),
+                }
+            } else {
+                s.controller.error(&req, 404, super::controller::code::FAIL, "no such subscription group")
+            };
+            (r, None)
+        } else if uri.path() == "/logout" {
             s.controller.end_session(session);
             s.sessions.retain(|_, (id, _)| *id != session);
-            Response {
+            let r = Response {
                 status: 200,
                 content_type: "application/xhtml+xml;charset=utf-8",
                 body: "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<html xmlns=\"http://www.w3.org/1999/xhtml\"><head><title>logout</title></head><body><div class=\"state\"></div></body></html>\n".into(),
-            }
+            };
+            (r, None)
         } else {
-            let method = match method {
-                HttpMethod::GET => Method::Get,
-                HttpMethod::POST => Method::Post,
-                HttpMethod::PUT => Method::Put,
-                HttpMethod::DELETE => Method::Delete,
-                _ => return (StatusCode::METHOD_NOT_ALLOWED, "").into_response(),
-            };
-            let query: Vec<(String, String)> = form_urlencoded::parse(uri.query().unwrap_or("").as_bytes())
-                .map(|(a, b)| (a.into_owned(), b.into_owned()))
-                .collect();
-            let form: Vec<(String, String)> =
-                form_urlencoded::parse(&body).map(|(a, b)| (a.into_owned(), b.into_owned())).collect();
-            let secs = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs() as i64)
-                .unwrap_or(0);
-            let now = crate::rapid::export::utc_from_unix(secs)
-                .replace('T', " T ")
-                .trim_end_matches('Z')
-                .to_string();
-            let req = Request {
-                method,
-                path: percent_decode(uri.path()),
-                query,
-                form,
-                body: body.to_vec(),
-                now,
-                session,
-            };
-            match fault {
-                Some(Fault::Status(code)) => {
-                    s.controller.error(&req, code, super::controller::code::FAIL, "injected fault")
-                }
-                _ => s.controller.handle(&req),
-            }
+            (s.controller.handle(&req), None)
         };
         for e in s.controller.take_events() {
             // No subscriber is not an error.
             let _ = s.events.send(e);
         }
-        (response, new_cookies, fault)
+        (response, location, new_cookies, fault)
     };
     if response.status == 204 {
         response.body.clear();
@@ -327,6 +325,9 @@ async fn handle(
     let mut r = (StatusCode::from_u16(response.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR), body)
         .into_response();
     r.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static(response.content_type));
+    if let Some(v) = location.and_then(|l| HeaderValue::from_str(&l).ok()) {
+        r.headers_mut().insert(header::LOCATION, v);
+    }
     if let Some((sid, abbcx)) = new_cookies {
         for c in [format!("-http-session-={sid}; Path=/; httponly"), format!("ABBCX={abbcx}; Path=/")] {
             if let Ok(v) = HeaderValue::from_str(&c) {
@@ -340,47 +341,28 @@ async fn handle(
 /// `POST /subscription`: `resources=1&1=/rw/…&1-p=1…` (keys in any order,
 /// ids from 0 or 1) → 201 with `Location: ws://HOST/poll/N` and an XHTML
 /// body linking it with a non-self-closing `<a … rel="self">` (rws.md §9).
-fn subscribe(
-    s: &mut Shared,
-    session: SessionId,
-    headers: &HeaderMap,
-    body: &[u8],
-    new_cookies: Option<(String, String)>,
-) -> axum::response::Response {
-    let form: Vec<(String, String)> =
-        form_urlencoded::parse(body).map(|(a, b)| (a.into_owned(), b.into_owned())).collect();
-    let ids: Vec<&str> = form.iter().filter(|(k, _)| k == "resources").map(|(_, v)| v.as_str()).collect();
+fn subscribe(s: &mut Shared, req: &Request, headers: &HeaderMap) -> (Response, Option<String>) {
+    let ids: Vec<&str> = req.form.iter().filter(|(k, _)| k == "resources").map(|(_, v)| v.as_str()).collect();
     let resources: Vec<String> =
-        ids.iter().filter_map(|id| form.iter().find(|(k, _)| k == id).map(|(_, v)| v.clone())).collect();
+        ids.iter().filter_map(|id| req.form.iter().find(|(k, _)| k == id).map(|(_, v)| v.clone())).collect();
     if resources.is_empty() {
-        return (StatusCode::BAD_REQUEST, "<html><body><div class=\"status\"><span class=\"code\">-1073445879</span><span class=\"msg\">no resources</span></div></body></html>").into_response();
+        return (s.controller.error(req, 400, super::controller::code::INVALIDARG, "no resources"), None);
     }
-    let owned = s.groups.values().filter(|g| g.session == session).count();
+    let owned = s.groups.values().filter(|g| g.session == req.session).count();
     if owned >= 2 {
-        return (StatusCode::SERVICE_UNAVAILABLE, "two subscription groups per client").into_response();
+        let r =
+            s.controller.error(req, 503, super::controller::code::FAIL, "two subscription groups per client");
+        return (r, None);
     }
     s.next += 1;
     let n = s.next;
-    s.groups.insert(n, Group { session, resources });
+    s.groups.insert(n, Group { session: req.session, resources });
     let host = headers.get(header::HOST).and_then(|h| h.to_str().ok()).unwrap_or("127.0.0.1");
     let url = format!("ws://{host}/poll/{n}");
     let body = format!(
         "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<html xmlns=\"http://www.w3.org/1999/xhtml\"><head><title>subscription</title></head><body><div class=\"state\"><a href=\"{url}\" rel=\"self\"></a></div></body></html>\n"
     );
-    let mut r = (StatusCode::CREATED, body).into_response();
-    if let Ok(v) = HeaderValue::from_str(&url) {
-        r.headers_mut().insert(header::LOCATION, v);
-    }
-    r.headers_mut()
-        .insert(header::CONTENT_TYPE, HeaderValue::from_static("application/xhtml+xml;charset=utf-8"));
-    if let Some((sid, abbcx)) = new_cookies {
-        for c in [format!("-http-session-={sid}; Path=/; httponly"), format!("ABBCX={abbcx}; Path=/")] {
-            if let Ok(v) = HeaderValue::from_str(&c) {
-                r.headers_mut().append(header::SET_COOKIE, v);
-            }
-        }
-    }
-    r
+    (Response { status: 201, content_type: "application/xhtml+xml;charset=utf-8", body }, Some(url))
 }
 
 /// Whether a subscribed resource (`/rw/rapid/symbol/data/RAPID/{task}[/{module}]/{symbol};value`)

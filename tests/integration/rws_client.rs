@@ -425,7 +425,7 @@ async fn subscription_notifies_tooldata_changes() {
     // Two groups per client; the third is refused with 503.
     let second = watcher.subscribe(&[resource]).await.unwrap();
     let e = watcher.subscribe(&[resource]).await.unwrap_err();
-    assert!(matches!(e, RwsError::Http { status: 503, .. }), "{e}");
+    assert!(matches!(e, RwsError::Controller { http_status: 503, .. }), "{e}");
     // A subscription with no resource is refused with the controller's code.
     let e = writer.subscribe(&[]).await.unwrap_err();
     assert!(matches!(e, RwsError::Controller { http_status: 400, .. }), "{e}");
@@ -560,6 +560,14 @@ async fn every_call_under_every_fault() {
             }),
         ),
         ("elog", None, call!(c => c.elog(0, 10).await)),
+        (
+            "/subscription",
+            Some(Method::Post),
+            call!(c => {
+                let sub = c.subscribe(&["/rw/rapid/symbol/data/RAPID/T_ROB1/TcToolData/tRivetGun;value"]).await?;
+                c.unsubscribe(sub).await
+            }),
+        ),
     ];
     let faults =
         [Fault::Status(500), Fault::Malformed, Fault::Truncated, Fault::DropBefore, Fault::DropAfter];
