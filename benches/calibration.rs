@@ -6,10 +6,9 @@
 #![allow(missing_docs)] // criterion_group! generates an undocumented fn
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
-use nalgebra::{Matrix3, Vector3};
 use std::time::Duration;
 use toolcal::calibration::identify::{self, GaIdentifySettings, IdentifyProblem, LinearSettings};
-use toolcal::calibration::{calibrate, CalibrationSettings, Frame, MeasurementSet};
+use toolcal::calibration::{calibrate, CalibrationSettings, MeasurementSet};
 use toolcal::optimize::ga::GaSettings;
 use toolcal::pointset::parse_points;
 use toolcal::rapid::{Record, ToolData};
@@ -19,37 +18,10 @@ fn read(name: &str) -> String {
 }
 
 fn table_6_4() -> IdentifyProblem {
-    let m = Frame {
-        rotation: Matrix3::new(
-            0.99973901,
-            0.02287969,
-            0.00313807,
-            0.01369228,
-            -0.49987496,
-            0.86606358,
-            0.01864527,
-            -0.86578654,
-            -0.49992601,
-        ),
-        position: Vector3::new(50.71440250, 331.20808750, -1980.231250),
-    };
-    let n = Frame {
-        rotation: Matrix3::new(
-            0.99963924,
-            0.02683525,
-            0.00171706,
-            0.01393145,
-            -0.48241207,
-            0.87586855,
-            0.02296312,
-            -0.87552865,
-            -0.48254672,
-        ),
-        position: Vector3::new(51.433657, 330.970868, -1980.661388),
-    };
-    let mut p = IdentifyProblem::new(n, vec![m]);
-    p.lever_arm_mm = Vector3::new(0.0, 0.0, 370.5);
-    p
+    let text =
+        std::fs::read_to_string(format!("{}/fixtures/thesis/table_6_4.json", env!("CARGO_MANIFEST_DIR")))
+            .unwrap();
+    IdentifyProblem::from_frames_json(&text).unwrap()
 }
 
 fn offline(c: &mut Criterion) {

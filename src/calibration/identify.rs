@@ -76,6 +76,39 @@ impl IdentifyProblem {
         Self { nominal, measured, observable: [true; 6], lever_arm_mm: lever, orthonormal_tolerance: 1e-2 }
     }
 
+    /// A problem from the frames file `toolcal identify` reads (and
+    /// `fixtures/thesis/table_6_4.json` is): `{"measured": {"rotation":
+    /// [[..],[..],[..]], "position": [x,y,z]}, "nominal": {…},
+    /// "lever_arm_mm": [x,y,z]?}`, mm. Without `lever_arm_mm` the lever arm
+    /// is derived as in [`IdentifyProblem::new`].
+    ///
+    /// # Errors
+    /// Malformed JSON or a missing/mistyped field (serde's message names it,
+    /// with line and column).
+    pub fn from_frames_json(text: &str) -> Result<Self, serde_json::Error> {
+        #[derive(serde::Deserialize)]
+        struct FrameJson {
+            rotation: [[f64; 3]; 3],
+            position: [f64; 3],
+        }
+        #[derive(serde::Deserialize)]
+        struct FramesJson {
+            measured: FrameJson,
+            nominal: FrameJson,
+            lever_arm_mm: Option<[f64; 3]>,
+        }
+        let frame = |f: &FrameJson| Frame {
+            rotation: Matrix3::from_fn(|r, c| f.rotation[r][c]),
+            position: Vector3::from(f.position),
+        };
+        let fj: FramesJson = serde_json::from_str(text)?;
+        let mut problem = Self::new(frame(&fj.nominal), vec![frame(&fj.measured)]);
+        if let Some(l) = fj.lever_arm_mm {
+            problem.lever_arm_mm = Vector3::from(l);
+        }
+        Ok(problem)
+    }
+
     fn rigid(
         &self,
     ) -> Result<(crate::math::Iso3, Vec<crate::math::Iso3>, OrthonormalityReport), IdentifyError> {

@@ -13,9 +13,9 @@ use std::path::{Path, PathBuf};
 use toolcal::calibration::identify::{self, GaIdentifySettings, IdentifyProblem, LinearSettings};
 use toolcal::calibration::pipeline::{base_from_vision, Calibration};
 use toolcal::calibration::{
-    calibrate, pivot, selfcal, CalibrationSettings, Frame, MeasurementSet, Method, ToolError,
+    calibrate, pivot, selfcal, CalibrationSettings, MeasurementSet, Method, ToolError,
 };
-use toolcal::math::{AbbQuaternion, Iso3, Matrix3, PoseXyzEulerDeg, Vector3};
+use toolcal::math::{AbbQuaternion, Iso3, PoseXyzEulerDeg, Vector3};
 use toolcal::optimize::ga::GaSettings;
 use toolcal::pointset::parse_points;
 use toolcal::rapid::{Pose, Record, ToolData};
@@ -559,31 +559,10 @@ pub(crate) struct IdentifyArgs {
     json: bool,
 }
 
-#[derive(Debug, Deserialize)]
-struct FrameJson {
-    rotation: [[f64; 3]; 3],
-    position: [f64; 3],
-}
-
-#[derive(Debug, Deserialize)]
-struct FramesJson {
-    measured: FrameJson,
-    nominal: FrameJson,
-    lever_arm_mm: Option<[f64; 3]>,
-}
-
-fn frame(f: &FrameJson) -> Frame {
-    Frame { rotation: Matrix3::from_fn(|r, c| f.rotation[r][c]), position: Vector3::from(f.position) }
-}
-
 pub(crate) fn run_identify(args: &IdentifyArgs) -> Result<Outcome, Failure> {
     let path = args.frames.display().to_string();
     let text = read_text(&args.frames)?;
-    let fj: FramesJson = serde_json::from_str(&text).input(|| format!("reading {path}"))?;
-    let mut problem = IdentifyProblem::new(frame(&fj.nominal), vec![frame(&fj.measured)]);
-    if let Some(l) = fj.lever_arm_mm {
-        problem.lever_arm_mm = Vector3::from(l);
-    }
+    let problem = IdentifyProblem::from_frames_json(&text).input(|| format!("reading {path}"))?;
     let method = args.method.method()?;
     let (error, report) = match &method {
         Method::Lm => {

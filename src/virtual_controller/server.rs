@@ -75,6 +75,13 @@ struct Shared {
 
 type State = Arc<Mutex<Shared>>;
 
+/// The shared state, even after a panicking handler poisoned the lock: every
+/// handler leaves it consistent between statements, and the simulator must
+/// keep answering.
+fn lock(state: &State) -> std::sync::MutexGuard<'_, Shared> {
+    state.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 impl Shared {
     fn new_state(controller: Controller, config: ServerConfig) -> State {
         Arc::new(Mutex::new(Shared {
@@ -97,6 +104,13 @@ fn cookies(headers: &HeaderMap) -> HashMap<String, String> {
         .flat_map(|v| v.split(';'))
         .filter_map(|kv| kv.trim().split_once('=').map(|(k, v)| (k.to_string(), v.to_string())))
         .collect()
+}
+
+/// The session named by a matching `-http-session-` / `ABBCX` cookie pair.
+fn cookie_session(s: &Shared, headers: &HeaderMap) -> Option<SessionId> {
+    let c = cookies(headers);
+    let (sid, abbcx) = (c.get("-http-session-")?, c.get("ABBCX")?);
+    s.sessions.get(sid).filter(|(_, a)| a == abbcx).map(|(id, _)| *id)
 }
 
 fn percent_decode(s: &str) -> String {
@@ -172,10 +186,7 @@ async fn handle(
         uri.path_and_query().map(|p| p.as_str().to_string()).unwrap_or_else(|| uri.path().to_string());
     // The lock is taken and released inside this block: never held across an .await.
     let (mut response, location, new_cookies, fault) = {
-        let mut s = match state.lock() {
-            Ok(g) => g,
-            Err(p) => p.into_inner(),
-        };
+        let mut s = lock(&state);
         let vc_method = match method {
             HttpMethod::GET => Some(Method::Get),
             HttpMethod::POST => Some(Method::Post),
@@ -183,13 +194,10 @@ async fn handle(
             HttpMethod::DELETE => Some(Method::Delete),
             _ => None,
         };
-        let c = cookies(&headers);
         let mut new_cookies: Option<(String, String)> = None;
-        let session = match (c.get("-http-session-"), c.get("ABBCX")) {
-            (Some(sid), Some(abbcx)) if s.sessions.get(sid).is_some_and(|(_, a)| a == abbcx) => {
-                s.sessions[sid].0
-            }
-            _ => {
+        let session = match cookie_session(&s, &headers) {
+            Some(id) => id,
+            None => {
                 let auth = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).unwrap_or("");
                 if !digest_ok(&s, auth, method.as_str(), &path_and_query) {
                     return challenge(&mut s);
@@ -382,16 +390,8 @@ async fn poll(
     ws: axum::extract::ws::WebSocketUpgrade,
 ) -> axum::response::Response {
     let (resources, mut rx) = {
-        let s = match state.lock() {
-            Ok(g) => g,
-            Err(p) => p.into_inner(),
-        };
-        let c = cookies(&headers);
-        let session = match (c.get("-http-session-"), c.get("ABBCX")) {
-            (Some(sid), Some(abbcx)) => s.sessions.get(sid).filter(|(_, a)| a == abbcx).map(|(id, _)| *id),
-            _ => None,
-        };
-        let Some(session) = session else {
+        let s = lock(&state);
+        let Some(session) = cookie_session(&s, &headers) else {
             return (StatusCode::UNAUTHORIZED, "subscribe with the session cookies").into_response();
         };
         match s.groups.get(&n) {
@@ -414,10 +414,7 @@ async fn poll(
                         Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
                         Err(tokio::sync::broadcast::error::RecvError::Closed) => break,
                     };
-                    let alive = match state.lock() {
-                        Ok(g) => g.groups.contains_key(&n),
-                        Err(p) => p.into_inner().groups.contains_key(&n),
-                    };
+                    let alive = lock(&state).groups.contains_key(&n);
                     if !alive {
                         break;
                     }
@@ -508,17 +505,14 @@ impl Handle {
 
     /// Run `f` on the simulated controller (no `.await` inside).
     pub fn with_controller<T>(&self, f: impl FnOnce(&mut Controller) -> T) -> T {
-        let mut g = match self.state.lock() {
-            Ok(g) => g,
-            Err(p) => p.into_inner(),
-        };
+        let mut g = lock(&self.state);
         f(&mut g.controller)
     }
 
     /// Number of open sessions.
     #[must_use]
     pub fn sessions(&self) -> usize {
-        self.state.lock().map(|g| g.sessions.len()).unwrap_or(0)
+        lock(&self.state).sessions.len()
     }
 
     /// Stop and wait for the server.

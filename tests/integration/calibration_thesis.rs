@@ -2,30 +2,16 @@
 //! (`fixtures/thesis/table_6_4.json`; issue #3 acceptance). What each number
 //! means and why some differ: `docs/THESIS.md`.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Matrix3;
 use toolcal::calibration::identify::{self, ga_fitness, GaIdentifySettings, IdentifyProblem, LinearSettings};
-use toolcal::calibration::{Frame, ToolError};
+use toolcal::calibration::ToolError;
 use toolcal::optimize::ga::GaSettings;
-
-fn frame(v: &serde_json::Value) -> Frame {
-    let r = &v["rotation"];
-    let rotation = Matrix3::from_fn(|i, j| r[i][j].as_f64().unwrap());
-    let p = &v["position"];
-    Frame {
-        rotation,
-        position: Vector3::new(p[0].as_f64().unwrap(), p[1].as_f64().unwrap(), p[2].as_f64().unwrap()),
-    }
-}
 
 pub(crate) fn table_6_4() -> IdentifyProblem {
     let text =
         std::fs::read_to_string(format!("{}/fixtures/thesis/table_6_4.json", env!("CARGO_MANIFEST_DIR")))
             .unwrap();
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let mut p = IdentifyProblem::new(frame(&v["nominal"]), vec![frame(&v["measured"])]);
-    let l = &v["lever_arm_mm"];
-    p.lever_arm_mm = Vector3::new(l[0].as_f64().unwrap(), l[1].as_f64().unwrap(), l[2].as_f64().unwrap());
-    p
+    IdentifyProblem::from_frames_json(&text).unwrap()
 }
 
 fn deg(e: &ToolError) -> [f64; 3] {
