@@ -25,6 +25,8 @@
 //! * [`cell`] — the virtual cell: synthetic digitizer data from known truth,
 //!   depending only on [`math`] so it cannot share a bug with the fits.
 //!
+//! * [`service`] — the cell service: one session (calibrate, write back with
+//!   verification, export, record) that every command uses.
 //! * [`audit`] — MCAP session logs: schemas and builders, a validator and a
 //!   reader (pure), and the crash-safe recorder (an I/O shell).
 //!
@@ -43,4 +45,5 @@ pub mod optimize;
 pub mod pointset;
 pub mod rapid;
 pub mod rws;
+pub mod service;
 pub mod virtual_controller;

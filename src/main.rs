@@ -15,8 +15,9 @@ fn main() -> ExitCode {
         tracing_subscriber::EnvFilter::try_from_default_env()
             .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
     );
-    // Session logs get INFO and above from toolcal whatever RUST_LOG says.
-    let capture = cli::session::CaptureLayer.with_filter(tracing_subscriber::filter::LevelFilter::INFO);
+    // Session logs get INFO and above from toolcal whatever RUST_LOG says,
+    // each session its own events (toolcal::service::logcapture).
+    let (capture, captures) = toolcal::service::logcapture::layer();
     tracing_subscriber::registry().with(stderr).with(capture).init();
-    cli::main()
+    cli::main(toolcal::service::Context { captures })
 }

@@ -122,7 +122,7 @@ pub fn rotation_from_euler_zyx_deg(ez_deg: Real, ey_deg: Real, ex_deg: Real) -> 
 
 /// A flange or robtarget pose as the controller shows it:
 /// `X, Y, Z` in mm and `EZ, EY, EX` in degrees (Appendix D, Table A-1).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct PoseXyzEulerDeg {
     /// Position, mm.
     pub xyz_mm: [Real; 3],

@@ -109,7 +109,7 @@ impl Method {
 
 /// Bounds on the change from nominal beyond which a result is flagged and
 /// write-back refuses without an explicit override.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct Bounds {
     /// Largest acceptable TCP position change, mm. Default: 5.
     pub position_mm: f64,
@@ -165,7 +165,7 @@ impl Default for CalibrationSettings {
 }
 
 /// Mean of repeated digitizations of one physical point.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct PointGroup {
     /// Mean, mm.
     pub mean: Point3,
@@ -319,7 +319,7 @@ fn measure(f: &Features, nominal: &Iso3, s: &CalibrationSettings) -> Result<Meas
 }
 
 /// One fit's summary in the result.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct FitSummary {
     /// Method label.
     pub method: String,

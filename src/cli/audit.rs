@@ -1,6 +1,5 @@
 //! `toolcal audit summary|verify|replay|export|recover FILE`.
 
-use super::calibrate::{run_session, CalibrateArgs, MethodArgs};
 use super::rapid::write_atomic;
 use super::{Failure, InputContext, Outcome};
 use anyhow::anyhow;
@@ -9,6 +8,10 @@ use serde_json::{json, Value};
 use std::path::PathBuf;
 use toolcal::audit::check::verify;
 use toolcal::audit::{read_log, SessionLog};
+use toolcal::service::measurement::MeasurementSet;
+use toolcal::service::method::MethodChoice;
+use toolcal::service::session::{self, MeasurementSource, NominalSource, SessionRequest};
+use toolcal::service::{Context, Report};
 
 #[derive(Debug, Subcommand)]
 pub(crate) enum AuditCommand {
@@ -23,6 +26,20 @@ pub(crate) enum AuditCommand {
     Export(ExportArgs),
     /// Rewrite a crashed or damaged file into a valid one with everything readable.
     Recover(RecoverArgs),
+    /// Write the session's HTML report again from the log alone.
+    Report(ReportArgs),
+}
+
+#[derive(Debug, Args)]
+pub(crate) struct ReportArgs {
+    /// Session file (.mcap).
+    file: PathBuf,
+    /// Output file (default: the session file with .html).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Overwrite an existing output file.
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Debug, Args)]
@@ -63,14 +80,44 @@ fn last_result(log: &SessionLog) -> Option<Value> {
     log.json_on("/calibration/result").pop()
 }
 
-pub(crate) fn run(cmd: &AuditCommand) -> Result<Outcome, Failure> {
+pub(crate) fn run(cmd: &AuditCommand, ctx: &Context) -> Result<Outcome, Failure> {
     match cmd {
         AuditCommand::Summary(a) => summary(a),
         AuditCommand::Verify(a) => run_verify(a),
-        AuditCommand::Replay(a) => replay(a),
+        AuditCommand::Replay(a) => replay(a, ctx),
         AuditCommand::Export(a) => export(a),
         AuditCommand::Recover(a) => recover(a),
+        AuditCommand::Report(a) => report(a),
     }
+}
+
+/// The report attached to a session log, if any.
+fn attached_report(log: &SessionLog, path: &str) -> Result<Option<Report>, Failure> {
+    match log.attachments.iter().find(|a| a.name == "report.json") {
+        Some(a) => {
+            Ok(Some(Report::parse(&String::from_utf8_lossy(&a.data), &format!("{path}: report.json"))?))
+        }
+        None => Ok(None),
+    }
+}
+
+/// The measurement set attached to a session log.
+fn attached_set(log: &SessionLog, path: &str) -> Result<MeasurementSet, Failure> {
+    let files: std::collections::BTreeMap<&str, &Vec<u8>> =
+        log.attachments.iter().map(|a| (a.name.as_str(), &a.data)).collect();
+    Ok(MeasurementSet::from_files(path, |n| files.get(n).map(|b| Ok((*b).clone())), false)?)
+}
+
+fn report(a: &ReportArgs) -> Result<Outcome, Failure> {
+    let path = a.file.display().to_string();
+    let log = load(&a.file, false)?;
+    let r = attached_report(&log, &path)?
+        .ok_or_else(|| Failure::Input(anyhow!("{path}: no report.json recorded (a session of toolcal 0.1 before the service layer, or one that stopped early)")))?;
+    let set = attached_set(&log, &path).ok();
+    let out = a.out.clone().unwrap_or_else(|| a.file.with_extension("html"));
+    write_atomic(&out, toolcal::service::html::render(&r, set.as_ref()).as_bytes(), a.force)?;
+    println!("{}", out.display());
+    Ok(Outcome::Success)
 }
 
 fn summary(a: &FileArgs) -> Result<Outcome, Failure> {
@@ -144,7 +191,22 @@ fn summary(a: &FileArgs) -> Result<Outcome, Failure> {
         }
         None => println!("  no calibration result was recorded"),
     }
-    println!("  write-back: none (offline calibration)");
+    let rep = attached_report(&log, &path).ok().flatten();
+    match rep.as_ref().and_then(|r| r.controller.as_ref()) {
+        Some(c) => println!(
+            "  controller: {} (RWS {}, system {}, RobotWare {}); read {}",
+            c.url,
+            c.rws,
+            c.identity.get("name").map_or("?", String::as_str),
+            c.identity.get("rwversion").map_or("?", String::as_str),
+            c.read.join(", ")
+        ),
+        None => println!("  controller: none (offline calibration)"),
+    }
+    match rep.as_ref().and_then(|r| r.write_back.as_ref()) {
+        Some(wb) => println!("  write-back: {}", wb.summary()),
+        None => println!("  write-back: none"),
+    }
     for w in &warnings {
         println!("  warning: {w}");
     }
@@ -181,7 +243,7 @@ fn run_verify(a: &FileArgs) -> Result<Outcome, Failure> {
     }
 }
 
-fn replay(a: &FileArgs) -> Result<Outcome, Failure> {
+fn replay(a: &FileArgs, ctx: &Context) -> Result<Outcome, Failure> {
     let path = a.file.display().to_string();
     let log = load(&a.file, true)?;
     let cfg = log
@@ -190,59 +252,43 @@ fn replay(a: &FileArgs) -> Result<Outcome, Failure> {
         .ok_or_else(|| Failure::Input(anyhow!("{path}: no recorded configuration")))?;
     let recorded = last_result(&log)
         .ok_or_else(|| Failure::Input(anyhow!("{path}: no recorded calibration result to compare")))?;
-    let tmp = std::env::temp_dir().join(format!("toolcal-replay-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).input(|| format!("creating {}", tmp.display()))?;
-    for att in &log.attachments {
-        let name = std::path::Path::new(&att.name)
-            .file_name()
-            .ok_or_else(|| Failure::Input(anyhow!("{path}: attachment without a file name")))?;
-        std::fs::write(tmp.join(name), &att.data)
-            .input(|| format!("writing {}", tmp.join(name).display()))?;
-    }
-    let get = |k: &str| cfg.get(k).cloned().unwrap_or_default();
-    let num = |k: &str| get(k).parse::<u64>().unwrap_or(0);
-    let args = CalibrateArgs {
-        dir: tmp.clone(),
-        nominal_tool: Some(get("nominal_tool")),
-        nominal_module: None,
-        tool: None,
-        controller: None,
-        connect: Default::default(),
-        task: "T_ROB1".into(),
-        module: None,
-        flange_pose: cfg.get("flange_pose").cloned(),
-        no_tip: get("no_tip") == "true",
-        method: MethodArgs {
-            method: get("method"),
-            weights: get("weights"),
-            seed: num("seed"),
-            population: num("population") as usize,
-            generations: num("generations") as usize,
-            runs: num("runs") as usize,
-            no_normalize: get("no_normalize") == "true",
-        },
-        json: true,
-        audit: super::session::AuditArgs::default(),
+    // The recorded inputs, from the log alone: no controller is contacted
+    // (the nominal and flange pose it reported are in the configuration).
+    let files: Vec<(String, Vec<u8>)> = log
+        .attachments
+        .iter()
+        .filter(|x| x.name.ends_with(".csv") || x.name == "measurement.toml")
+        .map(|x| (x.name.clone(), x.data.clone()))
+        .collect();
+    let mut req =
+        SessionRequest::offline(MeasurementSource::Files { source: format!("session log {path}"), files });
+    req.nominal = NominalSource::Literal(cfg.get("nominal_tool").cloned().unwrap_or_default());
+    req.flange_pose = match cfg.get("flange_pose") {
+        Some(s) => Some(toolcal::service::measurement::parse_pose_text(s)?),
+        None => None,
     };
-    let outcome = run_session(&args, None);
-    let _ = std::fs::remove_dir_all(&tmp);
-    let s = outcome?;
+    req.no_tip = cfg.get("no_tip").is_some_and(|v| v == "true");
+    req.method = MethodChoice::read_from(&cfg);
+    req.tool = cfg.get("tool").cloned();
+    if let (Some(p), Some(d)) = (cfg.get("bounds_position_mm"), cfg.get("bounds_angle_deg")) {
+        if let (Ok(p), Ok(d)) = (p.parse(), d.parse()) {
+            req.bounds = Some(toolcal::calibration::pipeline::Bounds { position_mm: p, angle_deg: d });
+        }
+    }
+    let r = super::runtime()?.block_on(session::run(req, ctx))?;
+    let replayed = serde_json::to_value(&r).map_err(anyhow::Error::from)?;
     let keys = ["tool_error", "observable", "stddev", "tooldata", "within_bounds", "change"];
     let differences: Vec<String> = keys
         .iter()
-        .filter(|k| s.json[**k] != recorded[**k])
-        .map(|k| format!("{k}: recorded {} vs replayed {}", recorded[*k], s.json[*k]))
+        .filter(|k| replayed[**k] != recorded[**k])
+        .map(|k| format!("{k}: recorded {} vs replayed {}", recorded[*k], replayed[*k]))
         .collect();
     let identical = differences.is_empty();
     if a.json {
-        let v = json!({"file": path, "identical": identical, "differences": differences, "replayed": {"tool_error": s.json["tool_error"], "tooldata": s.json["tooldata"]}});
+        let v = json!({"file": path, "identical": identical, "differences": differences, "replayed": {"tool_error": replayed["tool_error"], "tooldata": replayed["tooldata"]}});
         println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
     } else if identical {
-        println!(
-            "{path}: replayed from the recorded inputs and settings: identical result ({})",
-            s.json["tooldata"].as_str().unwrap_or("")
-        );
+        println!("{path}: replayed from the recorded inputs and settings: identical result ({})", r.tooldata);
     } else {
         println!("{path}: the replayed result DIFFERS:");
         for d in &differences {
@@ -264,7 +310,7 @@ fn export(a: &ExportArgs) -> Result<Outcome, Failure> {
     }
     std::fs::create_dir_all(&a.dir).input(|| format!("creating {}", a.dir.display()))?;
     let mut written = Vec::new();
-    for att in &log.attachments {
+    for att in log.attachments.iter().filter(|x| x.name != "report.json") {
         let name = std::path::Path::new(&att.name)
             .file_name()
             .ok_or_else(|| Failure::Input(anyhow!("{path}: attachment without a file name")))?;
@@ -272,7 +318,13 @@ fn export(a: &ExportArgs) -> Result<Outcome, Failure> {
         write_atomic(&out, &att.data, a.force)?;
         written.push(out);
     }
-    if let Some(r) = last_result(&log) {
+    // The full report, which `export` and `push` accept; older logs have
+    // only the result message.
+    if let Some(r) = log.attachments.iter().find(|x| x.name == "report.json") {
+        let out = a.dir.join("result.json");
+        write_atomic(&out, &r.data, a.force)?;
+        written.push(out);
+    } else if let Some(r) = last_result(&log) {
         let out = a.dir.join("result.json");
         write_atomic(
             &out,

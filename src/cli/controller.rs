@@ -8,6 +8,7 @@ use std::time::Duration;
 use toolcal::rws::client::{ClientOptions, Credentials, Format, RwsClient};
 use toolcal::rws::wire::Coordinate;
 use toolcal::rws::wire::Dialect;
+use toolcal::service::session::ControllerTarget;
 use toolcal::virtual_controller::{Controller, ServerConfig, DEFAULT_MODULES};
 
 #[derive(Debug, Args)]
@@ -32,136 +33,22 @@ pub(crate) struct VcArgs {
     cert_out: Option<std::path::PathBuf>,
 }
 
-#[derive(Debug, Default, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct VcToml {
-    system_name: Option<String>,
-    opmode: Option<String>,
-    motors_on: Option<bool>,
-    rmmp_policy: Option<String>,
-    flange_pose: Option<Vec<f64>>,
-    joints_deg: Option<[f64; 6]>,
-    base_frame: Option<Vec<f64>>,
-    max_sessions: Option<usize>,
-    seed: Option<u64>,
-    #[serde(default)]
-    modules: Vec<std::path::PathBuf>,
-    #[serde(default)]
-    faults: Vec<FaultToml>,
-}
-
-#[derive(Debug, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct FaultToml {
-    #[serde(default)]
-    path: String,
-    method: Option<String>,
-    fault: String,
-    value: Option<u64>,
-    probability: Option<f64>,
-    count: Option<u32>,
-}
-
-/// Build the simulated controller and server settings from `vc.toml`.
+/// Build the simulated controller and server settings from `vc.toml`
+/// (`toolcal::virtual_controller::config`; the module files it names are
+/// read here, relative to it).
 fn from_config(path: &std::path::Path) -> Result<(Controller, ServerConfig), Failure> {
-    use super::InputContext as _;
-    use toolcal::virtual_controller::controller::{Fault, FaultRule, Method, OpMode, RmmpPolicy};
+    use toolcal::virtual_controller::config;
     let text = super::read_text(path)?;
-    let c: VcToml = toml::from_str(&text).input(|| format!("reading {}", path.display()))?;
-    let bad = |what: String| Failure::Input(anyhow!("{}: {what}", path.display()));
-    let mut extra = Vec::new();
-    for m in &c.modules {
+    let bad = |e: config::ConfigError| Failure::Input(anyhow!("{}: {e}", path.display()));
+    let mut modules = Vec::new();
+    for m in config::module_files(&text).map_err(bad)? {
         let p = path.parent().unwrap_or(std::path::Path::new(".")).join(m);
-        extra.push(super::read_text(&p)?);
+        modules.push(super::read_text(&p)?);
     }
-    let mut modules: Vec<&str> = DEFAULT_MODULES.to_vec();
-    modules.extend(extra.iter().map(String::as_str));
-    let mut vc =
-        Controller::new(c.system_name.as_deref().unwrap_or("IRB4400-toolcal"), &modules).map_err(bad)?;
-    match c.opmode.as_deref().map(str::to_ascii_uppercase).as_deref() {
-        None | Some("AUTO") => vc.opmode = OpMode::Auto,
-        Some("MANR") => vc.opmode = OpMode::Manr,
-        Some(o) => return Err(bad(format!("opmode {o:?}: expected AUTO or MANR"))),
-    }
-    vc.motors_on = c.motors_on.unwrap_or(true);
-    vc.rmmp_policy = match c.rmmp_policy.as_deref() {
-        None | Some("grant") => RmmpPolicy::Grant,
-        Some("deny") => RmmpPolicy::Deny,
-        Some("pending") => RmmpPolicy::Pending,
-        Some(o) => return Err(bad(format!("rmmp_policy {o:?}: expected grant, deny or pending"))),
-    };
-    let pose6 = |name: &str, p: &[f64]| {
-        if p.len() != 6 || p.iter().any(|x| !x.is_finite()) {
-            return Err(bad(format!("{name} must be six numbers X,Y,Z,EZ,EY,EX (mm, degrees)")));
-        }
-        Ok(toolcal::math::PoseXyzEulerDeg { xyz_mm: [p[0], p[1], p[2]], ezyx_deg: [p[3], p[4], p[5]] }
-            .to_iso())
-    };
-    // joints_deg sets the arm; a flange_pose then moves tool0 there on the
-    // joint branch nearest to those joints (so the two together choose the
-    // configuration).
-    if let Some(j) = c.joints_deg {
-        vc.set_joints(j.map(f64::to_radians)).map_err(|e| bad(format!("joints_deg: {e}")))?;
-    }
-    if let Some(p) = &c.flange_pose {
-        let target = pose6("flange_pose", p)?;
-        vc.move_flange_to(&target).map_err(|e| bad(format!("flange_pose: {e}")))?;
-    }
-    if let Some(p) = &c.base_frame {
-        vc.world_from_base = pose6("base_frame", p)?;
-    }
-    vc.seed_faults(c.seed.unwrap_or(0));
-    for (k, f) in c.faults.iter().enumerate() {
-        let v = f.value.unwrap_or(0);
-        let fault = match f.fault.as_str() {
-            "latency" => Fault::Latency(v),
-            "status" => Fault::Status(
-                u16::try_from(v)
-                    .ok()
-                    .filter(|s| (400..600).contains(s))
-                    .ok_or_else(|| bad(format!("faults[{k}]: status {v} is not 400..599")))?,
-            ),
-            "malformed" => Fault::Malformed,
-            "truncated" => Fault::Truncated,
-            "drop_before" => Fault::DropBefore,
-            "drop_after" => Fault::DropAfter,
-            "restart" => Fault::Restart,
-            "mastership_taken" => Fault::MastershipTaken,
-            "slow_drip" => Fault::SlowDrip(v),
-            o => return Err(bad(format!("faults[{k}]: unknown fault {o:?}"))),
-        };
-        let method = match f.method.as_deref().map(str::to_ascii_uppercase).as_deref() {
-            None => None,
-            Some("GET") => Some(Method::Get),
-            Some("POST") => Some(Method::Post),
-            Some("PUT") => Some(Method::Put),
-            Some("DELETE") => Some(Method::Delete),
-            Some(o) => return Err(bad(format!("faults[{k}]: method {o:?}"))),
-        };
-        let probability = f.probability.unwrap_or(1.0);
-        if !(0.0..=1.0).contains(&probability) {
-            return Err(bad(format!("faults[{k}]: probability {probability} is not in [0, 1]")));
-        }
-        vc.faults.push(FaultRule {
-            path_contains: f.path.clone(),
-            method,
-            fault,
-            probability,
-            remaining: f.count,
-        });
-    }
-    let config =
-        ServerConfig { max_sessions: c.max_sessions.unwrap_or(70).max(1), ..ServerConfig::default() };
-    Ok((vc, config))
+    config::from_toml(&text, &modules).map_err(bad)
 }
 
-fn runtime() -> Result<tokio::runtime::Runtime, Failure> {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .map_err(|e| Failure::Other(anyhow!(e)))
-}
+use super::runtime;
 
 /// How to reach a controller, besides its URL and credentials.
 #[derive(Debug, Clone, Default, Args)]
@@ -174,8 +61,8 @@ pub(crate) struct ConnectArgs {
     pub(crate) trust_cert: Option<std::path::PathBuf>,
 }
 
-/// A client for `url` with `connect`'s dialect and trusted certificate.
-pub(crate) fn client(url: &str, format: Format, connect: &ConnectArgs) -> Result<RwsClient, Failure> {
+/// The controller at `url` with `connect`'s dialect and trusted certificate.
+pub(crate) fn target(url: &str, format: Format, connect: &ConnectArgs) -> Result<ControllerTarget, Failure> {
     let trusted = match &connect.trust_cert {
         Some(p) => {
             Some(std::fs::read(p).map_err(|e| Failure::Input(anyhow!("reading {}: {e}", p.display())))?)
@@ -188,7 +75,12 @@ pub(crate) fn client(url: &str, format: Format, connect: &ConnectArgs) -> Result
         dialect: if connect.rws2 { Dialect::Rws2 } else { Dialect::Rws1 },
         trusted_certificate_pem: trusted,
     };
-    RwsClient::with_options(url, credentials(), options).map_err(|e| Failure::Input(anyhow!(e)))
+    Ok(ControllerTarget { url: url.to_string(), options, credentials: credentials() })
+}
+
+/// A client for `url` with `connect`'s dialect and trusted certificate.
+pub(crate) fn client(url: &str, format: Format, connect: &ConnectArgs) -> Result<RwsClient, Failure> {
+    Ok(target(url, format, connect)?.client()?)
 }
 
 /// Credentials from the environment (`TOOLCAL_RWS_USER`, `TOOLCAL_RWS_PASSWORD`),
@@ -303,59 +195,4 @@ pub(crate) fn run_pose(args: &PoseArgs) -> Result<Outcome, Failure> {
         );
     }
     Ok(Outcome::Success)
-}
-
-/// What a calibration reads from the controller.
-pub(crate) struct CellReading {
-    pub(crate) url: String,
-    pub(crate) base_from_flange: toolcal::math::Iso3,
-    pub(crate) tooldata: String,
-    pub(crate) identity: std::collections::BTreeMap<String, String>,
-    pub(crate) exchanges: Vec<toolcal::rws::client::Exchange>,
-}
-
-/// Read the flange pose (tool0, wobj0, Base) and the current value of the
-/// tool, plus the controller's identity; log out on every path.
-pub(crate) fn read_cell(
-    url: &str,
-    connect: &ConnectArgs,
-    task: &str,
-    module: Option<&str>,
-    tool: &str,
-) -> Result<CellReading, Failure> {
-    let client = client(url, Format::Xhtml, connect)?;
-    let rt = runtime()?;
-    let result = rt.block_on(async {
-        let r = async {
-            let system = client.system().await?;
-            let opmode = client.opmode().await?;
-            let pose = client.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await?;
-            let tooldata = client.symbol_value(task, module, tool).await?;
-            Ok::<_, toolcal::rws::client::RwsError>((system, opmode, pose, tooldata))
-        }
-        .await;
-        let _ = client.logout().await;
-        r
-    });
-    let (system, opmode, pose, tooldata) =
-        result.map_err(|e| Failure::Input(anyhow!(e).context(format!("reading the cell from {url}"))))?;
-    let mut identity = std::collections::BTreeMap::new();
-    identity.insert("url".to_string(), url.to_string());
-    for k in ["name", "rwversion", "rwversionname", "sysid"] {
-        if let Some(v) = system.field(k) {
-            identity.insert(k.to_string(), v.to_string());
-        }
-    }
-    identity.insert("opmode".into(), opmode);
-    identity.insert("rws".into(), if connect.rws2 { "2.0" } else { "1.0" }.into());
-    identity.insert("task".into(), task.to_string());
-    identity.insert("tool".into(), tool.to_string());
-    tracing::info!(url, tool, "read the flange pose and the nominal tooldata from the controller");
-    Ok(CellReading {
-        url: url.to_string(),
-        base_from_flange: pose.to_iso(),
-        tooldata,
-        identity,
-        exchanges: client.take_exchanges(),
-    })
 }

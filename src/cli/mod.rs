@@ -6,6 +6,7 @@ mod audit;
 mod calibrate;
 mod controller;
 mod fit;
+mod push;
 mod rapid;
 pub(crate) mod session;
 
@@ -34,6 +35,12 @@ enum Command {
     Pivot(calibrate::PivotArgs),
     /// Write the calibrated tooldata as a RAPID module, or update one in place.
     Export(rapid::ExportArgs),
+    /// Write a calibration result into a controller's tooldata: validated,
+    /// backed up, read back and verified, rolled back on any failure.
+    Push(push::PushArgs),
+    /// A whole session against the embedded virtual controller: calibrate,
+    /// write back, verify, compare with the virtual cell's truth.
+    Demo(push::DemoArgs),
     /// RAPID module tools.
     #[command(subcommand)]
     Rapid(rapid::RapidCommand),
@@ -90,6 +97,28 @@ impl<T, E: Into<anyhow::Error>> InputContext<T> for Result<T, E> {
     }
 }
 
+impl From<toolcal::service::SessionError> for Failure {
+    fn from(e: toolcal::service::SessionError) -> Self {
+        use toolcal::service::SessionError as E;
+        match e {
+            E::Usage(_) => Failure::Usage(anyhow::Error::new(e)),
+            E::Input(_) | E::Calibration { .. } | E::Controller { .. } => {
+                Failure::Input(anyhow::Error::new(e))
+            }
+            _ => Failure::Other(anyhow::Error::new(e)),
+        }
+    }
+}
+
+impl From<toolcal::service::SessionFailure> for Failure {
+    fn from(f: toolcal::service::SessionFailure) -> Self {
+        if let Some(p) = &f.audit_file {
+            eprintln!("audit log: {}", p.display());
+        }
+        f.error.into()
+    }
+}
+
 /// What a successful command reports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Outcome {
@@ -97,19 +126,32 @@ pub(crate) enum Outcome {
     Success,
     /// Completed, but the result is outside the validation bounds: exit 3.
     OutOfBounds,
+    /// A write-back that did not end verified: its own code (5, 6, 7; `docs/cli.md`).
+    Code(u8),
 }
 
-pub(crate) fn main() -> ExitCode {
+/// A runtime for the async library calls (the CLI is a thin caller).
+pub(crate) fn runtime() -> Result<tokio::runtime::Runtime, Failure> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| Failure::Other(anyhow::anyhow!(e)))
+}
+
+pub(crate) fn main(ctx: toolcal::service::Context) -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Fit(args) => fit::run(&args),
-        Command::Calibrate(args) => calibrate::run_calibrate(&args),
+        Command::Calibrate(args) => calibrate::run_calibrate(&args, &ctx),
         Command::Identify(args) => calibrate::run_identify(&args),
         Command::Pivot(args) => calibrate::run_pivot(&args),
-        Command::Register(args) => calibrate::run_register(&args),
+        Command::Register(args) => calibrate::run_register(&args, &ctx),
         Command::Analyze(Analyze::SelfCalibration(args)) => calibrate::run_selfcal(&args),
-        Command::Export(args) => rapid::run_export(&args),
-        Command::Audit(cmd) => audit::run(&cmd),
+        Command::Export(args) => rapid::run_export(&args, &ctx),
+        Command::Push(args) => push::run_push(&args, &ctx),
+        Command::Demo(args) => push::run_demo(&args, &ctx),
+        Command::Audit(cmd) => audit::run(&cmd, &ctx),
         Command::VirtualController(args) => controller::run_vc(&args),
         Command::Pose(args) => controller::run_pose(&args),
         Command::Rapid(cmd) => rapid::run_rapid(&cmd),
@@ -117,6 +159,7 @@ pub(crate) fn main() -> ExitCode {
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
         Ok(Outcome::OutOfBounds) => ExitCode::from(3),
+        Ok(Outcome::Code(c)) => ExitCode::from(c),
         Err(f) => {
             let (code, e) = match f {
                 Failure::Input(e) => (4, e),

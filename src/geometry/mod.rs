@@ -83,7 +83,7 @@ pub enum FitError {
 }
 
 /// Something about a fit a user should know although it succeeded.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 #[non_exhaustive]
 pub enum FitWarning {

@@ -727,6 +727,25 @@ impl RwsClient {
         wire::mastership(&items).map_err(|source| RwsError::Wire { path, source })
     }
 
+    /// `POST …/mastership/{domain}` `request` (1.0 `?action=request`, 2.0
+    /// `/request`; RWS 2.0's domain for RAPID data is `edit`). Never retried.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`]; 403 when another client or the
+    /// FlexPendant holds it, or in manual mode without RMMP.
+    pub async fn request_mastership(&self, domain: &str) -> Result<(), RwsError> {
+        self.post(&self.dialect.mastership_action(domain, "request"), "").await
+    }
+
+    /// `POST …/mastership/{domain}` `release`. Never retried: a caller that
+    /// must be sure reads [`RwsClient::mastership`] afterwards.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`]; 400 when not held.
+    pub async fn release_mastership(&self, domain: &str) -> Result<(), RwsError> {
+        self.post(&self.dialect.mastership_action(domain, "release"), "").await
+    }
+
     /// Run `f` while holding mastership of `domain`; mastership is released
     /// on every path, success or error, and a release failure is reported
     /// only when `f` succeeded.
@@ -765,6 +784,18 @@ impl RwsClient {
             "",
         )
         .await
+    }
+
+    /// Save `module` with its current PERS values as `dir/name` on the
+    /// controller's file service (`dir` e.g. [`Dialect::home`]). On RWS 2.0,
+    /// which documents no `set-syncpers`, this is how a written value is
+    /// made to survive a reload (rws.md §18). Never retried.
+    ///
+    /// # Errors
+    /// As [`RwsClient::robtarget`].
+    pub async fn save_module(&self, task: &str, module: &str, dir: &str, name: &str) -> Result<(), RwsError> {
+        let form = format!("name={}&path={}", wire::encode(name), wire::encode(dir));
+        self.post(&self.dialect.module_save(task, module), &form).await
     }
 
     /// `GET /rw/rapid/modules/{module}?task={task}&resource=module-text`.

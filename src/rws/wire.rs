@@ -525,6 +525,28 @@ impl Dialect {
         }
     }
 
+    /// Save a module to the file service (rws.md §18): `?action=save` (1.0)
+    /// or a `save` path segment (2.0); the form names `name` and `path`.
+    #[must_use]
+    pub fn module_save(self, task: &str, module: &str) -> String {
+        match self {
+            Dialect::Rws1 => {
+                format!("/rw/rapid/modules/{}?task={}&action=save", encode(module), encode(task))
+            }
+            Dialect::Rws2 => format!("/rw/rapid/tasks/{}/modules/{}/save", encode(task), encode(module)),
+        }
+    }
+
+    /// The file-service root of the user's home directory: `$HOME` (1.0),
+    /// `HOME` (2.0, rws.md §18).
+    #[must_use]
+    pub fn home(self) -> &'static str {
+        match self {
+            Dialect::Rws1 => "$HOME",
+            Dialect::Rws2 => "HOME",
+        }
+    }
+
     /// The text of a module.
     #[must_use]
     pub fn module_text(self, task: &str, module: &str) -> String {

@@ -145,6 +145,9 @@ pub enum Fault {
     MastershipTaken,
     /// Send the answer in small pieces with a pause between them (ms).
     SlowDrip(u64),
+    /// The next data write stores a value other than the one sent (a
+    /// tooldata's `tframe.trans.x` 0.5 mm off): what a read-back check is for.
+    StoreAltered,
 }
 
 /// When a fault applies.
@@ -219,6 +222,11 @@ pub struct Controller {
     /// Event log domain 0: (sequence, msgtype 1/2/3, code, time, title, description).
     elog: Vec<(u32, u8, i64, String, String, String)>,
     symbols: Vec<Symbol>,
+    /// Applied writes per symbol (upper-case name): lets a test prove a
+    /// write was applied exactly once or not at all.
+    writes: BTreeMap<String, u32>,
+    /// [`Fault::StoreAltered`] armed for the next data write.
+    alter_next_write: bool,
 }
 
 /// Controller return codes used here (rws.md §10.3).
@@ -285,6 +293,8 @@ impl Controller {
             signals: super::io::default_signals(),
             elog: Vec::new(),
             symbols: Vec::new(),
+            writes: BTreeMap::new(),
+            alter_next_write: false,
         };
         c.load_module(SYSTEM_MODULE)?;
         for m in modules {
@@ -356,6 +366,43 @@ impl Controller {
     #[must_use]
     pub fn symbol(&self, name: &str) -> Option<&str> {
         self.symbols.iter().find(|s| s.name.eq_ignore_ascii_case(name)).map(|s| s.value.as_str())
+    }
+
+    /// How many writes to the data symbol `name` were applied (any case).
+    #[must_use]
+    pub fn writes_of(&self, name: &str) -> u32 {
+        self.writes.get(&name.to_ascii_uppercase()).copied().unwrap_or(0)
+    }
+
+    /// Arm [`Fault::StoreAltered`]: the next data write stores an altered value.
+    pub fn alter_next_write(&mut self) {
+        self.alter_next_write = true;
+    }
+
+    /// The saved text of a module as a save or `set-syncpers` would write it
+    /// now: the module's source with every PERS value replaced by its current
+    /// value.
+    #[must_use]
+    pub fn synced_module_text(&self, name: &str) -> Option<String> {
+        let (m, text, _) = self.modules.get(&name.to_ascii_uppercase())?;
+        let mut edits: Vec<(usize, usize, String)> = m
+            .declarations
+            .iter()
+            .filter(|d| d.kind.usable_as_motion_tool() && !d.array)
+            .filter_map(|d| {
+                let (s, e) = d.value_span?;
+                let v = self.symbols.iter().find(|x| {
+                    x.module.eq_ignore_ascii_case(&m.name) && x.name.eq_ignore_ascii_case(&d.name)
+                })?;
+                Some((s, e, v.value.clone()))
+            })
+            .collect();
+        edits.sort_by_key(|e| std::cmp::Reverse(e.0));
+        let mut new = text.clone();
+        for (s, e, v) in edits {
+            new.replace_range(s..e, &v);
+        }
+        Some(new)
     }
 
     fn log_event(&mut self, req: &Request, msgtype: u8, code: i64, title: &str, desc: &str) {
@@ -559,6 +606,7 @@ impl Controller {
             (Method::Get, ["rw", "rapid", "modules"], None) => self.module_list(req),
             (Method::Get, ["rw", "rapid", "modules", m], None) => self.module_text(req, m),
             (Method::Post, ["rw", "rapid", "modules", m], Some("set-syncpers")) => self.set_syncpers(req, m),
+            (Method::Post, ["rw", "rapid", "modules", m], Some("save")) => self.save_module(req, m),
             (Method::Post, ["rw", "rapid", "tasks", "T_ROB1"], Some("loadmod")) => self.loadmod(req),
             (Method::Post, ["rw", "rapid", "tasks", "T_ROB1"], Some("unloadmod")) => self.unloadmod(req),
             (Method::Put, ["fileservice", rest @ ..], None) => self.upload(req, rest),
@@ -1194,7 +1242,8 @@ impl Controller {
             return r;
         }
         let key = name.to_ascii_uppercase();
-        let Some((m, text, count)) = self.modules.get(&key).cloned() else {
+        let (Some(count), Some(new)) = (self.modules.get(&key).map(|m| m.2), self.synced_module_text(name))
+        else {
             return self.error(
                 req,
                 400,
@@ -1202,23 +1251,6 @@ impl Controller {
                 &format!("rws_resource_rapid_module.cpp[130] no module {name}"),
             );
         };
-        let mut edits: Vec<(usize, usize, String)> = m
-            .declarations
-            .iter()
-            .filter(|d| d.kind.usable_as_motion_tool() && !d.array)
-            .filter_map(|d| {
-                let (s, e) = d.value_span?;
-                let v = self.symbols.iter().find(|x| {
-                    x.module.eq_ignore_ascii_case(&m.name) && x.name.eq_ignore_ascii_case(&d.name)
-                })?;
-                Some((s, e, v.value.clone()))
-            })
-            .collect();
-        edits.sort_by_key(|e| std::cmp::Reverse(e.0));
-        let mut new = text.clone();
-        for (s, e, v) in edits {
-            new.replace_range(s..e, &v);
-        }
         match parse_module(&new) {
             Ok(parsed) => {
                 self.modules.insert(key, (parsed, new, count + 1));
@@ -1228,6 +1260,46 @@ impl Controller {
                 self.error(req, 500, code::FAIL, &format!("set-syncpers produced an unreadable module: {e}"))
             }
         }
+    }
+
+    /// Save a module to the file service with its current PERS values
+    /// (`?action=save`, fields `name` and `path`, rws.md §18; RWS 2.0's
+    /// `…/modules/{m}/save` maps here). The loaded module is unchanged.
+    fn save_module(&mut self, req: &Request, name: &str) -> Response {
+        if let Some(r) = self.write_allowed(req) {
+            return r;
+        }
+        let Some(text) = self.synced_module_text(name) else {
+            return self.error(
+                req,
+                400,
+                code::NO_SUCH_SYMBOL,
+                &format!("rws_resource_rapid_module.cpp[140] no module {name}"),
+            );
+        };
+        let file = req.form("name").map_or_else(|| format!("{name}.mod"), str::to_string);
+        // RWS 2.0 spells the root `HOME`, RWS 1.0 `$HOME` (rws.md §18).
+        let dir = req.form("path").unwrap_or("$HOME").trim_end_matches('/');
+        let dir = match dir.strip_prefix("HOME") {
+            Some(rest) if !dir.starts_with('$') => format!("$HOME{rest}"),
+            _ => dir.to_string(),
+        };
+        let parts: Vec<String> =
+            format!("{dir}/{file}").split('/').filter(|p| !p.is_empty()).map(String::from).collect();
+        let refs: Vec<&str> = parts.iter().map(String::as_str).collect();
+        let Some(key) = Self::file_key(&refs).filter(|_| Self::valid_name(&file)) else {
+            return self.error(
+                req,
+                400,
+                -1073438716,
+                &format!("rws_fileservice.cpp[60] invalid path {dir}/{file}"),
+            );
+        };
+        if !self.dir_exists(key.rsplit_once('/').map_or("", |(d, _)| d)) {
+            return self.error(req, 404, -1073438713, &format!("rws_fileservice.cpp[64] no directory {dir}"));
+        }
+        self.files.insert(key, (refs.join("/"), text.into_bytes()));
+        self.no_content(req)
     }
 
     fn file_key(parts: &[&str]) -> Option<String> {
@@ -1759,12 +1831,16 @@ impl Controller {
                 &format!("rws_resource_rapid_symbol_data.cpp[560] {value:?} is not a valid {}", s.type_name),
             );
         }
-        self.symbols[i].value = value.to_string();
-        self.events.push(Change::Data {
-            task: "T_ROB1".into(),
-            symbol: self.symbols[i].name.clone(),
-            value: value.to_string(),
-        });
+        let mut value = value.to_string();
+        if std::mem::take(&mut self.alter_next_write) {
+            if let Ok(mut t) = ToolData::parse(&value) {
+                t.tframe.trans.0[0] += 0.5;
+                value = t.to_string();
+            }
+        }
+        *self.writes.entry(self.symbols[i].name.to_ascii_uppercase()).or_insert(0) += 1;
+        self.symbols[i].value = value.clone();
+        self.events.push(Change::Data { task: "T_ROB1".into(), symbol: self.symbols[i].name.clone(), value });
         let what = format!("{}/{} set by a remote client", self.symbols[i].module, self.symbols[i].name);
         self.log_event(req, 1, 10052, "Data changed", &what);
         self.no_content(req)

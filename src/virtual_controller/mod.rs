@@ -4,11 +4,13 @@
 //!
 //! * [`controller`] (pure) — the simulated cell and RAPID task, request →
 //!   response, rendered in the documented XHTML and JSON shapes.
+//! * [`config`] (pure) — `vc.toml`: cell, RAPID and fault settings.
 //! * [`io`] (pure) — the simulated I/O signals and subscription changes.
 //! * [`rws2`] (pure) — RWS 2.0 requests mapped onto the RWS 1.0 ones.
 //! * [`server`] (I/O shell) — axum, Digest authentication, session cookies,
 //!   the session cap, logout.
 
+pub mod config;
 pub mod controller;
 pub mod io;
 pub mod rws2;

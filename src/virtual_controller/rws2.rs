@@ -62,11 +62,18 @@ pub fn to_rws1(method: Method, path: &str, query: &[(String, String)]) -> Mapped
             with(&mut q, "task", task);
             "/rw/rapid/modules".to_string()
         }
+        (Method::Post, ["rw", "rapid", "tasks", task, "modules", module, "save"]) => {
+            with(&mut q, "task", task);
+            with(&mut q, "action", "save");
+            format!("/rw/rapid/modules/{module}")
+        }
         (Method::Get, ["rw", "rapid", "tasks", task, "modules", module, "text"]) => {
             with(&mut q, "task", task);
             with(&mut q, "resource", "module-text");
             format!("/rw/rapid/modules/{module}")
         }
+        // The file service spells the home root `HOME` (rws.md §18).
+        (_, ["fileservice", "HOME", rest @ ..]) => format!("/fileservice/$HOME/{}", rest.join("/")),
         // Signals: full paths only, set by a `set-value` segment.
         (_, ["rw", "iosystem", "signals", _]) => return not_found(),
         (Method::Post, ["rw", "iosystem", "signals", n, d, sig, "set-value"]) => {

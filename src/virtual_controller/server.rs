@@ -307,6 +307,7 @@ async fn handle(
                 s.controller.mastership.insert("rapid".into(), Holder::Pendant);
             }
             Some(Fault::DropBefore) => return aborted(),
+            Some(Fault::StoreAltered) => s.controller.alter_next_write(),
             _ => {}
         }
         let Some(method) = vc_method else {

@@ -34,7 +34,8 @@ fn every_channel_is_recorded_and_valid() {
     let v = verify(&log);
     assert!(v.problems.is_empty(), "{:?}", v.problems);
     assert!(v.steps_complete);
-    assert_eq!(v.attachments_ok, 5);
+    // The five input files and the session's report.json.
+    assert_eq!(v.attachments_ok, 6);
     let topics: std::collections::BTreeSet<&str> = log.channels.values().map(|c| c.topic.as_str()).collect();
     for t in [
         "/tf",

@@ -372,7 +372,7 @@ fn export_refuses_out_of_bounds_without_override() {
     );
     let out = dir.join("t.mod");
     let refused = toolcal()
-        .args(["export", result.to_str().unwrap(), "--tool", "tGun", "--out", out.to_str().unwrap()])
+        .args(["export", result.to_str().unwrap(), "--tool", "tRivetGun", "--out", out.to_str().unwrap()])
         .output()
         .unwrap();
     assert_eq!(refused.status.code(), Some(4));
@@ -382,7 +382,7 @@ fn export_refuses_out_of_bounds_without_override() {
             "export",
             result.to_str().unwrap(),
             "--tool",
-            "tGun",
+            "tRivetGun",
             "--out",
             out.to_str().unwrap(),
             "--allow-out-of-bounds",
@@ -391,6 +391,124 @@ fn export_refuses_out_of_bounds_without_override() {
         .unwrap();
     assert!(forced.status.success());
     assert!(std::fs::read_to_string(&out).unwrap().contains("OUTSIDE the validation bounds"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A result goes only to the tool it was calibrated for: export and push
+/// onto another name are refused (and --force is not the way round it);
+/// --retarget FROM:TO names both. An in-place export keeps the module's own
+/// load (LoadIdentify's 7.3 kg), changing tframe only.
+#[test]
+fn results_go_to_their_own_tool_and_in_place_keeps_the_load() {
+    let dir = temp_dir("own-tool");
+    let result = calibrate_json(&dir, &[]);
+    let module = dir.join("Tools.mod");
+    let original = "MODULE Tools\n  PERS tooldata tRivetGun:=[TRUE,[[0,0,370.5],[1,0,0,0]],[7.3,[1,2,130],[1,0,0,0],0.1,0.2,0.3]];\n  PERS tooldata tWeldGun1:=[TRUE,[[0,0,300],[1,0,0,0]],[3,[0,0,80],[1,0,0,0],0,0,0]];\nENDMODULE\n";
+    std::fs::write(&module, original).unwrap();
+    let export = |tool: &str, extra: &[&str]| {
+        let mut a = vec![
+            "export",
+            result.to_str().unwrap(),
+            "--tool",
+            tool,
+            "--in-place",
+            module.to_str().unwrap(),
+            "--force",
+        ];
+        a.extend_from_slice(extra);
+        toolcal().env("TOOLCAL_AUDIT_DIR", &dir).args(&a).output().unwrap()
+    };
+    let wrong = export("tWeldGun1", &[]);
+    assert_eq!(wrong.status.code(), Some(4));
+    let err = String::from_utf8_lossy(&wrong.stderr);
+    assert!(
+        err.contains("calibrated for \"tRivetGun\"") && err.contains("--retarget tRivetGun:tWeldGun1"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read_to_string(&module).unwrap(), original, "nothing written");
+    let ok = export("tRivetGun", &[]);
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let m = toolcal::rapid::module::parse_module(&std::fs::read_to_string(&module).unwrap()).unwrap();
+    let t = <toolcal::rapid::ToolData as toolcal::rapid::Record>::from_value(
+        m.find("tRivetGun").unwrap().value.as_ref().unwrap(),
+        "t",
+    )
+    .unwrap();
+    assert_eq!(t.tload.mass, 7.3, "the module's load is kept");
+    assert_eq!(t.tload.inertia, [0.1, 0.2, 0.3]);
+    assert_ne!(t.tframe.trans.0, [0.0, 0.0, 370.5], "tframe changed");
+    let weld_before = m.find("tWeldGun1").unwrap().value_span;
+    assert!(weld_before.is_some());
+    let retargeted = export("tWeldGun1", &["--retarget", "tRivetGun:tWeldGun1"]);
+    assert!(retargeted.status.success(), "{}", String::from_utf8_lossy(&retargeted.stderr));
+    // push onto another tool's name: refused before anything is sent.
+    let (vc, url) = spawn_vc(&[], &[]);
+    let push = toolcal()
+        .env("TOOLCAL_AUDIT_DIR", &dir)
+        .args(["push", result.to_str().unwrap(), "--controller", &url, "--tool", "tWeldGun1"])
+        .output()
+        .unwrap();
+    assert_eq!(push.status.code(), Some(5), "{}", String::from_utf8_lossy(&push.stdout));
+    assert!(String::from_utf8_lossy(&push.stdout).contains("refused (other_tool)"));
+    // A truncated or foreign result is refused by name.
+    let trunc = dir.join("trunc.json");
+    let text = std::fs::read_to_string(&result).unwrap();
+    std::fs::write(&trunc, &text[..text.len() / 2]).unwrap();
+    let foreign = dir.join("foreign.json");
+    std::fs::write(&foreign, "{\"tooldata\": \"[TRUE]\"}").unwrap();
+    for (f, want) in [(&trunc, "not complete JSON"), (&foreign, "not a toolcal result")] {
+        let out = toolcal()
+            .env("TOOLCAL_AUDIT_DIR", &dir)
+            .args(["push", f.to_str().unwrap(), "--controller", &url, "--tool", "tRivetGun"])
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(4));
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains(want),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    // The right tool: written and verified, exit 0.
+    let push = toolcal()
+        .env("TOOLCAL_AUDIT_DIR", &dir)
+        .args(["push", result.to_str().unwrap(), "--controller", &url, "--tool", "tRivetGun", "--json"])
+        .output()
+        .unwrap();
+    assert!(push.status.success(), "{}", String::from_utf8_lossy(&push.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&push.stdout).unwrap();
+    assert_eq!(v["write_back"]["verified"], true);
+    drop(vc);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn demo_runs_a_whole_session_and_reports_json() {
+    let dir = temp_dir("demo");
+    let out = toolcal().args(["demo", "--json", "--out", dir.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for k in ["audit_file", "module_file", "report_file"] {
+        assert!(std::path::Path::new(v[k].as_str().unwrap()).exists(), "{k}");
+    }
+    assert_eq!(v["write_back"]["written"], true);
+    assert_eq!(v["write_back"]["verified"], true);
+    assert_eq!(v["write_back"]["rolled_back"], false);
+    assert!(v["truth_error"]["tcp_mm"].as_f64().unwrap() < 0.5);
+    assert!(v["truth_error"]["axis_deg"].as_f64().unwrap() < 0.2);
+    assert!(v["timings_ms"].as_array().unwrap().len() >= 5);
+    let report = toolcal()
+        .args([
+            "audit",
+            "report",
+            v["audit_file"].as_str().unwrap(),
+            "--out",
+            dir.join("again.html").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+    assert!(std::fs::read_to_string(dir.join("again.html")).unwrap().matches("<svg").count() >= 7);
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -23,3 +23,4 @@ mod rws2;
 mod rws_client;
 mod thesis;
 mod util;
+mod writeback;

@@ -1,0 +1,381 @@
+//! The session report as one self-contained HTML page: SVG plots made with
+//! `plotters` (measured points and the fitted circle and cylinder in two
+//! projections, residual histograms against the declared σ, the six errors
+//! with 1σ bars), the tooldata before and after with the diff, the
+//! controller and the write-back stages. Pure: report and points in, text
+//! out.
+
+use super::measurement::MeasurementSet;
+use super::report::Report;
+use crate::math::{perpendicular_basis, Dir3, Point3, Vector3};
+use plotters::prelude::*;
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+const W: u32 = 420;
+const H: u32 = 320;
+
+fn range(v: impl Iterator<Item = f64> + Clone, pad: f64) -> std::ops::Range<f64> {
+    let (lo, hi) = v.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));
+    if !lo.is_finite() || !hi.is_finite() {
+        return -1.0..1.0;
+    }
+    let span = (hi - lo).max(1e-6);
+    (lo - pad * span)..(hi + pad * span)
+}
+
+/// A scatter of `pts` with `curves` overlaid (equal axes when `equal`).
+fn scatter(
+    title: &str,
+    xl: &str,
+    yl: &str,
+    pts: &[(f64, f64)],
+    curves: &[Vec<(f64, f64)>],
+    equal: bool,
+) -> String {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (W, H)).into_drawing_area();
+        let _ = root.fill(&WHITE);
+        let all = pts.iter().copied().chain(curves.iter().flatten().copied());
+        let (mut xr, mut yr) = (range(all.clone().map(|p| p.0), 0.08), range(all.map(|p| p.1), 0.08));
+        if equal {
+            let half = ((xr.end - xr.start).max(yr.end - yr.start)) / 2.0;
+            let (cx, cy) = ((xr.start + xr.end) / 2.0, (yr.start + yr.end) / 2.0);
+            xr = (cx - half)..(cx + half);
+            yr = (cy - half)..(cy + half);
+        }
+        let Ok(mut chart) = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 15))
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(48)
+            .build_cartesian_2d(xr, yr)
+        else {
+            return svg_fallback(title);
+        };
+        let _ = chart.configure_mesh().x_desc(xl).y_desc(yl).light_line_style(WHITE).draw();
+        let _ = chart.draw_series(pts.iter().map(|p| Circle::new(*p, 2, BLUE.mix(0.6).filled())));
+        for c in curves {
+            let _ = chart.draw_series(LineSeries::new(c.iter().copied(), RED.stroke_width(2)));
+        }
+        let _ = root.present();
+    }
+    svg
+}
+
+fn svg_fallback(title: &str) -> String {
+    format!("<p>({} could not be drawn)</p>", esc(title))
+}
+
+/// A histogram of residuals with the normal density of σ scaled to it.
+fn histogram(title: &str, residuals: &[f64], sigma: f64) -> String {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (W, H)).into_drawing_area();
+        let _ = root.fill(&WHITE);
+        let lim = residuals.iter().fold(4.0 * sigma, |m, r| m.max(r.abs())) * 1.05;
+        let bins = 31usize;
+        let w = 2.0 * lim / bins as f64;
+        let mut counts = vec![0usize; bins];
+        for r in residuals {
+            let k = (((r + lim) / w) as usize).min(bins - 1);
+            counts[k] += 1;
+        }
+        let n = residuals.len().max(1) as f64;
+        let pdf = |x: f64| {
+            n * w * (-(x * x) / (2.0 * sigma * sigma)).exp() / (sigma * (2.0 * std::f64::consts::PI).sqrt())
+        };
+        let ymax = counts.iter().copied().max().unwrap_or(1) as f64;
+        let ymax = ymax.max(pdf(0.0)) * 1.1;
+        let Ok(mut chart) = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 15))
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(40)
+            .build_cartesian_2d(-lim..lim, 0.0..ymax)
+        else {
+            return svg_fallback(title);
+        };
+        let _ =
+            chart.configure_mesh().x_desc("residual (mm)").y_desc("points").light_line_style(WHITE).draw();
+        let _ = chart.draw_series(counts.iter().enumerate().map(|(k, c)| {
+            let x0 = -lim + k as f64 * w;
+            Rectangle::new([(x0, 0.0), (x0 + w, *c as f64)], BLUE.mix(0.45).filled())
+        }));
+        let _ = chart
+            .draw_series(LineSeries::new(
+                (0..=200).map(|i| -lim + 2.0 * lim * i as f64 / 200.0).map(|x| (x, pdf(x))),
+                RED.stroke_width(2),
+            ))
+            .map(|s| {
+                s.label(format!("declared σ = {sigma} mm"))
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED))
+            });
+        let _ = chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw();
+        let _ = root.present();
+    }
+    svg
+}
+
+/// The six errors with 1σ bars; unobservable ones drawn grey at 0.
+fn errors_plot(r: &Report) -> String {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (2 * W, H)).into_drawing_area();
+        let _ = root.fill(&WHITE);
+        let (left, right) = root.split_horizontally(W);
+        let v = r.tool_error.to_array();
+        let sd = r.stddev.to_array();
+        let obs = r.observable.to_array();
+        for (area, ks, unit, title) in [
+            (&left, 0..3, "mm", "position errors Δx Δy Δz (1σ bars)"),
+            (&right, 3..6, "deg", "orientation errors δx δy δz (1σ bars)"),
+        ] {
+            let lim = ks.clone().map(|k| v[k].abs() + 3.0 * sd[k].unwrap_or(0.0)).fold(1e-3, f64::max) * 1.2;
+            let Ok(mut chart) = ChartBuilder::on(area)
+                .caption(title, ("sans-serif", 15))
+                .margin(8)
+                .x_label_area_size(32)
+                .y_label_area_size(52)
+                .build_cartesian_2d(-0.5..2.5, -lim..lim)
+            else {
+                continue;
+            };
+            let names = ["Δx", "Δy", "Δz", "δx", "δy", "δz"];
+            let base = ks.start;
+            let _ = chart
+                .configure_mesh()
+                .x_labels(3)
+                .x_label_formatter(&|x: &f64| {
+                    names.get(base + x.round().max(0.0) as usize).map_or(String::new(), |s| (*s).to_string())
+                })
+                .y_desc(unit)
+                .light_line_style(WHITE)
+                .draw();
+            for k in ks {
+                let x = (k - base) as f64;
+                match (obs[k], sd[k]) {
+                    (true, Some(s)) => {
+                        let _ = chart.draw_series(std::iter::once(ErrorBar::new_vertical(
+                            x,
+                            v[k] - s,
+                            v[k],
+                            v[k] + s,
+                            BLUE.filled(),
+                            10,
+                        )));
+                    }
+                    _ => {
+                        let _ = chart.draw_series(std::iter::once(Cross::new(
+                            (x, 0.0),
+                            6,
+                            BLACK.mix(0.4).stroke_width(2),
+                        )));
+                    }
+                }
+            }
+            let _ = chart.draw_series(LineSeries::new([(-0.5, 0.0), (2.5, 0.0)], BLACK.mix(0.3)));
+        }
+        let _ = root.present();
+    }
+    svg
+}
+
+fn v3(a: [f64; 3]) -> Vector3 {
+    Vector3::new(a[0], a[1], a[2])
+}
+
+/// Flange: points in the circle's plane and edge-on; residuals in the plane.
+fn flange_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
+    let f = &r.fits.flange_circle;
+    let c = Point3::from(v3(f.point));
+    let n = Dir3::new_normalize(v3(f.direction));
+    let (u, v) = perpendicular_basis(&n);
+    let uv: Vec<(f64, f64)> = pts.iter().map(|p| ((p - c).dot(&u), (p - c).dot(&v))).collect();
+    let un: Vec<(f64, f64)> = pts.iter().map(|p| ((p - c).dot(&u), (p - c).dot(&n))).collect();
+    let circle: Vec<(f64, f64)> = (0..=180)
+        .map(|i| std::f64::consts::TAU * i as f64 / 180.0)
+        .map(|t| (f.radius_mm * t.cos(), f.radius_mm * t.sin()))
+        .collect();
+    let edge = vec![(-f.radius_mm, 0.0), (f.radius_mm, 0.0)];
+    let res: Vec<f64> = uv.iter().map(|(a, b)| (a * a + b * b).sqrt() - f.radius_mm).collect();
+    format!(
+        "{}{}{}",
+        scatter("flange rim in its plane (u, v)", "u (mm)", "v (mm)", &uv, &[circle], true),
+        scatter("flange rim edge-on (u, normal)", "u (mm)", "normal (mm)", &un, &[edge], false),
+        histogram("flange: radial residuals", &res, sigma)
+    )
+}
+
+/// Barrel: cross-section along the axis and a side view; radial residuals.
+fn barrel_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
+    let f = &r.fits.barrel_cylinder;
+    let c = Point3::from(v3(f.point));
+    let a = Dir3::new_normalize(v3(f.direction));
+    let (u, v) = perpendicular_basis(&a);
+    let cross: Vec<(f64, f64)> = pts.iter().map(|p| ((p - c).dot(&u), (p - c).dot(&v))).collect();
+    let side: Vec<(f64, f64)> = pts.iter().map(|p| ((p - c).dot(&a), (p - c).dot(&u))).collect();
+    let circle: Vec<(f64, f64)> = (0..=180)
+        .map(|i| std::f64::consts::TAU * i as f64 / 180.0)
+        .map(|t| (f.radius_mm * t.cos(), f.radius_mm * t.sin()))
+        .collect();
+    let [t0, t1] = f.axial_extent;
+    let lines =
+        vec![vec![(t0, f.radius_mm), (t1, f.radius_mm)], vec![(t0, -f.radius_mm), (t1, -f.radius_mm)]];
+    let res: Vec<f64> = cross.iter().map(|(x, y)| (x * x + y * y).sqrt() - f.radius_mm).collect();
+    format!(
+        "{}{}{}",
+        scatter("barrel cross-section (along the axis)", "u (mm)", "v (mm)", &cross, &[circle], true),
+        scatter("barrel side view (axis, u)", "along the axis (mm)", "u (mm)", &side, &lines, false),
+        histogram("barrel: radial residuals", &res, sigma)
+    )
+}
+
+fn row(cells: &[String]) -> String {
+    format!("<tr>{}</tr>", cells.iter().map(|c| format!("<td>{c}</td>")).collect::<String>())
+}
+
+/// The page. `set` gives the points for the plots (without it the page has
+/// the numbers and the error plot only).
+#[must_use]
+pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
+    let sigma = set.and_then(|s| s.config.sigma_mm).unwrap_or(0.1);
+    let tool = r.tool_name.as_deref().unwrap_or("tool");
+    let mut h = String::new();
+    h.push_str(&format!(
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>toolcal session: {t}</title>\
+         <style>body{{font-family:sans-serif;margin:1.5em;max-width:1000px}}table{{border-collapse:collapse;margin:.5em 0}}\
+         td,th{{border:1px solid #ccc;padding:3px 8px;text-align:left;font-size:.92em}}code{{font-size:.9em}}\
+         .ok{{color:#060}}.bad{{color:#a00;font-weight:bold}}.plots svg{{display:inline-block;margin:4px}}</style></head><body>\n",
+        t = esc(tool)
+    ));
+    h.push_str(&format!("<h1>toolcal session: {}</h1>\n", esc(tool)));
+    h.push_str(&format!(
+        "<p>toolcal {} · method <b>{}</b> · measurement <code>{}</code> (<code>{}</code>)</p>\n",
+        esc(&r.toolcal_version),
+        esc(&r.method),
+        esc(&r.measurement_dir),
+        esc(&r.measurement_digest)
+    ));
+    if let Some(wb) = &r.write_back {
+        let class = if wb.verified || matches!(wb.outcome, super::writeback::WriteBackOutcome::DryRun) {
+            "ok"
+        } else {
+            "bad"
+        };
+        h.push_str(&format!(
+            "<p class=\"{class}\" id=\"write-back\">write-back: {}</p>\n",
+            esc(&wb.summary())
+        ));
+    }
+    let bounds = format!("{} mm, {}°", r.bounds.position_mm, r.bounds.angle_deg);
+    h.push_str(&format!(
+        "<p>change from nominal: {:.4} mm, {:.4}° — <span class=\"{}\">{}</span> (bounds {})</p>\n",
+        r.change.position_mm,
+        r.change.angle_deg,
+        if r.within_bounds { "ok" } else { "bad" },
+        if r.within_bounds { "within bounds" } else { "OUTSIDE BOUNDS" },
+        esc(&bounds)
+    ));
+    h.push_str("<h2>Tool error Δg (nominal tool frame, Eq. 4.4)</h2>\n<table><tr><th>DOF</th><th>value</th><th>1σ</th></tr>\n");
+    let names = ["Δx (mm)", "Δy (mm)", "Δz (mm)", "δx (deg)", "δy (deg)", "δz (deg)"];
+    let (v, sd, obs) = (r.tool_error.to_array(), r.stddev.to_array(), r.observable.to_array());
+    for k in 0..6 {
+        let s = match (obs[k], sd[k]) {
+            (true, Some(s)) => format!("{s:.4}"),
+            _ => "not observable: nominal kept".into(),
+        };
+        h.push_str(&row(&[names[k].into(), format!("{:+.4}", v[k]), s]));
+    }
+    h.push_str("</table>\n<div class=\"plots\">");
+    h.push_str(&errors_plot(r));
+    h.push_str("</div>\n<h2>Fits</h2>\n<table><tr><th>set</th><th>points</th><th>radius (mm)</th><th>rms (mm)</th><th>max residual (mm)</th><th>rejected</th></tr>\n");
+    for (name, f) in [("flange circle", &r.fits.flange_circle), ("barrel cylinder", &r.fits.barrel_cylinder)]
+    {
+        h.push_str(&row(&[
+            name.into(),
+            f.n_points.to_string(),
+            format!("{:.3} ± {:.3}", f.radius_mm, f.radius_sd_mm),
+            format!("{:.4}", f.rms_mm),
+            format!("{:.4}", f.max_residual_mm),
+            f.rejected.len().to_string(),
+        ]));
+    }
+    h.push_str("</table>\n");
+    if let Some(s) = set {
+        h.push_str("<div class=\"plots\">");
+        h.push_str(&flange_plots(r, &s.flange_circle, sigma));
+        h.push_str(&barrel_plots(r, &s.barrel, sigma));
+        h.push_str("</div>\n");
+    }
+    h.push_str("<h2>Tooldata</h2>\n<table>\n");
+    h.push_str(&row(&["nominal".into(), format!("<code>{}</code>", esc(&r.nominal_tooldata))]));
+    h.push_str(&row(&["calibrated".into(), format!("<code>{}</code>", esc(&r.tooldata))]));
+    if let Some(wb) = &r.write_back {
+        if let Some(b) = &wb.before {
+            h.push_str(&row(&["on the controller before".into(), format!("<code>{}</code>", esc(b))]));
+        }
+        if let Some(n) = &wb.new {
+            h.push_str(&row(&["written".into(), format!("<code>{}</code>", esc(n))]));
+        }
+    }
+    h.push_str("</table>\n");
+    if let Some(wb) = &r.write_back {
+        h.push_str("<h3>Diff</h3>\n<table><tr><th>field</th><th>before</th><th>after</th></tr>\n");
+        for d in &wb.diff {
+            h.push_str(&row(&[
+                esc(&d.field),
+                format!("<code>{}</code>", esc(&d.before)),
+                format!("<code>{}</code>", esc(&d.after)),
+            ]));
+        }
+        h.push_str("</table>\n<h3>Write-back stages</h3>\n<table><tr><th>stage</th><th>ok</th><th>at (ms)</th><th>detail</th></tr>\n");
+        for s in &wb.stages {
+            h.push_str(&row(&[
+                esc(&s.stage),
+                if s.ok { "yes".into() } else { "<b>no</b>".into() },
+                format!("{:.1}", s.at_ms),
+                esc(&s.detail),
+            ]));
+        }
+        h.push_str("</table>\n");
+        if let Some(f) = &wb.backup_file {
+            h.push_str(&format!("<p>backup module: <code>{}</code></p>\n", esc(f)));
+        }
+    }
+    if let Some(c) = &r.controller {
+        h.push_str(&format!(
+            "<h2>Controller</h2>\n<p><code>{}</code>, RWS {}</p>\n<table>",
+            esc(&c.url),
+            esc(&c.rws)
+        ));
+        for (k, v) in &c.identity {
+            h.push_str(&row(&[esc(k), esc(v)]));
+        }
+        h.push_str("</table>\n<p>read: ");
+        h.push_str(&esc(&c.read.join("; ")));
+        h.push_str("</p>\n");
+    }
+    if !r.warnings.is_empty() {
+        h.push_str("<h2>Warnings</h2>\n<ul>");
+        for w in &r.warnings {
+            h.push_str(&format!("<li>{}</li>", esc(w)));
+        }
+        h.push_str("</ul>\n");
+    }
+    if !r.timings_ms.is_empty() {
+        h.push_str("<h2>Timings</h2>\n<table>");
+        for (k, v) in &r.timings_ms {
+            h.push_str(&row(&[esc(k), format!("{v:.1} ms")]));
+        }
+        h.push_str("</table>\n");
+    }
+    if let Some(a) = &r.audit_file {
+        h.push_str(&format!("<p>session log: <code>{}</code> (open it in Foxglove; <code>toolcal audit report</code> rebuilds this page)</p>\n", esc(a)));
+    }
+    h.push_str("</body></html>\n");
+    h
+}

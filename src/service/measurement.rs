@@ -1,0 +1,342 @@
+//! A measurement set from named bytes: `measurement.toml` and the digitizer
+//! exports it names (thesis §6.1-6.2: flange rim, flange x mark, barrel,
+//! optional tip and roll feature).
+//!
+//! Pure: the caller supplies the bytes (a directory on disk, the
+//! attachments of a session log, an upload through the API, the virtual
+//! cell of `toolcal demo`), so every source is parsed and digested alike.
+
+use super::SessionError;
+use crate::calibration::CalibrationSettings;
+use crate::math::{Iso3, Point3, PoseXyzEulerDeg};
+use crate::pointset::parse_points;
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+
+/// `measurement.toml`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeasurementToml {
+    /// Digitizer σ per coordinate, mm.
+    pub sigma_mm: Option<f64>,
+    /// File names of the point sets.
+    #[serde(default)]
+    pub files: FilesToml,
+    /// The tool measured.
+    #[serde(default)]
+    pub tool: ToolToml,
+    /// The robot while digitizing.
+    #[serde(default)]
+    pub robot: RobotToml,
+    /// Validation bounds.
+    #[serde(default)]
+    pub bounds: BoundsToml,
+}
+
+/// `[files]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FilesToml {
+    /// Flange rim points (default `flange_circle.csv`).
+    pub flange_circle: Option<String>,
+    /// Flange x-mark digitizations (default `flange_x_point.csv`).
+    pub flange_x_point: Option<String>,
+    /// Barrel points (default `barrel_cylinder.csv`).
+    pub barrel_cylinder: Option<String>,
+    /// Tip digitizations (default `tool_tip.csv`, optional).
+    pub tool_tip: Option<String>,
+    /// Roll-feature digitizations (default `tool_roll_point.csv`, optional).
+    pub tool_roll_point: Option<String>,
+}
+
+/// `[tool]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ToolToml {
+    /// The tooldata's name on the controller.
+    pub name: Option<String>,
+    /// Nominal tooldata literal.
+    pub nominal: Option<String>,
+    /// Angle of the roll feature about tool z from tool x, degrees.
+    pub roll_point_angle_deg: Option<f64>,
+    /// Largest tip distance from the barrel axis, mm.
+    pub max_tip_axis_distance_mm: Option<f64>,
+    /// Largest barrel-axis deviation from the nominal tool axis, degrees.
+    pub max_axis_deviation_deg: Option<f64>,
+}
+
+/// `[robot]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotToml {
+    /// The flange pose X,Y,Z,EZ,EY,EX (mm, degrees) while digitizing.
+    pub flange_pose: Option<Vec<f64>>,
+}
+
+/// `[bounds]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BoundsToml {
+    /// Largest TCP change, mm.
+    pub position_mm: Option<f64>,
+    /// Largest orientation change, degrees.
+    pub angle_deg: Option<f64>,
+}
+
+/// The roles of the files of a set, in digest order after `measurement.toml`.
+const ROLES: [(&str, &str, bool); 5] = [
+    ("flange_circle", "flange_circle.csv", true),
+    ("flange_x_point", "flange_x_point.csv", true),
+    ("barrel_cylinder", "barrel_cylinder.csv", true),
+    ("tool_tip", "tool_tip.csv", false),
+    ("tool_roll_point", "tool_roll_point.csv", false),
+];
+
+/// A parsed measurement set.
+#[derive(Debug, Clone)]
+pub struct MeasurementSet {
+    /// Where it came from (a directory, `session log …`, `virtual cell`).
+    pub source: String,
+    /// `(name, bytes)` of every input file, in digest order (audit attachments).
+    pub files: Vec<(String, Vec<u8>)>,
+    /// Flange rim points, vision frame, mm.
+    pub flange_circle: Vec<Point3>,
+    /// Flange x-mark digitizations.
+    pub flange_x: Vec<Point3>,
+    /// Barrel points.
+    pub barrel: Vec<Point3>,
+    /// Tip digitizations, if any (and not ignored).
+    pub tip: Option<Vec<Point3>>,
+    /// Roll-feature digitizations, if any.
+    pub roll: Option<Vec<Point3>>,
+    /// `sha256:` over the names and bytes of `files`.
+    pub digest: String,
+    /// The settings file (defaults when absent).
+    pub config: MeasurementToml,
+    /// Non-fatal remarks of the point parser, naming the file.
+    pub warnings: Vec<String>,
+}
+
+fn text_of(source: &str, name: &str, bytes: &[u8]) -> Result<String, SessionError> {
+    String::from_utf8(bytes.to_vec()).map_err(|e| {
+        SessionError::Input(format!(
+            "{source}/{name}: not UTF-8 text (byte {})",
+            e.utf8_error().valid_up_to()
+        ))
+    })
+}
+
+impl MeasurementSet {
+    /// Parse a set: `lookup(name)` gives a file's bytes, `None` when it does
+    /// not exist, `Some(Err(why))` when it cannot be read. `no_tip` ignores
+    /// the tip digitizations.
+    ///
+    /// # Errors
+    /// A missing required file, unreadable or malformed text (naming the file
+    /// and line), an invalid `measurement.toml`.
+    pub fn from_files(
+        source: &str,
+        mut lookup: impl FnMut(&str) -> Option<Result<Vec<u8>, String>>,
+        no_tip: bool,
+    ) -> Result<Self, SessionError> {
+        let mut get = |name: &str| -> Result<Option<Vec<u8>>, SessionError> {
+            match lookup(name) {
+                None => Ok(None),
+                Some(Ok(b)) => Ok(Some(b)),
+                Some(Err(why)) => Err(SessionError::Input(format!("reading {source}/{name}: {why}"))),
+            }
+        };
+        let mut files = Vec::new();
+        let config: MeasurementToml = match get("measurement.toml")? {
+            Some(bytes) => {
+                let text = text_of(source, "measurement.toml", &bytes)?;
+                let c = toml::from_str(&text)
+                    .map_err(|e| SessionError::Input(format!("{source}/measurement.toml: {e}")))?;
+                files.push(("measurement.toml".to_string(), bytes));
+                c
+            }
+            None => MeasurementToml::default(),
+        };
+        let f = &config.files;
+        let names = [
+            f.flange_circle.as_deref(),
+            f.flange_x_point.as_deref(),
+            f.barrel_cylinder.as_deref(),
+            f.tool_tip.as_deref(),
+            f.tool_roll_point.as_deref(),
+        ];
+        let mut sets: Vec<Option<Vec<Point3>>> = Vec::new();
+        let mut warnings = Vec::new();
+        for ((role, default, required), named) in ROLES.iter().zip(names) {
+            if *role == "tool_tip" && no_tip {
+                sets.push(None);
+                continue;
+            }
+            let name = named.unwrap_or(default);
+            let bytes = match get(name)? {
+                Some(b) => b,
+                // A file named in measurement.toml must exist, as must the
+                // three the calibration cannot do without.
+                None if *required || named.is_some() => {
+                    return Err(SessionError::Input(format!(
+                        "{source}/{name}: missing ({role} points are {})",
+                        if *required { "required" } else { "named in measurement.toml" }
+                    )))
+                }
+                None => {
+                    sets.push(None);
+                    continue;
+                }
+            };
+            let text = text_of(source, name, &bytes)?;
+            let parsed = parse_points(&text)
+                .map_err(|e| SessionError::Input(format!("reading points from {source}/{name}: {e}")))?;
+            warnings.extend(parsed.warnings.iter().map(|w| format!("{source}/{name}: {w}")));
+            files.push((name.to_string(), bytes));
+            sets.push(Some(parsed.points));
+        }
+        let mut h = Sha256::new();
+        for (name, bytes) in &files {
+            h.update((name.len() as u64).to_le_bytes());
+            h.update(name.as_bytes());
+            h.update((bytes.len() as u64).to_le_bytes());
+            h.update(bytes);
+        }
+        let digest = format!("sha256:{:x}", h.finalize());
+        let mut it = sets.into_iter();
+        let mut next = || it.next().flatten();
+        let (flange_circle, flange_x, barrel) =
+            (next().unwrap_or_default(), next().unwrap_or_default(), next().unwrap_or_default());
+        let (tip, roll) = (next(), next());
+        Ok(Self {
+            source: source.to_string(),
+            files,
+            flange_circle,
+            flange_x,
+            barrel,
+            tip,
+            roll,
+            digest,
+            config,
+            warnings,
+        })
+    }
+
+    /// The settings of `measurement.toml` applied over `settings`.
+    ///
+    /// # Errors
+    /// A σ that is not a positive number.
+    pub fn apply_settings(&self, settings: &mut CalibrationSettings) -> Result<(), SessionError> {
+        let c = &self.config;
+        if let Some(s) = c.sigma_mm {
+            if !(s.is_finite() && s > 0.0) {
+                return Err(SessionError::Input(format!(
+                    "{}/measurement.toml: sigma_mm = {s} must be positive",
+                    self.source
+                )));
+            }
+            settings.sigma_mm = s;
+        }
+        if let Some(a) = c.tool.roll_point_angle_deg {
+            settings.roll_feature_angle_rad = a.to_radians();
+        }
+        if let Some(d) = c.tool.max_tip_axis_distance_mm {
+            settings.max_tip_axis_mm = d;
+        }
+        if let Some(d) = c.tool.max_axis_deviation_deg {
+            settings.max_axis_deviation_deg = d;
+        }
+        if let Some(p) = c.bounds.position_mm {
+            settings.bounds.position_mm = p;
+        }
+        if let Some(a) = c.bounds.angle_deg {
+            settings.bounds.angle_deg = a;
+        }
+        Ok(())
+    }
+
+    /// `[robot] flange_pose`, if given.
+    ///
+    /// # Errors
+    /// Not six finite numbers.
+    pub fn flange_pose(&self) -> Result<Option<Iso3>, SessionError> {
+        match &self.config.robot.flange_pose {
+            None => Ok(None),
+            Some(v) => pose_from_six(v).map(Some).ok_or_else(|| {
+                SessionError::Input(format!(
+                    "{}/measurement.toml: robot.flange_pose must be six numbers X,Y,Z,EZ,EY,EX",
+                    self.source
+                ))
+            }),
+        }
+    }
+}
+
+/// `X,Y,Z,EZ,EY,EX` (mm, degrees; Appendix D) as a transform, if six finite numbers.
+#[must_use]
+pub fn pose_from_six(v: &[f64]) -> Option<Iso3> {
+    (v.len() == 6 && v.iter().all(|x| x.is_finite()))
+        .then(|| PoseXyzEulerDeg { xyz_mm: [v[0], v[1], v[2]], ezyx_deg: [v[3], v[4], v[5]] }.to_iso())
+}
+
+/// Parse `"X,Y,Z,EZ,EY,EX"`.
+///
+/// # Errors
+/// Not six finite comma-separated numbers.
+pub fn parse_pose_text(s: &str) -> Result<Iso3, SessionError> {
+    let v: Result<Vec<f64>, _> = s.split(',').map(|x| x.trim().parse::<f64>()).collect();
+    v.ok().and_then(|v| pose_from_six(&v)).ok_or_else(|| {
+        SessionError::Usage(format!("flange pose {s:?}: expected six finite numbers X,Y,Z,EZ,EY,EX"))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    fn set(files: &[(&str, &str)], no_tip: bool) -> Result<MeasurementSet, SessionError> {
+        let m: BTreeMap<String, Vec<u8>> =
+            files.iter().map(|(n, t)| ((*n).to_string(), t.as_bytes().to_vec())).collect();
+        MeasurementSet::from_files("mem", |n| m.get(n).cloned().map(Ok), no_tip)
+    }
+
+    const PTS: &str = "1,2,3\n4,5,6\n";
+
+    #[test]
+    fn required_files_named_files_and_bad_text_are_refused_by_name() {
+        let base = [("flange_circle.csv", PTS), ("flange_x_point.csv", PTS), ("barrel_cylinder.csv", PTS)];
+        let ok = set(&base, false).unwrap();
+        assert!(ok.tip.is_none() && ok.digest.starts_with("sha256:") && ok.files.len() == 3);
+        let e = set(&base[..2], false).unwrap_err().to_string();
+        assert!(e.contains("mem/barrel_cylinder.csv: missing"), "{e}");
+        let mut named = base.to_vec();
+        named.push(("measurement.toml", "[files]\ntool_tip = \"tip.csv\"\n"));
+        let e = set(&named, false).unwrap_err().to_string();
+        assert!(e.contains("tip.csv") && e.contains("named in measurement.toml"), "{e}");
+        assert!(set(&named, true).is_ok(), "--no-tip ignores the named tip file");
+        let mut bad = base.to_vec();
+        bad[2] = ("barrel_cylinder.csv", "1,2,3\n4,x,6\n");
+        let e = set(&bad, false).unwrap_err().to_string();
+        assert!(e.contains("barrel_cylinder.csv") && e.contains("line 2"), "{e}");
+        let mut toml = base.to_vec();
+        toml.push(("measurement.toml", "sigma = 1\n"));
+        assert!(set(&toml, false).unwrap_err().to_string().contains("measurement.toml"));
+    }
+
+    #[test]
+    fn the_digest_depends_on_names_and_bytes() {
+        let a = set(
+            &[("flange_circle.csv", PTS), ("flange_x_point.csv", PTS), ("barrel_cylinder.csv", PTS)],
+            false,
+        )
+        .unwrap();
+        let b = set(
+            &[("flange_circle.csv", PTS), ("flange_x_point.csv", PTS), ("barrel_cylinder.csv", "1,2,3\n")],
+            false,
+        )
+        .unwrap();
+        assert_ne!(a.digest, b.digest);
+        assert!(parse_pose_text("1,2,3,0,90").is_err() && parse_pose_text("1,2,3,0,90,0").is_ok());
+    }
+}

@@ -1,0 +1,65 @@
+//! The cell service: one library session that every command uses.
+//!
+//! A session takes a typed [`session::SessionRequest`] (where the
+//! measurement and the nominal come from, the controller and its dialect,
+//! the tool, the method, the write-back policy, the audit options) and
+//! returns a typed [`report::Report`]. `toolcal calibrate`, `push`, `demo`,
+//! `register`, `audit replay` and `serve` are thin callers.
+//!
+//! Pure: [`measurement`] (a set from named bytes), [`report`], [`apply`]
+//! (calibration → tooldata, the one rule), [`html`] (the session report
+//! page). Shells: [`session`] (async, over `rws::client` and the
+//! recorder), [`writeback`] (safe write-back), [`record`] (what goes into
+//! the MCAP log), [`files`], [`demo`] (a whole session against the
+//! embedded virtual controller). [`logcapture`] routes `tracing` events to
+//! the session they belong to.
+
+pub mod apply;
+pub mod demo;
+pub mod files;
+pub mod html;
+pub mod logcapture;
+pub mod measurement;
+pub mod method;
+pub mod record;
+pub mod report;
+pub mod session;
+pub mod writeback;
+
+pub use report::Report;
+pub use session::{Context, SessionFailure, SessionRequest};
+
+/// Why a session stopped. Each variant maps to one exit code of the CLI
+/// (`docs/cli.md`).
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SessionError {
+    /// An input was refused (file, value, line): exit 4.
+    #[error("{0}")]
+    Input(String),
+    /// A setting or argument is invalid: exit 2.
+    #[error("{0}")]
+    Usage(String),
+    /// The calibration refused the data (geometry, fits): exit 4.
+    #[error("calibrating {source_label}: {source}")]
+    Calibration {
+        /// The measurement set.
+        source_label: String,
+        /// Why.
+        source: Box<crate::calibration::pipeline::CalibrationError>,
+    },
+    /// The session could not be recorded; nothing was written to a robot: exit 1.
+    #[error("{0}; nothing was written to the controller")]
+    Audit(#[from] crate::audit::AuditError),
+    /// The controller could not be read or refused: exit 4.
+    #[error("{context}: {source}")]
+    Controller {
+        /// What was being done.
+        context: String,
+        /// The client's error (names the path and controller code).
+        source: Box<crate::rws::client::RwsError>,
+    },
+    /// A file could not be written: exit 1.
+    #[error(transparent)]
+    File(#[from] files::FileError),
+}

@@ -1,0 +1,705 @@
+//! One session, end to end (async shell): record → load → read the cell →
+//! calibrate (on a blocking thread) → report → write back → export → log
+//! out → finish the log and the HTML report.
+//!
+//! The order is the safety argument: the log is created before anything
+//! else, so a session that cannot be recorded touches no controller; the
+//! backup is recorded before the write; the client logs out on every path.
+
+use super::logcapture::Captures;
+use super::measurement::MeasurementSet;
+use super::method::MethodChoice;
+use super::record::{LogSink, SessionLog};
+use super::report::{ControllerReport, Report};
+use super::writeback::{self, WriteBackPolicy, WriteTarget};
+use super::SessionError;
+use crate::audit::Durability;
+use crate::calibration::pipeline::Bounds;
+use crate::calibration::{calibrate, CalibrationSettings};
+use crate::math::{Iso3, PoseXyzEulerDeg};
+use crate::rapid::{Record as _, ToolData};
+use crate::rws::client::{ClientOptions, Credentials, RwsClient};
+use crate::rws::wire::{Coordinate, Dialect};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+use tracing::Instrument as _;
+
+/// What every session shares: the log-capture registry.
+#[derive(Debug, Clone, Default)]
+pub struct Context {
+    /// Captures of `tracing` events per session.
+    pub captures: Captures,
+}
+
+/// Where the measurement comes from.
+#[derive(Debug, Clone)]
+pub enum MeasurementSource {
+    /// A measurement-set directory on disk.
+    Dir(PathBuf),
+    /// Named bytes (a session log's attachments, an upload, the virtual cell).
+    Files {
+        /// A label for messages (`virtual cell`, the log's path).
+        source: String,
+        /// `(name, bytes)`.
+        files: Vec<(String, Vec<u8>)>,
+    },
+}
+
+/// Where the nominal tooldata comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum NominalSource {
+    /// The controller's current value when a controller is given, else
+    /// `[tool] nominal` of `measurement.toml`.
+    Auto,
+    /// A RAPID literal.
+    Literal(String),
+    /// A tooldata declared in a module's text.
+    Module {
+        /// The module's path, for messages.
+        path: String,
+        /// Its text.
+        text: String,
+    },
+}
+
+/// A controller to talk to.
+#[derive(Debug, Clone)]
+pub struct ControllerTarget {
+    /// Base URL (`http://192.168.125.1`, `https://…` for RWS 2.0).
+    pub url: String,
+    /// Dialect, timeout, trusted certificate.
+    pub options: ClientOptions,
+    /// From the environment or a config file; never logged.
+    pub credentials: Credentials,
+}
+
+impl ControllerTarget {
+    /// Connect (no request is sent yet).
+    ///
+    /// # Errors
+    /// The URL or the certificate is unusable.
+    pub fn client(&self) -> Result<RwsClient, SessionError> {
+        RwsClient::with_options(&self.url, self.credentials.clone(), self.options.clone()).map_err(|e| {
+            SessionError::Controller { context: format!("connecting to {}", self.url), source: Box::new(e) }
+        })
+    }
+
+    fn rws(&self) -> &'static str {
+        if self.options.dialect == Dialect::Rws2 {
+            "2.0"
+        } else {
+            "1.0"
+        }
+    }
+}
+
+/// Where and how the session is recorded.
+#[derive(Debug, Clone)]
+pub struct AuditOptions {
+    /// Directory of the session logs.
+    pub dir: PathBuf,
+    /// Per-step durability (sessions that write to a robot use `Disk`).
+    pub durability: Durability,
+    /// The command, for the log's metadata.
+    pub command: String,
+    /// Write the HTML report beside the log.
+    pub html: bool,
+}
+
+/// A RAPID module to write with the session's result.
+#[derive(Debug, Clone)]
+pub struct ExportOptions {
+    /// The module file.
+    pub path: PathBuf,
+    /// Overwrite it.
+    pub force: bool,
+}
+
+/// One calibration session.
+#[derive(Debug, Clone)]
+pub struct SessionRequest {
+    /// The measurement set.
+    pub measurement: MeasurementSource,
+    /// The nominal tooldata.
+    pub nominal: NominalSource,
+    /// The flange pose while digitizing; `None`: the controller's, else `[robot] flange_pose`.
+    pub flange_pose: Option<Iso3>,
+    /// The controller (flange pose, current tooldata, write-back).
+    pub controller: Option<ControllerTarget>,
+    /// The tooldata's name (default `[tool] name`).
+    pub tool: Option<String>,
+    /// RAPID task.
+    pub task: String,
+    /// The module that declares the tool (default: search the task).
+    pub module: Option<String>,
+    /// Identification method.
+    pub method: MethodChoice,
+    /// Ignore the tip digitizations.
+    pub no_tip: bool,
+    /// Override the bounds of `measurement.toml`.
+    pub bounds: Option<Bounds>,
+    /// Write the result back to the controller (needs `controller` and `tool`).
+    pub write_back: Option<WriteBackPolicy>,
+    /// Record the session (`None`: no log, e.g. `register`'s inner sessions).
+    pub audit: Option<AuditOptions>,
+    /// Write the result as a RAPID module too.
+    pub export: Option<ExportOptions>,
+}
+
+impl SessionRequest {
+    /// An offline calibration of `measurement` with the defaults.
+    #[must_use]
+    pub fn offline(measurement: MeasurementSource) -> Self {
+        Self {
+            measurement,
+            nominal: NominalSource::Auto,
+            flange_pose: None,
+            controller: None,
+            tool: None,
+            task: "T_ROB1".into(),
+            module: None,
+            method: MethodChoice::default(),
+            no_tip: false,
+            bounds: None,
+            write_back: None,
+            audit: None,
+            export: None,
+        }
+    }
+}
+
+/// A session that stopped, with what it left behind.
+#[derive(Debug)]
+pub struct SessionFailure {
+    /// Why.
+    pub error: SessionError,
+    /// The session log, when one was written.
+    pub audit_file: Option<PathBuf>,
+}
+
+impl std::fmt::Display for SessionFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.error)
+    }
+}
+
+impl From<SessionError> for SessionFailure {
+    fn from(error: SessionError) -> Self {
+        Self { error, audit_file: None }
+    }
+}
+
+/// Now, ISO 8601 UTC.
+#[must_use]
+pub fn now_utc() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0);
+    crate::rapid::export::utc_from_unix(secs)
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// What a session read from the controller.
+struct CellReading {
+    report: ControllerReport,
+    base_from_flange: Iso3,
+    tooldata: String,
+}
+
+async fn read_cell(
+    client: &RwsClient,
+    t: &ControllerTarget,
+    task: &str,
+    module: Option<&str>,
+    tool: &str,
+) -> Result<CellReading, SessionError> {
+    let ctx = |what: &str| {
+        let what = what.to_string();
+        let url = t.url.clone();
+        move |source| SessionError::Controller {
+            context: format!("reading {what} from {url}"),
+            source: Box::new(source),
+        }
+    };
+    let system = client.system().await.map_err(ctx("the system identity"))?;
+    let opmode = client.opmode().await.map_err(ctx("the operating mode"))?;
+    let pose = client
+        .robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base)
+        .await
+        .map_err(ctx("the flange pose"))?;
+    let tooldata = client.symbol_value(task, module, tool).await.map_err(ctx(&format!("{task}/{tool}")))?;
+    let mut identity = BTreeMap::new();
+    for k in ["name", "rwversion", "rwversionname", "sysid"] {
+        if let Some(v) = system.field(k) {
+            identity.insert(k.to_string(), v.to_string());
+        }
+    }
+    identity.insert("opmode".into(), opmode);
+    identity.insert("task".into(), task.into());
+    identity.insert("tool".into(), tool.into());
+    tracing::info!(url = %t.url, tool, "read the flange pose and the current tooldata from the controller");
+    Ok(CellReading {
+        report: ControllerReport {
+            url: t.url.clone(),
+            rws: t.rws().into(),
+            identity,
+            read: vec![
+                "flange pose (robtarget tool0, wobj0, Base)".into(),
+                format!("{task}/{tool} (current value, the nominal)"),
+            ],
+        },
+        base_from_flange: pose.to_iso(),
+        tooldata,
+    })
+}
+
+fn nominal_from_module(path: &str, text: &str, tool: &str) -> Result<ToolData, SessionError> {
+    let m = crate::rapid::module::parse_module(text)
+        .map_err(|e| SessionError::Input(format!("parsing {path}: {e}")))?;
+    let d = m
+        .find(tool)
+        .ok_or_else(|| SessionError::Input(format!("{path}: no data named {tool} in module {}", m.name)))?;
+    if !d.type_name.eq_ignore_ascii_case("tooldata") {
+        return Err(SessionError::Input(format!(
+            "{path}:{}: {tool} is a {}, not a tooldata",
+            d.line, d.type_name
+        )));
+    }
+    let v = d.value.as_ref().ok_or_else(|| {
+        SessionError::Input(format!(
+            "{path}:{}: {tool}: {}",
+            d.line,
+            d.value_error.clone().unwrap_or_else(|| "no value".into())
+        ))
+    })?;
+    ToolData::from_value(v, tool).map_err(|e| SessionError::Input(format!("{path}:{}: {e}", d.line)))
+}
+
+/// Run one calibration session.
+///
+/// # Errors
+/// [`SessionFailure`]: input refused, calibration refused, controller
+/// unreachable, the log cannot be written — with the log's path when one
+/// was written. A write-back that did not verify is *not* an error: the
+/// report's `write_back` says what the controller holds.
+pub async fn run(req: SessionRequest, ctx: &Context) -> Result<Report, SessionFailure> {
+    let capture = ctx.captures.open();
+    let span = capture.span();
+    run_inner(req, capture).instrument(span).await
+}
+
+async fn run_inner(
+    req: SessionRequest,
+    capture: super::logcapture::Capture,
+) -> Result<Report, SessionFailure> {
+    let t0 = Instant::now();
+    let mut timings: Vec<(String, f64)> = Vec::new();
+    let label = match &req.measurement {
+        MeasurementSource::Dir(d) => {
+            d.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "session".into())
+        }
+        MeasurementSource::Files { .. } => req.tool.clone().unwrap_or_else(|| "session".into()),
+    };
+    // The log first: a session that cannot be recorded touches nothing.
+    let mut log = match &req.audit {
+        Some(a) => {
+            let durability = if req.write_back.is_some() { Durability::Disk } else { a.durability };
+            Some(
+                SessionLog::start(&a.dir, &label, durability, &a.command, Some(capture))
+                    .map_err(SessionError::from)?,
+            )
+        }
+        None => None,
+    };
+    let mut t = Instant::now();
+    let client = match &req.controller {
+        Some(c) => Some(c.client()?),
+        None => None,
+    };
+    let result = session_body(&req, log.as_mut(), client.as_ref(), &mut timings, &mut t).await;
+    // Log out on every path.
+    if let (Some(c), Some(target)) = (&client, &req.controller) {
+        if let Err(e) = writeback::logout(c).await {
+            tracing::warn!(url = %target.url, "logout failed: {e}");
+        }
+        if let Some(l) = log.as_mut() {
+            let _ = l.exchanges(&c.take_exchanges());
+        }
+    }
+    let Some(mut log) = log else {
+        return result.map(|(r, _)| r).map_err(SessionFailure::from);
+    };
+    let audit_path = log.rec.path().to_path_buf();
+    match result {
+        Ok((mut report, set)) => {
+            let html_path = audit_path.with_extension("html");
+            report.audit_file = Some(audit_path.display().to_string());
+            let html = req.audit.as_ref().is_some_and(|a| a.html);
+            if html {
+                report.report_file = Some(html_path.display().to_string());
+            }
+            report.time("total", ms(t0));
+            let fin = log.attach_report(&report).and_then(|()| log.finish());
+            let path =
+                fin.map_err(|e| SessionFailure { error: e.into(), audit_file: Some(audit_path.clone()) })?;
+            if html {
+                let page = super::html::render(&report, Some(&set));
+                super::files::write_atomic(&html_path, page.as_bytes(), true)
+                    .map_err(|e| SessionFailure { error: e.into(), audit_file: Some(path.clone()) })?;
+            }
+            Ok(report)
+        }
+        Err(e) => {
+            let _ = log.refused(&e.to_string());
+            let path = log.finish().ok();
+            Err(SessionFailure { error: e, audit_file: path.or(Some(audit_path)) })
+        }
+    }
+}
+
+async fn session_body(
+    req: &SessionRequest,
+    mut log: Option<&mut SessionLog>,
+    client: Option<&RwsClient>,
+    timings: &mut Vec<(String, f64)>,
+    t: &mut Instant,
+) -> Result<(Report, MeasurementSet), SessionError> {
+    let mut lap = |name: &str, t: &mut Instant| {
+        timings.push((name.to_string(), ms(*t)));
+        *t = Instant::now();
+    };
+    let set = match &req.measurement {
+        MeasurementSource::Dir(dir) => {
+            if !dir.is_dir() {
+                return Err(SessionError::Input(format!(
+                    "{} is not a measurement-set directory",
+                    dir.display()
+                )));
+            }
+            MeasurementSet::from_files(&dir.display().to_string(), super::files::dir_lookup(dir), req.no_tip)?
+        }
+        MeasurementSource::Files { source, files } => {
+            let m: BTreeMap<&str, &Vec<u8>> = files.iter().map(|(n, b)| (n.as_str(), b)).collect();
+            MeasurementSet::from_files(source, |n| m.get(n).map(|b| Ok((*b).clone())), req.no_tip)?
+        }
+    };
+    for w in &set.warnings {
+        tracing::warn!("{w}");
+    }
+    lap("load", t);
+    let tool_name = req.tool.clone().or_else(|| set.config.tool.name.clone());
+    let cell = match (client, &req.controller) {
+        (Some(c), Some(target)) => {
+            let tool = tool_name
+                .as_deref()
+                .ok_or_else(|| SessionError::Usage("a controller session needs --tool NAME".into()))?;
+            Some(read_cell(c, target, &req.task, req.module.as_deref(), tool).await?)
+        }
+        _ => None,
+    };
+    lap("read_controller", t);
+    let nominal = match (&cell, &req.nominal) {
+        (_, NominalSource::Literal(s)) => {
+            ToolData::parse(s).map_err(|e| SessionError::Input(format!("nominal tooldata {s:?}: {e}")))?
+        }
+        (_, NominalSource::Module { path, text }) => {
+            let tool = tool_name
+                .as_deref()
+                .ok_or_else(|| SessionError::Usage("--nominal-module needs --tool NAME".into()))?;
+            nominal_from_module(path, text, tool)?
+        }
+        (Some(c), NominalSource::Auto) => ToolData::parse(&c.tooldata)
+            .map_err(|e| SessionError::Input(format!("the controller's tooldata {:?}: {e}", c.tooldata)))?,
+        (None, NominalSource::Auto) => {
+            let text = set.config.tool.nominal.clone().ok_or_else(|| {
+                SessionError::Usage(format!(
+                    "no nominal tool: pass --nominal-tool LITERAL, --nominal-module FILE --tool NAME, --controller URL \
+                     --tool NAME, or set [tool] nominal in {}/measurement.toml",
+                    set.source
+                ))
+            })?;
+            ToolData::parse(&text)
+                .map_err(|e| SessionError::Input(format!("nominal tooldata {text:?}: {e}")))?
+        }
+    };
+    let flange = match (&cell, req.flange_pose) {
+        (Some(c), _) => Some(c.base_from_flange),
+        (None, Some(f)) => Some(f),
+        (None, None) => set.flange_pose()?,
+    };
+    let mut settings = CalibrationSettings { method: req.method.to_method()?, ..Default::default() };
+    set.apply_settings(&mut settings)?;
+    if let Some(b) = req.bounds {
+        settings.bounds = b;
+    }
+    let mut configuration = BTreeMap::new();
+    req.method.write_to(&mut configuration);
+    configuration.insert("no_tip".into(), req.no_tip.to_string());
+    configuration.insert("nominal_tool".into(), nominal.to_string());
+    configuration.insert("measurement_dir".into(), set.source.clone());
+    if let Some(f) = &flange {
+        let p = PoseXyzEulerDeg::from_iso(f);
+        let v = [p.xyz_mm[0], p.xyz_mm[1], p.xyz_mm[2], p.ezyx_deg[0], p.ezyx_deg[1], p.ezyx_deg[2]];
+        configuration
+            .insert("flange_pose".into(), v.iter().map(|x| format!("{x:?}")).collect::<Vec<_>>().join(","));
+    }
+    if let Some(t) = &tool_name {
+        configuration.insert("tool".into(), t.clone());
+    }
+    configuration.insert("bounds_position_mm".into(), format!("{:?}", settings.bounds.position_mm));
+    configuration.insert("bounds_angle_deg".into(), format!("{:?}", settings.bounds.angle_deg));
+    if let Some(target) = &req.controller {
+        // The nominal and flange pose above are what the controller
+        // reported; replay uses them without contacting it.
+        configuration.insert("controller".into(), target.url.clone());
+    }
+    if let Some(l) = log.as_deref_mut() {
+        if let (Some(c), Some(cl)) = (&cell, client) {
+            l.controller(
+                &c.report,
+                &cl.take_exchanges(),
+                tool_name.as_deref().map(|n| (n, c.tooldata.as_str())),
+            )?;
+        }
+        let source = cell
+            .as_ref()
+            .map_or_else(|| "measurement set / command line".to_string(), |c| c.report.url.clone());
+        l.inputs(
+            &set,
+            &configuration,
+            &nominal,
+            tool_name.as_deref().unwrap_or("tool"),
+            flange.as_ref(),
+            &source,
+        )?;
+    }
+    lap("record_inputs", t);
+    tracing::info!(source = %set.source, method = %req.method.method, "calibration session");
+    // The fits and the GA are CPU work: off the async threads.
+    let (set2, nominal2, settings2) = (set.clone(), nominal, settings.clone());
+    let span = tracing::Span::current();
+    let calibrated = tokio::task::spawn_blocking(move || {
+        let _g = span.enter();
+        let m = crate::calibration::MeasurementSet {
+            flange_circle: &set2.flange_circle,
+            flange_x_points: &set2.flange_x,
+            barrel_cylinder: &set2.barrel,
+            tool_tip: set2.tip.as_deref(),
+            tool_roll: set2.roll.as_deref(),
+        };
+        calibrate(&m, &nominal2, &settings2)
+    })
+    .await
+    .map_err(|e| SessionError::Input(format!("the calibration task failed: {e}")))?;
+    let c = calibrated
+        .map_err(|e| SessionError::Calibration { source_label: set.source.clone(), source: Box::new(e) })?;
+    lap("calibrate", t);
+    let mut report = Report::new(
+        &c,
+        tool_name.clone(),
+        &set.source,
+        &set.digest,
+        flange.as_ref(),
+        settings.bounds,
+        configuration,
+    );
+    report.controller = cell.as_ref().map(|c| c.report.clone());
+    if let Some(l) = log.as_deref_mut() {
+        l.calibration(&c, &report, tool_name.as_deref().unwrap_or("tool"), flange.as_ref())?;
+    }
+    lap("record_result", t);
+    if let Some(policy) = &req.write_back {
+        let (Some(cl), Some(target), Some(tool)) = (client, &req.controller, tool_name.as_deref()) else {
+            return Err(SessionError::Usage("--write-back needs --controller URL and --tool NAME".into()));
+        };
+        let mut policy = policy.clone();
+        if req.bounds.is_none() {
+            policy.bounds = settings.bounds;
+        }
+        let wt = WriteTarget { task: req.task.clone(), module: req.module.clone(), tool: tool.into() };
+        let wb = match log.as_deref_mut() {
+            Some(l) => {
+                let mut sink = LogSink { log: l, when: now_utc(), client: Some(cl) };
+                writeback::write_back(
+                    cl,
+                    &target.url,
+                    &wt,
+                    report.tool_name.as_deref(),
+                    &c.tooldata,
+                    &policy,
+                    &mut sink,
+                )
+                .await
+            }
+            None => {
+                writeback::write_back(
+                    cl,
+                    &target.url,
+                    &wt,
+                    report.tool_name.as_deref(),
+                    &c.tooldata,
+                    &policy,
+                    &mut writeback::NoSink,
+                )
+                .await
+            }
+        };
+        if let Some(l) = log.as_deref_mut() {
+            l.exchanges(&cl.take_exchanges())?;
+            l.step("write_back", &wb.summary())?;
+        }
+        report.write_back = Some(wb);
+        lap("write_back", t);
+    }
+    if let Some(e) = &req.export {
+        let tool = tool_name.clone().unwrap_or_else(|| "tool".into());
+        // The module holds what the controller now holds when the write
+        // verified, else the calibrated value.
+        let value = match &report.write_back {
+            Some(wb) if wb.verified => wb.new.clone().unwrap_or_else(|| report.tooldata.clone()),
+            _ => report.tooldata.clone(),
+        };
+        let text = module_text(&report, &tool, &value, now_utc())?;
+        super::files::write_atomic(&e.path, text.as_bytes(), e.force)?;
+        if let Some(l) = log {
+            l.exported(&e.path.display().to_string(), &text, &tool, &value)?;
+        }
+        lap("export", t);
+    }
+    report.timings_ms = std::mem::take(timings);
+    Ok((report, set))
+}
+
+/// The RAPID module of a report's tool: provenance header, `PERS tooldata`.
+///
+/// # Errors
+/// A value that does not parse, or a module our own parser would not accept.
+pub fn module_text(report: &Report, tool: &str, value: &str, when: String) -> Result<String, SessionError> {
+    use crate::rapid::module::{check_tools, parse_module, write_tool_module, ToolModule};
+    let tooldata =
+        ToolData::parse(value).map_err(|e| SessionError::Input(format!("tooldata {value:?}: {e}")))?;
+    let prov =
+        report.provenance(tool, when).map_err(|e| SessionError::Input(format!("nominal tooldata: {e}")))?;
+    let header = crate::rapid::export::header_lines(&prov);
+    let mut name = format!("TC_{tool}");
+    name.truncate(32);
+    let text = write_tool_module(&ToolModule {
+        module_name: &name,
+        tool_name: tool,
+        task_pers: false,
+        tool: &tooldata,
+        header: &header,
+    })
+    .map_err(|e| SessionError::Input(e.to_string()))?;
+    // Never write what our own parser would not accept.
+    let check = parse_module(&text)
+        .map_err(|e| SessionError::Input(format!("internal: generated module does not parse: {e}")))?;
+    if let Some(p) = check_tools(&check).into_iter().find(|p| p.severity == "error") {
+        return Err(SessionError::Input(format!(
+            "internal: generated module fails its check: {}",
+            p.message
+        )));
+    }
+    Ok(text)
+}
+
+/// A write-back of a finished result (`toolcal push`).
+#[derive(Debug, Clone)]
+pub struct PushRequest {
+    /// The result.
+    pub report: Report,
+    /// Its bytes as read (attached to the log).
+    pub report_bytes: Vec<u8>,
+    /// Where it came from, for messages.
+    pub source: String,
+    /// The controller.
+    pub controller: ControllerTarget,
+    /// The tool to write.
+    pub target: WriteTarget,
+    /// What may be done.
+    pub policy: WriteBackPolicy,
+    /// The log.
+    pub audit: AuditOptions,
+}
+
+/// Push a result onto a controller, recorded in its own session log.
+///
+/// # Errors
+/// The log cannot be written or the client built; a write-back that did
+/// not verify is reported in the returned report, not as an error.
+pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFailure> {
+    let capture = ctx.captures.open();
+    let span = capture.span();
+    async move {
+        let t0 = Instant::now();
+        let label = format!("push_{}", req.target.tool);
+        let mut log =
+            SessionLog::start(&req.audit.dir, &label, Durability::Disk, &req.audit.command, Some(capture))
+                .map_err(SessionError::from)?;
+        let audit_path = log.rec.path().to_path_buf();
+        let fail = |e: SessionError| SessionFailure { error: e, audit_file: Some(audit_path.clone()) };
+        log.rec.attach("result.json", "application/json", &req.report_bytes).map_err(|e| fail(e.into()))?;
+        let client = req.controller.client().map_err(&fail)?;
+        let mut report = req.report.clone();
+        let calibrated = report
+            .calibrated()
+            .map_err(|e| fail(SessionError::Input(format!("{}: tooldata: {e}", req.source))))?;
+        let wb = {
+            let mut sink = LogSink { log: &mut log, when: now_utc(), client: Some(&client) };
+            writeback::write_back(
+                &client,
+                &req.controller.url,
+                &req.target,
+                report.tool_name.as_deref(),
+                &calibrated,
+                &req.policy,
+                &mut sink,
+            )
+            .await
+        };
+        if let Err(e) = writeback::logout(&client).await {
+            tracing::warn!(url = %req.controller.url, "logout failed: {e}");
+        }
+        let mut id = BTreeMap::new();
+        id.insert("task".into(), req.target.task.clone());
+        id.insert("tool".into(), req.target.tool.clone());
+        let cr = ControllerReport {
+            url: req.controller.url.clone(),
+            rws: req.controller.rws().into(),
+            identity: id,
+            read: vec![format!("{}/{} (current value, the backup)", req.target.task, req.target.tool)],
+        };
+        log.rec
+            .metadata("controller", {
+                let mut m = cr.identity.clone();
+                m.insert("url".into(), cr.url.clone());
+                m.insert("rws".into(), cr.rws.clone());
+                m
+            })
+            .map_err(|e| fail(e.into()))?;
+        log.exchanges(&client.take_exchanges()).map_err(|e| fail(e.into()))?;
+        log.step("write_back", &wb.summary()).map_err(|e| fail(e.into()))?;
+        report.controller = Some(cr);
+        report.write_back = Some(wb);
+        report.timings_ms = vec![("push".into(), ms(t0))];
+        report.audit_file = Some(audit_path.display().to_string());
+        let html_path = audit_path.with_extension("html");
+        if req.audit.html {
+            report.report_file = Some(html_path.display().to_string());
+        }
+        log.attach_report(&report).map_err(|e| fail(e.into()))?;
+        log.finish().map_err(|e| fail(e.into()))?;
+        if req.audit.html {
+            super::files::write_atomic(&html_path, super::html::render(&report, None).as_bytes(), true)
+                .map_err(|e| fail(e.into()))?;
+        }
+        Ok(report)
+    }
+    .instrument(span)
+    .await
+}

@@ -1,0 +1,874 @@
+//! Safe write-back of a calibrated tooldata over RWS (async shell over
+//! [`RwsClient`]). The thesis leaves this as its first item of future work
+//! ("the errors determined should be inserted into the robot's
+//! controller", §7.3); this is how toolcal does it.
+//!
+//! The order, and why (rws.md §4-6, §18):
+//! 1. **Check before touching anything**: the result is for this tool
+//!    ([`super::apply::check_target`]); the symbol exists, is a `PERS`
+//!    `tooldata`, not read-only, in the expected module; the controller
+//!    state is one the policy allows (AUTO, or MANUAL with RMMP granted;
+//!    RAPID stopped unless allowed; motors).
+//! 2. **Read the current value** — the backup — and record it durably
+//!    ([`StageSink`]) before any write; a session that cannot be recorded
+//!    writes nothing. The new value is the current one with the calibrated
+//!    `tframe` ([`super::apply::apply`]), and the bounds are measured from
+//!    the *current* value, not the nominal the calibration started from.
+//! 3. **Write under mastership**: the `…Prev` backup PERS where the module
+//!    declares one, then the tool, then persist (RWS 1.0 `set-syncpers`;
+//!    RWS 2.0 has none, so the module is saved to the file service).
+//!    Mastership is released on every path and checked afterwards, because
+//!    the answer to a release can be lost.
+//! 4. **Read back** at the controller's precision (`num` is f32); the
+//!    persisted copy too.
+//! 5. On a mismatch or any failure after the write started, **roll back**
+//!    to the backup and verify the rollback. A write whose answer was lost
+//!    is settled by reading the value, never by sending it again, so a
+//!    write is applied once or not at all.
+//!
+//! The report says what the controller holds at the end: the verified new
+//! value, the old one (untouched, or verified after a refused write or a
+//! rollback), or — loudly — unknown, with what to check.
+
+use super::apply::{apply, check_target, same_at_controller_precision, FieldChange, Retarget};
+use super::report::Change;
+use crate::calibration::pipeline::Bounds;
+use crate::rapid::module::parse_module;
+use crate::rapid::{Record as _, ToolData};
+use crate::rws::client::{RwsClient, RwsError};
+use crate::rws::wire::Dialect;
+use serde::{Deserialize, Serialize};
+use std::time::{Duration, Instant};
+
+/// Which tooldata to write.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WriteTarget {
+    /// RAPID task (`T_ROB1`).
+    pub task: String,
+    /// The module that must declare it (default: wherever the task has it).
+    pub module: Option<String>,
+    /// The tooldata's name.
+    pub tool: String,
+}
+
+/// What a write-back may do.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WriteBackPolicy {
+    /// The largest change from the controller's *current* value.
+    pub bounds: Bounds,
+    /// Write a change beyond `bounds` (explicit, and recorded).
+    pub allow_out_of_bounds: bool,
+    /// Write in MANUAL mode (after RMMP is granted at the FlexPendant).
+    pub allow_manual: bool,
+    /// Write while RAPID runs (the tool-exchange handshake does: the program
+    /// waits in `WaitUntil`). The value is then current but not synced into
+    /// the module, which the report says.
+    pub allow_running: bool,
+    /// Write while the motors are on.
+    pub allow_motors_on: bool,
+    /// RMMP polls before an unanswered request counts as refused (the
+    /// controller drops a request not polled for about 10 s, rws.md §18).
+    pub rmmp_polls: usize,
+    /// Interval between RMMP polls.
+    pub rmmp_interval: Duration,
+    /// Check and compute everything, write nothing.
+    pub dry_run: bool,
+    /// Permission to write a result into a tool of another name.
+    pub retarget: Option<Retarget>,
+    /// RWS 2.0: the file-service directory the module is saved into
+    /// (default: the dialect's home, `HOME`).
+    pub save_dir: Option<String>,
+}
+
+impl Default for WriteBackPolicy {
+    fn default() -> Self {
+        Self {
+            bounds: Bounds::default(),
+            allow_out_of_bounds: false,
+            allow_manual: true,
+            allow_running: false,
+            allow_motors_on: true,
+            rmmp_polls: 40,
+            rmmp_interval: Duration::from_millis(250),
+            dry_run: false,
+            retarget: None,
+            save_dir: None,
+        }
+    }
+}
+
+/// One stage of a write-back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageRecord {
+    /// `read_before`, `written`, `persisted`, `read_back`, `rolled_back`.
+    pub stage: String,
+    /// Whether it succeeded.
+    pub ok: bool,
+    /// What happened, in words.
+    pub detail: String,
+    /// The tooldata at this stage (RAPID literal), where there is one.
+    pub value: Option<String>,
+    /// Wall time since the write-back started, ms.
+    pub at_ms: f64,
+}
+
+/// How a write-back ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum WriteBackOutcome {
+    /// The controller holds the new value, verified by read-back.
+    Verified,
+    /// A dry run: nothing written; `new` is what would be.
+    DryRun,
+    /// Refused before anything was written; the controller's value is untouched.
+    Refused {
+        /// A short cause: `out_of_bounds`, `other_tool`, `unknown_tool`,
+        /// `not_pers`, `not_tooldata`, `read_only`, `wrong_module`,
+        /// `controller_state`, `rmmp_denied`, `rmmp_unanswered`, `audit`,
+        /// `controller`.
+        cause: String,
+        /// Why, naming the value or controller code.
+        message: String,
+    },
+    /// A write was attempted and did not happen; the old value is verified.
+    NotWritten {
+        /// Why.
+        message: String,
+    },
+    /// The write happened and was undone; the old value is verified.
+    RolledBack {
+        /// Why it was undone.
+        message: String,
+    },
+    /// The controller's value is not known. Check it before running the robot.
+    Unknown {
+        /// What went wrong.
+        message: String,
+        /// What to check, and how to restore.
+        check: String,
+    },
+}
+
+/// The write-back part of a session report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WriteBackReport {
+    /// Controller base URL.
+    pub controller: String,
+    /// `1.0` or `2.0`.
+    pub rws: String,
+    /// What was targeted.
+    pub target: WriteTarget,
+    /// The module the symbol lives in, as the controller reported it.
+    pub module: Option<String>,
+    /// The value read before (the backup).
+    pub before: Option<String>,
+    /// The value to write.
+    pub new: Option<String>,
+    /// What changes.
+    pub diff: Vec<FieldChange>,
+    /// The change from the current value.
+    pub change_from_current: Option<Change>,
+    /// Whether `--allow-out-of-bounds` was given.
+    pub allow_out_of_bounds: bool,
+    /// The `…Prev` PERS the backup was also written to.
+    pub prev_symbol: Option<String>,
+    /// How the value was persisted (or why not).
+    pub persisted: Option<String>,
+    /// The backup module file.
+    pub backup_file: Option<String>,
+    /// Stages in order.
+    pub stages: Vec<StageRecord>,
+    /// A write of the tool was applied at some point.
+    pub written: bool,
+    /// The controller holds the new value, verified.
+    pub verified: bool,
+    /// The write was undone and the old value verified.
+    pub rolled_back: bool,
+    /// `new`, `old` or `unknown`: what the controller holds now.
+    pub holds: String,
+    /// How it ended.
+    pub outcome: WriteBackOutcome,
+}
+
+impl WriteBackReport {
+    /// One line for people.
+    #[must_use]
+    pub fn summary(&self) -> String {
+        let t = &self.target.tool;
+        match &self.outcome {
+            WriteBackOutcome::Verified => {
+                format!("{t} written and verified by read-back; the controller holds the new value")
+            }
+            WriteBackOutcome::DryRun => {
+                format!("dry run: {t} would change {} field(s); nothing written", self.diff.len())
+            }
+            WriteBackOutcome::Refused { cause, message } => {
+                format!("refused ({cause}): {message}; {t} on the controller is unchanged")
+            }
+            WriteBackOutcome::NotWritten { message } => {
+                format!("not written: {message}; the controller holds the old {t} (verified)")
+            }
+            WriteBackOutcome::RolledBack { message } => {
+                format!("rolled back: {message}; the controller holds the old {t} again (verified)")
+            }
+            WriteBackOutcome::Unknown { message, check } => {
+                format!("UNKNOWN STATE of {t}: {message}. {check}")
+            }
+        }
+    }
+
+    /// The process exit code for this outcome (`docs/cli.md`): 0 verified
+    /// or dry run, 3 outside the bounds, 5 refused or not written (old value
+    /// held), 6 rolled back, 7 unknown.
+    #[must_use]
+    pub fn exit_code(&self) -> u8 {
+        match &self.outcome {
+            WriteBackOutcome::Verified | WriteBackOutcome::DryRun => 0,
+            WriteBackOutcome::Refused { cause, .. } if cause == "out_of_bounds" => 3,
+            WriteBackOutcome::Refused { .. } | WriteBackOutcome::NotWritten { .. } => 5,
+            WriteBackOutcome::RolledBack { .. } => 6,
+            WriteBackOutcome::Unknown { .. } => 7,
+        }
+    }
+}
+
+/// Where stages and the backup are recorded, durably, as they happen.
+pub trait StageSink {
+    /// Record a stage (the session log, synced to disk).
+    ///
+    /// # Errors
+    /// The record could not be written; before the write this stops the
+    /// write-back, after it the write is rolled back.
+    fn stage(&mut self, tool: &str, record: &StageRecord) -> Result<(), String>;
+
+    /// Keep the backup: a module file a technician can load, and the log.
+    /// Returns where the file went.
+    ///
+    /// # Errors
+    /// The backup could not be kept; nothing is written then.
+    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, String>;
+}
+
+/// A sink that keeps nothing (tests, dry runs of the library API).
+#[derive(Debug, Default)]
+pub struct NoSink;
+
+impl StageSink for NoSink {
+    fn stage(&mut self, _: &str, _: &StageRecord) -> Result<(), String> {
+        Ok(())
+    }
+    fn backup(&mut self, _: &str, _: &str, _: &ToolData) -> Result<Option<String>, String> {
+        Ok(None)
+    }
+}
+
+/// Whether a failed request certainly did nothing: the controller answered
+/// and refused. A lost or unreadable answer may hide an applied write.
+fn certainly_not_applied(e: &RwsError) -> bool {
+    match e {
+        RwsError::Controller { http_status, .. } | RwsError::Http { status: http_status, .. } => {
+            (400..500).contains(http_status)
+        }
+        RwsError::Auth { .. } | RwsError::Unsupported { .. } => true,
+        RwsError::Transport { .. } | RwsError::Wire { .. } => false,
+    }
+}
+
+fn is_unknown_symbol(e: &RwsError) -> bool {
+    matches!(e, RwsError::Controller { http_status: 404, .. } | RwsError::Http { status: 404, .. })
+        || matches!(e, RwsError::Controller { code: -1073442816, .. })
+}
+
+struct Run<'a, S: StageSink> {
+    client: &'a RwsClient,
+    sink: &'a mut S,
+    report: WriteBackReport,
+    started: Instant,
+}
+
+impl<S: StageSink> Run<'_, S> {
+    fn refuse(mut self, cause: &str, message: String) -> WriteBackReport {
+        tracing::warn!(cause, "write-back refused: {message}");
+        self.report.holds = "old".into();
+        self.report.outcome = WriteBackOutcome::Refused { cause: cause.into(), message };
+        self.report
+    }
+
+    fn stage(&mut self, stage: &str, ok: bool, detail: String, value: Option<String>) -> Result<(), String> {
+        let r = StageRecord {
+            stage: stage.into(),
+            ok,
+            detail,
+            value,
+            at_ms: self.started.elapsed().as_secs_f64() * 1e3,
+        };
+        let result = self.sink.stage(&self.report.target.tool, &r);
+        self.report.stages.push(r);
+        result
+    }
+
+    /// Read the tool's value, retrying a lost answer (reads are idempotent).
+    async fn read(&self, task: &str, module: &str, tool: &str) -> Result<ToolData, String> {
+        self.read_raw(task, module, tool).await.map(|(t, _)| t)
+    }
+
+    /// The value and the literal exactly as the controller returned it.
+    async fn read_raw(&self, task: &str, module: &str, tool: &str) -> Result<(ToolData, String), String> {
+        let mut last = String::new();
+        for attempt in 0..3 {
+            match self.client.symbol_value(task, Some(module), tool).await {
+                Ok(text) => {
+                    return ToolData::parse(&text)
+                        .map(|t| (t, text.clone()))
+                        .map_err(|e| format!("the controller's {tool} {text:?} is not a tooldata: {e}"))
+                }
+                Err(e) => last = e.to_string(),
+            }
+            tokio::time::sleep(Duration::from_millis(100 << attempt)).await;
+        }
+        Err(last)
+    }
+
+    /// Release mastership and make sure it is not held afterwards: the
+    /// answer to a release can be lost, and a lost request leaves it held.
+    async fn release(&self) -> Result<(), String> {
+        let mut last = String::new();
+        for _ in 0..3 {
+            match self.client.release_mastership("rapid").await {
+                Ok(()) => return Ok(()),
+                Err(e) => last = e.to_string(),
+            }
+            match self.client.mastership("rapid").await {
+                Ok(m) if !m.held_by_me => return Ok(()),
+                Ok(_) | Err(_) => {}
+            }
+        }
+        Err(format!("mastership may still be held by this session ({last}); logging out frees it"))
+    }
+}
+
+/// How a value is persisted on this controller.
+#[derive(Debug, Clone)]
+enum Persist {
+    /// RWS 1.0 `set-syncpers` on the module.
+    SyncPers,
+    /// RWS 2.0: save the module as `dir/name`.
+    Save { dir: String, name: String },
+    /// Not persisted (RAPID running): the reason.
+    Skip(String),
+}
+
+impl Persist {
+    async fn run(&self, client: &RwsClient, task: &str, module: &str) -> Result<String, RwsError> {
+        match self {
+            Persist::SyncPers => {
+                client.set_syncpers(task, module).await?;
+                Ok(format!("set-syncpers on {task}/{module}"))
+            }
+            Persist::Save { dir, name } => {
+                client.save_module(task, module, dir, name).await?;
+                Ok(format!("module {module} saved as {dir}/{name}"))
+            }
+            Persist::Skip(why) => Ok(why.clone()),
+        }
+    }
+
+    /// The persisted copy's value of `tool`, if this persistence leaves one to check.
+    async fn read(
+        &self,
+        client: &RwsClient,
+        task: &str,
+        module: &str,
+        tool: &str,
+    ) -> Option<Result<ToolData, String>> {
+        let text = match self {
+            Persist::SyncPers => client.module_text(task, module).await.map_err(|e| e.to_string()),
+            Persist::Save { dir, name } => client
+                .download(&format!("{dir}/{name}"))
+                .await
+                .map(|b| String::from_utf8_lossy(&b).into_owned())
+                .map_err(|e| e.to_string()),
+            Persist::Skip(_) => return None,
+        };
+        Some(text.and_then(|t| {
+            let m = parse_module(&t).map_err(|e| format!("the persisted module does not parse: {e}"))?;
+            let d = m.find(tool).ok_or_else(|| format!("the persisted module has no {tool}"))?;
+            let v = d.value.as_ref().ok_or_else(|| format!("the persisted {tool} has no value"))?;
+            ToolData::from_value(v, tool).map_err(|e| e.to_string())
+        }))
+    }
+}
+
+/// Write `calibrated`'s `tframe` into `target` on the controller behind
+/// `client`, following the module documentation's order. The client must
+/// be logged in or able to; logging out is the caller's (a session logs
+/// out on every path).
+pub async fn write_back<S: StageSink>(
+    client: &RwsClient,
+    url: &str,
+    target: &WriteTarget,
+    calibrated_for: Option<&str>,
+    calibrated: &ToolData,
+    policy: &WriteBackPolicy,
+    sink: &mut S,
+) -> WriteBackReport {
+    let dialect = client.dialect();
+    let report = WriteBackReport {
+        controller: url.into(),
+        rws: if dialect == Dialect::Rws2 { "2.0" } else { "1.0" }.into(),
+        target: target.clone(),
+        module: None,
+        before: None,
+        new: None,
+        diff: Vec::new(),
+        change_from_current: None,
+        allow_out_of_bounds: policy.allow_out_of_bounds,
+        prev_symbol: None,
+        persisted: None,
+        backup_file: None,
+        stages: Vec::new(),
+        written: false,
+        verified: false,
+        rolled_back: false,
+        holds: "old".into(),
+        outcome: WriteBackOutcome::Refused { cause: "internal".into(), message: "not run".into() },
+    };
+    let mut run = Run { client, sink, report, started: Instant::now() };
+    let (task, tool) = (target.task.as_str(), target.tool.as_str());
+
+    // 1. Checks that touch nothing.
+    if let Err(e) = check_target(calibrated_for, tool, policy.retarget.as_ref()) {
+        return run.refuse("other_tool", e.to_string());
+    }
+    let props = match client.symbol_properties(task, target.module.as_deref(), tool).await {
+        Ok(p) => p,
+        Err(e) if is_unknown_symbol(&e) => {
+            let place = target.module.as_deref().map_or(task.to_string(), |m| format!("{task}/{m}"));
+            return run.refuse("unknown_tool", format!("no data {tool} in {place} on the controller ({e})"));
+        }
+        Err(e) => return run.refuse("controller", format!("reading the properties of {tool}: {e}")),
+    };
+    let symtyp = props.field("symtyp").unwrap_or("");
+    let dattyp = props.field("dattyp").unwrap_or("");
+    if !dattyp.eq_ignore_ascii_case("tooldata") {
+        return run.refuse("not_tooldata", format!("{tool} is a {dattyp}, not a tooldata"));
+    }
+    if symtyp != "per" {
+        let kind = match symtyp {
+            "con" => "a CONST",
+            "var" => "a VAR (its value is lost at the next program reset)",
+            other => other,
+        };
+        return run.refuse("not_pers", format!("{tool} is {kind}; toolcal writes only PERS tooldata"));
+    }
+    if props.field("ro") == Some("TRUE") {
+        return run.refuse("read_only", format!("{tool} is read-only on the controller"));
+    }
+    // symburl: RAPID/T_ROB1/TcToolData/tRivetGun
+    let url_parts: Vec<&str> = props.field("symburl").unwrap_or("").split('/').collect();
+    let module = match (url_parts.as_slice(), &target.module) {
+        ([_, _, m, _], Some(want)) if !m.eq_ignore_ascii_case(want) => {
+            return run.refuse("wrong_module", format!("{tool} is declared in module {m}, not {want}"));
+        }
+        ([_, _, m, _], _) => (*m).to_string(),
+        (_, Some(want)) => want.clone(),
+        _ => {
+            return run.refuse(
+                "controller",
+                format!(
+                    "the controller did not say which module declares {tool} (symburl {:?}); pass --module",
+                    props.field("symburl")
+                ),
+            )
+        }
+    };
+    run.report.module = Some(module.clone());
+    let (opmode, execution, ctrlstate) =
+        match tokio::try_join!(client.opmode(), client.execution(), client.ctrlstate()) {
+            Ok(s) => s,
+            Err(e) => return run.refuse("controller", format!("reading the controller state: {e}")),
+        };
+    let running = execution == "running";
+
+    // 2. The backup, recorded before anything is written.
+    // The backup is the controller's own literal, kept verbatim: writing
+    // it back restores exactly what was there.
+    let (before, before_text) = match run.read_raw(task, &module, tool).await {
+        Ok(t) => t,
+        Err(e) => return run.refuse("controller", format!("reading {tool}: {e}")),
+    };
+    run.report.before = Some(before_text.clone());
+    if let Err(e) =
+        run.stage("read_before", true, format!("{task}/{module}/{tool}"), Some(before_text.clone()))
+    {
+        return run.refuse("audit", format!("the backup could not be recorded: {e}"));
+    }
+    let applied = apply(calibrated, &before);
+    let new_text = applied.after.to_string();
+    // What the controller is sent: the read-back is compared with this, not
+    // with `applied.after` (the text re-picks the quaternion's last digit
+    // so that it stays normalised, rapid::number::format_orient).
+    let sent = match ToolData::parse(&new_text) {
+        Ok(t) => t,
+        Err(e) => return run.refuse("internal", format!("the new value {new_text:?} does not parse: {e}")),
+    };
+    run.report.new = Some(new_text.clone());
+    run.report.diff = applied.diff.clone();
+    let (dp, da) = applied.change_from_current;
+    run.report.change_from_current = Some(Change { position_mm: dp, angle_deg: da });
+    if (dp > policy.bounds.position_mm || da > policy.bounds.angle_deg) && !policy.allow_out_of_bounds {
+        return run.refuse(
+            "out_of_bounds",
+            format!(
+                "the change from the controller's current {tool} is {dp:.3} mm, {da:.3}° (bounds {} mm, {}°); pass \
+                 --allow-out-of-bounds to write it anyway",
+                policy.bounds.position_mm, policy.bounds.angle_deg
+            ),
+        );
+    }
+    if policy.dry_run {
+        run.report.outcome = WriteBackOutcome::DryRun;
+        return run.report;
+    }
+
+    // 3. The controller state the policy allows.
+    if running && !policy.allow_running {
+        return run.refuse(
+            "controller_state",
+            "RAPID is running; stop it, or allow writing while running (the value is then not synced into the module)"
+                .into(),
+        );
+    }
+    if ctrlstate == "motoron" && !policy.allow_motors_on {
+        return run.refuse("controller_state", "the motors are on and the policy requires them off".into());
+    }
+    if opmode != "AUTO" {
+        if !policy.allow_manual {
+            return run.refuse(
+                "controller_state",
+                format!("the controller is in {opmode}; the policy writes in AUTO only"),
+            );
+        }
+        match client.request_rmmp(policy.rmmp_polls, policy.rmmp_interval).await {
+            Ok(s) if s == "GRANTED" => {}
+            Ok(s) if s == "DENIED" => {
+                return run
+                    .refuse("rmmp_denied", format!("{opmode}: the operator denied RMMP at the FlexPendant"))
+            }
+            Ok(s) => {
+                return run.refuse(
+                    "rmmp_unanswered",
+                    format!("{opmode}: RMMP was not answered at the FlexPendant (last status {s:?})"),
+                )
+            }
+            Err(RwsError::Unsupported { .. }) => {
+                return run.refuse(
+                    "controller_state",
+                    format!("{opmode} on RWS 2.0: grant write access on the FlexPendant or switch to AUTO"),
+                )
+            }
+            Err(e) => return run.refuse("controller", format!("requesting RMMP: {e}")),
+        }
+    }
+    let persist = if running {
+        Persist::Skip(
+            "not persisted: RAPID is running (set-syncpers and module save wait for a stopped task)".into(),
+        )
+    } else if dialect == Dialect::Rws2 {
+        Persist::Save {
+            dir: policy.save_dir.clone().unwrap_or_else(|| dialect.home().into()),
+            name: format!("{module}.modx"),
+        }
+    } else {
+        Persist::SyncPers
+    };
+    match run.sink.backup(tool, &module, &before) {
+        Ok(path) => run.report.backup_file = path,
+        Err(e) => return run.refuse("audit", format!("the backup module could not be written: {e}")),
+    }
+    let prev = format!("{tool}Prev");
+    let prev_ok = match client.symbol_properties(task, Some(&module), &prev).await {
+        Ok(p) => {
+            p.field("symtyp") == Some("per")
+                && p.field("dattyp").is_some_and(|d| d.eq_ignore_ascii_case("tooldata"))
+        }
+        Err(_) => false,
+    };
+
+    // 4. Write under mastership.
+    if let Err(e) = client.request_mastership("rapid").await {
+        let _ = run.release().await;
+        let cause = if matches!(e, RwsError::Controller { code: -1073445862, .. }) {
+            "mastership is held by another client or the FlexPendant"
+        } else {
+            "mastership was refused"
+        };
+        return run.refuse("controller_state", format!("{cause}: {e}"));
+    }
+    if prev_ok {
+        if let Err(e) = client.set_symbol(task, Some(&module), &prev, &before_text).await {
+            tracing::warn!(
+                "the backup PERS {prev} could not be written ({e}); continuing with the backup file"
+            );
+        } else {
+            run.report.prev_symbol = Some(prev.clone());
+        }
+    }
+    let wrote = client.set_symbol(task, Some(&module), tool, &new_text).await;
+    let mut failure: Option<String> = None;
+    match wrote {
+        Ok(()) => {
+            run.report.written = true;
+            if let Err(e) =
+                run.stage("written", true, format!("{task}/{module}/{tool}"), Some(new_text.clone()))
+            {
+                failure = Some(format!("the write could not be recorded: {e}"));
+            }
+        }
+        Err(e) if certainly_not_applied(&e) => {
+            let _ = run.stage("written", false, e.to_string(), None);
+            let released = run.release().await;
+            return settle_not_written(run, task, &module, tool, &before, e.to_string(), released).await;
+        }
+        Err(e) => {
+            // The answer was lost: read, never resend.
+            let _ = run.stage("written", false, format!("answer lost: {e}"), None);
+            let _ = run.release().await;
+            match run.read(task, &module, tool).await {
+                Ok(v) if same_at_controller_precision(&v, &before) => {
+                    return settle_not_written(
+                        run,
+                        task,
+                        &module,
+                        tool,
+                        &before,
+                        format!("the write's answer was lost ({e}) and it was not applied"),
+                        Ok(()),
+                    )
+                    .await;
+                }
+                Ok(v) => {
+                    run.report.written = true;
+                    failure = Some(format!(
+                        "the write's answer was lost ({e}); the controller holds {}",
+                        if same_at_controller_precision(&v, &sent) {
+                            "the new value, unpersisted"
+                        } else {
+                            "another value"
+                        }
+                    ));
+                }
+                Err(r) => {
+                    return unknown(
+                        run,
+                        format!("the write's answer was lost ({e}) and {tool} cannot be read ({r})"),
+                        &before_text,
+                    );
+                }
+            }
+        }
+    }
+    if failure.is_none() {
+        match persist.run(client, task, &module).await {
+            Ok(how) => {
+                run.report.persisted = Some(how.clone());
+                let ok = !matches!(persist, Persist::Skip(_));
+                if let Err(e) = run.stage("persisted", ok, how, None) {
+                    failure = Some(format!("persistence could not be recorded: {e}"));
+                }
+            }
+            Err(e) => {
+                let _ = run.stage("persisted", false, e.to_string(), None);
+                failure = Some(format!("persisting {module} failed: {e}"));
+            }
+        }
+    }
+    let released = run.release().await;
+
+    // 5. Read back.
+    if failure.is_none() {
+        match run.read(task, &module, tool).await {
+            Ok(v) if same_at_controller_precision(&v, &sent) => {
+                let persisted = persist.read(client, task, &module, tool).await;
+                match persisted {
+                    Some(Ok(p)) if !same_at_controller_precision(&p, &sent) => {
+                        failure = Some(format!("the persisted {module} holds {p}, not the value written"));
+                    }
+                    Some(Err(e)) => failure = Some(format!("the persisted {module} cannot be checked: {e}")),
+                    _ => {}
+                }
+                if failure.is_none() {
+                    let _ = run.stage(
+                        "read_back",
+                        true,
+                        "equal at the controller's precision".into(),
+                        Some(v.to_string()),
+                    );
+                    if let Err(e) = released {
+                        tracing::warn!("{e}");
+                    }
+                    run.report.verified = true;
+                    run.report.holds = "new".into();
+                    run.report.outcome = WriteBackOutcome::Verified;
+                    tracing::info!(tool, "tooldata written and verified");
+                    return run.report;
+                }
+            }
+            Ok(v) => {
+                let _ = run.stage(
+                    "read_back",
+                    false,
+                    "differs from the value written".into(),
+                    Some(v.to_string()),
+                );
+                failure = Some(format!("read-back differs: wrote {new_text}, the controller holds {v}"));
+            }
+            Err(e) => {
+                let _ = run.stage("read_back", false, e.clone(), None);
+                failure = Some(format!("the read-back failed: {e}"));
+            }
+        }
+    }
+    let why = failure.unwrap_or_default();
+    rollback(run, task, &module, tool, &before, &before_text, &persist, why).await
+}
+
+async fn settle_not_written<S: StageSink>(
+    mut run: Run<'_, S>,
+    task: &str,
+    module: &str,
+    tool: &str,
+    before: &ToolData,
+    why: String,
+    released: Result<(), String>,
+) -> WriteBackReport {
+    match run.read(task, module, tool).await {
+        Ok(v) if same_at_controller_precision(&v, before) => {
+            let _ = run.stage("read_back", true, "the old value, unchanged".into(), Some(v.to_string()));
+            if let Err(e) = released {
+                tracing::warn!("{e}");
+            }
+            tracing::warn!(tool, "write-back did not happen: {why}");
+            run.report.holds = "old".into();
+            run.report.outcome = WriteBackOutcome::NotWritten { message: why };
+            run.report
+        }
+        Ok(v) => {
+            let text = before.to_string();
+            unknown(run, format!("{why}, yet {tool} now holds {v}, neither the old nor the new value"), &text)
+        }
+        Err(e) => {
+            let text = before.to_string();
+            unknown(run, format!("{why}, and {tool} cannot be read back ({e})"), &text)
+        }
+    }
+}
+
+fn unknown<S: StageSink>(mut run: Run<'_, S>, message: String, backup: &str) -> WriteBackReport {
+    let tool = run.report.target.tool.clone();
+    let check = format!(
+        "Check {tool} on the FlexPendant (Program Data › tooldata) before running the robot; the value before \
+         this session was {backup}{}",
+        run.report.backup_file.as_ref().map(|f| format!(" (backup module {f})")).unwrap_or_default()
+    );
+    tracing::error!(tool, "write-back state unknown: {message}");
+    run.report.holds = "unknown".into();
+    run.report.outcome = WriteBackOutcome::Unknown { message, check };
+    run.report
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn rollback<S: StageSink>(
+    mut run: Run<'_, S>,
+    task: &str,
+    module: &str,
+    tool: &str,
+    before: &ToolData,
+    backup_text: &str,
+    persist: &Persist,
+    why: String,
+) -> WriteBackReport {
+    tracing::warn!(tool, "rolling back: {why}");
+    let client = run.client;
+    let backup = backup_text.to_string();
+    let mut problem = None;
+    if let Err(e) = client.request_mastership("rapid").await {
+        problem = Some(format!("mastership for the rollback: {e}"));
+    } else {
+        match client.set_symbol(task, Some(module), tool, &backup).await {
+            Ok(()) => {
+                if let Err(e) = persist.run(client, task, module).await {
+                    problem = Some(format!("persisting the rollback: {e}"));
+                }
+            }
+            // Settled by reading below, not by sending again.
+            Err(e) => problem = Some(format!("writing the backup: {e}")),
+        }
+    }
+    let _ = run.release().await;
+    let value = run.read(task, module, tool).await;
+    let persisted = persist.read(client, task, module, tool).await;
+    match (value, persisted) {
+        (Ok(v), p) if same_at_controller_precision(&v, before) => {
+            let persisted_ok = match &p {
+                None => true,
+                Some(Ok(p)) => same_at_controller_precision(p, before),
+                Some(Err(_)) => false,
+            };
+            if persisted_ok {
+                let _ = run.stage("rolled_back", true, why.clone(), Some(v.to_string()));
+                run.report.rolled_back = true;
+                run.report.holds = "old".into();
+                run.report.outcome = WriteBackOutcome::RolledBack { message: why };
+                run.report
+            } else {
+                let _ = run.stage(
+                    "rolled_back",
+                    false,
+                    "value restored, module copy not".into(),
+                    Some(v.to_string()),
+                );
+                let m = format!(
+                    "{why}; {tool} was restored but the persisted module {module} may still hold the new value{}",
+                    problem.map(|p| format!(" ({p})")).unwrap_or_default()
+                );
+                unknown(run, m, &backup)
+            }
+        }
+        (v, _) => {
+            let _ = run.stage(
+                "rolled_back",
+                false,
+                problem.clone().unwrap_or_default(),
+                v.as_ref().ok().map(ToString::to_string),
+            );
+            let now = match v {
+                Ok(v) => format!("holds {v}"),
+                Err(e) => format!("cannot be read ({e})"),
+            };
+            unknown(
+                run,
+                format!(
+                    "{why}; the rollback did not verify: {tool} {now}{}",
+                    problem.map(|p| format!(" ({p})")).unwrap_or_default()
+                ),
+                &backup,
+            )
+        }
+    }
+}
+
+/// Log out, retrying a lost request, so the controller's session pool
+/// (about 70 on an IRC5, rws.md §18) does not fill with this service's
+/// sessions. A session that has logged out also holds no mastership.
+pub async fn logout(client: &RwsClient) -> Result<(), RwsError> {
+    let mut last = None;
+    for attempt in 0..3u32 {
+        match client.logout().await {
+            Ok(()) => return Ok(()),
+            Err(e) => last = Some(e),
+        }
+        tokio::time::sleep(Duration::from_millis(50 << attempt)).await;
+    }
+    Err(last.expect("three attempts"))
+}
