@@ -37,7 +37,10 @@ fn scatter(
 ) -> String {
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, (W, H)).into_drawing_area();
+        // Equal axes need a square plot area: a square canvas with equal
+        // label margins on both axes.
+        let size = if equal { (H + 16, H + 16) } else { (W, H) };
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
         let _ = root.fill(&WHITE);
         let all = pts.iter().copied().chain(curves.iter().flatten().copied());
         let (mut xr, mut yr) = (range(all.clone().map(|p| p.0), 0.08), range(all.map(|p| p.1), 0.08));
@@ -50,8 +53,8 @@ fn scatter(
         let Ok(mut chart) = ChartBuilder::on(&root)
             .caption(title, ("sans-serif", 15))
             .margin(8)
-            .x_label_area_size(32)
-            .y_label_area_size(48)
+            .x_label_area_size(40)
+            .y_label_area_size(if equal { 40 } else { 48 })
             .build_cartesian_2d(xr, yr)
         else {
             return svg_fallback(title);

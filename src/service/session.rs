@@ -522,33 +522,25 @@ async fn session_body(
             policy.bounds = settings.bounds;
         }
         let wt = WriteTarget { task: req.task.clone(), module: req.module.clone(), tool: tool.into() };
-        let wb = match log.as_deref_mut() {
+        let mut no_log = writeback::NoSink;
+        let mut to_log;
+        let sink: &mut dyn writeback::StageSink = match log.as_deref_mut() {
             Some(l) => {
-                let mut sink = LogSink { log: l, when: now_utc(), client: Some(cl) };
-                writeback::write_back(
-                    cl,
-                    &target.url,
-                    &wt,
-                    report.tool_name.as_deref(),
-                    &c.tooldata,
-                    &policy,
-                    &mut sink,
-                )
-                .await
+                to_log = LogSink { log: l, when: now_utc(), client: Some(cl) };
+                &mut to_log
             }
-            None => {
-                writeback::write_back(
-                    cl,
-                    &target.url,
-                    &wt,
-                    report.tool_name.as_deref(),
-                    &c.tooldata,
-                    &policy,
-                    &mut writeback::NoSink,
-                )
-                .await
-            }
+            None => &mut no_log,
         };
+        let wb = writeback::write_back(
+            cl,
+            &target.url,
+            &wt,
+            report.tool_name.as_deref(),
+            &c.tooldata,
+            &policy,
+            sink,
+        )
+        .await;
         if let Some(l) = log.as_deref_mut() {
             l.exchanges(&cl.take_exchanges())?;
             l.step("write_back", &wb.summary())?;

@@ -279,14 +279,14 @@ fn is_unknown_symbol(e: &RwsError) -> bool {
         || matches!(e, RwsError::Controller { code: -1073442816, .. })
 }
 
-struct Run<'a, S: StageSink> {
+struct Run<'a> {
     client: &'a RwsClient,
-    sink: &'a mut S,
+    sink: &'a mut dyn StageSink,
     report: WriteBackReport,
     started: Instant,
 }
 
-impl<S: StageSink> Run<'_, S> {
+impl Run<'_> {
     fn refuse(mut self, cause: &str, message: String) -> WriteBackReport {
         tracing::warn!(cause, "write-back refused: {message}");
         self.report.holds = "old".into();
@@ -403,14 +403,14 @@ impl Persist {
 /// `client`, following the module documentation's order. The client must
 /// be logged in or able to; logging out is the caller's (a session logs
 /// out on every path).
-pub async fn write_back<S: StageSink>(
+pub async fn write_back(
     client: &RwsClient,
     url: &str,
     target: &WriteTarget,
     calibrated_for: Option<&str>,
     calibrated: &ToolData,
     policy: &WriteBackPolicy,
-    sink: &mut S,
+    sink: &mut dyn StageSink,
 ) -> WriteBackReport {
     let dialect = client.dialect();
     let report = WriteBackReport {
@@ -628,7 +628,16 @@ pub async fn write_back<S: StageSink>(
         Err(e) if certainly_not_applied(&e) => {
             let _ = run.stage("written", false, e.to_string(), None);
             let released = run.release().await;
-            return settle_not_written(run, task, &module, tool, &before, e.to_string(), released).await;
+            return settle_not_written(
+                run,
+                task,
+                &module,
+                tool,
+                (&before, &before_text),
+                e.to_string(),
+                released,
+            )
+            .await;
         }
         Err(e) => {
             // The answer was lost: read, never resend.
@@ -641,7 +650,7 @@ pub async fn write_back<S: StageSink>(
                         task,
                         &module,
                         tool,
-                        &before,
+                        (&before, &before_text),
                         format!("the write's answer was lost ({e}) and it was not applied"),
                         Ok(()),
                     )
@@ -733,12 +742,12 @@ pub async fn write_back<S: StageSink>(
     rollback(run, task, &module, tool, &before, &before_text, &persist, why).await
 }
 
-async fn settle_not_written<S: StageSink>(
-    mut run: Run<'_, S>,
+async fn settle_not_written(
+    mut run: Run<'_>,
     task: &str,
     module: &str,
     tool: &str,
-    before: &ToolData,
+    (before, backup): (&ToolData, &str),
     why: String,
     released: Result<(), String>,
 ) -> WriteBackReport {
@@ -753,18 +762,16 @@ async fn settle_not_written<S: StageSink>(
             run.report.outcome = WriteBackOutcome::NotWritten { message: why };
             run.report
         }
-        Ok(v) => {
-            let text = before.to_string();
-            unknown(run, format!("{why}, yet {tool} now holds {v}, neither the old nor the new value"), &text)
-        }
-        Err(e) => {
-            let text = before.to_string();
-            unknown(run, format!("{why}, and {tool} cannot be read back ({e})"), &text)
-        }
+        Ok(v) => unknown(
+            run,
+            format!("{why}, yet {tool} now holds {v}, neither the old nor the new value"),
+            backup,
+        ),
+        Err(e) => unknown(run, format!("{why}, and {tool} cannot be read back ({e})"), backup),
     }
 }
 
-fn unknown<S: StageSink>(mut run: Run<'_, S>, message: String, backup: &str) -> WriteBackReport {
+fn unknown(mut run: Run<'_>, message: String, backup: &str) -> WriteBackReport {
     let tool = run.report.target.tool.clone();
     let check = format!(
         "Check {tool} on the FlexPendant (Program Data › tooldata) before running the robot; the value before \
@@ -778,8 +785,8 @@ fn unknown<S: StageSink>(mut run: Run<'_, S>, message: String, backup: &str) -> 
 }
 
 #[allow(clippy::too_many_arguments)]
-async fn rollback<S: StageSink>(
-    mut run: Run<'_, S>,
+async fn rollback(
+    mut run: Run<'_>,
     task: &str,
     module: &str,
     tool: &str,
