@@ -17,6 +17,7 @@ pub mod error_model;
 pub mod identify;
 pub mod pipeline;
 pub mod pivot;
+pub mod quality;
 pub mod registration;
 pub mod selfcal;
 

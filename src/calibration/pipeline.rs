@@ -27,12 +27,14 @@
 
 use super::error_model::{Frame, ToolError, DOF_NAMES};
 use super::identify::{self, GaIdentifySettings, IdentifyProblem, LinearSettings};
+use super::quality;
 use crate::geometry::circle::{fit_circle_3d, CircleFit, CircleOptions};
 use crate::geometry::cylinder::{fit_cylinder, CylinderFit, CylinderOptions};
-use crate::geometry::{FitError, FitOptions, FitWarning};
+use crate::geometry::{FitError, FitOptions, FitWarning, RobustLossOption};
 use crate::math::{
     centroid, iso_from_parts, rot_x, rot_y, rotation_from_axes, Dir3, Iso3, Point3, Rot3, Vector3,
 };
+use crate::optimize::lm::RobustLoss;
 use crate::rapid::{Pose, ToolData};
 use nalgebra::DMatrix;
 use serde::Serialize;
@@ -66,6 +68,15 @@ pub enum CalibrationError {
     /// The identification failed.
     #[error(transparent)]
     Identify(#[from] identify::IdentifyError),
+    /// A quality gate refused the data (`quality`): too few points, too many
+    /// stray points, residuals beyond the declared σ, wrong units.
+    #[error("{set}: {reason}")]
+    Quality {
+        /// The point set.
+        set: String,
+        /// What is wrong, with the numbers and the likely causes.
+        reason: String,
+    },
 }
 
 /// The digitized point sets of one measurement (vision frame, mm).
@@ -144,9 +155,11 @@ pub struct CalibrationSettings {
     pub bounds: Bounds,
     /// Identification method. Default: LM.
     pub method: Method,
-    /// Fit options (robust loss) for circle and cylinder. Default: plain LS.
+    /// The redescending loss that finds stray points in the flange and
+    /// barrel sets before the least-squares fits (`quality`). Default:
+    /// Tukey, c = 4.685 robust σ; `None` fits every point.
     #[serde(skip)]
-    pub fit: FitOptions,
+    pub robust: RobustLoss,
 }
 
 impl Default for CalibrationSettings {
@@ -159,7 +172,7 @@ impl Default for CalibrationSettings {
             max_spread_sigmas: 5.0,
             bounds: Bounds::default(),
             method: Method::Lm,
-            fit: FitOptions::default(),
+            robust: RobustLoss::Tukey { c: 4.685 },
         }
     }
 }
@@ -335,8 +348,14 @@ pub struct FitSummary {
     pub radius_sd_mm: f64,
     /// Angular coverage, degrees.
     pub arc_deg: f64,
-    /// Rejected point indices.
+    /// Indices (in the file's point order) of the points rejected as stray.
     pub rejected: Vec<usize>,
+    /// Their residuals from the robust fit, mm.
+    #[serde(default)]
+    pub rejected_residuals_mm: Vec<f64>,
+    /// The χ² test of the residuals against the declared σ (`quality`).
+    #[serde(default)]
+    pub residual_test: Option<super::quality::ResidualTest>,
     /// Warnings.
     pub warnings: Vec<FitWarning>,
     /// Circle centre or the cylinder's axis point closest to the data centroid, mm.
@@ -360,6 +379,8 @@ impl FitSummary {
             radius_sd_mm: f.radius_sd(),
             arc_deg: f.arc_deg,
             rejected: f.rejected.iter().map(|r| r.index).collect(),
+            rejected_residuals_mm: f.rejected.iter().map(|r| r.residual_mm).collect(),
+            residual_test: None,
             warnings: f.warnings.clone(),
             point: [f.center.x, f.center.y, f.center.z],
             direction: [f.normal.x, f.normal.y, f.normal.z],
@@ -377,6 +398,8 @@ impl FitSummary {
             radius_sd_mm: f.radius_sd(),
             arc_deg: f.arc_deg,
             rejected: f.rejected.iter().map(|r| r.index).collect(),
+            rejected_residuals_mm: f.rejected.iter().map(|r| r.residual_mm).collect(),
+            residual_test: None,
             warnings: f.warnings.clone(),
             point: [f.axis_point.x, f.axis_point.y, f.axis_point.z],
             direction: [f.axis_direction.x, f.axis_direction.y, f.axis_direction.z],
@@ -431,6 +454,206 @@ pub struct Calibration {
     pub change: (f64, f64),
     /// Warnings for the operator.
     pub warnings: Vec<String>,
+}
+
+/// A fit of the kept points and the points the robust stage rejected.
+#[derive(Debug, Clone)]
+struct Gated<F> {
+    fit: F,
+    /// `(index in the file, residual mm)` of each rejected point.
+    rejected: Vec<(usize, f64)>,
+    /// The rejection threshold used, mm.
+    threshold_mm: f64,
+}
+
+impl<F> Gated<F> {
+    /// The summary with the rejections in the file's numbering.
+    fn summary(&self, s: FitSummary) -> FitSummary {
+        FitSummary {
+            n_points: s.n_points + self.rejected.len(),
+            rejected: self.rejected.iter().map(|(i, _)| *i).collect(),
+            rejected_residuals_mm: self.rejected.iter().map(|(_, r)| *r).collect(),
+            ..s
+        }
+    }
+}
+
+/// Stray points: the robust fit's rejections that are also beyond `c·σ`
+/// of the *declared* σ (a robust scale a little below σ by chance must not
+/// reject a clean point). Too many of them refuse the set.
+fn stray(
+    set: &str,
+    rejected: &[crate::geometry::Rejection],
+    n: usize,
+    settings: &CalibrationSettings,
+) -> Result<(Vec<(usize, f64)>, f64), CalibrationError> {
+    let Some(c) = settings.robust.rejection_threshold() else { return Ok((Vec::new(), 0.0)) };
+    let floor = c * settings.sigma_mm;
+    let out: Vec<(usize, f64)> = rejected
+        .iter()
+        .filter(|r| r.residual_mm.abs() > floor.max(r.threshold_mm))
+        .map(|r| (r.index, r.residual_mm))
+        .collect();
+    let threshold = rejected.first().map_or(floor, |r| floor.max(r.threshold_mm));
+    if out.len() as f64 > quality::MAX_REJECTED_FRACTION * n as f64 {
+        return Err(CalibrationError::Quality {
+            set: set.into(),
+            reason: format!(
+                "{} of {n} points are stray (beyond {threshold:.3} mm), more than {:.0}%: the rest cannot be trusted \
+                 (the wrong feature digitized, a part that moved, or a σ declared far too small)",
+                out.len(),
+                quality::MAX_REJECTED_FRACTION * 100.0
+            ),
+        });
+    }
+    Ok((out, threshold))
+}
+
+/// Before fitting: a flange or barrel whose points all lie within 1 mm of
+/// their centroid is not in millimetres (the fits would otherwise refuse it
+/// as a short arc or blame the geometry).
+fn check_extent(set: &str, points: &[Point3]) -> Result<(), CalibrationError> {
+    if points.is_empty() {
+        return Ok(());
+    }
+    let c = centroid(points);
+    let r = points.iter().map(|p| (p - c).norm()).fold(0.0f64, f64::max);
+    if r < 1.0 {
+        return Err(CalibrationError::Quality {
+            set: set.into(),
+            reason: format!(
+                "units: the {} points lie within {r:.5} of their centre, and a flange or barrel in millimetres is far \
+                 larger; are the data in metres? toolcal expects millimetres",
+                points.len()
+            ),
+        });
+    }
+    Ok(())
+}
+
+fn check_units(set: &str, warnings: &[FitWarning]) -> Result<(), CalibrationError> {
+    for w in warnings {
+        if let FitWarning::SuspiciousUnits { radius, hint } = w {
+            return Err(CalibrationError::Quality {
+                set: set.into(),
+                reason: format!(
+                    "units: the fitted radius is {radius:.6} ({hint}); toolcal expects millimetres"
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+fn gate(set: &str, t: quality::ResidualTest, rms: f64, sigma: f64) -> Result<(), CalibrationError> {
+    if t.passed {
+        return Ok(());
+    }
+    Err(CalibrationError::Quality {
+        set: set.into(),
+        reason: format!(
+            "residual rms {rms:.4} mm is {:.2}× the declared σ {sigma} mm (χ² {:.0} on {} degrees of freedom, limit \
+             {:.0} at p = {}): stray points the robust stage kept, a σ declared too small, a moved part, or the wrong \
+             feature digitized",
+            t.ratio,
+            t.chi2,
+            t.dof,
+            t.upper,
+            quality::CHI2_ALPHA
+        ),
+    })
+}
+
+/// The flange circle: stray points found by the robust loss, then least
+/// squares on the rest with the declared σ, the χ² gate and the honest
+/// covariance scale (`quality`).
+fn gated_circle(
+    points: &[Point3],
+    settings: &CalibrationSettings,
+) -> Result<(Gated<CircleFit>, quality::ResidualTest), CalibrationError> {
+    let set = "flange_circle";
+    check_extent(set, points)?;
+    let fit_err = |source| CalibrationError::Fit { set: set.into(), source };
+    let sigma = settings.sigma_mm;
+    let noise = crate::geometry::NoiseModel::Sensor { sigma_mm: sigma };
+    let (rejected, threshold_mm) = if matches!(settings.robust, RobustLoss::None) {
+        (Vec::new(), 0.0)
+    } else {
+        let opts = CircleOptions {
+            fit: FitOptions { robust: RobustLossOption(settings.robust), noise },
+            ..Default::default()
+        };
+        let det = fit_circle_3d(points, &opts).map_err(fit_err)?;
+        stray(set, &det.rejected, points.len(), settings)?
+    };
+    let kept: Vec<Point3> = points
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| !rejected.iter().any(|(r, _)| r == i))
+        .map(|(_, p)| *p)
+        .collect();
+    let opts = CircleOptions {
+        fit: FitOptions { robust: RobustLossOption(RobustLoss::None), noise },
+        ..Default::default()
+    };
+    let mut fit = fit_circle_3d(&kept, &opts).map_err(fit_err)?;
+    check_units(set, &fit.warnings)?;
+    // The residual is the distance from the circle: two components per point.
+    let t = quality::residual_test(fit.residuals.rms, kept.len(), 2, 6, sigma);
+    gate(set, t, fit.residuals.rms, sigma)?;
+    let k = t.covariance_scale;
+    let c = &mut fit.covariance;
+    c.matrix = c.matrix.map(|r| r.map(|x| x * k));
+    c.center = c.center.map(|r| r.map(|x| x * k));
+    c.normal = c.normal.map(|r| r.map(|x| x * k));
+    c.radius *= k;
+    fit.warnings.retain(|w| !matches!(w, FitWarning::ResidualAboveSensor { .. }));
+    Ok((Gated { fit, rejected, threshold_mm }, t))
+}
+
+/// The barrel cylinder, gated as [`gated_circle`].
+fn gated_cylinder(
+    points: &[Point3],
+    settings: &CalibrationSettings,
+) -> Result<(Gated<CylinderFit>, quality::ResidualTest), CalibrationError> {
+    let set = "barrel_cylinder";
+    check_extent(set, points)?;
+    let fit_err = |source| CalibrationError::Fit { set: set.into(), source };
+    let sigma = settings.sigma_mm;
+    let noise = crate::geometry::NoiseModel::Sensor { sigma_mm: sigma };
+    let (rejected, threshold_mm) = if matches!(settings.robust, RobustLoss::None) {
+        (Vec::new(), 0.0)
+    } else {
+        let opts = CylinderOptions {
+            fit: FitOptions { robust: RobustLossOption(settings.robust), noise },
+            ..Default::default()
+        };
+        let det = fit_cylinder(points, &opts).map_err(fit_err)?;
+        stray(set, &det.rejected, points.len(), settings)?
+    };
+    let kept: Vec<Point3> = points
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| !rejected.iter().any(|(r, _)| r == i))
+        .map(|(_, p)| *p)
+        .collect();
+    let opts = CylinderOptions {
+        fit: FitOptions { robust: RobustLossOption(RobustLoss::None), noise },
+        ..Default::default()
+    };
+    let mut fit = fit_cylinder(&kept, &opts).map_err(fit_err)?;
+    check_units(set, &fit.warnings)?;
+    // The residual is the distance from the surface: one component per point.
+    let t = quality::residual_test(fit.residuals.rms, kept.len(), 1, 5, sigma);
+    gate(set, t, fit.residuals.rms, sigma)?;
+    let k = t.covariance_scale;
+    let c = &mut fit.covariance;
+    c.matrix = c.matrix.map(|r| r.map(|x| x * k));
+    c.axis_direction = c.axis_direction.map(|r| r.map(|x| x * k));
+    c.axis_point = c.axis_point.map(|r| r.map(|x| x * k));
+    c.radius *= k;
+    fit.warnings.retain(|w| !matches!(w, FitWarning::ResidualAboveSensor { .. }));
+    Ok((Gated { fit, rejected, threshold_mm }, t))
 }
 
 fn features_of(
@@ -495,13 +718,27 @@ pub fn calibrate(
             nominal.tframe.rot.norm_error()
         )));
     }
-    let circle_opts = CircleOptions { fit: settings.fit, ..Default::default() };
-    let circle = fit_circle_3d(m.flange_circle, &circle_opts)
-        .map_err(|source| CalibrationError::Fit { set: "flange_circle".into(), source })?;
-    // Orient the cylinder away from the flange; hint from the flange normal.
-    let cyl_opts = CylinderOptions { fit: settings.fit, ..Default::default() };
-    let cyl = fit_cylinder(m.barrel_cylinder, &cyl_opts)
-        .map_err(|source| CalibrationError::Fit { set: "barrel_cylinder".into(), source })?;
+    let quality = |set: &str, reason: String| CalibrationError::Quality { set: set.into(), reason };
+    for (set, n, min) in [
+        ("flange_circle", m.flange_circle.len(), quality::MIN_CIRCLE_POINTS),
+        ("barrel_cylinder", m.barrel_cylinder.len(), quality::MIN_CYLINDER_POINTS),
+        ("flange_x_point", m.flange_x_points.len(), quality::MIN_REPEATS),
+        ("tool_tip", m.tool_tip.map_or(quality::MIN_REPEATS, <[Point3]>::len), quality::MIN_REPEATS),
+        ("tool_roll_point", m.tool_roll.map_or(quality::MIN_REPEATS, <[Point3]>::len), quality::MIN_REPEATS),
+    ] {
+        if n < min {
+            return Err(quality(
+                set,
+                format!(
+                    "{n} point(s); the calibration needs at least {min} (docs/CALIBRATION.md: fewer cannot show a \
+                     stray point, and the uncertainty they leave is larger than the tool frame can take)"
+                ),
+            ));
+        }
+    }
+    let (circle_g, circle_test) = gated_circle(m.flange_circle, settings)?;
+    let (cyl_g, cyl_test) = gated_cylinder(m.barrel_cylinder, settings)?;
+    let (circle, cyl) = (circle_g.fit.clone(), cyl_g.fit.clone());
     let align = group("flange_x_point", m.flange_x_points, settings)?;
     let tip = m.tool_tip.map(|t| group("tool_tip", t, settings)).transpose()?;
     let roll = m.tool_roll.map(|r| group("tool_roll_point", r, settings)).transpose()?;
@@ -600,6 +837,32 @@ pub fn calibrate(
             warnings.push(format!("{set}: {w}"));
         }
     }
+    for (set, g) in [
+        ("flange_circle", (&circle_g.rejected, circle_g.threshold_mm)),
+        ("barrel_cylinder", (&cyl_g.rejected, cyl_g.threshold_mm)),
+    ] {
+        let (rejected, threshold_mm) = g;
+        if !rejected.is_empty() {
+            warnings.push(format!(
+                "{set}: {} stray point(s) rejected (points {:?}, residuals up to {:.3} mm; threshold {:.3} mm)",
+                rejected.len(),
+                rejected.iter().map(|(i, _)| i + 1).collect::<Vec<_>>(),
+                rejected.iter().fold(0.0f64, |m, (_, r)| m.max(r.abs())),
+                threshold_mm
+            ));
+        }
+    }
+    for (set, t) in [("flange_circle", &circle_test), ("barrel_cylinder", &cyl_test)] {
+        if t.dof > 0 && t.chi2 < t.lower {
+            warnings.push(format!(
+                "{set}: residuals are {:.2}× the declared σ {} mm (χ² {:.0} on {} dof, below {:.0}): is σ declared too large? \
+                 The reported uncertainty is then conservative",
+                t.ratio, settings.sigma_mm, t.chi2, t.dof, t.lower
+            ));
+        }
+    }
+    let circle_summary = circle_g.summary(FitSummary::circle(&circle));
+    let cyl_summary = cyl_g.summary(FitSummary::cylinder(&cyl));
     for (i, name) in DOF_NAMES.iter().enumerate() {
         if !meas.observable[i] {
             let why = if i == 2 {
@@ -632,8 +895,8 @@ pub fn calibrate(
         vision_from_flange: meas.vision_from_flange,
         method: settings.method.name().into(),
         method_report,
-        flange_fit: FitSummary::circle(&circle),
-        barrel_fit: FitSummary::cylinder(&cyl),
+        flange_fit: FitSummary { residual_test: Some(circle_test), ..circle_summary },
+        barrel_fit: FitSummary { residual_test: Some(cyl_test), ..cyl_summary },
         alignment: align,
         tip,
         roll,

@@ -268,6 +268,7 @@ fn replay(a: &FileArgs, ctx: &Context) -> Result<Outcome, Failure> {
         None => None,
     };
     req.no_tip = cfg.get("no_tip").is_some_and(|v| v == "true");
+    req.robust = cfg.get("robust").cloned();
     req.method = MethodChoice::read_from(&cfg);
     req.tool = cfg.get("tool").cloned();
     if let (Some(p), Some(d)) = (cfg.get("bounds_position_mm"), cfg.get("bounds_angle_deg")) {

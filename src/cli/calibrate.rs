@@ -133,6 +133,10 @@ pub(crate) struct CalibrateArgs {
     /// Ignore the tip digitizations even if tool_tip.csv exists.
     #[arg(long)]
     pub(crate) no_tip: bool,
+    /// Stray-point rejection before the fits: none, huber[:K], tukey[:C]
+    /// (default: measurement.toml's `robust`, else tukey:4.685).
+    #[arg(long)]
+    pub(crate) robust: Option<String>,
     /// Write the result into --tool on --controller: validated, backed up,
     /// read back and verified, rolled back on failure (see `toolcal push`).
     #[arg(long, requires = "controller")]
@@ -169,6 +173,7 @@ impl CalibrateArgs {
         req.module = self.module.clone();
         req.method = self.method.choice();
         req.no_tip = self.no_tip;
+        req.robust = self.robust.clone();
         req.write_back = self.write_back.then(|| self.policy.policy());
         req.audit = audited.then(|| self.audit.options("calibrate"));
         Ok(req)

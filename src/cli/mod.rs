@@ -69,6 +69,8 @@ pub(crate) enum Failure {
     Input(anyhow::Error),
     /// A setting or argument is invalid: exit 2.
     Usage(anyhow::Error),
+    /// A quality gate refused the data (χ², stray points, counts, units): exit 8.
+    Quality(anyhow::Error),
     /// Anything else: exit 1.
     Other(anyhow::Error),
 }
@@ -101,6 +103,11 @@ impl From<toolcal::service::SessionError> for Failure {
     fn from(e: toolcal::service::SessionError) -> Self {
         use toolcal::service::SessionError as E;
         match e {
+            E::Calibration { ref source, .. }
+                if matches!(**source, toolcal::calibration::pipeline::CalibrationError::Quality { .. }) =>
+            {
+                Failure::Quality(anyhow::Error::new(e))
+            }
             E::Usage(_) => Failure::Usage(anyhow::Error::new(e)),
             E::Input(_) | E::Calibration { .. } | E::Controller { .. } => {
                 Failure::Input(anyhow::Error::new(e))
@@ -164,6 +171,7 @@ pub(crate) fn main(ctx: toolcal::service::Context) -> ExitCode {
             let (code, e) = match f {
                 Failure::Input(e) => (4, e),
                 Failure::Usage(e) => (2, e),
+                Failure::Quality(e) => (8, e),
                 Failure::Other(e) => (1, e),
             };
             eprintln!("error: {e:#}");

@@ -84,7 +84,7 @@ pub(crate) fn run_export(args: &ExportArgs, ctx: &Context) -> Result<Outcome, Fa
     )
     .map_err(|e| Failure::Other(anyhow!(e)))?;
     let outcome = export_recorded(args, &mut log);
-    if let Err(Failure::Input(e) | Failure::Usage(e) | Failure::Other(e)) = &outcome {
+    if let Err(Failure::Input(e) | Failure::Usage(e) | Failure::Quality(e) | Failure::Other(e)) = &outcome {
         let _ = log.refused(&format!("{e:#}"));
     }
     let path = log.finish().map_err(|e| Failure::Other(anyhow!(e)))?;

@@ -19,6 +19,8 @@ use sha2::{Digest, Sha256};
 pub struct MeasurementToml {
     /// Digitizer σ per coordinate, mm.
     pub sigma_mm: Option<f64>,
+    /// Stray-point rejection: `none`, `huber[:K]`, `tukey[:C]` (default `tukey:4.685`).
+    pub robust: Option<String>,
     /// File names of the point sets.
     #[serde(default)]
     pub files: FilesToml,
@@ -237,6 +239,10 @@ impl MeasurementSet {
             }
             settings.sigma_mm = s;
         }
+        if let Some(r) = &c.robust {
+            settings.robust = parse_robust(r)
+                .map_err(|e| SessionError::Input(format!("{}/measurement.toml: {e}", self.source)))?;
+        }
         if let Some(a) = c.tool.roll_point_angle_deg {
             settings.roll_feature_angle_rad = a.to_radians();
         }
@@ -269,6 +275,31 @@ impl MeasurementSet {
                 ))
             }),
         }
+    }
+}
+
+/// Parse `none`, `huber[:K]` or `tukey[:C]`.
+///
+/// # Errors
+/// Anything else, or a non-positive constant.
+pub fn parse_robust(s: &str) -> Result<crate::optimize::lm::RobustLoss, SessionError> {
+    use crate::optimize::lm::RobustLoss;
+    let (name, k) = match s.split_once(':') {
+        Some((n, k)) => (n, Some(k)),
+        None => (s, None),
+    };
+    let k = match k.map(|k| k.trim().parse::<f64>()) {
+        None => None,
+        Some(Ok(k)) if k.is_finite() && k > 0.0 => Some(k),
+        Some(_) => {
+            return Err(SessionError::Usage(format!("robust {s:?}: the constant must be a positive number")))
+        }
+    };
+    match name.trim() {
+        "none" if k.is_none() => Ok(RobustLoss::None),
+        "huber" => Ok(RobustLoss::Huber { k: k.unwrap_or(1.345) }),
+        "tukey" => Ok(RobustLoss::Tukey { c: k.unwrap_or(4.685) }),
+        _ => Err(SessionError::Usage(format!("robust {s:?}: expected none, huber[:K] or tukey[:C]"))),
     }
 }
 

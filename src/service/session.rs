@@ -137,6 +137,8 @@ pub struct SessionRequest {
     pub method: MethodChoice,
     /// Ignore the tip digitizations.
     pub no_tip: bool,
+    /// Stray-point rejection (`none`, `huber[:K]`, `tukey[:C]`), over `measurement.toml`'s.
+    pub robust: Option<String>,
     /// Override the bounds of `measurement.toml`.
     pub bounds: Option<Bounds>,
     /// Write the result back to the controller (needs `controller` and `tool`).
@@ -161,6 +163,7 @@ impl SessionRequest {
             module: None,
             method: MethodChoice::default(),
             no_tip: false,
+            robust: None,
             bounds: None,
             write_back: None,
             audit: None,
@@ -434,12 +437,24 @@ async fn session_body(
     };
     let mut settings = CalibrationSettings { method: req.method.to_method()?, ..Default::default() };
     set.apply_settings(&mut settings)?;
+    if let Some(r) = &req.robust {
+        settings.robust = super::measurement::parse_robust(r)?;
+    }
     if let Some(b) = req.bounds {
         settings.bounds = b;
     }
     let mut configuration = BTreeMap::new();
     req.method.write_to(&mut configuration);
     configuration.insert("no_tip".into(), req.no_tip.to_string());
+    configuration.insert(
+        "robust".into(),
+        match settings.robust {
+            crate::optimize::lm::RobustLoss::None => "none".to_string(),
+            crate::optimize::lm::RobustLoss::Huber { k } => format!("huber:{k:?}"),
+            crate::optimize::lm::RobustLoss::Tukey { c } => format!("tukey:{c:?}"),
+        },
+    );
+    configuration.insert("sigma_mm".into(), format!("{:?}", settings.sigma_mm));
     configuration.insert("nominal_tool".into(), nominal.to_string());
     configuration.insert("measurement_dir".into(), set.source.clone());
     if let Some(f) = &flange {

@@ -17,6 +17,7 @@ mod cli;
 mod crlb;
 mod fits;
 mod fixtures;
+mod quality;
 mod rapid;
 mod rws;
 mod rws2;
