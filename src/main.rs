@@ -9,12 +9,17 @@ use tracing_subscriber::Layer as _;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
+    use std::io::IsTerminal as _;
     use tracing_subscriber::layer::SubscriberExt as _;
     use tracing_subscriber::util::SubscriberInitExt as _;
-    let stderr = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_filter(
-        tracing_subscriber::EnvFilter::try_from_default_env()
-            .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-    );
+    // Colour only on a terminal: a log file or a pipe gets plain text.
+    let stderr = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        );
     // Session logs get INFO and above from toolcal whatever RUST_LOG says,
     // each session its own events (toolcal::service::logcapture).
     let (capture, captures) = toolcal::service::logcapture::layer();

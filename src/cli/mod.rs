@@ -103,8 +103,8 @@ impl From<toolcal::service::SessionError> for Failure {
     fn from(e: toolcal::service::SessionError) -> Self {
         use toolcal::service::SessionError as E;
         match e {
-            E::Calibration { ref source, .. }
-                if matches!(**source, toolcal::calibration::pipeline::CalibrationError::Quality { .. }) =>
+            E::Calibration { ref error, .. }
+                if matches!(**error, toolcal::calibration::pipeline::CalibrationError::Quality { .. }) =>
             {
                 Failure::Quality(anyhow::Error::new(e))
             }

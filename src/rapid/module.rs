@@ -685,12 +685,12 @@ pub struct ToolModule<'a> {
 #[non_exhaustive]
 pub enum WriteError {
     /// Bad module or tool name.
-    #[error("{what} name: {source}")]
+    #[error("{what} name: {error}")]
     Identifier {
         /// `module` or `tool`.
         what: &'static str,
-        /// Why.
-        source: IdentifierError,
+        /// Why (in the message, not a chained source: said once).
+        error: IdentifierError,
     },
     /// The tool is not writable as is.
     #[error("refusing to write {name}: {reason}")]
@@ -716,8 +716,8 @@ pub enum WriteError {
 /// # Errors
 /// Invalid identifiers, mass ≤ 0, an unusable quaternion, non-ASCII header.
 pub fn write_tool_module(m: &ToolModule<'_>) -> Result<String, WriteError> {
-    check_identifier(m.module_name).map_err(|source| WriteError::Identifier { what: "module", source })?;
-    check_identifier(m.tool_name).map_err(|source| WriteError::Identifier { what: "tool", source })?;
+    check_identifier(m.module_name).map_err(|error| WriteError::Identifier { what: "module", error })?;
+    check_identifier(m.tool_name).map_err(|error| WriteError::Identifier { what: "tool", error })?;
     let t = m.tool;
     let bad = |reason: String| WriteError::Tool { name: m.tool_name.into(), reason };
     if !(t.tload.mass > 0.0 && t.tload.mass.is_finite()) {

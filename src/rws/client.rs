@@ -79,7 +79,11 @@ pub enum RwsError {
         message: String,
     },
     /// An HTTP error without a readable status body (e.g. 503 session cap).
-    #[error("{path}: HTTP {status}{}", if *status == 503 { " (the controller has no free session: log out other clients)" } else { "" })]
+    #[error("{path}: HTTP {status}{}", match *status {
+        503 => " (the controller has no free session: log out other clients)",
+        404 => " (no such resource: a wrong path, or one this RobotWare does not have)",
+        _ => "",
+    })]
     Http {
         /// Path.
         path: String,
@@ -99,6 +103,24 @@ pub enum RwsError {
     Unsupported {
         /// What was asked.
         what: String,
+    },
+    /// The controller URL cannot be right (no scheme, a path, the wrong
+    /// scheme for the dialect); nothing was sent.
+    #[error("controller URL {url:?}: {reason}")]
+    Url {
+        /// As given.
+        url: String,
+        /// What is wrong and how to write it.
+        reason: String,
+    },
+    /// The controller speaks the other RWS dialect (seen from the
+    /// authentication it asks for).
+    #[error("{path}: {message}")]
+    Dialect {
+        /// Path.
+        path: String,
+        /// What the controller asked for and what to pass.
+        message: String,
     },
 }
 
@@ -175,6 +197,8 @@ impl std::fmt::Debug for RwsClient {
 
 struct Answer {
     status: u16,
+    /// `WWW-Authenticate` of a 401.
+    www: Option<String>,
     location: Option<String>,
     content_type: String,
     /// The body as text (lossy for binary files; see `bytes`).
@@ -206,6 +230,7 @@ impl RwsClient {
         credentials: Credentials,
         options: ClientOptions,
     ) -> Result<Self, RwsError> {
+        check_url(base_url, options.dialect)?;
         let fail = |message: String| RwsError::Transport { method: "-", path: base_url.into(), message };
         let tls = super::tls::client_config(options.trusted_certificate_pem.as_deref())
             .map_err(|e| fail(e.to_string()))?;
@@ -323,13 +348,13 @@ impl RwsClient {
         let bytes = r.bytes().await?.to_vec();
         let body = String::from_utf8_lossy(&bytes).into_owned();
         if status == 401 {
-            if let Some(w) = www {
-                if let Ok(c) = digest::parse_challenge(&w) {
+            if let Some(w) = &www {
+                if let Ok(c) = digest::parse_challenge(w) {
                     *self.challenge.lock().await = Some((c, 0));
                 }
             }
         }
-        Ok(Answer { status, location, content_type, body, bytes })
+        Ok(Answer { status, www, location, content_type, body, bytes })
     }
 
     async fn authorization(&self, method: &str, uri: &str) -> Option<String> {
@@ -402,7 +427,10 @@ impl RwsClient {
         let transport = |e: reqwest::Error| RwsError::Transport {
             method,
             path: path.to_string(),
-            message: chain(&e.without_url()),
+            message: with_hint(&chain(&e.without_url()), self.dialect),
+        };
+        let offers = |a: &Answer, scheme: &str| {
+            a.www.as_deref().is_some_and(|w| w.trim_start().to_ascii_lowercase().starts_with(scheme))
         };
         let retries = if method == "GET" { 2 } else { 0 };
         let mut attempt = 0;
@@ -413,6 +441,26 @@ impl RwsClient {
             };
             let first = self.send_once(method, &uri, form, preemptive).await;
             let answer = match first {
+                // An RWS 1.0 controller asks for Digest, an OmniCore for
+                // Basic: the other one means the other dialect, not bad
+                // credentials.
+                Ok(a) if a.status == 401 && self.dialect == Dialect::Rws2 && offers(&a, "digest") => {
+                    return Err(RwsError::Dialect {
+                        path: path.to_string(),
+                        message:
+                            "the controller asks for Digest authentication: it speaks RWS 1.0 (IRC5); drop \
+                                  --rws2 and use its http:// URL"
+                                .into(),
+                    });
+                }
+                Ok(a) if a.status == 401 && self.dialect == Dialect::Rws1 && offers(&a, "basic") => {
+                    return Err(RwsError::Dialect {
+                        path: path.to_string(),
+                        message: "the controller asks for Basic authentication: it speaks RWS 2.0 (OmniCore); pass \
+                                  --rws2 with its https:// URL"
+                            .into(),
+                    });
+                }
                 // Basic was already sent: a 401 is a refusal.
                 Ok(a) if a.status == 401 && self.dialect == Dialect::Rws2 => {
                     return Err(RwsError::Auth {
@@ -439,7 +487,8 @@ impl RwsClient {
                 Ok(a) => return Ok(a),
                 Err(e) if attempt < retries => {
                     attempt += 1;
-                    tracing::warn!(path, attempt, "RWS GET failed ({}); retrying", e.without_url());
+                    // Not a warning: the final error says what failed.
+                    tracing::debug!(path, attempt, "RWS GET failed ({}); retrying", e.without_url());
                     tokio::time::sleep(Duration::from_millis(50 << attempt)).await;
                 }
                 Err(e) => return Err(transport(e)),
@@ -1173,6 +1222,71 @@ impl Subscription {
 /// An error and its sources, `a: b: c` (reqwest's own text stops at "error
 /// sending request", hiding e.g. the certificate refusal). URLs are removed
 /// by the caller, so no query reaches the text.
+/// A base URL toolcal can use: a scheme, no path, and the scheme of the
+/// dialect (RWS 1.0 is HTTP on an IRC5, RWS 2.0 HTTPS on an OmniCore).
+fn check_url(url: &str, dialect: Dialect) -> Result<(), RwsError> {
+    let bad = |reason: String| Err(RwsError::Url { url: url.into(), reason });
+    let Ok(u) = reqwest::Url::parse(url) else {
+        let host = url.trim_start_matches('/');
+        return bad(format!(
+            "not a URL with a scheme; write http://{host} (RWS 1.0, IRC5) or https://{host} with --rws2 (RWS 2.0, OmniCore)"
+        ));
+    };
+    if u.host_str().is_none_or(str::is_empty) {
+        return bad(format!("no host; write e.g. http://192.168.125.1 (scheme {:?})", u.scheme()));
+    }
+    match (u.scheme(), dialect) {
+        ("http", Dialect::Rws1) | ("https", Dialect::Rws2) => {}
+        ("https", Dialect::Rws1) => {
+            return bad("https:// is RWS 2.0 (OmniCore): pass --rws2, or use http:// for an IRC5".into())
+        }
+        ("http", Dialect::Rws2) => {
+            return bad(
+                "RWS 2.0 (--rws2) runs over https://; an http:// controller is RWS 1.0 (drop --rws2)".into()
+            )
+        }
+        (other, _) => return bad(format!("scheme {other:?}; RWS is http:// (1.0) or https:// (2.0)")),
+    }
+    if !matches!(u.path(), "" | "/") || u.query().is_some() {
+        return bad(format!(
+            "has a path {:?}; RWS resources live at the root: use {}://{}",
+            u.path(),
+            u.scheme(),
+            u.host_str().unwrap_or("").to_string() + &u.port().map(|p| format!(":{p}")).unwrap_or_default()
+        ));
+    }
+    Ok(())
+}
+
+/// A transport error with what to do about it.
+fn with_hint(message: &str, dialect: Dialect) -> String {
+    let hint = if message.contains("UnknownIssuer") || message.contains("invalid peer certificate") {
+        Some("the controller's certificate is not trusted: pass --trust-cert PEM with the OmniCore's own certificate")
+    } else if message.contains("InvalidContentType")
+        || message.contains("corrupt message")
+        || message.contains("wrong version number")
+    {
+        Some("the controller did not answer TLS: an http:// controller speaks RWS 1.0 (drop --rws2)")
+    } else if message.contains("invalid HTTP version") {
+        Some(
+            "the controller answered TLS to plain HTTP: it speaks RWS 2.0; pass --rws2 with its https:// URL",
+        )
+    } else if message.contains("Connection refused") {
+        Some("nothing listens there: check the address and port, and that the controller's RWS service is up")
+    } else if message.contains("timed out") || message.contains("operation timed out") {
+        Some("no answer in time: check the network path to the controller")
+    } else if dialect == Dialect::Rws1 && message.contains("error sending request") && message.contains("tls")
+    {
+        Some("a TLS error on an http:// URL")
+    } else {
+        None
+    };
+    match hint {
+        Some(h) => format!("{message} — {h}"),
+        None => message.to_string(),
+    }
+}
+
 fn chain(e: &dyn std::error::Error) -> String {
     let mut text = e.to_string();
     let mut source = e.source();

@@ -41,23 +41,23 @@ pub enum SessionError {
     #[error("{0}")]
     Usage(String),
     /// The calibration refused the data (geometry, fits): exit 4.
-    #[error("calibrating {source_label}: {source}")]
+    #[error("calibrating {source_label}: {error}")]
     Calibration {
         /// The measurement set.
         source_label: String,
-        /// Why.
-        source: Box<crate::calibration::pipeline::CalibrationError>,
+        /// Why (in the message, not a chained source: said once).
+        error: Box<crate::calibration::pipeline::CalibrationError>,
     },
     /// The session could not be recorded; nothing was written to a robot: exit 1.
     #[error("{0}; nothing was written to the controller")]
     Audit(#[from] crate::audit::AuditError),
     /// The controller could not be read or refused: exit 4.
-    #[error("{context}: {source}")]
+    #[error("{context}: {error}")]
     Controller {
         /// What was being done.
         context: String,
         /// The client's error (names the path and controller code).
-        source: Box<crate::rws::client::RwsError>,
+        error: Box<crate::rws::client::RwsError>,
     },
     /// A file could not be written: exit 1.
     #[error(transparent)]

@@ -81,7 +81,7 @@ impl ControllerTarget {
     /// The URL or the certificate is unusable.
     pub fn client(&self) -> Result<RwsClient, SessionError> {
         RwsClient::with_options(&self.url, self.credentials.clone(), self.options.clone()).map_err(|e| {
-            SessionError::Controller { context: format!("connecting to {}", self.url), source: Box::new(e) }
+            SessionError::Controller { context: format!("connecting to {}", self.url), error: Box::new(e) }
         })
     }
 
@@ -226,7 +226,7 @@ async fn read_cell(
         let url = t.url.clone();
         move |source| SessionError::Controller {
             context: format!("reading {what} from {url}"),
-            source: Box::new(source),
+            error: Box::new(source),
         }
     };
     let system = client.system().await.map_err(ctx("the system identity"))?;
@@ -512,7 +512,7 @@ async fn session_body(
     .await
     .map_err(|e| SessionError::Input(format!("the calibration task failed: {e}")))?;
     let c = calibrated
-        .map_err(|e| SessionError::Calibration { source_label: set.source.clone(), source: Box::new(e) })?;
+        .map_err(|e| SessionError::Calibration { source_label: set.source.clone(), error: Box::new(e) })?;
     lap("calibrate", t);
     let mut report = Report::new(
         &c,

@@ -269,7 +269,10 @@ fn certainly_not_applied(e: &RwsError) -> bool {
         RwsError::Controller { http_status, .. } | RwsError::Http { status: http_status, .. } => {
             (400..500).contains(http_status)
         }
-        RwsError::Auth { .. } | RwsError::Unsupported { .. } => true,
+        RwsError::Auth { .. }
+        | RwsError::Unsupported { .. }
+        | RwsError::Url { .. }
+        | RwsError::Dialect { .. } => true,
         RwsError::Transport { .. } | RwsError::Wire { .. } => false,
     }
 }

@@ -15,6 +15,7 @@ mod calibration_cell;
 mod calibration_thesis;
 mod cli;
 mod crlb;
+mod errors;
 mod fits;
 mod fixtures;
 mod quality;

@@ -123,9 +123,22 @@ async fn refusals_name_the_certificate_the_credentials_and_the_dialect() {
     let e = bad.opmode().await.unwrap_err();
     assert!(matches!(e, RwsError::Auth { status: 401, .. }), "{e}");
     assert!(!format!("{e} {e:?} {bad:?}").contains("not-the-password"));
-    // An RWS 1.0 (Digest) client gets no session from an OmniCore.
-    let digest = client(&h, Format::Xhtml, Dialect::Rws1, Some(&pem), "robotics");
-    assert!(matches!(digest.opmode().await.unwrap_err(), RwsError::Auth { .. }));
+    // An RWS 1.0 (Digest) client gets no session from an OmniCore, and is
+    // told it is the dialect, not the password: at the https:// address
+    // before anything is sent, at an http:// one from the Basic challenge.
+    let o = ClientOptions {
+        format: Format::Xhtml,
+        timeout: Duration::from_secs(5),
+        dialect: Dialect::Rws1,
+        trusted_certificate_pem: Some(pem.clone().into_bytes()),
+    };
+    let e = RwsClient::with_options(&h.base_url, Credentials::default(), o.clone()).unwrap_err();
+    assert!(matches!(e, RwsError::Url { .. }) && e.to_string().contains("--rws2"), "{e}");
+    let plain = start(false).await;
+    let digest = RwsClient::with_options(&plain.base_url, Credentials::default(), o).unwrap();
+    let e = digest.opmode().await.unwrap_err();
+    assert!(matches!(e, RwsError::Dialect { .. }) && e.to_string().contains("Basic"), "{e}");
+    plain.stop().await;
     assert_eq!(h.sessions(), 0);
     h.stop().await;
 }
