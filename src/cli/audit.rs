@@ -61,6 +61,9 @@ pub(crate) struct ExportArgs {
     /// Overwrite existing files.
     #[arg(long)]
     force: bool,
+    /// Print one JSON object (the files written).
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -69,6 +72,9 @@ pub(crate) struct RecoverArgs {
     input: PathBuf,
     /// Output file (must not exist).
     output: PathBuf,
+    /// Print one JSON object (what was recovered).
+    #[arg(long)]
+    json: bool,
 }
 
 fn load(path: &PathBuf, validate_crcs: bool) -> Result<SessionLog, Failure> {
@@ -334,8 +340,19 @@ fn export(a: &ExportArgs) -> Result<Outcome, Failure> {
         )?;
         written.push(out);
     }
-    for w in &written {
-        println!("{}", w.display());
+    if a.json {
+        let files: Vec<String> = written.iter().map(|w| w.display().to_string()).collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &json!({"file": path, "dir": a.dir.display().to_string(), "written": files})
+            )
+            .map_err(anyhow::Error::from)?
+        );
+    } else {
+        for w in &written {
+            println!("{}", w.display());
+        }
     }
     Ok(Outcome::Success)
 }
@@ -397,6 +414,12 @@ fn recover(a: &RecoverArgs) -> Result<Outcome, Failure> {
         .map_err(err)?;
     }
     w.finish().map_err(err)?;
+    if a.json {
+        let v = json!({"input": path, "output": a.output.display().to_string(), "messages": kept,
+                       "attachments": log.attachments.len(), "metadata": log.metadata.len(), "stopped": log.stopped});
+        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+        return Ok(Outcome::Success);
+    }
     println!(
         "recovered {kept} message(s), {} attachment(s), {} metadata record(s) from {path} into {}{}",
         log.attachments.len(),

@@ -357,7 +357,37 @@ pub(crate) fn run_identify(args: &IdentifyArgs) -> Result<Outcome, Failure> {
         println!("  δx {a:+.8}°  δy {b:+.8}°  δz {c:+.8}°");
         println!("  calibrated rotation {:?}", toolcal::math::matrix3_rows(&cal.rotation));
         println!("  calibrated position {:?} mm", xyz(&cal.position));
-        println!("  {}", report);
+        // The solver's own figures in words; everything is in --json.
+        let n = |k: &str| report[k].as_f64().map_or("?".to_string(), |v| format!("{v:.6e}"));
+        match &method {
+            Method::Lm => println!(
+                "  LM: {} iterations, residual {} mm / {} rad (rotations projected onto SO(3) first)",
+                report["iterations"],
+                n("residual_position_mm"),
+                n("residual_rotation_rad")
+            ),
+            Method::Linear(_) => println!(
+                "  linear: {} iterations, final RMSE {}, Jacobian condition {} raw / {} normalised",
+                report["iterations"],
+                report["rmse_trace"]
+                    .as_array()
+                    .and_then(|t| t.last())
+                    .and_then(|v| v.as_f64())
+                    .map_or("?".into(), |v| format!("{v:.6e}")),
+                n("condition_raw"),
+                n("condition_normalized")
+            ),
+            Method::Ga(gs) => println!(
+                "  GA: fitness {} (of the mean of {} run(s): {}), {}, seed {}, population {}, {} generations",
+                n("fitness"),
+                gs.runs,
+                n("fitness_of_mean"),
+                report["norm"].as_str().unwrap_or("?"),
+                gs.ga.seed,
+                gs.ga.population,
+                gs.ga.generations
+            ),
+        }
     }
     Ok(Outcome::Success)
 }

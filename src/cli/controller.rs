@@ -31,6 +31,12 @@ pub(crate) struct VcArgs {
     /// temporary directory).
     #[arg(long, value_name = "PEM")]
     cert_out: Option<std::path::PathBuf>,
+    /// Print the tooldata the controller holds (module, name, value) and exit.
+    #[arg(long)]
+    list_tools: bool,
+    /// Print JSON: the first line `{"base_url", "rws", "certificate_file"}`, or the tool list.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Build the simulated controller and server settings from `vc.toml`
@@ -110,6 +116,21 @@ pub(crate) fn run_vc(args: &VcArgs) -> Result<Outcome, Failure> {
             ServerConfig::default(),
         ),
     };
+    if args.list_tools {
+        let tools = controller.tools();
+        if args.json {
+            let v: Vec<_> = tools
+                .iter()
+                .map(|(m, n, k, v)| json!({"task": "T_ROB1", "module": m, "name": n, "declaration": k, "value": v}))
+                .collect();
+            println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+        } else {
+            for (m, n, k, v) in &tools {
+                println!("T_ROB1/{m}/{n}  {k} tooldata  {v}");
+            }
+        }
+        return Ok(Outcome::Success);
+    }
     let rt = runtime()?;
     rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(addr)
@@ -129,6 +150,7 @@ pub(crate) fn run_vc(args: &VcArgs) -> Result<Outcome, Failure> {
             .map_err(|e| Failure::Other(anyhow!(e)))?;
         // The certificate is on disk before the URL is printed: a script
         // that waits for the URL can trust the file at once.
+        let mut cert_file = None;
         if let Some(pem) = &bound.certificate_pem {
             let path = args.cert_out.clone().unwrap_or_else(|| {
                 std::env::temp_dir().join(format!("toolcal-vc-{}.pem", std::process::id()))
@@ -136,8 +158,14 @@ pub(crate) fn run_vc(args: &VcArgs) -> Result<Outcome, Failure> {
             std::fs::write(&path, pem)
                 .map_err(|e| Failure::Other(anyhow!("writing {}: {e}", path.display())))?;
             eprintln!("its self-signed certificate: {} (pass --trust-cert to clients)", path.display());
+            cert_file = Some(path.display().to_string());
         }
-        println!("{}", bound.base_url);
+        if args.json {
+            let v = json!({"base_url": bound.base_url, "rws": if rws2 { "2.0" } else { "1.0" }, "certificate_file": cert_file});
+            println!("{v}");
+        } else {
+            println!("{}", bound.base_url);
+        }
         let what = if rws2 { "virtual OmniCore (RWS 2.0)" } else { "virtual IRC5 (RWS 1.0)" };
         eprintln!("{what} at {}; Ctrl-C stops it", bound.base_url);
         let shutdown = async {

@@ -103,6 +103,7 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
     let value = match args.shape {
         Shape::Plane => {
             let f = fit_plane(pts, noise).input(context)?;
+            gate(args, &path, "plane", f.residuals.rms, pts.len(), 1, 3)?;
             report_plane(&f, &path, args.json)
         }
         Shape::Circle => {
@@ -119,6 +120,10 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
             };
             let opts = CircleOptions { method, fit: fit_options, sensor, ..Default::default() };
             let f = fit_circle_3d(pts, &opts).input(context)?;
+            if matches!(opts.sensor, SensorNoise::Isotropic) {
+                // The residual is the distance from the circle: two components.
+                gate(args, &path, "circle", f.residuals.rms, f.n_points - f.rejected.len(), 2, 6)?;
+            }
             report_circle(&f, &path, args.json)
         }
         Shape::Cylinder => {
@@ -155,6 +160,7 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                         intermediate_frame(pts, &rotation_from_axes(&x, &z.cross(&x), &z))
                     });
                     let opts = ThesisGaOptions { ga, intermediate, ..Default::default() };
+                    let bounds = opts.bounds;
                     let progress = std::io::stderr().is_terminal() && !args.json;
                     let total = args.generations;
                     let r = fit_cylinder_thesis_ga(pts, &opts, |g| {
@@ -177,7 +183,37 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                         "thesis parameters (GA frame): x {:.6} mm, y {:.6} mm, r {:.6} mm, θ {:.6}°, φ {:.6}°, fitness {:.6e}",
                         r.params.x_mm, r.params.y_mm, r.params.radius_mm, r.params.theta_deg, r.params.phi_deg, r.fitness
                     );
-                    r.fit
+                    // A GA that ends on the edge of its search box did not
+                    // find the minimum; it found the box (θ and φ wrap, so
+                    // only x, y and r are checked).
+                    let p = [r.params.x_mm, r.params.y_mm, r.params.radius_mm];
+                    let names = ["x", "y", "radius"];
+                    for k in 0..3 {
+                        let (lo, hi) = bounds[k];
+                        let edge = 0.005 * (hi - lo);
+                        if p[k] - lo < edge || hi - p[k] < edge {
+                            return Err(Failure::Quality(anyhow!(
+                                "{path}: the GA's {} = {:.3} mm is at its search limit [{lo}, {hi}] mm: the search failed \
+                                 (rms {:.3} mm); use --method lm",
+                                names[k],
+                                p[k],
+                                r.fit.residuals.rms
+                            )));
+                        }
+                    }
+                    let mut fit = r.fit;
+                    // Honour --sigma: the covariance uses the larger of the
+                    // declared σ² and the a-posteriori σ̂² (as every fit does).
+                    if let Some(s) = args.sigma {
+                        let k = (s * s).max(fit.sigma2) / fit.sigma2.max(f64::MIN_POSITIVE);
+                        let c = &mut fit.covariance;
+                        c.matrix = c.matrix.map(|r| r.map(|x| x * k));
+                        c.axis_direction = c.axis_direction.map(|r| r.map(|x| x * k));
+                        c.axis_point = c.axis_point.map(|r| r.map(|x| x * k));
+                        c.radius *= k;
+                        fit.sigma2 = (s * s).max(fit.sigma2);
+                    }
+                    fit
                 }
                 other => {
                     return Err(Failure::Usage(anyhow!(
@@ -185,6 +221,7 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                     )))
                 }
             };
+            gate(args, &path, "cylinder", f.residuals.rms, f.n_points - f.rejected.len(), 1, 5)?;
             report_cylinder(&f, &path, args.json)
         }
     };
@@ -192,6 +229,30 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
         println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
     }
     Ok(Outcome::Success)
+}
+
+/// With `--sigma`: the χ² test of the residuals against it
+/// (`calibration::quality`); refused with exit 8 beyond the gate.
+fn gate(
+    args: &FitArgs,
+    path: &str,
+    shape: &str,
+    rms: f64,
+    kept: usize,
+    rows: usize,
+    params: usize,
+) -> Result<(), Failure> {
+    let Some(sigma) = args.sigma else { return Ok(()) };
+    let t = toolcal::calibration::quality::residual_test(rms, kept, rows, params, sigma);
+    if t.passed {
+        return Ok(());
+    }
+    Err(Failure::Quality(anyhow!(
+        "{path}: {shape} residual rms {rms:.4} mm is {:.2}× the declared σ {sigma} mm (χ² {:.0} on {} degrees of \
+         freedom, limit {:.0}): stray points (try --robust tukey), a σ declared too small, the wrong shape, or a \
+         failed fit",
+        t.ratio, t.chi2, t.dof, t.upper
+    )))
 }
 
 fn print_warnings(warnings: &[FitWarning]) {
@@ -263,7 +324,7 @@ fn report_circle(f: &CircleFit, path: &str, json: bool) -> Option<serde_json::Va
         f.center.x, f.center.y, f.center.z, sc[0], sc[1], sc[2]
     );
     println!("  normal   {:>12.8} {:>12.8} {:>12.8}", f.normal.x, f.normal.y, f.normal.z);
-    println!("  radius   {:.4} ± {:.4} mm", f.radius, f.radius_sd());
+    println!("  radius   {:.4} ± {:.4} mm (1σ)", f.radius, f.radius_sd());
     println!(
         "  rms {:.4} mm, max {:.4} mm, arc {:.1}°, {} rejected",
         f.residuals.rms,
@@ -310,7 +371,7 @@ fn report_cylinder(f: &CylinderFit, path: &str, json: bool) -> Option<serde_json
         "  direction  {:>12.8} {:>12.8} {:>12.8}  (1σ {:.4}°)",
         f.axis_direction.x, f.axis_direction.y, f.axis_direction.z, tilt_sd
     );
-    println!("  radius     {:.4} ± {:.4} mm", f.radius, f.radius_sd());
+    println!("  radius     {:.4} ± {:.4} mm (1σ)", f.radius, f.radius_sd());
     println!("  extent     {:.2} .. {:.2} mm along the axis", f.axial_extent[0], f.axial_extent[1]);
     println!(
         "  rms {:.4} mm, max {:.4} mm, arc {:.1}°, {} rejected, {} iterations",

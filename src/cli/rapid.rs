@@ -46,6 +46,9 @@ pub(crate) struct ExportArgs {
     /// Timestamp for the header (ISO 8601 UTC); default: now. For reproducible output.
     #[arg(long)]
     timestamp: Option<String>,
+    /// Print one JSON object (the file written, the tool, the diff, the session log).
+    #[arg(long)]
+    json: bool,
     #[command(flatten)]
     audit: super::session::AuditArgs,
 }
@@ -89,10 +92,25 @@ pub(crate) fn run_export(args: &ExportArgs, ctx: &Context) -> Result<Outcome, Fa
     }
     let path = log.finish().map_err(|e| Failure::Other(anyhow!(e)))?;
     eprintln!("audit log: {}", path.display());
-    outcome
+    let (outcome, written) = outcome?;
+    if args.json {
+        let v = json!({"file": written.file, "tool": args.tool, "in_place": args.in_place.is_some(),
+                       "value": written.value, "diff": written.diff, "audit_file": path.display().to_string()});
+        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+    } else {
+        println!("{}", written.file);
+    }
+    Ok(outcome)
 }
 
-fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<Outcome, Failure> {
+/// What an export wrote.
+struct Written {
+    file: String,
+    value: String,
+    diff: Vec<toolcal::service::apply::FieldChange>,
+}
+
+fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<(Outcome, Written), Failure> {
     let audit = |r: Result<(), toolcal::audit::AuditError>| r.map_err(|e| Failure::Other(anyhow!(e)));
     let src = args.result.display().to_string();
     let (text, report) = read_result(&args.result)?;
@@ -155,8 +173,9 @@ fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<Outcome, F
             eprintln!("  {}: {} → {}", d.field, d.before, d.after);
         }
         eprintln!("updated {} in {} (backup {})", args.tool, out.display(), backup.display());
-        println!("{}", out.display());
-        return Ok(Outcome::Success);
+        let written =
+            Written { file: out.display().to_string(), value: applied.after.to_string(), diff: applied.diff };
+        return Ok((Outcome::Success, written));
     }
     let module_name = args.module_name.clone().unwrap_or_else(|| {
         let mut n = format!("TC_{}", args.tool);
@@ -188,8 +207,10 @@ fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<Outcome, F
         if args.task_pers { "TASK PERS" } else { "PERS" },
         args.tool
     );
-    println!("{}", out.display());
-    Ok(Outcome::Success)
+    Ok((
+        Outcome::Success,
+        Written { file: out.display().to_string(), value: calibrated.to_string(), diff: Vec::new() },
+    ))
 }
 
 #[derive(Debug, Subcommand)]

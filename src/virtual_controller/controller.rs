@@ -368,6 +368,17 @@ impl Controller {
         self.symbols.iter().find(|s| s.name.eq_ignore_ascii_case(name)).map(|s| s.value.as_str())
     }
 
+    /// The tooldata it holds: `(module, name, declaration keywords, value)`,
+    /// for `virtual-controller --list-tools`.
+    #[must_use]
+    pub fn tools(&self) -> Vec<(String, String, &'static str, String)> {
+        self.symbols
+            .iter()
+            .filter(|s| s.type_name == "tooldata")
+            .map(|s| (s.module.clone(), s.name.clone(), s.kind.keywords(), s.value.clone()))
+            .collect()
+    }
+
     /// How many writes to the data symbol `name` were applied (any case).
     #[must_use]
     pub fn writes_of(&self, name: &str) -> u32 {

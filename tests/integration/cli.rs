@@ -671,3 +671,124 @@ fn virtual_controller_config_file() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Issue #12, items 1, 6 and 7: a failed GA and a σ the residuals
+/// contradict are refused with exit 8; human text for identify; `--json`
+/// on export, audit export, audit recover and virtual-controller, which
+/// also lists its tools; every export is recorded with its module, and the
+/// `result.json` that `audit export` writes is accepted by `export`.
+#[test]
+fn gates_output_and_audit_completeness() {
+    let dir = temp_dir("gates-output");
+    let barrel = fixture("virtual-cell/barrel_cylinder.csv");
+    let ga =
+        toolcal().args(["fit", "cylinder", &barrel, "--method", "ga", "--sigma", "0.1"]).output().unwrap();
+    assert_eq!(ga.status.code(), Some(8));
+    assert!(String::from_utf8_lossy(&ga.stderr).contains("at its search limit"));
+    let tight = toolcal().args(["fit", "cylinder", &barrel, "--sigma", "0.05"]).output().unwrap();
+    assert_eq!(tight.status.code(), Some(8));
+    assert!(String::from_utf8_lossy(&tight.stderr).contains("1.90× the declared σ 0.05"));
+    assert!(toolcal()
+        .args(["fit", "cylinder", &barrel, "--sigma", "0.1"])
+        .output()
+        .unwrap()
+        .status
+        .success());
+    let id = toolcal()
+        .args(["identify", &fixture("thesis/table_6_4.json"), "--method", "linear"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&id.stdout);
+    assert!(text.contains("linear:") && !text.contains('{'), "human text, not JSON: {text}");
+    // export --json, recorded with its module.
+    let result = calibrate_json(&dir, &[]);
+    let out = dir.join("T.mod");
+    let e = toolcal()
+        .env("TOOLCAL_AUDIT_DIR", &dir)
+        .args([
+            "export",
+            result.to_str().unwrap(),
+            "--tool",
+            "tRivetGun",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&e.stdout).unwrap();
+    assert_eq!(v["file"], out.to_str().unwrap());
+    let log = toolcal::audit::read_log(&std::fs::read(v["audit_file"].as_str().unwrap()).unwrap(), true);
+    let steps: Vec<String> =
+        log.json_on("/events").iter().map(|e| e["state"].as_str().unwrap().to_string()).collect();
+    assert!(steps.iter().any(|s| s == "exported"), "{steps:?}");
+    assert!(log.attachments.iter().any(|a| a.name == "T.mod"), "the module it wrote is attached");
+    // audit export --json writes a result.json that export accepts.
+    let calibrated = calibrate_into_log(&dir);
+    let exp_dir = dir.join("exported");
+    let x = toolcal()
+        .args(["audit", "export", &calibrated, "--dir", exp_dir.to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
+    assert!(x.status.success(), "{}", String::from_utf8_lossy(&x.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&x.stdout).unwrap();
+    assert!(v["written"].as_array().unwrap().iter().any(|f| f.as_str().unwrap().ends_with("result.json")));
+    let again = toolcal()
+        .env("TOOLCAL_AUDIT_DIR", &dir)
+        .args([
+            "export",
+            exp_dir.join("result.json").to_str().unwrap(),
+            "--tool",
+            "tRivetGun",
+            "--out",
+            dir.join("U.mod").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(again.status.success(), "{}", String::from_utf8_lossy(&again.stderr));
+    // audit recover --json.
+    let rec = toolcal()
+        .args(["audit", "recover", &calibrated, dir.join("rec.mcap").to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&rec.stdout).unwrap();
+    assert!(v["messages"].as_u64().unwrap() > 10, "{v}");
+    // The virtual controller lists its tools.
+    let tools = toolcal().args(["virtual-controller", "--list-tools", "--json"]).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&tools.stdout).unwrap();
+    assert!(
+        v.as_array().unwrap().iter().any(|t| t["name"] == "tRivetGun" && t["module"] == "TcToolData"),
+        "{v}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn calibrate_into_log(dir: &std::path::Path) -> String {
+    let out = toolcal()
+        .args(["calibrate", &fixture("virtual-cell"), "--json", "--audit-dir", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    v["audit_file"].as_str().unwrap().to_string()
+}
+
+/// A controller session's summary names the controller and what was read.
+#[test]
+fn a_controller_session_summary_names_the_controller() {
+    let dir = temp_dir("ctrl-summary");
+    let (vc, url) = spawn_vc(&[], &[]);
+    let out = toolcal()
+        .args(["calibrate", &fixture("virtual-cell"), "--controller", &url, "--tool", "tRivetGun", "--json"])
+        .args(["--audit-dir", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let s = toolcal().args(["audit", "summary", v["audit_file"].as_str().unwrap()]).output().unwrap();
+    let text = String::from_utf8_lossy(&s.stdout);
+    assert!(text.contains(&format!("controller: {url} (RWS 1.0, system IRB4400-toolcal")), "{text}");
+    assert!(text.contains("read flange pose"), "{text}");
+    drop(vc);
+    std::fs::remove_dir_all(&dir).ok();
+}
