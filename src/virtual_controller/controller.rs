@@ -112,6 +112,24 @@ pub enum Holder {
     Pendant,
 }
 
+/// One event-log message (rws.md §8): the texts appear only when the
+/// client asks with `?lang=`, as on a real controller.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct ElogEntry {
+    seq: u32,
+    /// 1 info, 2 warning, 3 error.
+    msgtype: u8,
+    code: i64,
+    tstamp: String,
+    title: String,
+    desc: String,
+    conseqs: String,
+    causes: String,
+    actions: String,
+    /// `arg1..argN`.
+    args: Vec<String>,
+}
+
 /// One data symbol of a task.
 #[derive(Debug, Clone, PartialEq, Eq)]
 struct Symbol {
@@ -219,8 +237,8 @@ pub struct Controller {
     events: Vec<Change>,
     /// The I/O system ([`super::io`]).
     signals: Vec<Signal>,
-    /// Event log domain 0: (sequence, msgtype 1/2/3, code, time, title, description).
-    elog: Vec<(u32, u8, i64, String, String, String)>,
+    /// Event log domain 0 (rws.md §8).
+    elog: Vec<ElogEntry>,
     symbols: Vec<Symbol>,
     /// Applied writes per symbol (upper-case name): lets a test prove a
     /// write was applied exactly once or not at all.
@@ -416,41 +434,80 @@ impl Controller {
         Some(new)
     }
 
+    /// Log an event; `args` fill `arg1..argN` and the `{n}` of the texts.
     fn log_event(&mut self, req: &Request, msgtype: u8, code: i64, title: &str, desc: &str) {
-        let seq = self.elog.last().map(|e| e.0 + 1).unwrap_or(1);
-        self.elog.push((seq, msgtype, code, req.now.clone(), title.into(), desc.into()));
+        let (conseqs, causes, actions) = match code {
+            10011 => ("The robot can be moved.", "", ""),
+            10052 => ("The program runs from the program pointer.", "", ""),
+            10053 => ("The program stops; the robot stands still.", "A stop request or the end of the program.", "Start the program again when ready."),
+            _ => ("The new value is used from the next instruction that reads it.", "A remote client (RWS) wrote the value.", "Check the value if the write was not expected."),
+        };
+        let seq = self.elog.last().map(|e| e.seq + 1).unwrap_or(1);
+        self.elog.push(ElogEntry {
+            seq,
+            msgtype,
+            code,
+            tstamp: req.now.clone(),
+            title: title.into(),
+            desc: desc.into(),
+            conseqs: conseqs.into(),
+            causes: causes.into(),
+            actions: actions.into(),
+            args: vec![desc.to_string()],
+        });
         if self.elog.len() > 1000 {
             self.elog.remove(0);
         }
     }
 
+    fn elog_fields(e: &ElogEntry, lang: bool) -> Vec<(&'static str, String)> {
+        const ARGS: [&str; 9] = ["arg1", "arg2", "arg3", "arg4", "arg5", "arg6", "arg7", "arg8", "arg9"];
+        let mut f = vec![
+            ("msgtype", e.msgtype.to_string()),
+            ("code", e.code.to_string()),
+            ("src-name", "RAPID".to_string()),
+            ("tstamp", e.tstamp.clone()),
+            ("argc", e.args.len().min(ARGS.len()).to_string()),
+        ];
+        for (k, a) in e.args.iter().take(ARGS.len()).enumerate() {
+            f.push((ARGS[k], a.clone()));
+        }
+        if lang {
+            f.extend([
+                ("title", e.title.clone()),
+                ("desc", e.desc.clone()),
+                ("conseqs", e.conseqs.clone()),
+                ("causes", e.causes.clone()),
+                ("actions", e.actions.clone()),
+            ]);
+        }
+        f
+    }
+
     fn elog_list(&self, req: &Request) -> Response {
         let limit = req.query("limit").and_then(|l| l.parse::<usize>().ok()).unwrap_or(50);
         let fifo = req.query("order") == Some("fifo");
-        let mut entries: Vec<_> = self.elog.iter().collect();
+        let lang = req.query("lang").is_some();
+        let mut entries: Vec<&ElogEntry> = self.elog.iter().collect();
         if !fifo {
             entries.reverse();
         }
-        let rows: Vec<(String, Vec<(&str, String)>)> = entries
-            .iter()
-            .take(limit)
-            .map(|(seq, t, code, ts, title, desc)| {
-                (
-                    format!("/rw/elog/0/{seq}"),
-                    vec![
-                        ("msgtype", t.to_string()),
-                        ("code", code.to_string()),
-                        ("src-name", "RAPID".to_string()),
-                        ("tstamp", ts.clone()),
-                        ("title", title.clone()),
-                        ("desc", desc.clone()),
-                    ],
-                )
-            })
-            .collect();
+        let rows: Vec<(String, Vec<(&str, String)>)> =
+            entries.iter().take(limit).map(|e| (format!("/rw/elog/0/{}", e.seq), Self::elog_fields(e, lang))).collect();
         let li: Vec<LiItem<'_>> =
             rows.iter().map(|(t, f)| ("elog-message-li", t.as_str(), f.clone())).collect();
         self.state(req, "elog", &li)
+    }
+
+    /// `GET /rw/elog/0/{seq}`: one message (`elog-message`).
+    fn elog_message(&self, req: &Request, seq: &str) -> Response {
+        match seq.parse::<u32>().ok().and_then(|n| self.elog.iter().find(|e| e.seq == n)) {
+            Some(e) => {
+                let title = format!("/rw/elog/0/{}", e.seq);
+                self.state(req, "elog", &[("elog-message", &title, Self::elog_fields(e, req.query("lang").is_some()))])
+            }
+            None => self.error(req, 404, code::FAIL, &format!("rws_elog.cpp[88] no message {seq}")),
+        }
     }
 
     /// Changes since the last call, for subscriptions.
@@ -626,6 +683,7 @@ impl Controller {
             (Method::Delete, ["fileservice", rest @ ..], None) => self.delete_file(req, rest),
             (Method::Post, ["users", "rmmp"], None) => self.rmmp_request(req),
             (Method::Get, ["rw", "elog", "0"], None) => self.elog_list(req),
+            (Method::Get, ["rw", "elog", "0", seq], None) => self.elog_message(req, seq),
             (Method::Post, ["rw", "rapid", "tasks", "T_ROB1", "motion", "calib"], _) => self.calib_tcp(req),
             (Method::Get, ["users", "rmmp", "poll"], None) => self.rmmp_poll(req),
             (m, ["rw", "rapid", "symbol", "data", "RAPID", rest @ ..], a) => {
@@ -1874,6 +1932,34 @@ mod tests {
             rws2: false,
         })
     }
+
+    #[test]
+    fn event_log_texts_appear_with_lang_and_one_message_is_served() {
+        let mut c = Controller::new("IRB4400", &DEFAULT_TEST_MODULE).unwrap();
+        let set = Request {
+            method: Method::Post,
+            path: "/rw/rapid/symbol/data/RAPID/T_ROB1/M/n".into(),
+            query: vec![("action".into(), "set".into())],
+            form: vec![("value".into(), "3".into())],
+            body: vec![],
+            now: "2026-12-12 T 12:00:00".into(),
+            session: 1,
+            rws2: false,
+        };
+        assert_eq!(c.handle(&set).status, 204);
+        let plain = get(&mut c, "/rw/elog/0", &[], 1).body;
+        assert!(plain.contains("class=\"argc\">1<") && plain.contains("class=\"arg1\">M/n set by a remote client<"));
+        assert!(!plain.contains("class=\"title\""), "no texts without ?lang: {plain}");
+        let en = get(&mut c, "/rw/elog/0", &[("lang", "en")], 1).body;
+        for f in ["title", "desc", "conseqs", "causes", "actions"] {
+            assert!(en.contains(&format!("class=\"{f}\"")), "{f} in {en}");
+        }
+        let one = get(&mut c, "/rw/elog/0/1", &[("lang", "en")], 1);
+        assert!(one.status == 200 && one.body.contains("elog-message") && one.body.contains("Data changed"));
+        assert_eq!(get(&mut c, "/rw/elog/0/99", &[], 1).status, 404);
+    }
+
+    const DEFAULT_TEST_MODULE: [&str; 1] = ["MODULE M\n  PERS num n:=1;\nENDMODULE\n"];
 
     #[test]
     fn robtarget_of_tool0_is_appendix_d() {
