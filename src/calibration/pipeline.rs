@@ -350,7 +350,8 @@ pub struct FitSummary {
     pub arc_deg: f64,
     /// Indices (in the file's point order) of the points rejected as stray.
     pub rejected: Vec<usize>,
-    /// Their residuals from the robust fit, mm.
+    /// Their residuals from the robust fit, mm (for a gross outlier, its
+    /// distance from the set's coordinate-wise median point).
     #[serde(default)]
     pub rejected_residuals_mm: Vec<f64>,
     /// The χ² test of the residuals against the declared σ (`quality`).
@@ -483,17 +484,21 @@ impl<F> Gated<F> {
 /// reject a clean point). Too many of them refuse the set.
 fn stray(
     set: &str,
+    gross: &[(usize, f64)],
+    rest: &[usize],
     rejected: &[crate::geometry::Rejection],
     n: usize,
     settings: &CalibrationSettings,
 ) -> Result<(Vec<(usize, f64)>, f64), CalibrationError> {
     let Some(c) = settings.robust.rejection_threshold() else { return Ok((Vec::new(), 0.0)) };
     let floor = c * settings.sigma_mm;
-    let out: Vec<(usize, f64)> = rejected
+    let mut out: Vec<(usize, f64)> = rejected
         .iter()
         .filter(|r| r.residual_mm.abs() > floor.max(r.threshold_mm))
-        .map(|r| (r.index, r.residual_mm))
+        .map(|r| (rest[r.index], r.residual_mm))
         .collect();
+    out.extend_from_slice(gross);
+    out.sort_by_key(|(i, _)| *i);
     let threshold = rejected.first().map_or(floor, |r| floor.max(r.threshold_mm));
     if out.len() as f64 > quality::MAX_REJECTED_FRACTION * n as f64 {
         return Err(CalibrationError::Quality {
@@ -509,9 +514,35 @@ fn stray(
     Ok((out, threshold))
 }
 
-/// Before fitting: a flange or barrel whose points all lie within 1 mm of
-/// their centroid is not in millimetres (the fits would otherwise refuse it
-/// as a short arc or blame the geometry).
+/// Points so far from the set that they would drag the robust fit's start
+/// away (a stray point a metre off, a typo in a coordinate): farther from
+/// the coordinate-wise median than 4× the median distance to it. A rim or
+/// a barrel has no point beyond 2× (a circle: every point at R; a barrel of
+/// length L: at most √(r² + L²/4)). Returns `(index, distance mm)` of those
+/// and the indices of the rest.
+fn gross_outliers(points: &[Point3]) -> (Vec<(usize, f64)>, Vec<usize>) {
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(0.0)
+    };
+    let m = Point3::new(
+        median(points.iter().map(|p| p.x).collect()),
+        median(points.iter().map(|p| p.y).collect()),
+        median(points.iter().map(|p| p.z).collect()),
+    );
+    let d: Vec<f64> = points.iter().map(|p| (p - m).norm()).collect();
+    let limit = 4.0 * median(d.clone());
+    let (mut gross, mut rest) = (Vec::new(), Vec::new());
+    for (i, di) in d.iter().enumerate() {
+        if *di > limit && limit > 0.0 {
+            gross.push((i, *di));
+        } else {
+            rest.push(i);
+        }
+    }
+    (gross, rest)
+}
+
 fn check_extent(set: &str, points: &[Point3]) -> Result<(), CalibrationError> {
     if points.is_empty() {
         return Ok(());
@@ -583,8 +614,10 @@ fn gated_circle(
             fit: FitOptions { robust: RobustLossOption(settings.robust), noise },
             ..Default::default()
         };
-        let det = fit_circle_3d(points, &opts).map_err(fit_err)?;
-        stray(set, &det.rejected, points.len(), settings)?
+        let (gross, rest) = gross_outliers(points);
+        let sub: Vec<Point3> = rest.iter().map(|i| points[*i]).collect();
+        let det = fit_circle_3d(&sub, &opts).map_err(fit_err)?;
+        stray(set, &gross, &rest, &det.rejected, points.len(), settings)?
     };
     let kept: Vec<Point3> = points
         .iter()
@@ -628,8 +661,10 @@ fn gated_cylinder(
             fit: FitOptions { robust: RobustLossOption(settings.robust), noise },
             ..Default::default()
         };
-        let det = fit_cylinder(points, &opts).map_err(fit_err)?;
-        stray(set, &det.rejected, points.len(), settings)?
+        let (gross, rest) = gross_outliers(points);
+        let sub: Vec<Point3> = rest.iter().map(|i| points[*i]).collect();
+        let det = fit_cylinder(&sub, &opts).map_err(fit_err)?;
+        stray(set, &gross, &rest, &det.rejected, points.len(), settings)?
     };
     let kept: Vec<Point3> = points
         .iter()

@@ -608,7 +608,9 @@ mod tests {
             let f = fit_cylinder(&pts, &CylinderOptions::default()).unwrap();
             assert!(crate::math::line_angle(&f.axis_direction, &truth.axis_direction) < 1e-10, "{dir:?}");
             assert!((f.radius - 17.44).abs() < 1e-9);
-            assert!(truth.distance(&f.axis_point).abs() - 17.44 < 1e-8);
+            // On the true axis: the distance from the surface is −r exactly
+            // (the old `|d| − r < ε` passed for any point inside the barrel).
+            assert!((truth.distance(&f.axis_point) + 17.44).abs() < 1e-8, "{dir:?}");
             assert!(f.residuals.max_abs < 1e-8);
         }
     }

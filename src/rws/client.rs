@@ -470,8 +470,22 @@ impl RwsClient {
                     });
                 }
                 Ok(a) if a.status == 401 => {
+                    let nonce =
+                        || async { self.challenge.lock().await.as_ref().map(|(c, _)| c.nonce.clone()) };
+                    let used = nonce().await;
                     let auth = self.authorization(method, &uri).await;
-                    let a = self.send_once(method, &uri, form, auth).await.map_err(transport)?;
+                    let mut a = self.send_once(method, &uri, form, auth).await.map_err(transport)?;
+                    // A 401 with a *new* nonce (or stale=TRUE) after our
+                    // answer means the controller restarted or expired the
+                    // nonce between the two requests: answer once more
+                    // before calling the credentials refused.
+                    let renewed = a.status == 401
+                        && (nonce().await != used
+                            || self.challenge.lock().await.as_ref().is_some_and(|(c, _)| c.stale));
+                    if renewed {
+                        let auth = self.authorization(method, &uri).await;
+                        a = self.send_once(method, &uri, form, auth).await.map_err(transport)?;
+                    }
                     if a.status == 401 {
                         return Err(RwsError::Auth {
                             path: path.to_string(),
@@ -806,7 +820,14 @@ impl RwsClient {
         F: FnOnce() -> Fut,
         Fut: std::future::Future<Output = Result<T, RwsError>>,
     {
-        self.post(&self.dialect.mastership_action(domain, "request"), "").await?;
+        if let Err(e) = self.post(&self.dialect.mastership_action(domain, "request"), "").await {
+            // A lost or unreadable answer may hide a granted request: release
+            // it, so that mastership is never left held by a failed call.
+            if matches!(e, RwsError::Transport { .. } | RwsError::Wire { .. }) {
+                let _ = self.post(&self.dialect.mastership_action(domain, "release"), "").await;
+            }
+            return Err(e);
+        }
         let result = f().await;
         let released = self.post(&self.dialect.mastership_action(domain, "release"), "").await;
         match (result, released) {

@@ -439,8 +439,16 @@ impl Controller {
         let (conseqs, causes, actions) = match code {
             10011 => ("The robot can be moved.", "", ""),
             10052 => ("The program runs from the program pointer.", "", ""),
-            10053 => ("The program stops; the robot stands still.", "A stop request or the end of the program.", "Start the program again when ready."),
-            _ => ("The new value is used from the next instruction that reads it.", "A remote client (RWS) wrote the value.", "Check the value if the write was not expected."),
+            10053 => (
+                "The program stops; the robot stands still.",
+                "A stop request or the end of the program.",
+                "Start the program again when ready.",
+            ),
+            _ => (
+                "The new value is used from the next instruction that reads it.",
+                "A remote client (RWS) wrote the value.",
+                "Check the value if the write was not expected.",
+            ),
         };
         let seq = self.elog.last().map(|e| e.seq + 1).unwrap_or(1);
         self.elog.push(ElogEntry {
@@ -492,8 +500,11 @@ impl Controller {
         if !fifo {
             entries.reverse();
         }
-        let rows: Vec<(String, Vec<(&str, String)>)> =
-            entries.iter().take(limit).map(|e| (format!("/rw/elog/0/{}", e.seq), Self::elog_fields(e, lang))).collect();
+        let rows: Vec<(String, Vec<(&str, String)>)> = entries
+            .iter()
+            .take(limit)
+            .map(|e| (format!("/rw/elog/0/{}", e.seq), Self::elog_fields(e, lang)))
+            .collect();
         let li: Vec<LiItem<'_>> =
             rows.iter().map(|(t, f)| ("elog-message-li", t.as_str(), f.clone())).collect();
         self.state(req, "elog", &li)
@@ -504,7 +515,11 @@ impl Controller {
         match seq.parse::<u32>().ok().and_then(|n| self.elog.iter().find(|e| e.seq == n)) {
             Some(e) => {
                 let title = format!("/rw/elog/0/{}", e.seq);
-                self.state(req, "elog", &[("elog-message", &title, Self::elog_fields(e, req.query("lang").is_some()))])
+                self.state(
+                    req,
+                    "elog",
+                    &[("elog-message", &title, Self::elog_fields(e, req.query("lang").is_some()))],
+                )
             }
             None => self.error(req, 404, code::FAIL, &format!("rws_elog.cpp[88] no message {seq}")),
         }
@@ -1948,7 +1963,10 @@ mod tests {
         };
         assert_eq!(c.handle(&set).status, 204);
         let plain = get(&mut c, "/rw/elog/0", &[], 1).body;
-        assert!(plain.contains("class=\"argc\">1<") && plain.contains("class=\"arg1\">M/n set by a remote client<"));
+        assert!(
+            plain.contains("class=\"argc\">1<")
+                && plain.contains("class=\"arg1\">M/n set by a remote client<")
+        );
         assert!(!plain.contains("class=\"title\""), "no texts without ?lang: {plain}");
         let en = get(&mut c, "/rw/elog/0", &[("lang", "en")], 1).body;
         for f in ["title", "desc", "conseqs", "causes", "actions"] {

@@ -166,6 +166,70 @@ fn replay_reproduces_the_result() {
     assert_eq!(v.status.code(), Some(4));
     let s = String::from_utf8_lossy(&v.stdout);
     assert!(s.contains("CRC") || s.contains("crc") || s.contains("digest"), "{s}");
+    // A careful forger rewrites the file with valid CRCs: verify still
+    // sees the attachment digest, and replay re-runs on the altered input
+    // and reports the different result.
+    let log = toolcal::audit::read_log(&std::fs::read(&file).unwrap(), true);
+    let forged = dir.join("forged.mcap");
+    {
+        let mut w = mcap::WriteOptions::new()
+            .create(std::io::BufWriter::new(std::fs::File::create(&forged).unwrap()))
+            .unwrap();
+        let mut schema_ids = std::collections::BTreeMap::new();
+        for (id, sc) in &log.schemas {
+            schema_ids.insert(*id, w.add_schema(&sc.name, &sc.encoding, &sc.data).unwrap());
+        }
+        let mut channel_ids = std::collections::BTreeMap::new();
+        for (id, c) in &log.channels {
+            let ch = w
+                .add_channel(schema_ids[&c.schema_id], &c.topic, &c.message_encoding, &Default::default())
+                .unwrap();
+            channel_ids.insert(*id, ch);
+        }
+        for m in &log.messages {
+            let h = mcap::records::MessageHeader {
+                channel_id: channel_ids[&m.channel_id],
+                sequence: m.sequence,
+                log_time: m.log_time,
+                publish_time: m.log_time,
+            };
+            w.write_to_known_channel(&h, &m.data).unwrap();
+        }
+        for (name, md) in &log.metadata {
+            w.write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: md.clone() }).unwrap();
+        }
+        for a in &log.attachments {
+            let mut data = a.data.clone();
+            if a.name == "barrel_cylinder.csv" {
+                let at = data.windows(needle.len()).position(|x| x == needle).unwrap();
+                data[at + 1] = b'2';
+            }
+            w.attach(&mcap::Attachment {
+                log_time: a.log_time,
+                create_time: a.log_time,
+                name: a.name.clone(),
+                media_type: a.media_type.clone(),
+                data: data.into(),
+            })
+            .unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let v = toolcal().args(["audit", "verify", forged.to_str().unwrap()]).output().unwrap();
+    assert_eq!(v.status.code(), Some(4));
+    assert!(
+        String::from_utf8_lossy(&v.stdout).contains("barrel_cylinder.csv: digest"),
+        "{}",
+        String::from_utf8_lossy(&v.stdout)
+    );
+    let r = toolcal().args(["audit", "replay", forged.to_str().unwrap(), "--json"]).output().unwrap();
+    assert_eq!(r.status.code(), Some(1), "{}", String::from_utf8_lossy(&r.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(j["identical"], false);
+    assert!(
+        j["differences"].as_array().unwrap().iter().any(|d| d.as_str().unwrap().starts_with("tool_error")),
+        "{j}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -36,6 +36,14 @@ impl Check {
         eprintln!("{line}");
         for (q, rms, bound) in &self.ratios {
             assert!(rms / bound <= 1.10, "{}: {q} RMS {rms:.5} exceeds 1.10 × CRLB {bound:.5}", self.name);
+            // From below too: an (almost) unbiased estimator cannot beat the
+            // bound, so an RMS well under it means the bound is wrong. With
+            // ≥ 1000 trials the RMS is known to ±2.2%, so 0.9 is ~5σ away.
+            assert!(
+                rms / bound >= 0.90,
+                "{}: {q} RMS {rms:.5} is below 0.90 × CRLB {bound:.5}: is the bound right?",
+                self.name
+            );
         }
         assert!(
             self.bias.abs() < 0.3 * self.radius_bound,

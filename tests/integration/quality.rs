@@ -181,3 +181,17 @@ fn the_reported_uncertainty_is_never_below_what_the_data_allow() {
     let t = c.barrel_fit.residual_test.unwrap();
     assert!(t.covariance_scale >= 1.0);
 }
+
+#[test]
+fn a_point_a_metre_off_is_rejected_not_a_reason_to_fail() {
+    // A typo in one coordinate (−1910 → −2910): before the guard the robust
+    // fit started from an axis dragged by it and did not converge.
+    let scene = Scene::thesis_like();
+    let mut m = scene.measure(&mut rng(10));
+    m.barrel_cylinder[100].z -= 1000.0;
+    m.flange_circle[7].y += 1000.0;
+    let c = calibrate(&set(&m), &nominal(), &CalibrationSettings::default()).unwrap();
+    assert_eq!(c.barrel_fit.rejected, vec![100]);
+    assert_eq!(c.flange_fit.rejected, vec![7]);
+    assert!(c.barrel_fit.rejected_residuals_mm[0] > 900.0);
+}

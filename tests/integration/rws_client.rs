@@ -952,7 +952,9 @@ async fn every_call_under_every_refusal() {
             text.contains(path) || text.contains(&path.replace('/', "")) || text.contains("mastership"),
             "{path}: {text}"
         );
-        assert!(!steady.mastership("rapid").await.unwrap().held_by_me);
+        // The client whose call timed out must not be left holding
+        // mastership (a request whose answer was lost is released).
+        assert!(!quick.mastership("rapid").await.unwrap().held_by_me, "{path}: mastership left held");
         // A timed-out write may have been applied: nothing here reported it as done.
         h.with_controller(|vc| {
             vc.mastership.clear();
