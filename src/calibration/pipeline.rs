@@ -595,61 +595,84 @@ fn gate(set: &str, t: quality::ResidualTest, rms: f64, sigma: f64) -> Result<(),
     })
 }
 
-/// The flange circle: stray points found by the robust loss, then least
-/// squares on the rest with the declared σ, the χ² gate and the honest
-/// covariance scale (`quality`).
-fn gated_circle(
-    points: &[Point3],
-    settings: &CalibrationSettings,
-) -> Result<(Gated<CircleFit>, quality::ResidualTest), CalibrationError> {
-    let set = "flange_circle";
-    check_extent(set, points)?;
-    let fit_err = |source| CalibrationError::Fit { set: set.into(), source };
-    let sigma = settings.sigma_mm;
-    let noise = crate::geometry::NoiseModel::Sensor { sigma_mm: sigma };
-    let (rejected, threshold_mm) = if matches!(settings.robust, RobustLoss::None) {
-        (Vec::new(), 0.0)
-    } else {
-        let opts = CircleOptions {
-            fit: FitOptions { robust: RobustLossOption(settings.robust), noise },
-            ..Default::default()
-        };
-        let (gross, rest) = gross_outliers(points);
-        let sub: Vec<Point3> = rest.iter().map(|i| points[*i]).collect();
-        let det = fit_circle_3d(&sub, &opts).map_err(fit_err)?;
-        stray(set, &gross, &rest, &det.rejected, points.len(), settings)?
-    };
-    let kept: Vec<Point3> = points
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| !rejected.iter().any(|(r, _)| r == i))
-        .map(|(_, p)| *p)
-        .collect();
-    let opts = CircleOptions {
-        fit: FitOptions { robust: RobustLossOption(RobustLoss::None), noise },
-        ..Default::default()
-    };
-    let mut fit = fit_circle_3d(&kept, &opts).map_err(fit_err)?;
-    check_units(set, &fit.warnings)?;
-    // The residual is the distance from the circle: two components per point.
-    let t = quality::residual_test(fit.residuals.rms, kept.len(), 2, 6, sigma);
-    gate(set, t, fit.residuals.rms, sigma)?;
-    let k = t.covariance_scale;
-    let c = &mut fit.covariance;
-    c.matrix = c.matrix.map(|r| r.map(|x| x * k));
-    c.center = c.center.map(|r| r.map(|x| x * k));
-    c.normal = c.normal.map(|r| r.map(|x| x * k));
-    c.radius *= k;
-    fit.warnings.retain(|w| !matches!(w, FitWarning::ResidualAboveSensor { .. }));
-    Ok((Gated { fit, rejected, threshold_mm }, t))
+/// What the gate needs of a round fit: the flange circle or the barrel
+/// cylinder.
+trait RoundFit: Sized {
+    /// The point set's name.
+    const SET: &'static str;
+    /// Normal components of one point's residual (the distance from a circle
+    /// has two, from a cylinder's surface one) and fitted parameters: the
+    /// χ² degrees of freedom are `ROWS·N − PARAMS`.
+    const ROWS: usize;
+    /// Fitted parameters.
+    const PARAMS: usize;
+    fn fit(points: &[Point3], fit: FitOptions) -> Result<Self, FitError>;
+    fn rejected(&self) -> &[crate::geometry::Rejection];
+    fn rms(&self) -> f64;
+    fn warnings_mut(&mut self) -> &mut Vec<FitWarning>;
+    /// Multiply every covariance by `k`.
+    fn scale_covariance(&mut self, k: f64);
 }
 
-/// The barrel cylinder, gated as [`gated_circle`].
-fn gated_cylinder(
+impl RoundFit for CircleFit {
+    const SET: &'static str = "flange_circle";
+    const ROWS: usize = 2;
+    const PARAMS: usize = 6;
+    fn fit(points: &[Point3], fit: FitOptions) -> Result<Self, FitError> {
+        fit_circle_3d(points, &CircleOptions { fit, ..Default::default() })
+    }
+    fn rejected(&self) -> &[crate::geometry::Rejection] {
+        &self.rejected
+    }
+    fn rms(&self) -> f64 {
+        self.residuals.rms
+    }
+    fn warnings_mut(&mut self) -> &mut Vec<FitWarning> {
+        &mut self.warnings
+    }
+    fn scale_covariance(&mut self, k: f64) {
+        let c = &mut self.covariance;
+        c.matrix = c.matrix.map(|r| r.map(|x| x * k));
+        c.center = c.center.map(|r| r.map(|x| x * k));
+        c.normal = c.normal.map(|r| r.map(|x| x * k));
+        c.radius *= k;
+    }
+}
+
+impl RoundFit for CylinderFit {
+    const SET: &'static str = "barrel_cylinder";
+    const ROWS: usize = 1;
+    const PARAMS: usize = 5;
+    fn fit(points: &[Point3], fit: FitOptions) -> Result<Self, FitError> {
+        fit_cylinder(points, &CylinderOptions { fit, ..Default::default() })
+    }
+    fn rejected(&self) -> &[crate::geometry::Rejection] {
+        &self.rejected
+    }
+    fn rms(&self) -> f64 {
+        self.residuals.rms
+    }
+    fn warnings_mut(&mut self) -> &mut Vec<FitWarning> {
+        &mut self.warnings
+    }
+    fn scale_covariance(&mut self, k: f64) {
+        let c = &mut self.covariance;
+        c.matrix = c.matrix.map(|r| r.map(|x| x * k));
+        c.axis_direction = c.axis_direction.map(|r| r.map(|x| x * k));
+        c.axis_point = c.axis_point.map(|r| r.map(|x| x * k));
+        c.radius *= k;
+    }
+}
+
+/// One round feature through the gates (`quality`): the units check, the
+/// gross-outlier guard and the robust stage that find stray points, least
+/// squares on the rest with the declared σ, the χ² gate and the honest
+/// covariance scale.
+fn gated<F: RoundFit>(
     points: &[Point3],
     settings: &CalibrationSettings,
-) -> Result<(Gated<CylinderFit>, quality::ResidualTest), CalibrationError> {
-    let set = "barrel_cylinder";
+) -> Result<(Gated<F>, quality::ResidualTest), CalibrationError> {
+    let set = F::SET;
     check_extent(set, points)?;
     let fit_err = |source| CalibrationError::Fit { set: set.into(), source };
     let sigma = settings.sigma_mm;
@@ -657,14 +680,11 @@ fn gated_cylinder(
     let (rejected, threshold_mm) = if matches!(settings.robust, RobustLoss::None) {
         (Vec::new(), 0.0)
     } else {
-        let opts = CylinderOptions {
-            fit: FitOptions { robust: RobustLossOption(settings.robust), noise },
-            ..Default::default()
-        };
         let (gross, rest) = gross_outliers(points);
         let sub: Vec<Point3> = rest.iter().map(|i| points[*i]).collect();
-        let det = fit_cylinder(&sub, &opts).map_err(fit_err)?;
-        stray(set, &gross, &rest, &det.rejected, points.len(), settings)?
+        let det =
+            F::fit(&sub, FitOptions { robust: RobustLossOption(settings.robust), noise }).map_err(fit_err)?;
+        stray(set, &gross, &rest, det.rejected(), points.len(), settings)?
     };
     let kept: Vec<Point3> = points
         .iter()
@@ -672,22 +692,14 @@ fn gated_cylinder(
         .filter(|(i, _)| !rejected.iter().any(|(r, _)| r == i))
         .map(|(_, p)| *p)
         .collect();
-    let opts = CylinderOptions {
-        fit: FitOptions { robust: RobustLossOption(RobustLoss::None), noise },
-        ..Default::default()
-    };
-    let mut fit = fit_cylinder(&kept, &opts).map_err(fit_err)?;
-    check_units(set, &fit.warnings)?;
-    // The residual is the distance from the surface: one component per point.
-    let t = quality::residual_test(fit.residuals.rms, kept.len(), 1, 5, sigma);
-    gate(set, t, fit.residuals.rms, sigma)?;
-    let k = t.covariance_scale;
-    let c = &mut fit.covariance;
-    c.matrix = c.matrix.map(|r| r.map(|x| x * k));
-    c.axis_direction = c.axis_direction.map(|r| r.map(|x| x * k));
-    c.axis_point = c.axis_point.map(|r| r.map(|x| x * k));
-    c.radius *= k;
-    fit.warnings.retain(|w| !matches!(w, FitWarning::ResidualAboveSensor { .. }));
+    let mut fit =
+        F::fit(&kept, FitOptions { robust: RobustLossOption(RobustLoss::None), noise }).map_err(fit_err)?;
+    check_units(set, fit.warnings_mut())?;
+    let t = quality::residual_test(fit.rms(), kept.len(), F::ROWS, F::PARAMS, sigma);
+    gate(set, t, fit.rms(), sigma)?;
+    fit.scale_covariance(t.covariance_scale);
+    // The χ² gate replaces the fits' own "rms above the sensor σ" remark.
+    fit.warnings_mut().retain(|w| !matches!(w, FitWarning::ResidualAboveSensor { .. }));
     Ok((Gated { fit, rejected, threshold_mm }, t))
 }
 
@@ -771,8 +783,8 @@ pub fn calibrate(
             ));
         }
     }
-    let (circle_g, circle_test) = gated_circle(m.flange_circle, settings)?;
-    let (cyl_g, cyl_test) = gated_cylinder(m.barrel_cylinder, settings)?;
+    let (circle_g, circle_test) = gated::<CircleFit>(m.flange_circle, settings)?;
+    let (cyl_g, cyl_test) = gated::<CylinderFit>(m.barrel_cylinder, settings)?;
     let (circle, cyl) = (circle_g.fit.clone(), cyl_g.fit.clone());
     let align = group("flange_x_point", m.flange_x_points, settings)?;
     let tip = m.tool_tip.map(|t| group("tool_tip", t, settings)).transpose()?;
