@@ -14,6 +14,7 @@
 
 pub mod client;
 pub mod digest;
+pub mod error;
 pub mod tls;
 pub mod watch;
 pub mod wire;

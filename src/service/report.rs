@@ -423,3 +423,47 @@ impl Report {
         self.timings_ms.push((step.to_string(), ms));
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng as _;
+
+    fn report() -> Report {
+        let scene = crate::cell::Scene::thesis_like();
+        let m = scene.measure(&mut rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(3));
+        let set = crate::calibration::MeasurementSet {
+            flange_circle: &m.flange_circle,
+            flange_x_points: &m.flange_x_points,
+            barrel_cylinder: &m.barrel_cylinder,
+            tool_tip: Some(&m.tool_tip),
+            tool_roll: None,
+        };
+        let nominal =
+            ToolData::parse("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap();
+        let settings = crate::calibration::CalibrationSettings::default();
+        let c = crate::calibration::calibrate(&set, &nominal, &settings).unwrap();
+        Report::new(&c, Some("tRivetGun".into()), "mem", "sha256:x", None, settings.bounds, BTreeMap::new())
+    }
+
+    #[test]
+    fn a_report_reads_back_and_anything_else_is_refused_by_cause() {
+        let r = report();
+        let text = serde_json::to_string(&r).unwrap();
+        let back = Report::parse(&text, "r.json").unwrap();
+        assert_eq!(back.tooldata, r.tooldata);
+        assert_eq!(back.tool_name.as_deref(), Some("tRivetGun"));
+        assert_eq!(back.fits.barrel_cylinder.residual_test, r.fits.barrel_cylinder.residual_test);
+        let err = |t: &str| Report::parse(t, "r.json").unwrap_err().to_string();
+        assert!(err(&text[..text.len() / 2]).contains("not complete JSON"));
+        assert!(err("{\"tooldata\": \"[TRUE]\"}").contains("no \"format\""));
+        assert!(err(&text.replace(REPORT_FORMAT, "toolcal.report/9")).contains("\"toolcal.report/9\" report"));
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let mut missing = v.clone();
+        missing.as_object_mut().unwrap().remove("tool_error");
+        assert!(err(&missing.to_string()).contains("tool_error"));
+        let mut bad = v;
+        bad["tooldata"] = serde_json::json!("[TRUE,[[0,0],[1,0,0,0]],[5,[0,0,1],[1,0,0,0],0,0,0]]");
+        assert!(err(&bad.to_string()).contains("tooldata"));
+    }
+}

@@ -182,3 +182,45 @@ proptest! {
         }
     }
 }
+
+/// The circle-bias claim (docs/FITTING.md: Hyper has zero essential bias)
+/// tested where the bias is visible: R = 1, σ = 0.05, N = 1000 on a full
+/// circle (fitting.md §1, after Al-Sharadqah & Chernov 2009). In units of
+/// σ²/R the second-order radius bias is Kåsa +1, Pratt +2, Taubin +1,
+/// Hyper 0; 3000 trials measure it to about ±0.012. Each method is checked
+/// from both sides, so a Hyper that picked up Taubin's or Pratt's bias — or
+/// a test too weak to see any bias — fails.
+#[test]
+fn hyper_has_no_essential_bias_where_the_others_do() {
+    use rand::Rng as _;
+    use rand_distr::{Distribution, StandardNormal};
+    use toolcal::geometry::circle::fit_circle_2d;
+    use toolcal::math::Point2;
+    let (r, sigma, n, trials) = (1.0, 0.05, 1000, 3000);
+    let unit = sigma * sigma / r;
+    let methods = [
+        (CircleMethod::Kasa, 1.0),
+        (CircleMethod::Pratt, 2.0),
+        (CircleMethod::Taubin, 1.0),
+        (CircleMethod::Hyper, 0.0),
+    ];
+    let mut g = rng(4242);
+    let mut sums = [0.0; 4];
+    for _ in 0..trials {
+        let pts: Vec<Point2> = (0..n)
+            .map(|_| {
+                let t: f64 = g.gen_range(0.0..std::f64::consts::TAU);
+                let (ex, ey): (f64, f64) = (StandardNormal.sample(&mut g), StandardNormal.sample(&mut g));
+                Point2::new(3.0 + r * t.cos() + sigma * ex, -2.0 + r * t.sin() + sigma * ey)
+            })
+            .collect();
+        for (k, (m, _)) in methods.iter().enumerate() {
+            sums[k] += fit_circle_2d(&pts, *m).unwrap().radius - r;
+        }
+    }
+    for (k, (m, theory)) in methods.iter().enumerate() {
+        let bias = sums[k] / trials as f64 / unit;
+        eprintln!("{m:?}: radius bias {bias:+.3} σ²/R (theory {theory:+})");
+        assert!((bias - theory).abs() < 0.1, "{m:?}: bias {bias:+.3} σ²/R, theory {theory:+}");
+    }
+}
