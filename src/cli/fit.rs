@@ -160,7 +160,6 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                         intermediate_frame(pts, &rotation_from_axes(&x, &z.cross(&x), &z))
                     });
                     let opts = ThesisGaOptions { ga, intermediate, ..Default::default() };
-                    let bounds = opts.bounds;
                     let progress = std::io::stderr().is_terminal() && !args.json;
                     let total = args.generations;
                     let r = fit_cylinder_thesis_ga(pts, &opts, |g| {
@@ -183,23 +182,12 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                         "thesis parameters (GA frame): x {:.6} mm, y {:.6} mm, r {:.6} mm, θ {:.6}°, φ {:.6}°, fitness {:.6e}",
                         r.params.x_mm, r.params.y_mm, r.params.radius_mm, r.params.theta_deg, r.params.phi_deg, r.fitness
                     );
-                    // A GA that ends on the edge of its search box did not
-                    // find the minimum; it found the box (θ and φ wrap, so
-                    // only x, y and r are checked).
-                    let p = [r.params.x_mm, r.params.y_mm, r.params.radius_mm];
-                    let names = ["x", "y", "radius"];
-                    for k in 0..3 {
-                        let (lo, hi) = bounds[k];
-                        let edge = 0.005 * (hi - lo);
-                        if p[k] - lo < edge || hi - p[k] < edge {
-                            return Err(Failure::Quality(anyhow!(
-                                "{path}: the GA's {} = {:.3} mm is at its search limit [{lo}, {hi}] mm: the search failed \
-                                 (rms {:.3} mm); use --method lm",
-                                names[k],
-                                p[k],
-                                r.fit.residuals.rms
-                            )));
-                        }
+                    if let Some((name, v, lo, hi)) = r.at_search_limit(&opts) {
+                        return Err(Failure::Quality(anyhow!(
+                            "{path}: the GA's {name} = {v:.3} mm is at its search limit [{lo}, {hi}] mm: the search \
+                             failed (rms {:.3} mm); use --method lm",
+                            r.fit.residuals.rms
+                        )));
                     }
                     let mut fit = r.fit;
                     // Honour --sigma: the covariance uses the larger of the

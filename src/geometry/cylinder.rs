@@ -521,6 +521,23 @@ pub struct ThesisGaFit {
     pub fit: CylinderFit,
 }
 
+impl ThesisGaFit {
+    /// The parameter the GA ended on the edge of its search box, if any —
+    /// `(name, value, low, high)`: it did not find the minimum, it found the
+    /// box (the thesis' remark of §6.2, GA failing beyond about 50 mm of
+    /// offset). θ and φ wrap, so only x, y and r are checked; "on the edge"
+    /// is within 0.5% of the range.
+    #[must_use]
+    pub fn at_search_limit(&self, opts: &ThesisGaOptions) -> Option<(&'static str, Real, Real, Real)> {
+        let p = [self.params.x_mm, self.params.y_mm, self.params.radius_mm];
+        ["x", "y", "radius"].into_iter().enumerate().find_map(|(k, name)| {
+            let (lo, hi) = opts.bounds[k];
+            let edge = 0.005 * (hi - lo);
+            (p[k] - lo < edge || hi - p[k] < edge).then_some((name, p[k], lo, hi))
+        })
+    }
+}
+
 /// Reproduce the thesis' GA cylinder fit.
 ///
 /// # Errors
@@ -593,6 +610,35 @@ mod tests {
                 cyl.axis_point + w.into_inner() * t + (u * a.cos() + v * a.sin()) * cyl.radius
             })
             .collect()
+    }
+
+    #[test]
+    fn a_ga_that_ends_on_its_search_box_says_so() {
+        let opts = ThesisGaOptions {
+            ga: ga::GaSettings {
+                population: 80,
+                generations: 80,
+                stall_generations: 80,
+                seed: 1,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let at = |x: Real| {
+            let truth = Cylinder {
+                axis_point: Point3::new(x, 5.0, 0.0),
+                axis_direction: Dir3::new_normalize(Vector3::new(0.0, 0.05, 1.0)),
+                radius: 17.44,
+            };
+            let r = fit_cylinder_thesis_ga(&surface(&truth, 300, 150.0), &opts, |_| {}).unwrap();
+            r.at_search_limit(&opts)
+        };
+        // The axis 150 mm out: beyond the ±100 mm box, the GA stops on its edge.
+        let hit = at(150.0).expect("at the limit");
+        assert_eq!(hit.0, "x");
+        assert!((hit.1 - 100.0).abs() < 1.0, "{hit:?}");
+        // Inside the box: no limit reached.
+        assert_eq!(at(10.0), None);
     }
 
     #[test]

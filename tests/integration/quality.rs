@@ -65,6 +65,7 @@ fn stray_points_are_rejected_and_the_error_stays_within_its_sigma() {
         let mut g = rng(seed);
         let trials = 200;
         let (mut within, mut total, mut exact_rejections, mut calibrated) = (0usize, 0usize, 0usize, 0usize);
+        let mut trials_all_within = 0usize;
         for _ in 0..trials {
             let mut m = scene.measure(&mut g);
             let bad = add_strays(&scene, &mut m, strays, &mut g);
@@ -74,21 +75,34 @@ fn stray_points_are_rejected_and_the_error_stays_within_its_sigma() {
                 exact_rejections += 1;
             }
             let got = c.tool_error.to_array();
+            let mut all = true;
             for k in 0..6 {
                 if let Some(s) = c.stddev[k] {
                     total += 1;
                     if (got[k] - want[k]).abs() <= 3.0 * s {
                         within += 1;
+                    } else {
+                        all = false;
                     }
                 }
             }
+            trials_all_within += usize::from(all);
         }
+        eprintln!(
+            "{strays} strays: {calibrated}/{trials} calibrated, exact rejections {exact_rejections}, errors within 3σ \
+             {within}/{total}, trials with every DOF within 3σ {trials_all_within}"
+        );
         let frac = within as f64 / total as f64;
         assert!(
             calibrated as f64 >= 0.99 * trials as f64,
             "{strays} strays: {calibrated}/{trials} calibrated"
         );
         assert!(frac >= 0.99, "{strays} strays: {:.2}% of the errors within 3σ", frac * 100.0);
+        // The stricter reading too: every DOF of the trial within 3σ.
+        assert!(
+            trials_all_within as f64 >= 0.99 * calibrated as f64,
+            "{strays} strays: {trials_all_within} trials"
+        );
         // Exactly the stray points are rejected (and on clean data, none).
         assert!(
             exact_rejections as f64 >= 0.99 * calibrated as f64,
@@ -194,4 +208,22 @@ fn a_point_a_metre_off_is_rejected_not_a_reason_to_fail() {
     assert_eq!(c.barrel_fit.rejected, vec![100]);
     assert_eq!(c.flange_fit.rejected, vec![7]);
     assert!(c.barrel_fit.rejected_residuals_mm[0] > 900.0);
+}
+
+#[test]
+fn more_than_ten_percent_stray_points_refuse_the_set() {
+    let scene = Scene::thesis_like();
+    let mut g = rng(11);
+    let mut m = scene.measure(&mut g);
+    add_strays(&scene, &mut m, 70, &mut g); // 12.8% of 549
+    match calibrate(&set(&m), &nominal(), &CalibrationSettings::default()) {
+        Err(CalibrationError::Quality { set, reason }) => {
+            assert_eq!(set, "barrel_cylinder");
+            assert!(
+                reason.contains("70 of 549 points are stray") && reason.contains("more than 10%"),
+                "{reason}"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
 }
