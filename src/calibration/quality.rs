@@ -25,9 +25,10 @@
 //!   test has too few degrees of freedom to see a problem and the normal's
 //!   tilt — which moves the whole tool frame — is poorly determined.
 //!
-//! The χ² quantile is Wilson–Hilferty's cube-root normal approximation
-//! (accurate to a few 10⁻³ relative for ν ≥ 10, far inside what a gate at
-//! 10⁻³ needs).
+//! The χ² quantile is Wilson–Hilferty's cube-root normal approximation. At
+//! the 1 − 10⁻⁶ tail it is 1.6% high at ν = 14, 0.9% at 25, 0.2% at ≥ 100
+//! (against the incomplete gamma function): a slightly higher threshold,
+//! so an error on the side of not refusing clean data.
 
 /// Upper tail probability at which the χ² gate refuses.
 pub const CHI2_ALPHA: f64 = 1e-6;
@@ -35,8 +36,8 @@ pub const CHI2_ALPHA: f64 = 1e-6;
 pub const CHI2_WARN_ALPHA: f64 = 1e-3;
 
 /// The smallest flange-circle count: at 10 points σ = 0.1 mm on a 63 mm
-/// rim gives a normal tilt of about σ/(R·√(N/2)) = 0.036° (fitting.md §1),
-/// 0.23 mm at a 370 mm TCP, and the χ² test 14 degrees of freedom.
+/// rim gives a normal tilt of about σ/(R·√(N/2)) = 0.041° (fitting.md §1),
+/// 0.26 mm at a 370 mm TCP, and the χ² test 14 degrees of freedom.
 pub const MIN_CIRCLE_POINTS: usize = 10;
 /// The smallest barrel count: 30 points give the cylinder's χ² 25 degrees
 /// of freedom; the axis direction σ at 150 mm of barrel is then about

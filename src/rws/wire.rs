@@ -537,6 +537,15 @@ impl Dialect {
         }
     }
 
+    /// `1.0` or `2.0`, as reports and session logs name it.
+    #[must_use]
+    pub fn version(self) -> &'static str {
+        match self {
+            Dialect::Rws1 => "1.0",
+            Dialect::Rws2 => "2.0",
+        }
+    }
+
     /// The file-service root of the user's home directory: `$HOME` (1.0),
     /// `HOME` (2.0, rws.md §18).
     #[must_use]

@@ -12,7 +12,7 @@
 //! in `--tool` can never move another tool's TCP.
 
 use crate::rapid::number::controller_resave;
-use crate::rapid::{Record as _, ToolData};
+use crate::rapid::ToolData;
 use serde::{Deserialize, Serialize};
 
 /// Permission to apply a result calibrated for `from` to the tool `to`.
@@ -208,17 +208,10 @@ pub fn same_at_controller_precision(a: &ToolData, b: &ToolData) -> bool {
         && same_nums(&a.tload.inertia, &b.tload.inertia)
 }
 
-/// Parse a literal the controller returned as a tooldata.
-///
-/// # Errors
-/// It is not one (the message names the field).
-pub fn parse_tooldata(text: &str) -> Result<ToolData, crate::rapid::RecordError> {
-    ToolData::parse(text)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rapid::Record as _;
 
     fn t(s: &str) -> ToolData {
         ToolData::parse(s).unwrap()

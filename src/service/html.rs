@@ -191,6 +191,11 @@ fn v3(a: [f64; 3]) -> Vector3 {
     Vector3::new(a[0], a[1], a[2])
 }
 
+/// A circle of radius `r` about the origin, as a closed polyline.
+fn circle_curve(r: f64) -> Vec<(f64, f64)> {
+    (0..=180).map(|i| std::f64::consts::TAU * i as f64 / 180.0).map(|t| (r * t.cos(), r * t.sin())).collect()
+}
+
 /// Flange: points in the circle's plane and edge-on; residuals in the plane.
 fn flange_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
     let f = &r.fits.flange_circle;
@@ -199,10 +204,7 @@ fn flange_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
     let (u, v) = perpendicular_basis(&n);
     let uv: Vec<(f64, f64)> = pts.iter().map(|p| ((p - c).dot(&u), (p - c).dot(&v))).collect();
     let un: Vec<(f64, f64)> = pts.iter().map(|p| ((p - c).dot(&u), (p - c).dot(&n))).collect();
-    let circle: Vec<(f64, f64)> = (0..=180)
-        .map(|i| std::f64::consts::TAU * i as f64 / 180.0)
-        .map(|t| (f.radius_mm * t.cos(), f.radius_mm * t.sin()))
-        .collect();
+    let circle = circle_curve(f.radius_mm);
     let edge = vec![(-f.radius_mm, 0.0), (f.radius_mm, 0.0)];
     let res: Vec<f64> = uv.iter().map(|(a, b)| (a * a + b * b).sqrt() - f.radius_mm).collect();
     format!(
@@ -221,10 +223,7 @@ fn barrel_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
     let (u, v) = perpendicular_basis(&a);
     let cross: Vec<(f64, f64)> = pts.iter().map(|p| ((p - c).dot(&u), (p - c).dot(&v))).collect();
     let side: Vec<(f64, f64)> = pts.iter().map(|p| ((p - c).dot(&a), (p - c).dot(&u))).collect();
-    let circle: Vec<(f64, f64)> = (0..=180)
-        .map(|i| std::f64::consts::TAU * i as f64 / 180.0)
-        .map(|t| (f.radius_mm * t.cos(), f.radius_mm * t.sin()))
-        .collect();
+    let circle = circle_curve(f.radius_mm);
     let [t0, t1] = f.axial_extent;
     let lines =
         vec![vec![(t0, f.radius_mm), (t1, f.radius_mm)], vec![(t0, -f.radius_mm), (t1, -f.radius_mm)]];

@@ -303,6 +303,17 @@ pub fn parse_robust(s: &str) -> Result<crate::optimize::lm::RobustLoss, SessionE
     }
 }
 
+/// The text [`parse_robust`] reads back (recorded for replay).
+#[must_use]
+pub fn robust_text(loss: crate::optimize::lm::RobustLoss) -> String {
+    use crate::optimize::lm::RobustLoss;
+    match loss {
+        RobustLoss::None => "none".into(),
+        RobustLoss::Huber { k } => format!("huber:{k:?}"),
+        RobustLoss::Tukey { c } => format!("tukey:{c:?}"),
+    }
+}
+
 /// `X,Y,Z,EZ,EY,EX` (mm, degrees; Appendix D) as a transform, if six finite numbers.
 #[must_use]
 pub fn pose_from_six(v: &[f64]) -> Option<Iso3> {

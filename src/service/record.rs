@@ -355,16 +355,11 @@ impl StageSink for LogSink<'_> {
             self.log.exchanges(&c.take_exchanges()).map_err(e)?;
         }
         if let Some(v) = &r.value {
-            let stage = match (r.stage.as_str(), r.ok) {
-                ("read_back", _) => "read_back",
-                ("rolled_back", _) => "rolled_back",
-                (s, _) => s,
-            };
             self.log
                 .rec
                 .publish(
                     schema::TOOLDATA,
-                    &json!({"stage": stage, "name": tool, "value": v, "source": "controller"}),
+                    &json!({"stage": r.stage, "name": tool, "value": v, "source": "controller"}),
                 )
                 .map_err(e)?;
         }

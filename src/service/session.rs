@@ -19,7 +19,7 @@ use crate::calibration::{calibrate, CalibrationSettings};
 use crate::math::{Iso3, PoseXyzEulerDeg};
 use crate::rapid::{Record as _, ToolData};
 use crate::rws::client::{ClientOptions, Credentials, RwsClient};
-use crate::rws::wire::{Coordinate, Dialect};
+use crate::rws::wire::Coordinate;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -86,11 +86,7 @@ impl ControllerTarget {
     }
 
     fn rws(&self) -> &'static str {
-        if self.options.dialect == Dialect::Rws2 {
-            "2.0"
-        } else {
-            "1.0"
-        }
+        self.options.dialect.version()
     }
 }
 
@@ -446,14 +442,7 @@ async fn session_body(
     let mut configuration = BTreeMap::new();
     req.method.write_to(&mut configuration);
     configuration.insert("no_tip".into(), req.no_tip.to_string());
-    configuration.insert(
-        "robust".into(),
-        match settings.robust {
-            crate::optimize::lm::RobustLoss::None => "none".to_string(),
-            crate::optimize::lm::RobustLoss::Huber { k } => format!("huber:{k:?}"),
-            crate::optimize::lm::RobustLoss::Tukey { c } => format!("tukey:{c:?}"),
-        },
-    );
+    configuration.insert("robust".into(), super::measurement::robust_text(settings.robust));
     configuration.insert("sigma_mm".into(), format!("{:?}", settings.sigma_mm));
     configuration.insert("nominal_tool".into(), nominal.to_string());
     configuration.insert("measurement_dir".into(), set.source.clone());

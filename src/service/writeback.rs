@@ -418,7 +418,7 @@ pub async fn write_back(
     let dialect = client.dialect();
     let report = WriteBackReport {
         controller: url.into(),
-        rws: if dialect == Dialect::Rws2 { "2.0" } else { "1.0" }.into(),
+        rws: dialect.version().into(),
         target: target.clone(),
         module: None,
         before: None,
