@@ -87,6 +87,7 @@ fn main() {
                     command: "push".into(),
                     html: true,
                 },
+                stage_hook: None,
             };
             let t = Instant::now();
             let r = session::push(req, &ctx).await.unwrap();

@@ -45,5 +45,6 @@ pub mod optimize;
 pub mod pointset;
 pub mod rapid;
 pub mod rws;
+pub mod serve;
 pub mod service;
 pub mod virtual_controller;

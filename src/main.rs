@@ -16,10 +16,11 @@ fn main() -> ExitCode {
     let stderr = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
-        .with_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        );
+        .with_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+            // A service logs what it does; a command only what went wrong.
+            let serving = std::env::args().nth(1).as_deref() == Some("serve");
+            tracing_subscriber::EnvFilter::new(if serving { "info" } else { "warn" })
+        }));
     // Session logs get INFO and above from toolcal whatever RUST_LOG says,
     // each session its own events (toolcal::service::logcapture).
     let (capture, captures) = toolcal::service::logcapture::layer();

@@ -8,6 +8,7 @@ mod controller;
 mod fit;
 mod push;
 mod rapid;
+mod serve;
 pub(crate) mod session;
 
 use clap::{Parser, Subcommand};
@@ -51,6 +52,15 @@ enum Command {
     /// Session audit logs (MCAP).
     #[command(subcommand)]
     Audit(audit::AuditCommand),
+    /// The tool-exchange service of one cell: watches the robot's request,
+    /// measures, calibrates, writes back with verification, answers; the
+    /// operator's page and API. Prints its base URL first.
+    Serve(serve::ServeArgs),
+    /// The TCP history of the service's sessions, with jumps flagged.
+    History(serve::HistoryArgs),
+    /// The cell's settings (cell.toml).
+    #[command(subcommand)]
+    Config(serve::ConfigCommand),
     /// Analyses of the thesis' formulations.
     #[command(subcommand)]
     Analyze(Analyze),
@@ -162,6 +172,9 @@ pub(crate) fn main(ctx: toolcal::service::Context) -> ExitCode {
         Command::VirtualController(args) => controller::run_vc(&args),
         Command::Pose(args) => controller::run_pose(&args),
         Command::Rapid(cmd) => rapid::run_rapid(&cmd),
+        Command::Serve(args) => serve::run_serve(&args, &ctx),
+        Command::History(args) => serve::run_history(&args),
+        Command::Config(cmd) => serve::run_config(&cmd),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,

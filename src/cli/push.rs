@@ -66,6 +66,7 @@ pub(crate) fn run_push(args: &PushArgs, ctx: &Context) -> Result<Outcome, Failur
         target: WriteTarget { task: args.task.clone(), module: args.module.clone(), tool: args.tool.clone() },
         policy,
         audit: args.audit.options("push"),
+        stage_hook: None,
     };
     let r = super::runtime()?.block_on(session::push(req, ctx))?;
     let wb = r

@@ -346,6 +346,8 @@ pub struct LogSink<'a> {
     pub when: String,
     /// Exchanges are drained from this client into the log at each stage.
     pub client: Option<&'a crate::rws::client::RwsClient>,
+    /// Told of each stage once the log has it.
+    pub hook: Option<crate::service::writeback::StageHook>,
 }
 
 impl StageSink for LogSink<'_> {
@@ -364,7 +366,11 @@ impl StageSink for LogSink<'_> {
                 .map_err(e)?;
         }
         let state = if r.ok { r.stage.clone() } else { format!("{}_failed", r.stage) };
-        self.log.step(&state, &r.detail).map_err(e)
+        self.log.step(&state, &r.detail).map_err(e)?;
+        match &self.hook {
+            Some(h) => (h.0)(r),
+            None => Ok(()),
+        }
     }
 
     fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, String> {

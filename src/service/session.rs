@@ -143,6 +143,8 @@ pub struct SessionRequest {
     pub audit: Option<AuditOptions>,
     /// Write the result as a RAPID module too.
     pub export: Option<ExportOptions>,
+    /// Told of each write-back stage (the service's state database).
+    pub stage_hook: Option<writeback::StageHook>,
 }
 
 impl SessionRequest {
@@ -164,6 +166,7 @@ impl SessionRequest {
             write_back: None,
             audit: None,
             export: None,
+            stage_hook: None,
         }
     }
 }
@@ -530,7 +533,7 @@ async fn session_body(
         let mut to_log;
         let sink: &mut dyn writeback::StageSink = match log.as_deref_mut() {
             Some(l) => {
-                to_log = LogSink { log: l, when: now_utc(), client: Some(cl) };
+                to_log = LogSink { log: l, when: now_utc(), client: Some(cl), hook: req.stage_hook.clone() };
                 &mut to_log
             }
             None => &mut no_log,
@@ -621,6 +624,8 @@ pub struct PushRequest {
     pub policy: WriteBackPolicy,
     /// The log.
     pub audit: AuditOptions,
+    /// Told of each write-back stage.
+    pub stage_hook: Option<writeback::StageHook>,
 }
 
 /// Push a result onto a controller, recorded in its own session log.
@@ -646,7 +651,12 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
             .calibrated()
             .map_err(|e| fail(SessionError::Input(format!("{}: tooldata: {e}", req.source))))?;
         let wb = {
-            let mut sink = LogSink { log: &mut log, when: now_utc(), client: Some(&client) };
+            let mut sink = LogSink {
+                log: &mut log,
+                when: now_utc(),
+                client: Some(&client),
+                hook: req.stage_hook.clone(),
+            };
             writeback::write_back(
                 &client,
                 &req.controller.url,

@@ -100,7 +100,8 @@ impl Default for WriteBackPolicy {
 /// One stage of a write-back.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StageRecord {
-    /// `read_before`, `written`, `persisted`, `read_back`, `rolled_back`.
+    /// `read_before`, `writing` (the value about to be sent), `written`,
+    /// `persisted`, `read_back`, `rolled_back`.
     pub stage: String,
     /// Whether it succeeded.
     pub ok: bool,
@@ -233,7 +234,7 @@ impl WriteBackReport {
 }
 
 /// Where stages and the backup are recorded, durably, as they happen.
-pub trait StageSink {
+pub trait StageSink: Send {
     /// Record a stage (the session log, synced to disk).
     ///
     /// # Errors
@@ -247,6 +248,22 @@ pub trait StageSink {
     /// # Errors
     /// The backup could not be kept; nothing is written then.
     fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, String>;
+}
+
+/// Called at every stage after the log has it (the service's state
+/// database follows the write this way: a crash after `writing` is settled
+/// by reading the controller back). An error stops the write-back as a
+/// failed record does.
+#[derive(Clone)]
+pub struct StageHook(pub std::sync::Arc<StageFn>);
+
+/// What a [`StageHook`] calls.
+pub type StageFn = dyn Fn(&StageRecord) -> Result<(), String> + Send + Sync;
+
+impl std::fmt::Debug for StageHook {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("StageHook")
+    }
 }
 
 /// A sink that keeps nothing (tests, dry runs of the library API).
@@ -284,7 +301,10 @@ fn is_unknown_symbol(e: &RwsError) -> bool {
 
 struct Run<'a> {
     client: &'a RwsClient,
-    sink: &'a mut dyn StageSink,
+    // In a Mutex so that `Run` is Sync (a session's future must be Send to
+    // run on the service's multi-thread runtime; an MCAP writer is not Sync).
+    // Only `get_mut` is used: never locked, never contended.
+    sink: std::sync::Mutex<&'a mut dyn StageSink>,
     report: WriteBackReport,
     started: Instant,
 }
@@ -305,7 +325,11 @@ impl Run<'_> {
             value,
             at_ms: self.started.elapsed().as_secs_f64() * 1e3,
         };
-        let result = self.sink.stage(&self.report.target.tool, &r);
+        let tool = self.report.target.tool.clone();
+        let result = match self.sink.get_mut() {
+            Ok(s) => s.stage(&tool, &r),
+            Err(p) => p.into_inner().stage(&tool, &r),
+        };
         self.report.stages.push(r);
         result
     }
@@ -436,7 +460,7 @@ pub async fn write_back(
         holds: "old".into(),
         outcome: WriteBackOutcome::Refused { cause: "internal".into(), message: "not run".into() },
     };
-    let mut run = Run { client, sink, report, started: Instant::now() };
+    let mut run = Run { client, sink: std::sync::Mutex::new(sink), report, started: Instant::now() };
     let (task, tool) = (target.task.as_str(), target.tool.as_str());
 
     // 1. Checks that touch nothing.
@@ -585,7 +609,11 @@ pub async fn write_back(
     } else {
         Persist::SyncPers
     };
-    match run.sink.backup(tool, &module, &before) {
+    let backed = match run.sink.get_mut() {
+        Ok(s) => s.backup(tool, &module, &before),
+        Err(p) => p.into_inner().backup(tool, &module, &before),
+    };
+    match backed {
         Ok(path) => run.report.backup_file = path,
         Err(e) => return run.refuse("audit", format!("the backup module could not be written: {e}")),
     }
@@ -597,6 +625,13 @@ pub async fn write_back(
         }
         Err(_) => false,
     };
+
+    // What is about to be sent, recorded before it is: a service that dies
+    // between here and the read-back settles the write from this record
+    // (the backup above and the new value here), never by guessing.
+    if let Err(e) = run.stage("writing", true, format!("{task}/{module}/{tool}"), Some(new_text.clone())) {
+        return run.refuse("audit", format!("the write could not be recorded before it was sent: {e}"));
+    }
 
     // 4. Write under mastership.
     if let Err(e) = client.request_mastership("rapid").await {

@@ -86,6 +86,13 @@ struct Shared {
     sessions: HashMap<String, (SessionId, String)>,
     nonces: HashSet<String>,
     next: u64,
+    /// The session last seen on each open connection. RW6 frees mastership
+    /// when the connection it was requested on goes away (rws.md §5.2);
+    /// this simulator frees it one second after the session's *last* open
+    /// connection went away — what happens to a killed client — and so does
+    /// not model the stricter rule, under which a client whose connection
+    /// pool replaces a connection mid-mastership loses it.
+    conn_session: HashMap<u64, SessionId>,
 }
 
 type State = Arc<Mutex<Shared>>;
@@ -107,6 +114,7 @@ impl Shared {
             sessions: HashMap::new(),
             nonces: HashSet::new(),
             next: 0,
+            conn_session: HashMap::new(),
         }))
     }
 }
@@ -225,6 +233,7 @@ fn digest_ok(s: &Shared, auth: &str, method: &str, uri: &str) -> bool {
 
 async fn handle(
     axum::extract::State(state): axum::extract::State<State>,
+    axum::extract::ConnectInfo(conn): axum::extract::ConnectInfo<ConnId>,
     method: HttpMethod,
     uri: Uri,
     headers: HeaderMap,
@@ -389,6 +398,7 @@ async fn handle(
         } else {
             (s.controller.handle(&req), None)
         };
+        s.conn_session.insert(conn.0, session);
         // A downloaded file goes out byte for byte, not through the text body.
         let raw = (method == Method::Get && response.content_type == "application/octet-stream")
             .then(|| s.controller.file_content(&req.path).map(<[u8]>::to_vec))
@@ -631,12 +641,121 @@ async fn serve(
     state: State,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    let app = Router::new().route("/poll/{n}", axum::routing::get(poll)).fallback(handle).with_state(state);
-    match tls {
-        None => axum::serve(listener, app).with_graceful_shutdown(shutdown).await,
-        Some(config) => {
-            axum::serve(TlsListener::new(listener, config)?, app).with_graceful_shutdown(shutdown).await
+    let app =
+        Router::new().route("/poll/{n}", axum::routing::get(poll)).fallback(handle).with_state(state.clone());
+    let (closed_tx, mut closed) = tokio::sync::mpsc::unbounded_channel::<u64>();
+    // A session whose last connection closed loses its mastership.
+    tokio::spawn(async move {
+        while let Some(id) = closed.recv().await {
+            let sess = lock(&state).conn_session.remove(&id);
+            let Some(sess) = sess else { continue };
+            // A client's connection pool replaces a connection within
+            // milliseconds; a killed client never comes back.
+            let state = state.clone();
+            tokio::spawn(async move {
+                tokio::time::sleep(std::time::Duration::from_millis(1000)).await;
+                let mut s = lock(&state);
+                if !s.conn_session.values().any(|v| *v == sess) {
+                    s.controller.release_mastership_of(sess);
+                }
+            });
         }
+    });
+    let app = app.into_make_service_with_connect_info::<ConnId>();
+    match tls {
+        None => {
+            axum::serve(Tracked { inner: listener, next: 0, closed: closed_tx }, app)
+                .with_graceful_shutdown(shutdown)
+                .await
+        }
+        Some(config) => {
+            let l = Tracked { inner: TlsListener::new(listener, config)?, next: 0, closed: closed_tx };
+            axum::serve(l, app).with_graceful_shutdown(shutdown).await
+        }
+    }
+}
+
+/// A connection's number (the request extension `ConnectInfo<ConnId>`).
+#[derive(Debug, Clone, Copy)]
+struct ConnId(u64);
+
+/// A listener whose connections say when they close.
+struct Tracked<L> {
+    inner: L,
+    next: u64,
+    closed: tokio::sync::mpsc::UnboundedSender<u64>,
+}
+
+struct TrackedIo<T> {
+    io: T,
+    id: u64,
+    closed: tokio::sync::mpsc::UnboundedSender<u64>,
+}
+
+impl<T> Drop for TrackedIo<T> {
+    fn drop(&mut self) {
+        let _ = self.closed.send(self.id);
+    }
+}
+
+impl<T: tokio::io::AsyncRead + Unpin> tokio::io::AsyncRead for TrackedIo<T> {
+    fn poll_read(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.get_mut().io).poll_read(cx, buf)
+    }
+}
+
+impl<T: tokio::io::AsyncWrite + Unpin> tokio::io::AsyncWrite for TrackedIo<T> {
+    fn poll_write(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &[u8],
+    ) -> std::task::Poll<std::io::Result<usize>> {
+        std::pin::Pin::new(&mut self.get_mut().io).poll_write(cx, buf)
+    }
+    fn poll_flush(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.get_mut().io).poll_flush(cx)
+    }
+    fn poll_shutdown(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.get_mut().io).poll_shutdown(cx)
+    }
+}
+
+impl<L> axum::serve::Listener for Tracked<L>
+where
+    L: axum::serve::Listener,
+    L::Io: Unpin,
+{
+    type Io = TrackedIo<L::Io>;
+    type Addr = L::Addr;
+
+    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
+        let (io, addr) = self.inner.accept().await;
+        self.next += 1;
+        (TrackedIo { io, id: self.next, closed: self.closed.clone() }, addr)
+    }
+
+    fn local_addr(&self) -> std::io::Result<Self::Addr> {
+        self.inner.local_addr()
+    }
+}
+
+impl<L> axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, Tracked<L>>> for ConnId
+where
+    L: axum::serve::Listener,
+    L::Io: Unpin,
+{
+    fn connect_info(stream: axum::serve::IncomingStream<'_, Tracked<L>>) -> Self {
+        ConnId(stream.io().id)
     }
 }
 

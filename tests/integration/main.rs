@@ -11,6 +11,7 @@
 #![allow(clippy::needless_range_loop)]
 
 mod audit;
+mod browser;
 mod calibration_cell;
 mod calibration_thesis;
 mod cli;
@@ -23,6 +24,7 @@ mod rapid;
 mod rws;
 mod rws2;
 mod rws_client;
+mod serve;
 mod thesis;
 mod util;
 mod writeback;

@@ -100,6 +100,7 @@ async fn push_with(
             command: "push".into(),
             html: true,
         },
+        stage_hook: None,
     };
     let r = session::push(req, &Context::default()).await.unwrap();
     let bytes = std::fs::read(r.audit_file.as_ref().unwrap()).unwrap();
@@ -384,6 +385,7 @@ async fn a_full_session_pool_and_an_unwritable_log_write_nothing() {
             command: "push".into(),
             html: false,
         },
+        stage_hook: None,
     };
     let err = session::push(req, &Context::default()).await.unwrap_err();
     assert!(err.to_string().contains("nothing was written"), "{err}");

@@ -53,14 +53,18 @@ impl RwsClient {
     /// Transport, authentication, controller refusal (e.g. 503 past two
     /// groups per client), or a refused WebSocket handshake.
     pub async fn subscribe(&self, resources: &[&str]) -> Result<Subscription, RwsError> {
-        let mut form = form_urlencoded::Serializer::new(String::new());
-        for (i, r) in resources.iter().enumerate() {
-            let id = (i + 1).to_string();
-            form.append_pair("resources", &id);
-            form.append_pair(&id, r);
-            form.append_pair(&format!("{id}-p"), "1");
-        }
-        let form = form.finish();
+        // Built in a block: the serializer is not Send and must not live
+        // across the await below (a session runs on a multi-thread runtime).
+        let form = {
+            let mut form = form_urlencoded::Serializer::new(String::new());
+            for (i, r) in resources.iter().enumerate() {
+                let id = (i + 1).to_string();
+                form.append_pair("resources", &id);
+                form.append_pair(&id, r);
+                form.append_pair(&format!("{id}-p"), "1");
+            }
+            form.finish()
+        };
         let a = self.send("POST", "/subscription", Some(&form)).await?;
         if a.status >= 400 {
             // The 201 body only repeats the Location link; errors carry a status.

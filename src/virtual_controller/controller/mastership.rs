@@ -9,6 +9,12 @@ impl Controller {
         self.rmmp.retain(|s| *s != session);
     }
 
+    /// The session's connections all closed (a killed client): RW6 frees
+    /// mastership with its connection (rws.md §5.2); the session lives on.
+    pub fn release_mastership_of(&mut self, session: SessionId) {
+        self.mastership.retain(|_, h| *h != Holder::Session(session));
+    }
+
     pub(super) fn domain_ok(domain: &str) -> bool {
         matches!(domain, "rapid" | "motion" | "cfg")
     }

@@ -1,0 +1,476 @@
+//! `cell.toml`: everything `toolcal serve` needs to know about one cell
+//! (pure: text in, settings out, with what each missing key defaults to).
+//!
+//! Every command-line option of `serve` has a key here; the command line
+//! wins. Credentials are never a key's value: `controller.credentials_file`
+//! names a file that holds them (or `TOOLCAL_RWS_USER` /
+//! `TOOLCAL_RWS_PASSWORD` are used), and the API token likewise
+//! (`http.token_file` or `TOOLCAL_SERVE_TOKEN`).
+
+use crate::calibration::pipeline::Bounds;
+use serde::Deserialize;
+use std::path::PathBuf;
+
+/// What to do with a result that is outside the bounds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutOfBounds {
+    /// Refuse it at once (`tcStatus` 3).
+    Refuse,
+    /// Hold it for an operator, who approves or rejects it.
+    Hold,
+}
+
+/// The settings of one cell.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CellConfig {
+    /// Controller base URL.
+    pub controller_url: Option<String>,
+    /// RWS 2.0 (OmniCore) rather than 1.0 (IRC5).
+    pub rws2: bool,
+    /// A PEM certificate to trust (an OmniCore's self-signed one).
+    pub trust_cert: Option<PathBuf>,
+    /// A TOML file with `user` and `password`.
+    pub credentials_file: Option<PathBuf>,
+    /// Per-request timeout, s.
+    pub timeout_s: f64,
+    /// The tooldata to calibrate.
+    pub tool: Option<String>,
+    /// Its RAPID task.
+    pub task: String,
+    /// The module that declares it (default: wherever the task has it).
+    pub module: Option<String>,
+    /// The handshake's module (`rapid/TcExchange.mod`).
+    pub handshake_module: String,
+    /// The largest change from the controller's current value applied without an operator.
+    pub bounds: Bounds,
+    /// A result outside the bounds: refused or held.
+    pub out_of_bounds: OutOfBounds,
+    /// How long a held result waits for an operator before it is refused, s.
+    pub approval_timeout_s: f64,
+    /// How long a request waits for its measurement set, s.
+    pub set_timeout_s: f64,
+    /// A set that became ready at most this long before the request is taken for it, s.
+    pub early_s: f64,
+    /// The digitizer's inbox.
+    pub inbox: Option<PathBuf>,
+    /// The service's state directory.
+    pub state: Option<PathBuf>,
+    /// The file a digitizer creates last in a set's directory.
+    pub ready_file: String,
+    /// A change from the previous session above this is flagged as a jump, mm.
+    pub jump_position_mm: f64,
+    /// … or above this, degrees.
+    pub jump_angle_deg: f64,
+    /// The API's address.
+    pub listen: String,
+    /// A file that holds the API token (required off loopback).
+    pub token_file: Option<PathBuf>,
+    /// Polling interval when the subscription is refused or lost, ms.
+    pub poll_ms: u64,
+    /// The tool changer's "tool locked" input
+    /// (`network/device/signal`, e.g. `Local/IO_TC/diToolLocked`): watched,
+    /// shown, and a request while it reads 0 is refused.
+    pub tool_locked_signal: Option<String>,
+}
+
+impl Default for CellConfig {
+    fn default() -> Self {
+        Self {
+            controller_url: None,
+            rws2: false,
+            trust_cert: None,
+            credentials_file: None,
+            timeout_s: 5.0,
+            tool: None,
+            task: "T_ROB1".into(),
+            module: None,
+            handshake_module: "TcExchange".into(),
+            bounds: Bounds::default(),
+            out_of_bounds: OutOfBounds::Hold,
+            // The robot waits tcTimeout = 300 s (rapid/TcExchange.mod): a
+            // set, the session and an operator's answer must fit in it.
+            approval_timeout_s: 180.0,
+            set_timeout_s: 60.0,
+            early_s: 60.0,
+            inbox: None,
+            state: None,
+            ready_file: "ready".into(),
+            jump_position_mm: 1.0,
+            jump_angle_deg: 0.5,
+            listen: "127.0.0.1:0".into(),
+            token_file: None,
+            poll_ms: 200,
+            tool_locked_signal: None,
+        }
+    }
+}
+
+/// A key that was not given, and what it defaults to.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Defaulted {
+    /// `section.key`.
+    pub key: &'static str,
+    /// The default, as text.
+    pub value: String,
+}
+
+/// `cell.toml` could not be used.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[error("{path}: {message}")]
+pub struct ConfigError {
+    /// The file.
+    pub path: String,
+    /// What is wrong, naming the key and value (and line, for syntax).
+    pub message: String,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Raw {
+    controller: Option<RawController>,
+    tool: Option<RawTool>,
+    bounds: Option<RawBounds>,
+    policy: Option<RawPolicy>,
+    inbox: Option<RawInbox>,
+    state: Option<RawState>,
+    history: Option<RawHistory>,
+    http: Option<RawHttp>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawController {
+    url: Option<String>,
+    rws: Option<String>,
+    trust_cert: Option<PathBuf>,
+    credentials_file: Option<PathBuf>,
+    timeout_s: Option<f64>,
+    poll_ms: Option<u64>,
+    handshake_module: Option<String>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTool {
+    name: Option<String>,
+    task: Option<String>,
+    module: Option<String>,
+    locked_signal: Option<String>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawBounds {
+    position_mm: Option<f64>,
+    angle_deg: Option<f64>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawPolicy {
+    out_of_bounds: Option<String>,
+    approval_timeout_s: Option<f64>,
+    set_timeout_s: Option<f64>,
+    early_s: Option<f64>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawInbox {
+    dir: Option<PathBuf>,
+    ready_file: Option<String>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawState {
+    dir: Option<PathBuf>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawHistory {
+    jump_position_mm: Option<f64>,
+    jump_angle_deg: Option<f64>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawHttp {
+    listen: Option<String>,
+    token_file: Option<PathBuf>,
+}
+
+impl CellConfig {
+    /// Parse `cell.toml`. Paths in it are relative to `base_dir` (the
+    /// file's directory). Returns the settings and the keys that took
+    /// their default.
+    ///
+    /// # Errors
+    /// Syntax (with the line), an unknown key, a value out of its range.
+    pub fn from_toml(
+        text: &str,
+        path: &str,
+        base_dir: &std::path::Path,
+    ) -> Result<(Self, Vec<Defaulted>), ConfigError> {
+        let err = |message: String| ConfigError { path: path.into(), message };
+        let raw: Raw = toml::from_str(text).map_err(|e| {
+            let line = e.span().map(|s| text[..s.start.min(text.len())].lines().count().max(1));
+            match line {
+                Some(l) => err(format!("line {l}: {}", e.message())),
+                None => err(e.message().to_string()),
+            }
+        })?;
+        let d = Self::default();
+        let mut defaulted = Vec::new();
+        let mut take = |key: &'static str, given: bool, default: String| {
+            if !given {
+                defaulted.push(Defaulted { key, value: default });
+            }
+        };
+        let rel = |p: Option<PathBuf>| p.map(|p| if p.is_absolute() { p } else { base_dir.join(p) });
+        let c = raw.controller.unwrap_or_default();
+        let t = raw.tool.unwrap_or_default();
+        let b = raw.bounds.unwrap_or_default();
+        let p = raw.policy.unwrap_or_default();
+        let i = raw.inbox.unwrap_or_default();
+        let s = raw.state.unwrap_or_default();
+        let h = raw.history.unwrap_or_default();
+        let w = raw.http.unwrap_or_default();
+        take("controller.url", c.url.is_some(), "none: --controller URL is then required".into());
+        take("controller.trust_cert", c.trust_cert.is_some(), "none: the public roots only (RWS 2.0)".into());
+        take("controller.rws", c.rws.is_some(), "\"1.0\" (IRC5)".into());
+        take(
+            "controller.credentials_file",
+            c.credentials_file.is_some(),
+            "TOOLCAL_RWS_USER / TOOLCAL_RWS_PASSWORD, else ABB's default user".into(),
+        );
+        take("controller.timeout_s", c.timeout_s.is_some(), format!("{}", d.timeout_s));
+        take("controller.poll_ms", c.poll_ms.is_some(), format!("{}", d.poll_ms));
+        take(
+            "controller.handshake_module",
+            c.handshake_module.is_some(),
+            format!("{:?}", d.handshake_module),
+        );
+        take("tool.name", t.name.is_some(), "none: --tool NAME is then required".into());
+        take("tool.task", t.task.is_some(), format!("{:?}", d.task));
+        take("tool.module", t.module.is_some(), "wherever the task declares the tool".into());
+        take("tool.locked_signal", t.locked_signal.is_some(), "none: the tool changer is not watched".into());
+        take("bounds.position_mm", b.position_mm.is_some(), format!("{}", d.bounds.position_mm));
+        take("bounds.angle_deg", b.angle_deg.is_some(), format!("{}", d.bounds.angle_deg));
+        take("policy.out_of_bounds", p.out_of_bounds.is_some(), "\"hold\"".into());
+        take(
+            "policy.approval_timeout_s",
+            p.approval_timeout_s.is_some(),
+            format!("{}", d.approval_timeout_s),
+        );
+        take("policy.set_timeout_s", p.set_timeout_s.is_some(), format!("{}", d.set_timeout_s));
+        take("policy.early_s", p.early_s.is_some(), format!("{}", d.early_s));
+        take("inbox.dir", i.dir.is_some(), "none: --inbox DIR is then required".into());
+        take("inbox.ready_file", i.ready_file.is_some(), format!("{:?}", d.ready_file));
+        take("state.dir", s.dir.is_some(), "none: --state DIR is then required".into());
+        take("history.jump_position_mm", h.jump_position_mm.is_some(), format!("{}", d.jump_position_mm));
+        take("history.jump_angle_deg", h.jump_angle_deg.is_some(), format!("{}", d.jump_angle_deg));
+        take("http.listen", w.listen.is_some(), format!("{:?} (loopback, a free port)", d.listen));
+        take(
+            "http.token_file",
+            w.token_file.is_some(),
+            "TOOLCAL_SERVE_TOKEN; none is needed on loopback".into(),
+        );
+
+        let rws2 = match c.rws.as_deref() {
+            None | Some("1.0" | "1") => false,
+            Some("2.0" | "2") => true,
+            Some(other) => {
+                return Err(err(format!("controller.rws = {other:?}: expected \"1.0\" or \"2.0\"")))
+            }
+        };
+        let out_of_bounds = match p.out_of_bounds.as_deref() {
+            None | Some("hold") => OutOfBounds::Hold,
+            Some("refuse") => OutOfBounds::Refuse,
+            Some(other) => {
+                return Err(err(format!("policy.out_of_bounds = {other:?}: expected \"hold\" or \"refuse\"")))
+            }
+        };
+        let positive = |key: &str, v: Option<f64>, default: f64| -> Result<f64, ConfigError> {
+            match v {
+                Some(x) if !(x.is_finite() && x > 0.0) => {
+                    Err(err(format!("{key} = {x}: must be a positive number")))
+                }
+                Some(x) => Ok(x),
+                None => Ok(default),
+            }
+        };
+        let cfg = Self {
+            controller_url: c.url,
+            rws2,
+            trust_cert: rel(c.trust_cert),
+            credentials_file: rel(c.credentials_file),
+            timeout_s: positive("controller.timeout_s", c.timeout_s, d.timeout_s)?,
+            poll_ms: match c.poll_ms {
+                Some(0) => return Err(err("controller.poll_ms = 0: must be at least 1".into())),
+                Some(v) => v,
+                None => d.poll_ms,
+            },
+            handshake_module: c.handshake_module.unwrap_or(d.handshake_module),
+            tool: t.name,
+            task: t.task.unwrap_or(d.task),
+            module: t.module,
+            bounds: Bounds {
+                position_mm: positive("bounds.position_mm", b.position_mm, d.bounds.position_mm)?,
+                angle_deg: positive("bounds.angle_deg", b.angle_deg, d.bounds.angle_deg)?,
+            },
+            out_of_bounds,
+            approval_timeout_s: positive(
+                "policy.approval_timeout_s",
+                p.approval_timeout_s,
+                d.approval_timeout_s,
+            )?,
+            set_timeout_s: positive("policy.set_timeout_s", p.set_timeout_s, d.set_timeout_s)?,
+            early_s: match p.early_s {
+                Some(x) if !(x.is_finite() && x >= 0.0) => {
+                    return Err(err(format!("policy.early_s = {x}: must be zero or more")))
+                }
+                Some(x) => x,
+                None => d.early_s,
+            },
+            inbox: rel(i.dir),
+            state: rel(s.dir),
+            ready_file: match i.ready_file {
+                Some(f) if f.is_empty() || f.contains(['/', '\\']) || f == "." || f == ".." => {
+                    return Err(err(format!("inbox.ready_file = {f:?}: must be a plain file name")))
+                }
+                Some(f) => f,
+                None => d.ready_file,
+            },
+            jump_position_mm: positive("history.jump_position_mm", h.jump_position_mm, d.jump_position_mm)?,
+            jump_angle_deg: positive("history.jump_angle_deg", h.jump_angle_deg, d.jump_angle_deg)?,
+            listen: w.listen.unwrap_or(d.listen),
+            token_file: rel(w.token_file),
+            tool_locked_signal: match t.locked_signal {
+                Some(s) if s.split('/').count() != 3 || s.split('/').any(str::is_empty) => {
+                    return Err(err(format!("tool.locked_signal = {s:?}: expected network/device/signal")))
+                }
+                other => other,
+            },
+        };
+        cfg.listen_addr().map_err(err)?;
+        Ok((cfg, defaulted))
+    }
+
+    /// The API's socket address.
+    ///
+    /// # Errors
+    /// Not an `ip:port`.
+    pub fn listen_addr(&self) -> Result<std::net::SocketAddr, String> {
+        self.listen
+            .parse()
+            .map_err(|_| format!("http.listen = {:?}: expected ip:port, e.g. 127.0.0.1:8088", self.listen))
+    }
+}
+
+/// Credentials from a credentials file's text: `user = "…"`, `password = "…"`.
+///
+/// # Errors
+/// Syntax or a missing key (the message never holds the password).
+pub fn credentials_from_toml(text: &str, path: &str) -> Result<(String, String), ConfigError> {
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct C {
+        user: String,
+        password: String,
+    }
+    // toml's messages quote the offending text; a password must not be in
+    // an error, so only the line is said.
+    let c: C = toml::from_str(text).map_err(|e| ConfigError {
+        path: path.into(),
+        message: match e.span() {
+            Some(s) => format!(
+                "line {}: not a credentials file (expected user = \"…\" and password = \"…\")",
+                text[..s.start.min(text.len())].lines().count().max(1)
+            ),
+            None => "not a credentials file (expected user = \"…\" and password = \"…\")".into(),
+        },
+    })?;
+    Ok((c.user, c.password))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    #[test]
+    fn an_empty_file_is_all_defaults_and_says_so() {
+        let (c, d) = CellConfig::from_toml("", "cell.toml", Path::new("/etc/toolcal")).unwrap();
+        assert_eq!(c, CellConfig::default());
+        assert!(d.iter().any(|k| k.key == "policy.out_of_bounds" && k.value == "\"hold\""));
+        assert_eq!(d.len(), 24);
+    }
+
+    #[test]
+    fn keys_are_read_and_paths_are_relative_to_the_file() {
+        let text = r#"
+[controller]
+url = "http://192.168.125.1"
+rws = "2.0"
+credentials_file = "rws.credentials"
+[tool]
+name = "tRivetGun"
+module = "TcToolData"
+[bounds]
+position_mm = 3
+angle_deg = 1.5
+[policy]
+out_of_bounds = "refuse"
+approval_timeout_s = 120
+[inbox]
+dir = "/data/inbox"
+[state]
+dir = "state"
+[http]
+listen = "0.0.0.0:8088"
+token_file = "/etc/toolcal/token"
+"#;
+        let (c, d) = CellConfig::from_toml(text, "cell.toml", Path::new("/etc/toolcal")).unwrap();
+        assert!(c.rws2);
+        assert_eq!(c.credentials_file.as_deref(), Some(Path::new("/etc/toolcal/rws.credentials")));
+        assert_eq!(c.state.as_deref(), Some(Path::new("/etc/toolcal/state")));
+        assert_eq!(c.inbox.as_deref(), Some(Path::new("/data/inbox")));
+        assert_eq!(c.bounds, Bounds { position_mm: 3.0, angle_deg: 1.5 });
+        assert_eq!(c.out_of_bounds, OutOfBounds::Refuse);
+        assert_eq!(c.approval_timeout_s, 120.0);
+        assert!(!d.iter().any(|k| k.key == "controller.url" || k.key == "tool.name"));
+    }
+
+    #[test]
+    fn bad_values_name_the_key_and_line() {
+        let cases = [
+            ("[tool]\nnmae = \"x\"\n", "nmae"),
+            ("[bounds]\nposition_mm = -1\n", "bounds.position_mm = -1"),
+            ("[policy]\nout_of_bounds = \"maybe\"\n", "policy.out_of_bounds = \"maybe\""),
+            ("[controller]\nrws = \"3\"\n", "controller.rws = \"3\""),
+            ("[http]\nlisten = \"localhost\"\n", "http.listen = \"localhost\""),
+            ("[inbox]\nready_file = \"../x\"\n", "inbox.ready_file"),
+            ("\n\n[tool\n", "line 3"),
+            ("[controller]\npassword = \"secret\"\n", "password"),
+        ];
+        for (text, want) in cases {
+            let e = CellConfig::from_toml(text, "cell.toml", Path::new(".")).unwrap_err();
+            assert!(e.to_string().contains(want), "{text:?}: {e}");
+            assert!(e.to_string().starts_with("cell.toml: "), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_credentials_file_error_never_holds_the_password() {
+        assert_eq!(
+            credentials_from_toml("user = \"Admin\"\npassword = \"robotics\"\n", "f").unwrap(),
+            ("Admin".into(), "robotics".into())
+        );
+        for text in ["user = \"Admin\"\npassword = s3cr3t-unquoted\n", "password = \"s3cr3t-unquoted\"\n"] {
+            let e = credentials_from_toml(text, "f").unwrap_err().to_string();
+            assert!(!e.contains("s3cr3t"), "{e}");
+        }
+    }
+}

@@ -1,0 +1,115 @@
+//! The service's side of `rapid/TcExchange.mod` over RWS (async shell):
+//! read the request, write the answer — `tcStatus`, `tcMessage`,
+//! `tcNewTool`, then `tcReply` **last** (docs/HANDSHAKE.md) — and check by
+//! reading `tcReply` back. An answer whose reply cannot be confirmed is
+//! written again in full (the same answer: the robot sees one reply).
+
+use super::rules::Answer;
+use crate::rws::client::{RwsClient, RwsError};
+
+/// Where the handshake's data live.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Place {
+    /// RAPID task.
+    pub task: String,
+    /// Module (`TcExchange`).
+    pub module: String,
+}
+
+impl Place {
+    /// The subscription resource of `tcRequest`.
+    #[must_use]
+    pub fn request_resource(&self) -> String {
+        format!("/rw/rapid/symbol/data/RAPID/{}/{}/tcRequest;value", self.task, self.module)
+    }
+}
+
+/// A `num`'s value as RWS returns it (`"7"`, `"7.0"`), as an integer
+/// request number. RAPID `num` is f32: request numbers stay exact up to 2²⁴.
+///
+/// # Errors
+/// Not a whole number.
+pub fn request_number(text: &str) -> Result<i64, String> {
+    let v: f64 = text.trim().parse().map_err(|_| format!("tcRequest {text:?} is not a number"))?;
+    if !v.is_finite() || v.fract() != 0.0 || v.abs() > 16_777_216.0 {
+        return Err(format!("tcRequest {text:?} is not a whole request number"));
+    }
+    Ok(v as i64)
+}
+
+/// The RAPID literal of a `string`.
+fn string_literal(s: &str) -> String {
+    // rules::rapid_message leaves no quote or backslash; escape anyway.
+    format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\"\""))
+}
+
+/// Read `tcRequest` and `tcReply`.
+///
+/// # Errors
+/// The controller cannot be read, or a value is not a request number.
+pub async fn read(client: &RwsClient, place: &Place) -> Result<(i64, i64), String> {
+    let get = |sym: &'static str| async move {
+        let v =
+            client.symbol_value(&place.task, Some(&place.module), sym).await.map_err(|e| e.to_string())?;
+        request_number(&v)
+    };
+    Ok((get("tcRequest").await?, get("tcReply").await?))
+}
+
+/// Write `answer` under mastership and confirm `tcReply` by reading it.
+///
+/// # Errors
+/// The answer could not be written or confirmed after three attempts.
+pub async fn answer(client: &RwsClient, place: &Place, answer: &Answer) -> Result<(), String> {
+    let mut last = String::new();
+    for attempt in 0..3u32 {
+        if attempt > 0 {
+            tokio::time::sleep(std::time::Duration::from_millis(200 << attempt)).await;
+        }
+        match write_once(client, place, answer).await {
+            Ok(()) => {}
+            Err(e) => {
+                last = e.to_string();
+                tracing::warn!(request = answer.request, "writing the answer failed: {e}");
+            }
+        }
+        // Whatever the write said, the controller's tcReply settles it.
+        match read(client, place).await {
+            Ok((_, reply)) if reply == answer.request => return Ok(()),
+            Ok((_, reply)) => last = format!("tcReply is {reply} after writing {}; {last}", answer.request),
+            Err(e) => last = format!("tcReply cannot be read back: {e}"),
+        }
+    }
+    Err(last)
+}
+
+async fn write_once(client: &RwsClient, place: &Place, answer: &Answer) -> Result<(), RwsError> {
+    let (task, module) = (place.task.as_str(), Some(place.module.as_str()));
+    client
+        .with_mastership("rapid", || async move {
+            client.set_symbol(task, module, "tcStatus", &answer.status.to_string()).await?;
+            client.set_symbol(task, module, "tcMessage", &string_literal(&answer.message)).await?;
+            if let Some(t) = &answer.new_tool {
+                client.set_symbol(task, module, "tcNewTool", t).await?;
+            }
+            // Last: the robot reads the others only once this matches.
+            client.set_symbol(task, module, "tcReply", &answer.request.to_string()).await
+        })
+        .await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn request_numbers_are_whole() {
+        assert_eq!(request_number("7"), Ok(7));
+        assert_eq!(request_number(" 12.0 "), Ok(12));
+        assert_eq!(request_number("0"), Ok(0));
+        for bad in ["", "x", "1.5", "NaN", "1e9", "inf"] {
+            assert!(request_number(bad).is_err(), "{bad}");
+        }
+        assert_eq!(string_literal("a\"b\\"), "\"a\"\"b\\\\\"");
+    }
+}

@@ -1,0 +1,236 @@
+//! The digitizer's inbox (file I/O shell): one directory per measurement
+//! set, complete once its `ready` file exists (the digitizer creates it
+//! last). Which set a request takes is [`super::rules::pick_set`]'s.
+//!
+//! A set is read whole into memory when taken, so what is calibrated and
+//! recorded is exactly what was read, whatever the digitizer does to the
+//! directory afterwards. Hostile sets are bounded: at most
+//! [`MAX_FILES`] regular files of at most [`MAX_FILE_BYTES`] each;
+//! sub-directories, links and other entries are refused by name.
+
+use super::rules::Candidate;
+use sha2::{Digest as _, Sha256};
+use std::path::{Path, PathBuf};
+
+/// Most files in one set.
+pub const MAX_FILES: usize = 64;
+/// Largest file of a set, bytes.
+pub const MAX_FILE_BYTES: u64 = 64 << 20;
+
+/// A set could not be listed, read or written.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[error("{path}: {message}")]
+pub struct InboxError {
+    /// The file or directory.
+    pub path: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+fn err(path: &Path, message: impl std::fmt::Display) -> InboxError {
+    InboxError { path: path.display().to_string(), message: message.to_string() }
+}
+
+fn ms_of(t: std::time::SystemTime) -> i64 {
+    t.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)
+}
+
+/// Now, ms since the Unix epoch.
+#[must_use]
+pub fn now_ms() -> i64 {
+    ms_of(std::time::SystemTime::now())
+}
+
+/// The set's files (not the `ready` marker), sorted by name, read whole.
+///
+/// # Errors
+/// Too many or too large files, an entry that is not a regular file, a
+/// file that cannot be read.
+pub fn read_set(dir: &Path, ready_file: &str) -> Result<Vec<(String, Vec<u8>)>, InboxError> {
+    let mut files = Vec::new();
+    let entries = std::fs::read_dir(dir).map_err(|e| err(dir, e))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| err(dir, e))?;
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name == ready_file || name.starts_with('.') {
+            continue;
+        }
+        let meta = std::fs::symlink_metadata(&path).map_err(|e| err(&path, e))?;
+        if !meta.file_type().is_file() {
+            return Err(err(&path, "not a regular file (a set holds only files)"));
+        }
+        if meta.len() > MAX_FILE_BYTES {
+            return Err(err(
+                &path,
+                format!("{} bytes; a set's file is at most {MAX_FILE_BYTES}", meta.len()),
+            ));
+        }
+        if files.len() == MAX_FILES {
+            return Err(err(dir, format!("more than {MAX_FILES} files")));
+        }
+        files.push((name, std::fs::read(&path).map_err(|e| err(&path, e))?));
+    }
+    files.sort();
+    Ok(files)
+}
+
+/// SHA-256 over the files' names, lengths and bytes, hex.
+#[must_use]
+pub fn digest(files: &[(String, Vec<u8>)]) -> String {
+    let mut h = Sha256::new();
+    for (name, bytes) in files {
+        h.update((name.len() as u64).to_le_bytes());
+        h.update(name.as_bytes());
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(bytes);
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// What a scan found: the candidates, and the sets that could not be read.
+pub type Scan = (Vec<Candidate>, Vec<(String, InboxError)>);
+
+/// The complete sets of the inbox not in `known` (names already taken or
+/// passed over), with their ready time and digest. A set that cannot be
+/// read is returned as a candidate with an empty digest and reported in
+/// the second list, so that it is refused (and said) rather than ignored.
+///
+/// # Errors
+/// The inbox itself cannot be listed.
+pub fn scan(inbox: &Path, ready_file: &str, known: &[(String, String)]) -> Result<Scan, InboxError> {
+    let mut out = Vec::new();
+    let mut bad = Vec::new();
+    for entry in std::fs::read_dir(inbox).map_err(|e| err(inbox, e))? {
+        let Ok(entry) = entry else { continue };
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') || known.iter().any(|(n, _)| *n == name) {
+            continue;
+        }
+        let dir = entry.path();
+        if !dir.is_dir() {
+            continue;
+        }
+        let Ok(ready) = std::fs::metadata(dir.join(ready_file)) else {
+            continue; // incomplete: the digitizer is still writing it
+        };
+        let ready_ms = ready.modified().map(ms_of).unwrap_or(0);
+        match read_set(&dir, ready_file) {
+            Ok(files) => out.push(Candidate { name, ready_ms, digest: digest(&files) }),
+            Err(e) => {
+                out.push(Candidate { name: name.clone(), ready_ms, digest: String::new() });
+                bad.push((name, e));
+            }
+        }
+    }
+    Ok((out, bad))
+}
+
+/// Check an uploaded set's name and file names (no paths, no hidden files).
+///
+/// # Errors
+/// A name that is empty, hidden, too long, or holds a path separator.
+pub fn check_name(what: &str, name: &str) -> Result<(), String> {
+    if name.is_empty()
+        || name.len() > 128
+        || name.starts_with('.')
+        || name.contains(['/', '\\', '\0'])
+        || name.chars().any(char::is_control)
+    {
+        return Err(format!(
+            "{what} {name:?}: a plain name of 1 to 128 characters, not hidden, without / or \\"
+        ));
+    }
+    Ok(())
+}
+
+/// Put an uploaded set into the inbox as a digitizer would: files in a
+/// hidden temporary directory, renamed into place, `ready` last.
+///
+/// # Errors
+/// A name is refused, the set exists already, or the inbox cannot be written.
+pub fn write_set(
+    inbox: &Path,
+    name: &str,
+    files: &[(String, Vec<u8>)],
+    ready_file: &str,
+) -> Result<PathBuf, InboxError> {
+    check_name("set", name).map_err(|m| err(inbox, m))?;
+    if files.is_empty() || files.len() > MAX_FILES {
+        return Err(err(inbox, format!("a set holds 1 to {MAX_FILES} files, not {}", files.len())));
+    }
+    for (f, b) in files {
+        check_name("file", f).map_err(|m| err(inbox, m))?;
+        if f == ready_file {
+            return Err(err(inbox, format!("file {f:?} is the ready marker; the service writes it")));
+        }
+        if b.len() as u64 > MAX_FILE_BYTES {
+            return Err(err(inbox, format!("file {f:?} is {} bytes; at most {MAX_FILE_BYTES}", b.len())));
+        }
+    }
+    let dest = inbox.join(name);
+    if dest.exists() {
+        return Err(err(&dest, "a set of this name exists already"));
+    }
+    let tmp = inbox.join(format!(".upload-{name}-{}", now_ms()));
+    std::fs::create_dir_all(&tmp).map_err(|e| err(&tmp, e))?;
+    let result = (|| {
+        for (f, b) in files {
+            std::fs::write(tmp.join(f), b).map_err(|e| err(&tmp.join(f), e))?;
+        }
+        std::fs::rename(&tmp, &dest).map_err(|e| err(&dest, e))?;
+        std::fs::write(dest.join(ready_file), b"").map_err(|e| err(&dest.join(ready_file), e))
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    result.map(|()| dest)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn inbox(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("toolcal-inbox-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn only_ready_sets_are_candidates_and_known_ones_are_skipped() {
+        let d = inbox("scan");
+        let files = vec![("a.csv".to_string(), b"1,2,3\n".to_vec())];
+        write_set(&d, "s1", &files, "ready").unwrap();
+        std::fs::create_dir_all(d.join("s2")).unwrap(); // no ready yet
+        std::fs::write(d.join("s2/a.csv"), b"x").unwrap();
+        let (c, bad) = scan(&d, "ready", &[]).unwrap();
+        assert_eq!(c.len(), 1);
+        assert!(bad.is_empty());
+        assert_eq!(c[0].name, "s1");
+        assert_eq!(c[0].digest, digest(&files));
+        let (c, _) = scan(&d, "ready", &[("s1".into(), c[0].digest.clone())]).unwrap();
+        assert!(c.is_empty());
+        // The same files under another name have the same digest.
+        write_set(&d, "s1-copy", &files, "ready").unwrap();
+        let (c, _) = scan(&d, "ready", &[]).unwrap();
+        assert_eq!(c[0].digest, c[1].digest);
+    }
+
+    #[test]
+    fn hostile_sets_are_refused_by_name() {
+        let d = inbox("hostile");
+        for (name, file) in [("../up", "a"), (".hidden", "a"), ("ok", "../a"), ("ok2", "ready"), ("", "a")] {
+            let e = write_set(&d, name, &[(file.into(), b"x".to_vec())], "ready").unwrap_err();
+            assert!(!e.message.is_empty());
+        }
+        assert!(write_set(&d, "empty", &[], "ready").is_err());
+        std::fs::create_dir_all(d.join("nested/sub")).unwrap();
+        std::fs::write(d.join("nested/ready"), b"").unwrap();
+        let (c, bad) = scan(&d, "ready", &[]).unwrap();
+        assert_eq!(c.len(), 1);
+        assert_eq!(bad.len(), 1);
+        assert!(bad[0].1.to_string().contains("not a regular file"), "{}", bad[0].1);
+    }
+}

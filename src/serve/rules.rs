@@ -1,0 +1,243 @@
+//! The service's rules, pure: which measurement set a request takes, what
+//! the robot is told, which requests are still owed an answer, and which
+//! changes in a tool's history are jumps. `docs/OPERATIONS.md` states them
+//! for people; the tests here hold them.
+
+use serde::{Deserialize, Serialize};
+
+/// A measurement-set directory of the inbox that has its `ready` file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Candidate {
+    /// The directory's name.
+    pub name: String,
+    /// When its `ready` file was written, ms since the Unix epoch.
+    pub ready_ms: i64,
+    /// SHA-256 of its files (names and bytes), hex.
+    pub digest: String,
+}
+
+/// Why a complete set is not taken.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Skip {
+    /// Ready more than `early_s` before the request: measured for an
+    /// earlier exchange (or a late answer to a request already refused).
+    Stale,
+    /// The same files as a set already used (a digitizer that sent one
+    /// measurement twice): never calibrates a second exchange.
+    Duplicate {
+        /// The set it repeats.
+        of: String,
+    },
+}
+
+/// The choice for one request.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct Pick {
+    /// The set to take.
+    pub chosen: Option<String>,
+    /// Sets passed over, and why (said once, then remembered as used).
+    pub skipped: Vec<(String, Skip)>,
+}
+
+/// The set a request seen at `seen_ms` takes: the oldest complete set,
+/// not used before, that became ready no earlier than `early_ms` before
+/// the request and whose content is not a used set's. `used` holds
+/// `(name, digest)` of every set taken or skipped before.
+#[must_use]
+pub fn pick_set(candidates: &[Candidate], used: &[(String, String)], seen_ms: i64, early_ms: i64) -> Pick {
+    let mut sorted: Vec<&Candidate> = candidates.iter().collect();
+    sorted.sort_by(|a, b| a.ready_ms.cmp(&b.ready_ms).then_with(|| a.name.cmp(&b.name)));
+    let mut pick = Pick::default();
+    for c in sorted {
+        if used.iter().any(|(n, _)| *n == c.name) {
+            continue;
+        }
+        if let Some((of, _)) = used.iter().find(|(_, d)| *d == c.digest) {
+            pick.skipped.push((c.name.clone(), Skip::Duplicate { of: of.clone() }));
+            continue;
+        }
+        if c.ready_ms < seen_ms - early_ms {
+            pick.skipped.push((c.name.clone(), Skip::Stale));
+            continue;
+        }
+        if pick.chosen.is_none() {
+            pick.chosen = Some(c.name.clone());
+        }
+    }
+    pick
+}
+
+/// `tcStatus` values (docs/HANDSHAKE.md).
+pub mod status {
+    /// New tooldata verified.
+    pub const VERIFIED: u8 = 1;
+    /// Refused.
+    pub const REFUSED: u8 = 2;
+    /// Outside the bounds.
+    pub const OUT_OF_BOUNDS: u8 = 3;
+}
+
+/// What the robot is told for one request.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Answer {
+    /// The request answered.
+    pub request: i64,
+    /// `tcStatus`.
+    pub status: u8,
+    /// `tcMessage` (RAPID-safe, at most 80 characters).
+    pub message: String,
+    /// `tcNewTool`: the verified value, only with status 1.
+    pub new_tool: Option<String>,
+}
+
+impl Answer {
+    /// A verified new tooldata.
+    #[must_use]
+    pub fn verified(request: i64, value: String) -> Self {
+        Self { request, status: status::VERIFIED, message: String::new(), new_tool: Some(value) }
+    }
+
+    /// A refusal with `status` 2 or 3 and a reason.
+    #[must_use]
+    pub fn refused(request: i64, status: u8, why: &str) -> Self {
+        Self { request, status, message: rapid_message(why), new_tool: None }
+    }
+}
+
+/// A RAPID `string` of at most 80 characters that says `why`: ASCII only
+/// (° → "deg", σ → "sigma", others dropped), no control characters, no
+/// quotes or backslashes (the literal needs no escapes), cut at a word
+/// with "..." when longer.
+#[must_use]
+pub fn rapid_message(why: &str) -> String {
+    let mut s = String::new();
+    for ch in why.chars() {
+        match ch {
+            '°' => s.push_str(" deg"),
+            'σ' => s.push_str("sigma"),
+            '"' | '\\' => s.push('\''),
+            c if c.is_ascii_graphic() || c == ' ' => s.push(c),
+            c if c.is_whitespace() => s.push(' '),
+            _ => {}
+        }
+    }
+    let s = s.split_whitespace().collect::<Vec<_>>().join(" ");
+    if s.len() <= 80 {
+        return s;
+    }
+    let mut cut = s[..77].to_string();
+    if let Some(i) = cut.rfind(' ') {
+        if i > 40 {
+            cut.truncate(i);
+        }
+    }
+    cut.push_str("...");
+    cut
+}
+
+/// The request the robot is waiting for, if it is owed an answer:
+/// `tcRequest` above the last answered one. The robot waits only for its
+/// latest request, so only that one is answered; a request overtaken by a
+/// newer one before its answer was written is superseded, never answered.
+#[must_use]
+pub fn owed(tc_request: i64, last_answered: i64) -> Option<i64> {
+    (tc_request > last_answered).then_some(tc_request)
+}
+
+/// A tool's change at one session, for its history.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Step {
+    /// TCP position change from the previous applied value, mm.
+    pub position_mm: f64,
+    /// Orientation change from the previous applied value, degrees.
+    pub angle_deg: f64,
+}
+
+/// Whether each step is a jump: above either threshold. A jump within the
+/// bounds from nominal still means something happened to the tool (a crash,
+/// a badly seated tool) and is flagged.
+#[must_use]
+pub fn jumps(steps: &[Option<Step>], position_mm: f64, angle_deg: f64) -> Vec<bool> {
+    steps.iter().map(|s| s.is_some_and(|s| s.position_mm > position_mm || s.angle_deg > angle_deg)).collect()
+}
+
+/// A constant-time comparison of two tokens (the API's bearer token), so
+/// the time an answer takes says nothing about how much of a guess was right.
+#[must_use]
+pub fn same_token(given: &[u8], expected: &[u8]) -> bool {
+    if given.len() != expected.len() {
+        return false;
+    }
+    given.iter().zip(expected).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn c(name: &str, ready_ms: i64, digest: &str) -> Candidate {
+        Candidate { name: name.into(), ready_ms, digest: digest.into() }
+    }
+
+    #[test]
+    fn the_oldest_fresh_unused_set_is_taken() {
+        let cands = [c("b", 9_000, "d2"), c("a", 8_000, "d1"), c("old", 1_000, "d0")];
+        let p = pick_set(&cands, &[], 10_000, 5_000);
+        assert_eq!(p.chosen.as_deref(), Some("a"));
+        assert_eq!(p.skipped, vec![("old".to_string(), Skip::Stale)]);
+        // Once `a` is used, `b` is next; a copy of `a` under another name is not taken.
+        let used = vec![("a".to_string(), "d1".to_string()), ("old".to_string(), "d0".to_string())];
+        let cands2 = [c("b", 9_000, "d2"), c("a", 8_000, "d1"), c("a-again", 9_500, "d1")];
+        let p = pick_set(&cands2, &used, 10_000, 5_000);
+        assert_eq!(p.chosen.as_deref(), Some("b"));
+        assert_eq!(p.skipped, vec![("a-again".to_string(), Skip::Duplicate { of: "a".into() })]);
+        // A set that arrives after the request is taken too (the usual case).
+        let p = pick_set(&[c("late", 12_000, "d9")], &used, 10_000, 0);
+        assert_eq!(p.chosen.as_deref(), Some("late"));
+        // Nothing fresh: nothing chosen.
+        assert_eq!(pick_set(&[c("x", 1, "d")], &[], 10_000, 0).chosen, None);
+    }
+
+    #[test]
+    fn messages_fit_a_rapid_string() {
+        let long = "calibrating inbox/set-0042: flange circle: chi-square 812.4 for 110 degrees of \
+                    freedom is above the 1e-6 quantile 185.2 (sigma 0.1 mm declared, 0.27 mm seen)";
+        let m = rapid_message(long);
+        assert!(m.len() <= 80 && m.ends_with("..."), "{m} ({})", m.len());
+        assert_eq!(
+            rapid_message("change 6.1 mm, 0.4°\n\"bounds\" 5 mm\\"),
+            "change 6.1 mm, 0.4 deg 'bounds' 5 mm'"
+        );
+        assert_eq!(rapid_message("σ̂ = 0.3"), "sigma = 0.3");
+        for s in [long, "ä\u{0}\u{7}x", "", &"x".repeat(200)] {
+            let m = rapid_message(s);
+            assert!(m.len() <= 80 && m.chars().all(|c| c.is_ascii() && !c.is_control() && c != '"'), "{m:?}");
+        }
+    }
+
+    #[test]
+    fn only_the_latest_request_is_owed() {
+        assert_eq!(owed(5, 4), Some(5));
+        assert_eq!(owed(4, 4), None);
+        assert_eq!(owed(3, 4), None);
+        assert_eq!(owed(7, 4), Some(7));
+    }
+
+    #[test]
+    fn jumps_are_flagged_on_either_threshold() {
+        let s = |p, a| Some(Step { position_mm: p, angle_deg: a });
+        assert_eq!(
+            jumps(&[None, s(0.2, 0.1), s(1.5, 0.1), s(0.2, 0.9), s(1.0, 0.5)], 1.0, 0.5),
+            [false, false, true, true, false]
+        );
+    }
+
+    #[test]
+    fn tokens_compare_whole() {
+        assert!(same_token(b"abc", b"abc"));
+        assert!(!same_token(b"abd", b"abc"));
+        assert!(!same_token(b"ab", b"abc"));
+        assert!(!same_token(b"", b"abc"));
+    }
+}

@@ -1,0 +1,134 @@
+//! The operator's page in a real browser (issue #11): Debian's Chromium,
+//! driven through chromedriver by a WebDriver client (fantoccini). An
+//! operator approves a held session by clicking its button, and the test
+//! checks that the robot got the new tool.
+//!
+//! `.ci/run` installs `chromium` and `chromium-driver` and sets
+//! `TOOLCAL_REQUIRE_BROWSER=1`, so there this test cannot be skipped; on a
+//! machine without them it says so and passes vacuously.
+//! `TOOLCAL_SCREENSHOT_DIR=docs/img` writes the screenshots of
+//! `docs/OPERATIONS.md`.
+
+use crate::serve::{client, drop_set, raise, shifted, spawn, sym, temp, vc, wait_for, wait_reply, TOOL};
+use fantoccini::{ClientBuilder, Locator};
+use std::time::Duration;
+use toolcal::cell::Scene;
+use toolcal::rapid::{Record as _, ToolData};
+use toolcal::service::apply::same_at_controller_precision;
+
+struct Driver(std::process::Child);
+
+impl Drop for Driver {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn shot(name: &str, png: &[u8]) {
+    if let Ok(dir) = std::env::var("TOOLCAL_SCREENSHOT_DIR") {
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(std::path::Path::new(&dir).join(name), png).unwrap();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_operator_approves_a_held_session_in_chromium_and_the_robot_gets_the_tool() {
+    let (chromium, driver) = ("/usr/bin/chromium", "/usr/bin/chromedriver");
+    if !std::path::Path::new(chromium).exists() || !std::path::Path::new(driver).exists() {
+        assert!(
+            std::env::var("TOOLCAL_REQUIRE_BROWSER").is_err(),
+            "TOOLCAL_REQUIRE_BROWSER is set but {chromium} or {driver} is missing"
+        );
+        eprintln!("skipped: no {chromium} / {driver} (apt-get install chromium chromium-driver)");
+        return;
+    }
+    let h = vc().await;
+    let (inbox, state) = (temp("browser-inbox"), temp("browser-state"));
+    let robot = client(&h.base_url);
+    let s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    // One verified exchange for the history, then one outside the bounds.
+    drop_set(&inbox, "set-1", &Scene::thesis_like(), 31);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    drop_set(&inbox, "set-2", &shifted(1.0), 32);
+    raise(&robot, 2).await;
+    wait_reply(&h, 2, 30, &s).await;
+    drop_set(&inbox, "set-3", &shifted(9.0), 33);
+    raise(&robot, 3).await;
+    let sessions_url = format!("{}/api/sessions", s.url);
+    let mut held = 0;
+    wait_for("a held session", 30, &s, async || {
+        let v = crate::serve::get_json(&sessions_url).await;
+        match v.as_array().and_then(|a| a.iter().find(|x| x["state"] == "held")) {
+            Some(x) => {
+                held = x["id"].as_i64().unwrap();
+                true
+            }
+            None => false,
+        }
+    })
+    .await;
+    let before = ToolData::parse(&sym(&h, TOOL)).unwrap();
+
+    let port = free_port();
+    let _driver = Driver(
+        std::process::Command::new(driver)
+            .arg(format!("--port={port}"))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let profile = temp("browser-profile");
+    let caps: serde_json::Map<String, serde_json::Value> = serde_json::from_value(serde_json::json!({
+        "goog:chromeOptions": {
+            "binary": chromium,
+            "args": ["--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--disable-quic",
+                     "--no-first-run", "--disable-background-networking", "--disable-component-update",
+                     "--disable-sync", "--window-size=1200,1500", format!("--user-data-dir={}", profile.display())]
+        }
+    }))
+    .unwrap();
+    let connector = hyper_util::client::legacy::connect::HttpConnector::new();
+    let mut browser = None;
+    for _ in 0..50 {
+        match ClientBuilder::new(connector.clone())
+            .capabilities(caps.clone())
+            .connect(&format!("http://127.0.0.1:{port}"))
+            .await
+        {
+            Ok(c) => {
+                browser = Some(c);
+                break;
+            }
+            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+    let b = browser.expect("chromedriver did not start");
+    b.goto(&format!("{}/", s.url)).await.unwrap();
+    let button = b.find(Locator::Id(&format!("approve-{held}"))).await.unwrap();
+    let text = b.find(Locator::Css(&format!("#held-{held}"))).await.unwrap().text().await.unwrap();
+    assert!(text.contains("Held for an operator") && text.contains("mm"), "{text}");
+    b.find(Locator::Css("#history-chart svg")).await.unwrap();
+    shot("operator-held.png", &b.screenshot().await.unwrap());
+    button.click().await.unwrap();
+    wait_reply(&h, 3, 30, &s).await;
+    assert_eq!(sym(&h, "tcStatus"), "1", "{}", s.stderr());
+    let now = ToolData::parse(&sym(&h, TOOL)).unwrap();
+    assert!(!same_at_controller_precision(&now, &before), "the approved value was written");
+    assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &now));
+    // The page came back (the form redirects to it) and shows the history with the jump.
+    b.goto(&format!("{}/", s.url)).await.unwrap();
+    let page = b.source().await.unwrap();
+    assert!(!page.contains(&format!("approve-{held}")), "no longer held");
+    assert!(page.contains("Jumps") && page.contains("#3"), "the 9 mm change is flagged");
+    shot("operator-history.png", &b.screenshot().await.unwrap());
+    b.close().await.unwrap();
+    drop(s);
+    h.stop().await;
+}

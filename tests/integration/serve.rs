@@ -1,0 +1,753 @@
+//! `toolcal serve` end to end (issue #11): the test plays the robot program
+//! by writing `tcRequest` over RWS to an in-process virtual IRC5, drops
+//! measurement sets into the inbox as a digitizer would, and runs the
+//! service as a real process (so that it can be killed with SIGKILL). Each
+//! test asserts what the robot was told (`tcReply`, `tcStatus`,
+//! `tcNewTool`), what the controller holds, how many writes it applied,
+//! who holds mastership, and what the service's index says.
+
+use crate::cli::toolcal;
+use std::io::BufRead as _;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use toolcal::cell::Scene;
+use toolcal::rapid::{Record as _, ToolData};
+use toolcal::rws::client::{ClientOptions, Credentials, Format, RwsClient};
+use toolcal::service::apply::same_at_controller_precision;
+use toolcal::virtual_controller::controller::{Fault, FaultRule, Method};
+use toolcal::virtual_controller::{Controller, Handle, ServerConfig, DEFAULT_MODULES};
+
+pub(crate) const TOOL: &str = "tRivetGun";
+
+pub(crate) fn temp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("toolcal-serve-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A virtual IRC5 with RAPID running (the robot program waits in `WaitUntil`).
+pub(crate) async fn vc() -> Handle {
+    let mut c = Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).unwrap();
+    c.running = true;
+    Handle::start(c, ServerConfig::default()).await.unwrap()
+}
+
+/// The service, killed when dropped.
+pub(crate) struct Serve {
+    pub(crate) child: std::process::Child,
+    pub(crate) url: String,
+    pub(crate) log: PathBuf,
+}
+
+impl Drop for Serve {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Serve {
+    pub(crate) fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+/// Start `toolcal serve`; `Err(stderr)` when it exits instead of printing its URL.
+pub(crate) fn spawn(
+    vc_url: &str,
+    inbox: &Path,
+    state: &Path,
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> Result<Serve, String> {
+    let log = std::env::temp_dir().join(format!("toolcal-serve-{}-{}.log", std::process::id(), rand_tag()));
+    let mut cmd = toolcal();
+    cmd.args(["serve", "--controller", vc_url, "--tool", TOOL, "--inbox"])
+        .arg(inbox)
+        .arg("--state")
+        .arg(state)
+        .args(["--poll-ms", "50"])
+        .args(extra)
+        .env("RUST_LOG", "toolcal=info")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::fs::File::create(&log).unwrap());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let mut child = cmd.spawn().unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    if line.trim().is_empty() {
+        let _ = child.wait();
+        return Err(std::fs::read_to_string(&log).unwrap_or_default());
+    }
+    Ok(Serve { child, url: line.trim().to_string(), log })
+}
+
+fn rand_tag() -> u64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static N: AtomicU64 = AtomicU64::new(0);
+    N.fetch_add(1, Ordering::Relaxed)
+}
+
+/// A measurement set of the virtual cell with `scene`, as the digitizer writes it: files, then `ready`.
+pub(crate) fn drop_set(inbox: &Path, name: &str, scene: &Scene, seed: u64) {
+    let files = toolcal::service::demo::virtual_cell_files(scene, seed);
+    let tmp = inbox.join(format!(".{name}.partial"));
+    std::fs::create_dir_all(&tmp).unwrap();
+    for (f, b) in &files {
+        std::fs::write(tmp.join(f), b).unwrap();
+    }
+    std::fs::rename(&tmp, inbox.join(name)).unwrap();
+    std::fs::write(inbox.join(name).join("ready"), b"").unwrap();
+}
+
+/// A tool mounted `dx` mm further along flange x than the thesis' scene.
+pub(crate) fn shifted(dx: f64) -> Scene {
+    let mut s = Scene::thesis_like();
+    s.flange_from_tool.translation.vector.x += dx;
+    s
+}
+
+pub(crate) fn client(url: &str) -> RwsClient {
+    RwsClient::with_options(
+        url,
+        Credentials::default(),
+        ClientOptions::rws1(Format::Xhtml, Duration::from_secs(3)),
+    )
+    .unwrap()
+}
+
+/// The robot raises `tcRequest := n` (as `TcAfterToolChange` does).
+pub(crate) async fn raise(c: &RwsClient, n: i64) {
+    c.with_mastership("rapid", || async {
+        c.set_symbol("T_ROB1", Some("TcExchange"), "tcStatus", "0").await?;
+        c.set_symbol("T_ROB1", Some("TcExchange"), "tcRequest", &n.to_string()).await
+    })
+    .await
+    .unwrap();
+}
+
+pub(crate) fn sym(h: &Handle, name: &str) -> String {
+    h.with_controller(|c| c.symbol(name).map(String::from)).unwrap_or_default()
+}
+
+fn num(h: &Handle, name: &str) -> i64 {
+    sym(h, name).parse::<f64>().map(|v| v as i64).unwrap_or(-1)
+}
+
+/// Wait until the robot's `tcReply` is `n`; panics with the service's log after `secs`.
+pub(crate) async fn wait_reply(h: &Handle, n: i64, secs: u64, s: &Serve) {
+    let t = Instant::now();
+    while num(h, "tcReply") != n {
+        assert!(
+            t.elapsed() < Duration::from_secs(secs),
+            "no tcReply {n} within {secs} s (tcReply {}, tcStatus {}); service log:\n{}",
+            num(h, "tcReply"),
+            num(h, "tcStatus"),
+            s.stderr()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+pub(crate) async fn get_json(url: &str) -> serde_json::Value {
+    let body = reqwest::get(url).await.unwrap().bytes().await.unwrap();
+    serde_json::from_slice(&body).unwrap_or_else(|e| panic!("{url}: {e}: {}", String::from_utf8_lossy(&body)))
+}
+
+pub(crate) async fn wait_for(what: &str, secs: u64, s: &Serve, mut f: impl AsyncFnMut() -> bool) {
+    let t = Instant::now();
+    while !f().await {
+        assert!(
+            t.elapsed() < Duration::from_secs(secs),
+            "{what} not within {secs} s; service log:\n{}",
+            s.stderr()
+        );
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+}
+
+async fn sessions(s: &Serve) -> Vec<serde_json::Value> {
+    get_json(&format!("{}/api/sessions", s.url)).await.as_array().cloned().unwrap_or_default()
+}
+
+async fn session_of(s: &Serve, request: i64) -> Option<serde_json::Value> {
+    sessions(s).await.into_iter().find(|v| v["request"] == request)
+}
+
+fn tool_of(h: &Handle) -> ToolData {
+    ToolData::parse(&sym(h, TOOL)).unwrap()
+}
+
+fn nobody_holds_mastership(h: &Handle) -> bool {
+    h.with_controller(|c| c.mastership.is_empty())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session() {
+    let h = vc().await;
+    let (inbox, state) = (temp("cycle-inbox"), temp("cycle-state"));
+    let robot = client(&h.base_url);
+    let before = tool_of(&h);
+    let s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    assert_eq!(get_json(&format!("{}/api/health", s.url)).await["ok"], true);
+
+    // 1. Request → set already in the inbox → verified write → reply.
+    drop_set(&inbox, "set-001", &Scene::thesis_like(), 1);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
+    let new = tool_of(&h);
+    assert!(!same_at_controller_precision(&new, &before), "the tool changed");
+    assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &new));
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 1);
+    assert!(nobody_holds_mastership(&h));
+    let v = session_of(&s, 1).await.unwrap();
+    assert_eq!(
+        (v["state"].as_str(), v["outcome"].as_str(), v["status"].as_i64()),
+        (Some("done"), Some("verified"), Some(1))
+    );
+    assert_eq!(v["set_name"], "set-001");
+    let id = v["id"].as_i64().unwrap();
+    let one = get_json(&format!("{}/api/sessions/{id}", s.url)).await;
+    assert_eq!(one["report"]["format"], "toolcal.report/1");
+    assert!(Path::new(one["audit_file"].as_str().unwrap()).is_file());
+
+    // 2. Outside the bounds (8 mm): held, never written on its own; rejected → status 3.
+    drop_set(&inbox, "set-002", &shifted(8.0), 2);
+    raise(&robot, 2).await;
+    let mut held = 0;
+    wait_for("a held session", 30, &s, async || match session_of(&s, 2).await {
+        Some(v) if v["state"] == "held" => {
+            held = v["id"].as_i64().unwrap();
+            true
+        }
+        _ => false,
+    })
+    .await;
+    assert_eq!(num(&h, "tcReply"), 1, "not answered while held");
+    assert!(same_at_controller_precision(&tool_of(&h), &new), "not written while held");
+    let st = get_json(&format!("{}/api/status", s.url)).await;
+    assert_eq!(st["held"], serde_json::json!([held]));
+    assert_eq!(st["handshake"]["robot_waiting"], true);
+    let http = reqwest::Client::new();
+    let r = http.post(format!("{}/api/sessions/{held}/reject", s.url)).send().await.unwrap();
+    assert_eq!(r.status(), 202);
+    wait_reply(&h, 2, 10, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 3);
+    assert!(sym(&h, "tcMessage").contains("rejected"), "{}", sym(&h, "tcMessage"));
+    assert!(same_at_controller_precision(&tool_of(&h), &new));
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 1);
+    // A decision on a session that is no longer held is refused.
+    let again = http.post(format!("{}/api/sessions/{held}/approve", s.url)).send().await.unwrap();
+    assert_eq!(again.status(), 409);
+    assert_eq!(session_of(&s, 2).await.unwrap()["outcome"], "rejected");
+
+    // 3. kill -9 while the write is in flight (the controller answers the
+    // write after 1.5 s); the restarted service settles it by reading back.
+    h.with_controller(|c| {
+        c.faults.push(FaultRule {
+            path_contains: format!("TcToolData/{TOOL}?action=set"),
+            method: Some(Method::Post),
+            fault: Fault::Latency(1500),
+            probability: 1.0,
+            remaining: Some(1),
+        })
+    });
+    drop_set(&inbox, "set-003", &Scene::thesis_like(), 3);
+    let writes_before = h.with_controller(|c| c.writes_of(TOOL));
+    raise(&robot, 3).await;
+    let mut s = s;
+    wait_for("the write stage", 30, &s, async || {
+        get_json(&format!("{}/api/status", s.url)).await["current"]["stage"] == "writing"
+    })
+    .await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    s.child.kill().unwrap(); // SIGKILL
+    s.child.wait().unwrap();
+    assert_eq!(num(&h, "tcReply"), 2, "the killed service did not answer");
+    tokio::time::sleep(Duration::from_millis(1600)).await; // the delayed write lands (or not)
+    let s2 = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    wait_reply(&h, 3, 30, &s2).await;
+    let holds = tool_of(&h);
+    let writes = h.with_controller(|c| c.writes_of(TOOL)) - writes_before;
+    match num(&h, "tcStatus") {
+        1 => {
+            assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &holds));
+            assert_eq!(writes, 1, "written once, never twice");
+        }
+        2 => assert!(same_at_controller_precision(&holds, &new), "the old value is back"),
+        other => panic!("tcStatus {other}"),
+    }
+    assert!(nobody_holds_mastership(&h));
+    let v = session_of(&s2, 3).await.unwrap();
+    assert_eq!(v["state"], "done", "{v}");
+    assert!(["verified", "not_written", "rolled_back"].contains(&v["outcome"].as_str().unwrap()), "{v}");
+    // The recovery is in the audit trail too.
+    let logs: Vec<_> = std::fs::read_dir(state.join("sessions"))
+        .unwrap()
+        .filter_map(Result::ok)
+        .filter(|e| e.file_name().to_string_lossy().contains("recover_"))
+        .collect();
+    assert_eq!(logs.len(), 1);
+    drop(s2);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn killed_before_the_write_is_refused_and_answered_and_nothing_is_written() {
+    let h = vc().await;
+    let (inbox, state) = (temp("prewrite-inbox"), temp("prewrite-state"));
+    let robot = client(&h.base_url);
+    let before = sym(&h, TOOL);
+    // The flange pose answers after 3 s: the session is calibrating when killed.
+    h.with_controller(|c| {
+        c.faults.push(FaultRule {
+            path_contains: "/rw/motionsystem/mechunits/ROB_1/robtarget".into(),
+            method: Some(Method::Get),
+            fault: Fault::Latency(3000),
+            probability: 1.0,
+            remaining: Some(1),
+        })
+    });
+    let mut s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    drop_set(&inbox, "set-a", &Scene::thesis_like(), 5);
+    raise(&robot, 1).await;
+    wait_for("the calibrating stage", 30, &s, async || {
+        get_json(&format!("{}/api/status", s.url)).await["current"]["stage"] == "calibrating"
+    })
+    .await;
+    s.child.kill().unwrap();
+    s.child.wait().unwrap();
+    let s2 = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    wait_reply(&h, 1, 30, &s2).await;
+    assert_eq!(num(&h, "tcStatus"), 2);
+    assert!(sym(&h, "tcMessage").contains("restarted"), "{}", sym(&h, "tcMessage"));
+    assert_eq!(sym(&h, TOOL), before);
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 0);
+    // The set was taken by the interrupted session: not used again.
+    let v = session_of(&s2, 1).await.unwrap();
+    assert_eq!(v["outcome"], "interrupted");
+    drop(s2);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_newer_request_supersedes_a_waiting_one_and_each_request_is_answered_once() {
+    let h = vc().await;
+    let (inbox, state) = (temp("busy-inbox"), temp("busy-state"));
+    let robot = client(&h.base_url);
+    let s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    // Request 1 waits for a set that never comes; the robot program is
+    // restarted and raises 2: 1 is superseded, never answered.
+    raise(&robot, 1).await;
+    wait_for("session 1 waiting", 20, &s, async || session_of(&s, 1).await.is_some()).await;
+    raise(&robot, 2).await;
+    drop_set(&inbox, "set-x", &Scene::thesis_like(), 9);
+    wait_reply(&h, 2, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1);
+    let one = session_of(&s, 1).await.unwrap();
+    assert_eq!((one["outcome"].as_str(), one["status"].as_i64()), (Some("superseded"), None));
+    // The same files again under another name are a duplicate: request 3
+    // passes over them and waits for a real set.
+    let files = toolcal::service::demo::virtual_cell_files(&Scene::thesis_like(), 9);
+    let copy = inbox.join("set-x-again");
+    std::fs::create_dir_all(&copy).unwrap();
+    for (f, b) in &files {
+        std::fs::write(copy.join(f), b).unwrap();
+    }
+    std::fs::write(copy.join("ready"), b"").unwrap();
+    raise(&robot, 3).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(num(&h, "tcReply"), 2, "a duplicate set is not calibrated");
+    drop_set(&inbox, "set-y", &Scene::thesis_like(), 10);
+    wait_reply(&h, 3, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1);
+    assert_eq!(session_of(&s, 3).await.unwrap()["set_name"], "set-y");
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 2);
+    drop(s);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn bad_sets_are_refused_with_the_reason_and_the_tool_is_untouched() {
+    let h = vc().await;
+    let (inbox, state) = (temp("bad-inbox"), temp("bad-state"));
+    let robot = client(&h.base_url);
+    let before = sym(&h, TOOL);
+    let s = spawn(&h.base_url, &inbox, &state, &["--set-timeout", "1.5"], &[]).unwrap();
+    let good = toolcal::service::demo::virtual_cell_files(&Scene::thesis_like(), 4);
+    let write = |name: &str, files: &[(String, Vec<u8>)], ready: bool| {
+        let d = inbox.join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        for (f, b) in files {
+            std::fs::write(d.join(f), b).unwrap();
+        }
+        if ready {
+            std::fs::write(d.join("ready"), b"").unwrap();
+        }
+    };
+    let mut n = 0;
+    type Files = Vec<(String, Vec<u8>)>;
+    let cases: Vec<(&str, Files, bool, &str)> = vec![
+        ("no-ready", good.clone(), false, "no measurement set arrived"),
+        (
+            "garbage",
+            good.iter()
+                .map(|(f, b)| {
+                    if f == "barrel_cylinder.csv" {
+                        (f.clone(), b"x,y,z\n1,2\n\0\0garbage".to_vec())
+                    } else {
+                        (f.clone(), b.clone())
+                    }
+                })
+                .collect(),
+            true,
+            "barrel_cylinder",
+        ),
+        (
+            "missing",
+            good.iter().filter(|(f, _)| f != "flange_circle.csv").cloned().collect(),
+            true,
+            "flange_circle",
+        ),
+        (
+            "other-tool",
+            good.iter()
+                .map(|(f, b)| {
+                    if f == "measurement.toml" {
+                        (f.clone(), String::from_utf8_lossy(b).replace("tRivetGun", "tWeldGun1").into_bytes())
+                    } else {
+                        (f.clone(), b.clone())
+                    }
+                })
+                .collect(),
+            true,
+            "tWeldGun1",
+        ),
+    ];
+    for (name, files, ready, want) in cases {
+        n += 1;
+        write(name, &files, ready);
+        raise(&robot, n).await;
+        wait_reply(&h, n, 30, &s).await;
+        assert_eq!(num(&h, "tcStatus"), 2, "{name}");
+        let msg = sym(&h, "tcMessage");
+        assert!(msg.contains(want), "{name}: tcMessage {msg}");
+        assert!(msg.len() <= 82, "{name}: {msg}");
+        assert_eq!(sym(&h, TOOL), before, "{name}");
+        let v = session_of(&s, n).await.unwrap();
+        assert_eq!(v["status"], 2, "{name}: {v}");
+        // Out of the way of the next case (it would still be skipped: its
+        // ready time is now before the next request's window? not
+        // necessarily), so remove it.
+        if name == "no-ready" {
+            std::fs::remove_dir_all(inbox.join(name)).unwrap();
+        }
+    }
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 0);
+    assert!(nobody_holds_mastership(&h));
+    drop(s);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_controller_restart_while_waiting_misses_no_request() {
+    let h = vc().await;
+    let (inbox, state) = (temp("restart-inbox"), temp("restart-state"));
+    let robot = client(&h.base_url);
+    let s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    wait_for("the subscription", 20, &s, async || {
+        get_json(&format!("{}/api/status", s.url)).await["controller"]["link"]["mode"] == "subscription"
+    })
+    .await;
+    // The controller restarts: every session and subscription is gone.
+    h.with_controller(|c| {
+        c.faults.push(FaultRule {
+            path_contains: "/rw/system".into(),
+            method: Some(Method::Get),
+            fault: Fault::Restart,
+            probability: 1.0,
+            remaining: Some(1),
+        })
+    });
+    let _ = robot.system().await;
+    drop_set(&inbox, "set-r", &Scene::thesis_like(), 12);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
+    drop(s);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_service_refuses_what_would_make_it_unsafe() {
+    let h = vc().await;
+    let (inbox, state) = (temp("refuse-inbox"), temp("refuse-state"));
+    let s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    // One service per state directory.
+    let e = spawn(&h.base_url, &inbox, &state, &[], &[]).err().expect("a second service is refused");
+    assert!(e.contains("another toolcal serve holds this state directory"), "{e}");
+    drop(s);
+    // Off loopback without a token: refused at start.
+    let e =
+        spawn(&h.base_url, &inbox, &temp("refuse-state2"), &["--listen", "0.0.0.0:0"], &[]).err().unwrap();
+    assert!(e.contains("needs an API token"), "{e}");
+    // An unwritable state directory: refused at start.
+    let file = temp("refuse-file").join("f");
+    std::fs::write(&file, b"x").unwrap();
+    let e = spawn(&h.base_url, &inbox, &file.join("state"), &[], &[]).err().unwrap();
+    assert!(e.contains("error"), "{e}");
+    // With a token: every request needs it; the token never appears in the log.
+    let token = "k7Qw9-toolcal-test-token-3301";
+    let s = spawn(
+        &h.base_url,
+        &inbox,
+        &temp("refuse-state3"),
+        &["--listen", "0.0.0.0:0"],
+        &[("TOOLCAL_SERVE_TOKEN", token)],
+    )
+    .unwrap();
+    let port = s.url.rsplit(':').next().unwrap();
+    let base = format!("http://127.0.0.1:{port}");
+    let http = reqwest::Client::new();
+    assert_eq!(http.get(format!("{base}/api/status")).send().await.unwrap().status(), 401);
+    assert_eq!(
+        http.get(format!("{base}/api/status")).bearer_auth("wrong").send().await.unwrap().status(),
+        401
+    );
+    assert_eq!(http.get(format!("{base}/")).send().await.unwrap().status(), 401);
+    assert_eq!(http.get(format!("{base}/api/status")).bearer_auth(token).send().await.unwrap().status(), 200);
+    assert_eq!(http.get(format!("{base}/?token={token}")).send().await.unwrap().status(), 200);
+    assert!(!s.stderr().contains(token));
+    // Hostile API input: clear refusals, no crash.
+    let post = |path: &str, body: &'static str| {
+        http.post(format!("{base}{path}")).bearer_auth(token).body(body).send()
+    };
+    assert_eq!(post("/api/measurements", "{not json").await.unwrap().status(), 400);
+    assert_eq!(
+        post("/api/measurements", r#"{"name":"../x","files":{"a.csv":"1"}}"#).await.unwrap().status(),
+        400
+    );
+    assert_eq!(post("/api/sessions/abc/approve", "").await.unwrap().status(), 400);
+    assert_eq!(post("/api/sessions/999/approve", "").await.unwrap().status(), 404);
+    assert_eq!(get_status(&http, &format!("{base}/api/sessions/1"), token).await, 404);
+    assert_eq!(get_status(&http, &format!("{base}/api/health"), token).await, 200);
+    drop(s);
+    h.stop().await;
+}
+
+async fn get_status(http: &reqwest::Client, url: &str, token: &str) -> u16 {
+    http.get(url).bearer_auth(token).send().await.unwrap().status().as_u16()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_uploaded_set_is_taken_and_the_history_shows_a_jump() {
+    let h = vc().await;
+    let (inbox, state) = (temp("upload-inbox"), temp("upload-state"));
+    let robot = client(&h.base_url);
+    let s = spawn(&h.base_url, &inbox, &state, &["--bounds-mm", "20"], &[]).unwrap();
+    let http = reqwest::Client::new();
+    for (n, (scene, seed)) in
+        [(Scene::thesis_like(), 21), (Scene::thesis_like(), 22), (shifted(3.0), 23)].into_iter().enumerate()
+    {
+        let files: serde_json::Map<String, serde_json::Value> =
+            toolcal::service::demo::virtual_cell_files(&scene, seed)
+                .into_iter()
+                .map(|(f, b)| (f, serde_json::Value::String(String::from_utf8(b).unwrap())))
+                .collect();
+        let r = http
+            .post(format!("{}/api/measurements", s.url))
+            .body(serde_json::json!({"name": format!("up-{n}"), "files": files}).to_string())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 201);
+        raise(&robot, n as i64 + 1).await;
+        wait_reply(&h, n as i64 + 1, 30, &s).await;
+        assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
+    }
+    let hist = get_json(&format!("{}/api/history", s.url)).await;
+    let jumps: Vec<bool> = hist.as_array().unwrap().iter().map(|p| p["jump"].as_bool().unwrap()).collect();
+    // The first corrects the CAD nominal (no step: nothing calibrated
+    // before it); the second repeats it; the third is the 3 mm shift.
+    assert_eq!(jumps, [false, false, true], "{hist}");
+    drop(s);
+    // `toolcal history` reads the same index, and rebuilds it from the logs.
+    let out = toolcal().args(["history", "--json", "--state"]).arg(&state).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let hj: Vec<bool> =
+        v["tools"][0]["history"].as_array().unwrap().iter().map(|p| p["jump"].as_bool().unwrap()).collect();
+    assert_eq!(hj, jumps);
+    let out = toolcal().args(["history", "--rebuild", "--json", "--state"]).arg(&state).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["rebuilt"]["sessions"], 3);
+    let hj: Vec<bool> =
+        v["tools"][0]["history"].as_array().unwrap().iter().map(|p| p["jump"].as_bool().unwrap()).collect();
+    assert_eq!(hj, jumps);
+    let text = toolcal().args(["history", "--state"]).arg(&state).output().unwrap();
+    assert!(String::from_utf8_lossy(&text.stdout).contains("JUMP"));
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn write_faults_end_answered_with_the_controller_holding_one_known_value() {
+    let h = vc().await;
+    let (inbox, state) = (temp("wfault-inbox"), temp("wfault-state"));
+    let robot = client(&h.base_url);
+    let s =
+        spawn(&h.base_url, &inbox, &state, &["--locked-signal", "Local/IO_TC/diToolLocked"], &[]).unwrap();
+    let before = sym(&h, TOOL);
+    // The tool changer says the tool is not locked: refused, nothing measured or written.
+    h.with_controller(|c| c.set_input("Local/IO_TC/diToolLocked", 0)).unwrap();
+    wait_for("the signal", 10, &s, async || {
+        get_json(&format!("{}/api/status", s.url)).await["tool_locked"] == "0"
+    })
+    .await;
+    drop_set(&inbox, "set-1", &Scene::thesis_like(), 41);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 2);
+    assert!(sym(&h, "tcMessage").contains("not locked"), "{}", sym(&h, "tcMessage"));
+    h.with_controller(|c| c.set_input("Local/IO_TC/diToolLocked", 1)).unwrap();
+    wait_for("the signal", 10, &s, async || {
+        get_json(&format!("{}/api/status", s.url)).await["tool_locked"] == "1"
+    })
+    .await;
+    // The FlexPendant takes mastership as the tool is written: refused, old value kept.
+    h.with_controller(|c| {
+        c.faults.push(FaultRule {
+            path_contains: format!("TcToolData/{TOOL}?action=set"),
+            method: Some(Method::Post),
+            fault: Fault::MastershipTaken,
+            probability: 1.0,
+            remaining: Some(1),
+        })
+    });
+    drop_set(&inbox, "set-2", &Scene::thesis_like(), 42);
+    raise(&robot, 2).await;
+    // While the pendant holds mastership nobody can write the answer
+    // either: the service retries until the operator releases it.
+    wait_for("the answer pending", 30, &s, async || {
+        get_json(&format!("{}/api/status", s.url)).await["current"]["stage"] == "answering"
+    })
+    .await;
+    assert_eq!(num(&h, "tcReply"), 1);
+    h.with_controller(|c| c.mastership.clear());
+    wait_reply(&h, 2, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 2, "{}", s.stderr());
+    let msg = sym(&h, "tcMessage");
+    assert!(msg.contains("mastership") || msg.contains("not written"), "{msg}");
+    assert_eq!(sym(&h, TOOL), before);
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 0);
+    // The connection drops after the write was applied: settled by reading, not resending.
+    h.with_controller(|c| {
+        c.faults.push(FaultRule {
+            path_contains: format!("TcToolData/{TOOL}?action=set"),
+            method: Some(Method::Post),
+            fault: Fault::DropAfter,
+            probability: 1.0,
+            remaining: Some(1),
+        })
+    });
+    drop_set(&inbox, "set-3", &Scene::thesis_like(), 43);
+    raise(&robot, 3).await;
+    wait_reply(&h, 3, 30, &s).await;
+    let status = num(&h, "tcStatus");
+    let holds = tool_of(&h);
+    let writes = h.with_controller(|c| c.writes_of(TOOL));
+    match status {
+        // Verified after the lost answer: written exactly once.
+        1 => {
+            assert_eq!(writes, 1);
+            assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &holds));
+        }
+        // Rolled back: the old value again, verified.
+        2 => assert_eq!(holds, ToolData::parse(&before).unwrap()),
+        other => panic!("tcStatus {other}: {}", s.stderr()),
+    }
+    assert!(nobody_holds_mastership(&h));
+    let v = session_of(&s, 3).await.unwrap();
+    assert!(["verified", "rolled_back"].contains(&v["outcome"].as_str().unwrap()), "{v}");
+    drop(s);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn sigterm_answers_the_waiting_robot_and_logs_out() {
+    let h = vc().await;
+    let (inbox, state) = (temp("term-inbox"), temp("term-state"));
+    let robot = client(&h.base_url);
+    raise(&robot, 0).await; // the robot's session exists before the service's
+    let baseline = h.sessions();
+    let mut s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    raise(&robot, 1).await;
+    wait_for("session 1 waiting", 20, &s, async || session_of(&s, 1).await.is_some()).await;
+    let pid = s.child.id().to_string();
+    assert!(std::process::Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let code = s.child.wait().unwrap();
+    assert!(code.success(), "{code:?}: {}", s.stderr());
+    assert_eq!(num(&h, "tcReply"), 1, "answered before stopping");
+    assert_eq!(num(&h, "tcStatus"), 2);
+    assert!(sym(&h, "tcMessage").contains("stopped"), "{}", sym(&h, "tcMessage"));
+    assert_eq!(h.sessions(), baseline, "every RWS session of the service logged out");
+    assert!(nobody_holds_mastership(&h));
+    h.stop().await;
+}
+
+#[test]
+fn config_check_names_defaults_and_problems() {
+    let out = toolcal()
+        .args(["config", "check", "--offline"])
+        .arg(crate::cli::fixture("cell/cell.toml"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    // The example's inbox and state do not exist here: named as problems, exit 4.
+    assert_eq!(out.status.code(), Some(4), "{text}");
+    assert!(text.contains("valid") && text.contains("controller.trust_cert"), "{text}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("inbox.dir"));
+    let dir = temp("config-check");
+    let bad = dir.join("cell.toml");
+    std::fs::write(&bad, "[policy]\nout_of_bounds = \"sometimes\"\n").unwrap();
+    let out = toolcal().args(["config", "check", "--offline"]).arg(&bad).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("policy.out_of_bounds = \"sometimes\""));
+    let ok = dir.join("ok.toml");
+    std::fs::write(
+        &ok,
+        format!(
+            "[inbox]\ndir = {:?}\n[state]\ndir = {:?}\n",
+            dir.display().to_string(),
+            dir.display().to_string()
+        ),
+    )
+    .unwrap();
+    let out = toolcal().args(["config", "check", "--offline"]).arg(&ok).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("tool.name"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn config_check_tests_the_connection() {
+    let h = vc().await;
+    let dir = temp("config-conn");
+    let f = dir.join("cell.toml");
+    std::fs::write(&f, format!("[controller]\nurl = {:?}\n[tool]\nname = \"tRivetGun\"\n", h.base_url))
+        .unwrap();
+    let out =
+        tokio::task::spawn_blocking(move || toolcal().args(["config", "check"]).arg(&f).output().unwrap())
+            .await
+            .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        text.contains("handshake T_ROB1/TcExchange: tcRequest 0") && text.contains("tool tRivetGun = [TRUE"),
+        "{text}"
+    );
+    h.stop().await;
+}
