@@ -34,8 +34,20 @@ fn reply(h: &Handle) -> i64 {
 }
 
 async fn raise(c: &RwsClient, n: i64) {
+    // The robot program writes tcRequest from RAPID; over RWS it needs
+    // mastership, which the service holds for a moment while it answers.
     let v = n.to_string();
-    c.with_mastership("rapid", || c.set_symbol("T_ROB1", Some("TcExchange"), "tcRequest", &v)).await.unwrap();
+    for _ in 0..200 {
+        match c.with_mastership("rapid", || c.set_symbol("T_ROB1", Some("TcExchange"), "tcRequest", &v)).await
+        {
+            Ok(()) => return,
+            Err(toolcal::rws::client::RwsError::Controller { code: -1073445862, .. }) => {
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            Err(e) => panic!("raising {n}: {e}"),
+        }
+    }
+    panic!("raising {n}: mastership never free");
 }
 
 /// utime + stime of `pid`, in clock ticks (/proc/PID/stat fields 14, 15).

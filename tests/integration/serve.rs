@@ -119,14 +119,26 @@ pub(crate) fn client(url: &str) -> RwsClient {
     .unwrap()
 }
 
-/// The robot raises `tcRequest := n` (as `TcAfterToolChange` does).
+/// The robot raises `tcRequest := n` (as `TcAfterToolChange` does). The
+/// program writes it from RAPID; the test writes it over RWS, which needs
+/// mastership — held for a moment by the service while it answers, so a
+/// refusal with "held by another client" is retried.
 pub(crate) async fn raise(c: &RwsClient, n: i64) {
-    c.with_mastership("rapid", || async {
-        c.set_symbol("T_ROB1", Some("TcExchange"), "tcStatus", "0").await?;
-        c.set_symbol("T_ROB1", Some("TcExchange"), "tcRequest", &n.to_string()).await
-    })
-    .await
-    .unwrap();
+    for attempt in 0.. {
+        let r = c
+            .with_mastership("rapid", || async {
+                c.set_symbol("T_ROB1", Some("TcExchange"), "tcStatus", "0").await?;
+                c.set_symbol("T_ROB1", Some("TcExchange"), "tcRequest", &n.to_string()).await
+            })
+            .await;
+        match r {
+            Ok(()) => return,
+            Err(toolcal::rws::client::RwsError::Controller { code: -1073445862, .. }) if attempt < 100 => {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            Err(e) => panic!("raising tcRequest {n}: {e}"),
+        }
+    }
 }
 
 pub(crate) fn sym(h: &Handle, name: &str) -> String {
