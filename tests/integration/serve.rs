@@ -763,3 +763,92 @@ async fn config_check_tests_the_connection() {
     );
     h.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_held_result_expires_is_superseded_or_survives_a_kill() {
+    let h = vc().await;
+    let (inbox, state) = (temp("held-inbox"), temp("held-state"));
+    let robot = client(&h.base_url);
+    let before = sym(&h, TOOL);
+    let held_of = async |s: &Serve, n: i64| session_of(s, n).await.is_some_and(|v| v["state"] == "held");
+    // Nobody answers within the approval timeout: refused, tcStatus 3.
+    let s = spawn(&h.base_url, &inbox, &state, &["--approval-timeout", "1.5"], &[]).unwrap();
+    drop_set(&inbox, "far-1", &shifted(8.0), 51);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 3);
+    assert!(sym(&h, "tcMessage").contains("nobody answered"), "{}", sym(&h, "tcMessage"));
+    assert_eq!(session_of(&s, 1).await.unwrap()["outcome"], "expired");
+    drop(s);
+    // A newer request while one is held: the held one is superseded, never written or answered.
+    let s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    drop_set(&inbox, "far-2", &shifted(8.0), 52);
+    raise(&robot, 2).await;
+    wait_for("held 2", 30, &s, async || held_of(&s, 2).await).await;
+    drop_set(&inbox, "near-3", &Scene::thesis_like(), 53);
+    raise(&robot, 3).await;
+    wait_reply(&h, 3, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1);
+    let two = session_of(&s, 2).await.unwrap();
+    assert_eq!((two["outcome"].as_str(), two["status"].as_i64()), (Some("superseded"), None), "{two}");
+    let verified = sym(&h, TOOL);
+    assert_ne!(verified, before);
+    // Killed while held: still held after the restart, and an approval then writes it.
+    drop_set(&inbox, "far-4", &shifted(8.0), 54);
+    raise(&robot, 4).await;
+    wait_for("held 4", 30, &s, async || held_of(&s, 4).await).await;
+    let mut s = s;
+    s.child.kill().unwrap();
+    s.child.wait().unwrap();
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let s2 = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    assert!(held_of(&s2, 4).await, "held across the restart");
+    assert_eq!(sym(&h, TOOL), verified, "not written while held");
+    let id = session_of(&s2, 4).await.unwrap()["id"].as_i64().unwrap();
+    let r =
+        reqwest::Client::new().post(format!("{}/api/sessions/{id}/approve", s2.url)).send().await.unwrap();
+    assert_eq!(r.status(), 202);
+    wait_reply(&h, 4, 30, &s2).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", s2.stderr());
+    let now = tool_of(&h);
+    assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &now));
+    assert!(
+        (now.tframe.trans.0[0] - ToolData::parse(&verified).unwrap().tframe.trans.0[0] - 8.0).abs() < 0.5
+    );
+    assert!(nobody_holds_mastership(&h));
+    drop(s2);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_exchange_on_rws_2_0_over_https() {
+    let mut c = Controller::new("OmniCore-toolcal", &DEFAULT_MODULES).unwrap();
+    c.running = true;
+    let config = ServerConfig { rws2: true, tls: true, ..ServerConfig::default() };
+    let h = Handle::start(c, config).await.unwrap();
+    let (inbox, state) = (temp("rws2-inbox"), temp("rws2-state"));
+    let pem = state.with_extension("pem");
+    std::fs::write(&pem, h.certificate_pem.clone().unwrap()).unwrap();
+    let pem_s = pem.display().to_string();
+    let s = spawn(&h.base_url, &inbox, &state, &["--rws2", "--trust-cert", &pem_s], &[]).unwrap();
+    let robot = RwsClient::with_options(
+        &h.base_url,
+        Credentials::default(),
+        ClientOptions {
+            format: Format::Xhtml,
+            timeout: Duration::from_secs(3),
+            dialect: toolcal::rws::wire::Dialect::Rws2,
+            trusted_certificate_pem: h.certificate_pem.clone().map(String::into_bytes),
+        },
+    )
+    .unwrap();
+    let before = tool_of(&h);
+    drop_set(&inbox, "set-1", &Scene::thesis_like(), 61);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
+    assert!(!same_at_controller_precision(&tool_of(&h), &before));
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 1);
+    drop(s);
+    h.stop().await;
+}
