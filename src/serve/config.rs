@@ -362,7 +362,7 @@ impl CellConfig {
     ///
     /// # Errors
     /// Not an `ip:port`.
-    pub fn listen_addr(&self) -> Result<std::net::SocketAddr, String> {
+    pub fn listen_addr(&self) -> Result<core::net::SocketAddr, String> {
         self.listen
             .parse()
             .map_err(|_| format!("http.listen = {:?}: expected ip:port, e.g. 127.0.0.1:8088", self.listen))
