@@ -404,7 +404,9 @@ async fn watcher(sh: Arc<Shared>) {
                 tracing::warn!("watching tcRequest: {e}");
                 sh.set_status(|s| s.link = Link::Down { error: e.to_string() });
                 let _ = client.logout().await;
-                tokio::select! { _ = stop.wait_for(|s| *s) => break, () = tokio::time::sleep(poll.max(Duration::from_millis(500))) => continue }
+                // A setting that cannot work (an unknown signal, wrong credentials) is
+                // said every 2 s, not at the polling rate.
+                tokio::select! { _ = stop.wait_for(|s| *s) => break, () = tokio::time::sleep(poll.max(Duration::from_secs(2))) => continue }
             }
         };
         let publish = |sh: &Shared, values: &[String], w_link: Link| {
@@ -501,13 +503,11 @@ fn stage(sh: &Shared, id: i64, stage: &str) {
     });
 }
 
+/// A taken set's files, or why it cannot be read.
+type SetFiles = Result<Vec<(String, Vec<u8>)>, String>;
+
 /// Wait for the request's measurement set, a newer request, the timeout or a stop.
-async fn wait_for_set(
-    sh: &Shared,
-    id: i64,
-    n: i64,
-    seen_ms: i64,
-) -> Waited<(String, Vec<(String, Vec<u8>)>)> {
+async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(String, SetFiles)> {
     let cfg = &sh.opts.config;
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(cfg.set_timeout_s);
     let early_ms = (cfg.early_s * 1e3) as i64;
@@ -541,15 +541,13 @@ async fn wait_for_set(
                     if let Err(e) = sh.store().mark_set(&name, &digest, Some(id), "taken", &now()) {
                         tracing::error!("journaling the set: {e}");
                     }
+                    // An unreadable set is taken too, and refused with its reason.
                     if let Some((_, e)) = bad.iter().find(|(b, _)| *b == name) {
-                        return Waited::Got((name, vec![(String::new(), e.to_string().into_bytes())]));
+                        return Waited::Got((name, Err(e.to_string())));
                     }
-                    match inbox::read_set(&sh.inbox.join(&name), &cfg.ready_file) {
-                        Ok(files) => return Waited::Got((name, files)),
-                        Err(e) => {
-                            return Waited::Got((name, vec![(String::new(), e.to_string().into_bytes())]))
-                        }
-                    }
+                    let files =
+                        inbox::read_set(&sh.inbox.join(&name), &cfg.ready_file).map_err(|e| e.to_string());
+                    return Waited::Got((name, files));
                 }
             }
             Err(e) => tracing::warn!("scanning the inbox: {e}"),
@@ -563,7 +561,6 @@ async fn wait_for_set(
             _ = latest.changed() => {}
             _ = stop.wait_for(|s| *s) => return Waited::Stopping,
         }
-        let _ = n;
     }
 }
 
@@ -628,10 +625,13 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
             return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
         }
     };
-    if let Some((_, e)) = files.iter().find(|(f, _)| f.is_empty()) {
-        let why = format!("measurement set {name}: {}", String::from_utf8_lossy(e));
-        return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
-    }
+    let files = match files {
+        Ok(f) => f,
+        Err(e) => {
+            let why = format!("measurement set {name}: {e}");
+            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        }
+    };
     // A set for another tool is refused, never calibrated into this one.
     let lookup: std::collections::BTreeMap<&str, &Vec<u8>> =
         files.iter().map(|(f, b)| (f.as_str(), b)).collect();
@@ -1078,7 +1078,8 @@ async fn settle_write(
     let current = loop {
         match read(&client, at).await {
             Ok(v) => break Ok(v),
-            Err(e) if tries >= 5 => break Err(e),
+            // A controller restarting with the service gets 30 s to come back.
+            Err(e) if tries >= 75 || sh.stopping() => break Err(e),
             Err(_) => {
                 tries += 1;
                 tokio::time::sleep(Duration::from_millis(400)).await;
