@@ -750,14 +750,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
 fn supersede(sh: &Shared, id: i64, by: i64) {
     let why = format!("superseded by request {by}: the robot no longer waits for this one");
     tracing::warn!(session = id, "{why}");
-    let e = Ending { outcome: "superseded".into(), status: None, message: why, result: None };
-    if let Err(err) = sh.store().finish(id, &e, None, &now()) {
-        tracing::error!("journaling: {err}");
-    }
-    sh.set_status(|s| {
-        s.current = None;
-        s.stage = None;
-    });
+    close_unanswered(sh, id, "superseded", why, None);
 }
 
 async fn end(sh: &Arc<Shared>, id: i64, n: i64, outcome: &str, a: Answer, why: &str) {
@@ -776,19 +769,8 @@ async fn end_with(
     result: Option<String>,
 ) {
     if sh.latest() > n {
-        let by = sh.latest();
-        let e = Ending {
-            outcome: outcome.into(),
-            status: None,
-            message: format!("{why} (not answered: superseded by request {by})"),
-            result,
-        };
-        let _ = sh.store().finish(id, &e, None, &now());
-        sh.set_status(|s| {
-            s.current = None;
-            s.stage = None;
-        });
-        return;
+        let why = format!("{why} (not answered: superseded by request {})", sh.latest());
+        return close_unanswered(sh, id, outcome, why, result);
     }
     stage(sh, id, "answering");
     let _ = sh.store().pending_answer(id, &a, &now());
@@ -802,14 +784,13 @@ async fn end_with(
                 tries += 1;
                 tracing::warn!(request = n, "answer not confirmed ({tries}): {e}");
                 if sh.latest() > n || (sh.stopping() && tries >= 3) {
-                    let e2 = Ending {
-                        outcome: outcome.into(),
-                        status: None,
-                        message: format!("{why} (answer not delivered: {e})"),
+                    return close_unanswered(
+                        sh,
+                        id,
+                        outcome,
+                        format!("{why} (answer not delivered: {e})"),
                         result,
-                    };
-                    let _ = sh.store().finish(id, &e2, None, &now());
-                    return;
+                    );
                 }
                 tokio::time::sleep(Duration::from_millis(500)).await;
             }
@@ -824,6 +805,20 @@ async fn end_with(
         s.current = None;
         s.stage = None;
         s.last_answered = n;
+    });
+}
+
+/// End a session without an answer (superseded, or the answer could not be
+/// delivered before a stop): recorded, and the robot is not waiting for it
+/// or will time out.
+fn close_unanswered(sh: &Shared, id: i64, outcome: &str, message: String, result: Option<String>) {
+    let e = Ending { outcome: outcome.into(), status: None, message, result };
+    if let Err(err) = sh.store().finish(id, &e, None, &now()) {
+        tracing::error!("journaling: {err}");
+    }
+    sh.set_status(|s| {
+        s.current = None;
+        s.stage = None;
     });
 }
 

@@ -295,23 +295,21 @@ impl Store {
         note: &str,
         now: &str,
     ) -> Result<(), StateError> {
-        let tx = self
-            .conn
-            .transaction()
-            .map_err(|e| StateError::Io { path: String::new(), message: e.to_string() })?;
+        let sql = sql_error(&self.path);
+        let tx = self.conn.transaction().map_err(&sql)?;
         tx.execute(
             "INSERT OR REPLACE INTO sets (name, digest, session, note, at) VALUES (?1, ?2, ?3, ?4, ?5)",
             params![name, digest, session, note, now],
         )
-        .map_err(|e| StateError::Io { path: String::new(), message: e.to_string() })?;
+        .map_err(&sql)?;
         if let Some(id) = session {
             tx.execute(
                 "UPDATE sessions SET set_name = ?2, updated = ?3 WHERE id = ?1",
                 params![id, name, now],
             )
-            .map_err(|e| StateError::Io { path: String::new(), message: e.to_string() })?;
+            .map_err(&sql)?;
         }
-        tx.commit().map_err(|e| self.err(e))
+        tx.commit().map_err(&sql)
     }
 
     /// Every set taken or passed over: `(name, digest)`.
@@ -398,10 +396,8 @@ impl Store {
         answered: Option<i64>,
         now: &str,
     ) -> Result<(), StateError> {
-        let tx = self
-            .conn
-            .transaction()
-            .map_err(|e| StateError::Io { path: String::new(), message: e.to_string() })?;
+        let sql = sql_error(&self.path);
+        let tx = self.conn.transaction().map_err(&sql)?;
         tx.execute(
             "UPDATE sessions SET state = 'done', stage = ?2, outcome = ?3, status = ?4, message = ?5, \
              result = COALESCE(?6, result), held_until_ms = NULL, updated = ?7 WHERE id = ?1",
@@ -415,16 +411,16 @@ impl Store {
                 now
             ],
         )
-        .map_err(|e| StateError::Io { path: String::new(), message: e.to_string() })?;
+        .map_err(&sql)?;
         if let Some(n) = answered {
             tx.execute(
                 "INSERT INTO meta (key, value) VALUES ('last_answered', ?1) ON CONFLICT(key) DO UPDATE SET value = \
                  CAST(MAX(CAST(value AS INTEGER), ?1) AS TEXT)",
                 params![n],
             )
-            .map_err(|e| StateError::Io { path: String::new(), message: e.to_string() })?;
+            .map_err(&sql)?;
         }
-        tx.commit().map_err(|e| self.err(e))
+        tx.commit().map_err(&sql)
     }
 
     /// Record that `request` has been answered (recovery of an answer
@@ -531,12 +527,9 @@ impl Store {
     /// # Errors
     /// The database cannot be written.
     pub fn rebuild(&mut self, rows: &[SessionRow]) -> Result<(), StateError> {
-        let tx = self
-            .conn
-            .transaction()
-            .map_err(|e| StateError::Io { path: String::new(), message: e.to_string() })?;
-        let e = |e: rusqlite::Error| StateError::Io { path: String::new(), message: e.to_string() };
-        tx.execute("DELETE FROM sessions WHERE state = 'done'", []).map_err(e)?;
+        let sql = sql_error(&self.path);
+        let tx = self.conn.transaction().map_err(&sql)?;
+        tx.execute("DELETE FROM sessions WHERE state = 'done'", []).map_err(&sql)?;
         for r in rows {
             tx.execute(
                 "INSERT INTO sessions (tool, request, started, updated, state, stage, set_name, before, new, result, change_mm, \
@@ -561,10 +554,15 @@ impl Store {
                     r.report_file
                 ],
             )
-            .map_err(e)?;
+            .map_err(&sql)?;
         }
-        tx.commit().map_err(|e| self.err(e))
+        tx.commit().map_err(&sql)
     }
+}
+
+/// A database error, naming the file.
+fn sql_error(path: &Path) -> impl Fn(rusqlite::Error) -> StateError + '_ {
+    move |e| StateError::Io { path: path.display().to_string(), message: e.to_string() }
 }
 
 fn sessions_where(

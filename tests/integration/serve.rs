@@ -189,6 +189,23 @@ async fn session_of(s: &Serve, request: i64) -> Option<serde_json::Value> {
     sessions(s).await.into_iter().find(|v| v["request"] == request)
 }
 
+/// The session of `request` once it has ended: the journal closes it just
+/// after the robot's `tcReply` is confirmed.
+async fn ended(s: &Serve, request: i64) -> serde_json::Value {
+    let t = Instant::now();
+    loop {
+        if let Some(v) = session_of(s, request).await.filter(|v| v["state"] == "done") {
+            return v;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "session of request {request} not ended; log:\n{}",
+            s.stderr()
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
 fn tool_of(h: &Handle) -> ToolData {
     ToolData::parse(&sym(h, TOOL)).unwrap()
 }
@@ -216,7 +233,7 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &new));
     assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 1);
     assert!(nobody_holds_mastership(&h));
-    let v = session_of(&s, 1).await.unwrap();
+    let v = ended(&s, 1).await;
     assert_eq!(
         (v["state"].as_str(), v["outcome"].as_str(), v["status"].as_i64()),
         (Some("done"), Some("verified"), Some(1))
@@ -255,7 +272,7 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     // A decision on a session that is no longer held is refused.
     let again = http.post(format!("{}/api/sessions/{held}/approve", s.url)).send().await.unwrap();
     assert_eq!(again.status(), 409);
-    assert_eq!(session_of(&s, 2).await.unwrap()["outcome"], "rejected");
+    assert_eq!(ended(&s, 2).await["outcome"], "rejected");
 
     // 3. kill -9 while the write is in flight (the controller answers the
     // write after 1.5 s); the restarted service settles it by reading back.
@@ -294,7 +311,7 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
         other => panic!("tcStatus {other}"),
     }
     assert!(nobody_holds_mastership(&h));
-    let v = session_of(&s2, 3).await.unwrap();
+    let v = ended(&s2, 3).await;
     assert_eq!(v["state"], "done", "{v}");
     assert!(["verified", "not_written", "rolled_back"].contains(&v["outcome"].as_str().unwrap()), "{v}");
     // The recovery is in the audit trail too.
@@ -340,7 +357,7 @@ async fn killed_before_the_write_is_refused_and_answered_and_nothing_is_written(
     assert_eq!(sym(&h, TOOL), before);
     assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 0);
     // The set was taken by the interrupted session: not used again.
-    let v = session_of(&s2, 1).await.unwrap();
+    let v = ended(&s2, 1).await;
     assert_eq!(v["outcome"], "interrupted");
     drop(s2);
     h.stop().await;
@@ -360,7 +377,7 @@ async fn a_newer_request_supersedes_a_waiting_one_and_each_request_is_answered_o
     drop_set(&inbox, "set-x", &Scene::thesis_like(), 9);
     wait_reply(&h, 2, 30, &s).await;
     assert_eq!(num(&h, "tcStatus"), 1);
-    let one = session_of(&s, 1).await.unwrap();
+    let one = ended(&s, 1).await;
     assert_eq!((one["outcome"].as_str(), one["status"].as_i64()), (Some("superseded"), None));
     // The same files again under another name are a duplicate: request 3
     // passes over them and waits for a real set.
@@ -377,7 +394,7 @@ async fn a_newer_request_supersedes_a_waiting_one_and_each_request_is_answered_o
     drop_set(&inbox, "set-y", &Scene::thesis_like(), 10);
     wait_reply(&h, 3, 30, &s).await;
     assert_eq!(num(&h, "tcStatus"), 1);
-    assert_eq!(session_of(&s, 3).await.unwrap()["set_name"], "set-y");
+    assert_eq!(ended(&s, 3).await["set_name"], "set-y");
     assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 2);
     drop(s);
     h.stop().await;
@@ -450,7 +467,7 @@ async fn bad_sets_are_refused_with_the_reason_and_the_tool_is_untouched() {
         assert!(msg.contains(want), "{name}: tcMessage {msg}");
         assert!(msg.len() <= 82, "{name}: {msg}");
         assert_eq!(sym(&h, TOOL), before, "{name}");
-        let v = session_of(&s, n).await.unwrap();
+        let v = ended(&s, n).await;
         assert_eq!(v["status"], 2, "{name}: {v}");
         // Out of the way of the next case (it would still be skipped: its
         // ready time is now before the next request's window? not
@@ -683,7 +700,7 @@ async fn write_faults_end_answered_with_the_controller_holding_one_known_value()
         other => panic!("tcStatus {other}: {}", s.stderr()),
     }
     assert!(nobody_holds_mastership(&h));
-    let v = session_of(&s, 3).await.unwrap();
+    let v = ended(&s, 3).await;
     assert!(["verified", "rolled_back"].contains(&v["outcome"].as_str().unwrap()), "{v}");
     drop(s);
     h.stop().await;
@@ -778,7 +795,7 @@ async fn a_held_result_expires_is_superseded_or_survives_a_kill() {
     wait_reply(&h, 1, 30, &s).await;
     assert_eq!(num(&h, "tcStatus"), 3);
     assert!(sym(&h, "tcMessage").contains("nobody answered"), "{}", sym(&h, "tcMessage"));
-    assert_eq!(session_of(&s, 1).await.unwrap()["outcome"], "expired");
+    assert_eq!(ended(&s, 1).await["outcome"], "expired");
     drop(s);
     // A newer request while one is held: the held one is superseded, never written or answered.
     let s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
@@ -789,7 +806,7 @@ async fn a_held_result_expires_is_superseded_or_survives_a_kill() {
     raise(&robot, 3).await;
     wait_reply(&h, 3, 30, &s).await;
     assert_eq!(num(&h, "tcStatus"), 1);
-    let two = session_of(&s, 2).await.unwrap();
+    let two = ended(&s, 2).await;
     assert_eq!((two["outcome"].as_str(), two["status"].as_i64()), (Some("superseded"), None), "{two}");
     let verified = sym(&h, TOOL);
     assert_ne!(verified, before);
