@@ -5,7 +5,7 @@
 
 use super::rules::{jumps, Step};
 use super::state::{SessionRow, SessionState};
-use super::Status;
+use super::status::{Link, Status};
 use crate::rapid::{Record as _, ToolData};
 use plotters::prelude::*;
 use serde::Serialize;
@@ -136,10 +136,10 @@ pub struct PageView<'a> {
 
 fn link_text(s: &Status) -> String {
     match &s.link {
-        super::Link::Connecting => "connecting".into(),
-        super::Link::Subscription => "connected (subscription)".into(),
-        super::Link::Polling { because } => format!("connected (polling: {because})"),
-        super::Link::Down { error } => format!("DOWN: {error}"),
+        Link::Connecting => "connecting".into(),
+        Link::Subscription => "connected (subscription)".into(),
+        Link::Polling { because } => format!("connected (polling: {because})"),
+        Link::Down { error } => format!("DOWN: {error}"),
     }
 }
 
@@ -319,7 +319,7 @@ mod tests {
     fn the_page_escapes_what_it_shows() {
         let st = Status {
             controller: "http://x".into(),
-            link: super::super::Link::Subscription,
+            link: Link::Subscription,
             tool: "t<script>".into(),
             tc_request: 3,
             last_answered: 2,

@@ -1,0 +1,193 @@
+//! Recovery after a crash (`kill -9`, a power cut): every session the
+//! journal holds open is settled before the service serves again. Before
+//! the write: refused and answered. After the write started (the backup
+//! and the value sent were journaled first): read back — the new value is
+//! verified, the old one kept, anything else restored from the backup.
+//! Nothing is written twice; a robot waiting on a request the service has
+//! seen is answered.
+
+use super::handshake;
+use super::rules::{status, Answer};
+use super::state::{SessionRow, SessionState, StateError};
+use super::worker::{end_with, supersede};
+use super::{now, Shared};
+use crate::rapid::{Record as _, ToolData};
+use crate::service::apply::same_at_controller_precision;
+use crate::service::record::SessionLog;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Settle what a previous run left open (a crash, `kill -9`): nothing is
+/// written twice, and a robot waiting on a request the service has seen is
+/// answered.
+///
+/// # Errors
+/// The journal cannot be read.
+pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
+    let open = sh.store().open_sessions()?;
+    if open.is_empty() {
+        return Ok(());
+    }
+    // The controller's request, read directly: the watcher may not have it yet.
+    let tc_request = match sh.opts.controller.client() {
+        Ok(c) => {
+            let r = handshake::read(&c, &sh.place).await;
+            let _ = c.logout().await;
+            r.ok().map(|(req, _)| req)
+        }
+        Err(_) => None,
+    };
+    for row in open {
+        let (id, n) = (row.id, row.request);
+        let latest = tc_request.unwrap_or(n).max(sh.latest());
+        if row.state == SessionState::Held {
+            if latest > n {
+                supersede(sh, id, latest);
+            }
+            continue; // the worker resumes waiting for the operator
+        }
+        tracing::warn!(session = id, request = n, stage = %row.stage, "settling a session a previous run left open");
+        let mut log = SessionLog::start(
+            &sh.state_dir.join("sessions"),
+            &format!("recover_{}", sh.tool),
+            crate::audit::Durability::Disk,
+            &format!("serve recover request {n} session {id}"),
+            None,
+        )
+        .ok();
+        let mut step = |s: &str, d: &str| {
+            if let Some(l) = log.as_mut() {
+                let _ = l.step(s, d);
+            }
+        };
+        step("interrupted", &format!("session {id} for request {n} was at stage {}", row.stage));
+        let wrote = matches!(
+            row.stage.as_str(),
+            "writing"
+                | "written"
+                | "written_failed"
+                | "persisted"
+                | "persisted_failed"
+                | "read_back"
+                | "read_back_failed"
+                | "rolled_back"
+                | "rolled_back_failed"
+        );
+        let (outcome, answer, why, result) = if row.stage == "answering" {
+            let p = sh.store().pending_answer_of(id).ok().flatten();
+            match p {
+                Some(a) => (
+                    row.outcome.clone().unwrap_or_else(|| "answered".into()),
+                    a,
+                    "answer re-sent after a restart".to_string(),
+                    row.result.clone(),
+                ),
+                None => {
+                    let why = "interrupted while answering; the answer was not kept".to_string();
+                    ("interrupted".into(), Answer::refused(n, status::REFUSED, &why), why, None)
+                }
+            }
+        } else if !wrote {
+            let why = format!("toolcal restarted during {}; nothing was written", row.stage);
+            ("interrupted".into(), Answer::refused(n, status::REFUSED, &why), why, None)
+        } else {
+            settle_write(sh, &row, &mut step).await
+        };
+        step("settled", &format!("{outcome}: {why}"));
+        if let Some(l) = log.take() {
+            if let Ok(p) = l.finish() {
+                let _ = sh.store().report_paths(id, &p, &now());
+            }
+        }
+        if latest > n {
+            supersede(sh, id, latest);
+        } else {
+            end_with(sh, id, n, &outcome, answer, &why, result).await;
+        }
+    }
+    Ok(())
+}
+
+/// A session interrupted after its write started: read the controller.
+async fn settle_write(
+    sh: &Shared,
+    row: &SessionRow,
+    step: &mut impl FnMut(&str, &str),
+) -> (String, Answer, String, Option<String>) {
+    let n = row.request;
+    let refuse = |why: String| (Answer::refused(n, status::REFUSED, &why), why);
+    let parse = |s: &Option<String>| s.as_deref().and_then(|t| ToolData::parse(t).ok());
+    let (Some(before), new) = (parse(&row.before), parse(&row.new)) else {
+        let (a, why) = refuse("interrupted during the write; no backup was journaled; check the tool".into());
+        return ("unknown".into(), a, why, None);
+    };
+    let client = match sh.opts.controller.client() {
+        Ok(c) => c,
+        Err(e) => {
+            let (a, why) = refuse(format!("interrupted during the write; controller unusable: {e}"));
+            return ("unknown".into(), a, why, None);
+        }
+    };
+    let (task, module, tool) = (&sh.opts.config.task, sh.opts.config.module.as_deref(), sh.tool.as_str());
+    async fn read(
+        c: &crate::rws::client::RwsClient,
+        (task, module, tool): (&str, Option<&str>, &str),
+    ) -> Result<(ToolData, String), String> {
+        let v = c.symbol_value(task, module, tool).await.map_err(|e| e.to_string())?;
+        ToolData::parse(&v).map(|t| (t, v.clone())).map_err(|e| format!("{v:?}: {e}"))
+    }
+    let at = (task.as_str(), module, tool);
+    let mut tries = 0;
+    let current = loop {
+        match read(&client, at).await {
+            Ok(v) => break Ok(v),
+            // A controller restarting with the service gets 30 s to come back.
+            Err(e) if tries >= 75 || sh.stopping() => break Err(e),
+            Err(_) => {
+                tries += 1;
+                tokio::time::sleep(Duration::from_millis(400)).await;
+            }
+        }
+    };
+    let out = match current {
+        Err(e) => {
+            let (a, why) =
+                refuse(format!("interrupted during the write and {tool} cannot be read ({e}); check it"));
+            ("unknown".into(), a, why, None)
+        }
+        Ok((cur, text)) if new.as_ref().is_some_and(|nw| same_at_controller_precision(&cur, nw)) => {
+            step("read_back", &format!("{tool} holds the new value: verified"));
+            (
+                "verified".into(),
+                Answer::verified(n, text.clone()),
+                "verified by read-back after a restart".into(),
+                Some(text),
+            )
+        }
+        Ok((cur, _)) if same_at_controller_precision(&cur, &before) => {
+            step("read_back", &format!("{tool} holds the old value; nothing to restore"));
+            let (a, why) = refuse("interrupted during the write; the old tool is kept".into());
+            ("not_written".into(), a, why, None)
+        }
+        Ok((_, text)) => {
+            step("read_back", &format!("{tool} holds neither value ({text}); restoring the backup"));
+            let b = before.to_string();
+            let restore = client.with_mastership("rapid", || client.set_symbol(task, module, tool, &b)).await;
+            match (restore, read(&client, at).await) {
+                (_, Ok((cur, _))) if same_at_controller_precision(&cur, &before) => {
+                    step("rolled_back", "backup restored and verified");
+                    let (a, why) = refuse("interrupted during the write; backup restored".into());
+                    ("rolled_back".into(), a, why, None)
+                }
+                (r, _) => {
+                    let (a, why) = refuse(format!(
+                        "interrupted during the write; restoring the backup failed ({r:?}); load the backup module"
+                    ));
+                    ("unknown".into(), a, why, None)
+                }
+            }
+        }
+    };
+    let _ = crate::service::writeback::logout(&client).await;
+    out
+}

@@ -1,0 +1,512 @@
+//! The worker: one session at a time per tool. It answers the robot's
+//! latest request — waits for its measurement set, runs the library
+//! session with a stage hook into the journal, holds a result outside the
+//! bounds for an operator or refuses it — and writes the answer of
+//! `docs/HANDSHAKE.md`, journaled before it is written.
+
+use super::rules::{self, status, Answer};
+use super::state::{Ending, SessionRow, SessionState};
+use super::{handshake, inbox};
+use super::{now, recover, Decision, OutOfBounds, Shared};
+use crate::service::session::{self, MeasurementSource, PushRequest, SessionRequest};
+use crate::service::writeback::{StageHook, StageRecord, WriteBackOutcome, WriteBackPolicy, WriteTarget};
+use crate::service::{Report, SessionError};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// How waiting ended.
+pub(super) enum Waited<T> {
+    Got(T),
+    Superseded(i64),
+    TimedOut,
+    Stopping,
+}
+
+pub(super) async fn worker(sh: Arc<Shared>) {
+    if let Err(e) = recover::recover(&sh).await {
+        tracing::error!("recovery: {e}");
+    }
+    let mut latest = sh.latest.subscribe();
+    let mut stop = sh.shutdown.subscribe();
+    loop {
+        if sh.stopping() {
+            break;
+        }
+        // Held sessions first (at most one: one session at a time per tool).
+        let held = sh
+            .store()
+            .open_sessions()
+            .unwrap_or_default()
+            .into_iter()
+            .find(|r| r.state == SessionState::Held);
+        if let Some(h) = held {
+            handle_held(&sh, h).await;
+            continue;
+        }
+        let last = sh.store().last_answered().unwrap_or(i64::MAX);
+        sh.set_status(|s| s.last_answered = last);
+        if let Some(n) = rules::owed(sh.latest(), last) {
+            handle_request(&sh, n).await;
+            continue;
+        }
+        tokio::select! {
+            _ = stop.wait_for(|s| *s) => break,
+            _ = latest.changed() => {}
+        }
+    }
+    tracing::info!("worker stopped");
+}
+
+fn stage(sh: &Shared, id: i64, stage: &str) {
+    if let Err(e) = sh.store().stage(id, stage, &now()) {
+        tracing::error!(session = id, "journaling stage {stage}: {e}");
+    }
+    sh.set_status(|s| {
+        s.current = Some(id);
+        s.stage = Some(stage.into());
+    });
+}
+
+/// A taken set's files, or why it cannot be read.
+type SetFiles = Result<Vec<(String, Vec<u8>)>, String>;
+
+/// Wait for the request's measurement set, a newer request, the timeout or a stop.
+async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(String, SetFiles)> {
+    let cfg = &sh.opts.config;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(cfg.set_timeout_s);
+    let early_ms = (cfg.early_s * 1e3) as i64;
+    let mut latest = sh.latest.subscribe();
+    let mut stop = sh.shutdown.subscribe();
+    loop {
+        if sh.stopping() {
+            return Waited::Stopping;
+        }
+        if sh.latest() > n {
+            return Waited::Superseded(sh.latest());
+        }
+        let used = sh.store().used_sets().unwrap_or_default();
+        match inbox::scan(&sh.inbox, &cfg.ready_file, &used) {
+            Ok((cands, bad)) => {
+                let pick = rules::pick_set(&cands, &used, seen_ms, early_ms);
+                for (name, why) in &pick.skipped {
+                    let digest =
+                        cands.iter().find(|c| c.name == *name).map(|c| c.digest.clone()).unwrap_or_default();
+                    let note = match why {
+                        rules::Skip::Stale => "stale: ready before the request's window".to_string(),
+                        rules::Skip::Duplicate { of } => format!("duplicate of {of}"),
+                    };
+                    tracing::warn!(set = %name, "measurement set passed over: {note}");
+                    let _ = sh.store().mark_set(name, &digest, None, &note, &now());
+                }
+                if let Some(name) = pick.chosen {
+                    let digest =
+                        cands.iter().find(|c| c.name == name).map(|c| c.digest.clone()).unwrap_or_default();
+                    // Taken before it is read: a crash never lets two sessions use it.
+                    if let Err(e) = sh.store().mark_set(&name, &digest, Some(id), "taken", &now()) {
+                        tracing::error!("journaling the set: {e}");
+                    }
+                    // An unreadable set is taken too, and refused with its reason.
+                    if let Some((_, e)) = bad.iter().find(|(b, _)| *b == name) {
+                        return Waited::Got((name, Err(e.to_string())));
+                    }
+                    let files =
+                        inbox::read_set(&sh.inbox.join(&name), &cfg.ready_file).map_err(|e| e.to_string());
+                    return Waited::Got((name, files));
+                }
+            }
+            Err(e) => tracing::warn!("scanning the inbox: {e}"),
+        }
+        // Inbox changes are not pushed by the file system here; a request
+        // in progress looks every 50 ms (idle, the worker does not scan).
+        tokio::select! {
+            () = tokio::time::sleep_until(deadline) => return Waited::TimedOut,
+            () = tokio::time::sleep(Duration::from_millis(50)) => {}
+            () = sh.wake.notified() => {}
+            _ = latest.changed() => {}
+            _ = stop.wait_for(|s| *s) => return Waited::Stopping,
+        }
+    }
+}
+
+fn hook(sh: &Arc<Shared>, id: i64) -> StageHook {
+    let sh = sh.clone();
+    StageHook(Arc::new(move |r: &StageRecord| {
+        let t = now();
+        let mut s = sh.store();
+        let result = match (r.stage.as_str(), r.ok) {
+            ("read_before", true) => s.values(id, r.value.as_deref(), None, "read_before", &t),
+            ("writing", true) => s.values(id, None, r.value.as_deref(), "writing", &t),
+            (stage, ok) => s.stage(id, &if ok { stage.to_string() } else { format!("{stage}_failed") }, &t),
+        };
+        drop(s);
+        sh.set_status(|st| st.stage = Some(r.stage.clone()));
+        result.map_err(|e| e.to_string())
+    }))
+}
+
+fn policy(sh: &Shared) -> WriteBackPolicy {
+    WriteBackPolicy {
+        bounds: sh.opts.config.bounds,
+        // The robot program waits in WaitUntil: RAPID runs during the write.
+        allow_running: true,
+        ..WriteBackPolicy::default()
+    }
+}
+
+async fn handle_request(sh: &Arc<Shared>, n: i64) {
+    let seen_ms = inbox::now_ms();
+    let begun = sh.store().begin(&sh.tool, n, &now());
+    let id = match begun {
+        Ok(id) => id,
+        Err(e) => {
+            // No journal, no session: tell the robot why.
+            tracing::error!(request = n, "journaling the request: {e}");
+            let a = Answer::refused(n, status::REFUSED, &format!("toolcal state not writable: {e}"));
+            let _ = send_answer(sh, None, &a).await;
+            let _ = sh.store().set_answered(n);
+            // Do not spin on a broken disk.
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            return;
+        }
+    };
+    tracing::info!(request = n, session = id, "request seen; waiting for its measurement set");
+    stage(sh, id, "waiting_for_set");
+    if let Some(sig) = &sh.opts.config.tool_locked_signal {
+        if sh.status().tool_locked.as_deref() == Some("0") {
+            let why = format!("tool changer: {sig} is 0 (tool not locked)");
+            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        }
+    }
+    let (name, files) = match wait_for_set(sh, id, n, seen_ms).await {
+        Waited::Got(x) => x,
+        Waited::Superseded(m) => return supersede(sh, id, m),
+        Waited::TimedOut => {
+            let why = format!("no measurement set arrived within {} s", sh.opts.config.set_timeout_s);
+            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        }
+        Waited::Stopping => {
+            let why = "toolcal stopped before the measurement arrived".to_string();
+            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        }
+    };
+    let files = match files {
+        Ok(f) => f,
+        Err(e) => {
+            let why = format!("measurement set {name}: {e}");
+            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        }
+    };
+    // A set for another tool is refused, never calibrated into this one.
+    let lookup: std::collections::BTreeMap<&str, &Vec<u8>> =
+        files.iter().map(|(f, b)| (f.as_str(), b)).collect();
+    if let Ok(set) = crate::service::measurement::MeasurementSet::from_files(
+        &name,
+        |f| lookup.get(f).map(|b| Ok((*b).clone())),
+        false,
+    ) {
+        if let Some(other) = set.config.tool.name.as_deref().filter(|t| !t.eq_ignore_ascii_case(&sh.tool)) {
+            let why = format!("set {name} is for tool {other}, not {}", sh.tool);
+            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        }
+    }
+    stage(sh, id, "calibrating");
+    let mut req = SessionRequest::offline(MeasurementSource::Files {
+        // The set's name, not its path: tcMessage has 80 characters, and
+        // the reason must fit (the path is in the log and the index).
+        source: name.clone(),
+        files,
+    });
+    req.tool = Some(sh.tool.clone());
+    req.task.clone_from(&sh.opts.config.task);
+    req.module.clone_from(&sh.opts.config.module);
+    req.controller = Some(sh.opts.controller.clone());
+    req.bounds = Some(sh.opts.config.bounds);
+    req.write_back = Some(policy(sh));
+    req.audit = Some(sh.audit(format!("serve request {n} session {id} set {name}")));
+    req.stage_hook = Some(hook(sh, id));
+    let result = session::run(req, &sh.ctx).await;
+    let report = match result {
+        Ok(r) => r,
+        Err(f) => {
+            let (outcome, st) = match &f.error {
+                SessionError::Calibration { error, .. }
+                    if matches!(**error, crate::calibration::pipeline::CalibrationError::Quality { .. }) =>
+                {
+                    ("quality", status::REFUSED)
+                }
+                _ => ("refused", status::REFUSED),
+            };
+            let why = f.error.to_string();
+            tracing::warn!(request = n, "session refused: {why}");
+            if let Some(a) = &f.audit_file {
+                let _ = sh.store().report_paths(id, a, &now());
+            }
+            return end(sh, id, n, outcome, Answer::refused(n, st, &why), &why).await;
+        }
+    };
+    let _ = sh.store().report(id, &report, &now());
+    let Some(wb) = report.write_back.clone() else {
+        let why = "internal: the session did not write back".to_string();
+        return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+    };
+    match &wb.outcome {
+        WriteBackOutcome::Verified => {
+            let v = wb.new.clone().unwrap_or_default();
+            end_with(sh, id, n, "verified", Answer::verified(n, v.clone()), "", Some(v)).await;
+        }
+        WriteBackOutcome::Refused { cause, message } if cause == "out_of_bounds" => {
+            match sh.opts.config.out_of_bounds {
+                OutOfBounds::Refuse => {
+                    end(
+                        sh,
+                        id,
+                        n,
+                        "out_of_bounds",
+                        Answer::refused(n, status::OUT_OF_BOUNDS, message),
+                        message,
+                    )
+                    .await;
+                }
+                OutOfBounds::Hold => {
+                    let b = sh.opts.config.bounds;
+                    let message = &match &wb.change_from_current {
+                        Some(c) => format!(
+                            "the change from the controller's current {} is {:.3} mm, {:.3}° (bounds {} mm, {}°): \
+                             approve to write it, or reject",
+                            sh.tool, c.position_mm, c.angle_deg, b.position_mm, b.angle_deg
+                        ),
+                        None => message.clone(),
+                    };
+                    let until = inbox::now_ms() + (sh.opts.config.approval_timeout_s * 1e3) as i64;
+                    let change = wb.change_from_current.as_ref().map(|c| (c.position_mm, c.angle_deg));
+                    let proposal = wb.new.clone().unwrap_or_else(|| report.tooldata.clone());
+                    let held = sh.store().hold(id, &proposal, change, message, until, &report, &now());
+                    if let Err(e) = held {
+                        let why = format!("could not hold for an operator: {e}");
+                        return end(
+                            sh,
+                            id,
+                            n,
+                            "out_of_bounds",
+                            Answer::refused(n, status::OUT_OF_BOUNDS, &why),
+                            &why,
+                        )
+                        .await;
+                    }
+                    tracing::warn!(request = n, session = id, "held for an operator: {message}");
+                    sh.set_status(|s| s.stage = Some("held".into()));
+                    // The worker's loop takes held sessions next.
+                }
+            }
+        }
+        other => {
+            let why = wb.summary();
+            let outcome = match other {
+                WriteBackOutcome::RolledBack { .. } => "rolled_back",
+                WriteBackOutcome::Unknown { .. } => "unknown",
+                _ => "refused",
+            };
+            end(sh, id, n, outcome, Answer::refused(n, status::REFUSED, &why), &why).await;
+        }
+    }
+}
+
+pub(super) fn supersede(sh: &Shared, id: i64, by: i64) {
+    let why = format!("superseded by request {by}: the robot no longer waits for this one");
+    tracing::warn!(session = id, "{why}");
+    close_unanswered(sh, id, "superseded", why, None);
+}
+
+async fn end(sh: &Arc<Shared>, id: i64, n: i64, outcome: &str, a: Answer, why: &str) {
+    end_with(sh, id, n, outcome, a, why, None).await;
+}
+
+/// Answer the robot (unless a newer request overtook this one) and close
+/// the session in the journal.
+pub(super) async fn end_with(
+    sh: &Arc<Shared>,
+    id: i64,
+    n: i64,
+    outcome: &str,
+    a: Answer,
+    why: &str,
+    result: Option<String>,
+) {
+    if sh.latest() > n {
+        let why = format!("{why} (not answered: superseded by request {})", sh.latest());
+        return close_unanswered(sh, id, outcome, why, result);
+    }
+    stage(sh, id, "answering");
+    let _ = sh.store().pending_answer(id, &a, &now());
+    // The answer is owed until the controller confirms it: retry while the
+    // link is down (a restart), unless a newer request arrives or we stop.
+    let mut tries = 0u32;
+    loop {
+        match send_answer(sh, Some(id), &a).await {
+            Ok(()) => break,
+            Err(e) => {
+                tries += 1;
+                tracing::warn!(request = n, "answer not confirmed ({tries}): {e}");
+                if sh.latest() > n || (sh.stopping() && tries >= 3) {
+                    return close_unanswered(
+                        sh,
+                        id,
+                        outcome,
+                        format!("{why} (answer not delivered: {e})"),
+                        result,
+                    );
+                }
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+        }
+    }
+    let e = Ending { outcome: outcome.into(), status: Some(a.status), message: why.into(), result };
+    if let Err(err) = sh.store().finish(id, &e, Some(n), &now()) {
+        tracing::error!("journaling the answer: {err}");
+    }
+    tracing::info!(request = n, status = a.status, outcome, "answered");
+    sh.set_status(|s| {
+        s.current = None;
+        s.stage = None;
+        s.last_answered = n;
+    });
+}
+
+/// End a session without an answer (superseded, or the answer could not be
+/// delivered before a stop): recorded, and the robot is not waiting for it
+/// or will time out.
+pub(super) fn close_unanswered(sh: &Shared, id: i64, outcome: &str, message: String, result: Option<String>) {
+    let e = Ending { outcome: outcome.into(), status: None, message, result };
+    if let Err(err) = sh.store().finish(id, &e, None, &now()) {
+        tracing::error!("journaling: {err}");
+    }
+    sh.set_status(|s| {
+        s.current = None;
+        s.stage = None;
+    });
+}
+
+async fn send_answer(sh: &Shared, id: Option<i64>, a: &Answer) -> Result<(), String> {
+    let client = sh.opts.controller.client().map_err(|e| e.to_string())?;
+    let r = handshake::answer(&client, &sh.place, a).await;
+    let _ = crate::service::writeback::logout(&client).await;
+    if let (Ok(()), Some(id)) = (&r, id) {
+        tracing::debug!(session = id, "answer confirmed");
+    }
+    r
+}
+
+async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
+    let (id, n) = (h.id, h.request);
+    sh.set_status(|s| {
+        s.current = Some(id);
+        s.stage = Some("held".into());
+    });
+    let until = h.held_until_ms.unwrap_or(0);
+    let mut latest = sh.latest.subscribe();
+    let mut stop = sh.shutdown.subscribe();
+    let decision = loop {
+        if let Some(d) = take_decision(sh, id) {
+            break Waited::Got(d);
+        }
+        if sh.latest() > n {
+            break Waited::Superseded(sh.latest());
+        }
+        if sh.stopping() {
+            break Waited::Stopping;
+        }
+        let left = until - inbox::now_ms();
+        if left <= 0 {
+            break Waited::TimedOut;
+        }
+        tokio::select! {
+            () = sh.wake.notified() => {}
+            () = tokio::time::sleep(Duration::from_millis(left as u64)) => {}
+            _ = latest.changed() => {}
+            _ = stop.wait_for(|s| *s) => {}
+        }
+    };
+    match decision {
+        Waited::Got(Decision::Reject) => {
+            let why = "rejected by the operator (outside the bounds)";
+            end(sh, id, n, "rejected", Answer::refused(n, status::OUT_OF_BOUNDS, why), why).await;
+        }
+        Waited::Got(Decision::Approve) => approve(sh, id, n).await,
+        Waited::Superseded(m) => {
+            // Held, never written: refuse it so that nobody approves it later.
+            supersede(sh, id, m);
+        }
+        Waited::TimedOut => {
+            let why =
+                format!("held {} s for an operator; nobody answered", sh.opts.config.approval_timeout_s);
+            end(sh, id, n, "expired", Answer::refused(n, status::OUT_OF_BOUNDS, &why), &why).await;
+        }
+        Waited::Stopping => {
+            let why = "toolcal stopped while the result was held for an operator";
+            end(sh, id, n, "stopped", Answer::refused(n, status::OUT_OF_BOUNDS, why), why).await;
+        }
+    }
+}
+
+fn take_decision(sh: &Shared, id: i64) -> Option<Decision> {
+    let mut ds = sh.decisions.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let i = ds.iter().position(|(s, _)| *s == id)?;
+    Some(ds.remove(i).1)
+}
+
+async fn approve(sh: &Arc<Shared>, id: i64, n: i64) {
+    stage(sh, id, "approved");
+    let json = sh.store().report_json(id).ok().flatten().unwrap_or_default();
+    let report = match Report::parse(&json, &format!("held session {id}")) {
+        Ok(r) => r,
+        Err(e) => {
+            let why = format!("approved, but the held result cannot be read back: {e}");
+            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        }
+    };
+    let mut policy = policy(sh);
+    policy.allow_out_of_bounds = true;
+    let req = PushRequest {
+        report_bytes: json.clone().into_bytes(),
+        report,
+        source: format!("held session {id}"),
+        controller: sh.opts.controller.clone(),
+        target: WriteTarget {
+            task: sh.opts.config.task.clone(),
+            module: sh.opts.config.module.clone(),
+            tool: sh.tool.clone(),
+        },
+        policy,
+        audit: sh.audit(format!("serve approve request {n} session {id}")),
+        stage_hook: Some(hook(sh, id)),
+    };
+    match session::push(req, &sh.ctx).await {
+        Ok(r) => {
+            let _ = sh.store().report(id, &r, &now());
+            let wb = r.write_back.clone();
+            match wb.as_ref().map(|w| &w.outcome) {
+                Some(WriteBackOutcome::Verified) => {
+                    let v = wb.and_then(|w| w.new).unwrap_or_default();
+                    end_with(
+                        sh,
+                        id,
+                        n,
+                        "verified",
+                        Answer::verified(n, v.clone()),
+                        "approved by the operator",
+                        Some(v),
+                    )
+                    .await;
+                }
+                _ => {
+                    let why = wb.map(|w| w.summary()).unwrap_or_else(|| "not written".into());
+                    end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+                }
+            }
+        }
+        Err(f) => {
+            let why = format!("approved, but the write-back failed: {}", f.error);
+            end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        }
+    }
+}
