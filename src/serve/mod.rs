@@ -309,7 +309,14 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
         }
     }));
     tasks.push(tokio::spawn(watcher(shared.clone())));
-    tasks.push(tokio::spawn(worker::worker(shared.clone())));
+    let sh = shared.clone();
+    tasks.push(tokio::spawn(async move {
+        // What a previous run left open is settled before anything new.
+        if let Err(e) = recover::recover(&sh).await {
+            tracing::error!("recovery: {e}");
+        }
+        worker::worker(sh).await;
+    }));
     tracing::info!(url = %base_url, tool = %shared.tool, controller = %shared.opts.controller.url, "toolcal serve ready");
     Ok(Running { base_url, shared, tasks })
 }

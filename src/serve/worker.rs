@@ -7,7 +7,7 @@
 use super::rules::{self, status, Answer};
 use super::state::{Ending, SessionRow, SessionState};
 use super::{handshake, inbox};
-use super::{now, recover, Decision, OutOfBounds, Shared};
+use super::{now, Decision, OutOfBounds, Shared};
 use crate::service::session::{self, MeasurementSource, PushRequest, SessionRequest};
 use crate::service::writeback::{StageHook, StageRecord, WriteBackOutcome, WriteBackPolicy, WriteTarget};
 use crate::service::{Report, SessionError};
@@ -23,9 +23,6 @@ pub(super) enum Waited<T> {
 }
 
 pub(super) async fn worker(sh: Arc<Shared>) {
-    if let Err(e) = recover::recover(&sh).await {
-        tracing::error!("recovery: {e}");
-    }
     let mut latest = sh.latest.subscribe();
     let mut stop = sh.shutdown.subscribe();
     loop {
