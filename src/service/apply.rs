@@ -15,6 +15,15 @@ use crate::rapid::number::controller_resave;
 use crate::rapid::ToolData;
 use serde::{Deserialize, Serialize};
 
+/// The change of the TCP: position (mm) and orientation (degrees).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Change {
+    /// mm.
+    pub position_mm: f64,
+    /// Degrees.
+    pub angle_deg: f64,
+}
+
 /// Permission to apply a result calibrated for `from` to the tool `to`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Retarget {

@@ -153,14 +153,8 @@ pub struct Fits {
     pub tool_roll_point: Option<PointGroup>,
 }
 
-/// The change of the TCP: position (mm) and orientation (degrees).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Change {
-    /// mm.
-    pub position_mm: f64,
-    /// Degrees.
-    pub angle_deg: f64,
-}
+/// The change of the TCP (kept with the apply rule, which measures it).
+pub use super::apply::Change;
 
 /// `tframe` as numbers.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -30,8 +30,7 @@
 //! value, the old one (untouched, or verified after a refused write or a
 //! rollback), or — loudly — unknown, with what to check.
 
-use super::apply::{apply, check_target, same_at_controller_precision, FieldChange, Retarget};
-use super::report::Change;
+use super::apply::{apply, check_target, same_at_controller_precision, Change, FieldChange, Retarget};
 use crate::calibration::pipeline::Bounds;
 use crate::rapid::module::parse_module;
 use crate::rapid::{Record as _, ToolData};
