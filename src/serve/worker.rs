@@ -238,7 +238,15 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
             if let Some(a) = &f.audit_file {
                 let _ = sh.store().report_paths(id, a, &now());
             }
-            return end(sh, id, n, outcome, Answer::refused(n, st, &why), &why).await;
+            // tcMessage has 80 characters: a log that cannot be written is said
+            // without its path (the index and the service's log have it).
+            let robot = match &f.error {
+                SessionError::Audit(_) | SessionError::File(_) => {
+                    "toolcal cannot write its session log; nothing was written".to_string()
+                }
+                _ => why.clone(),
+            };
+            return end(sh, id, n, outcome, Answer::refused(n, st, &robot), &why).await;
         }
     };
     let _ = sh.store().report(id, &report, &now());

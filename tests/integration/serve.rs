@@ -869,3 +869,68 @@ async fn an_exchange_on_rws_2_0_over_https() {
     drop(s);
     h.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_unwritable_session_log_refuses_before_anything_is_written() {
+    let h = vc().await;
+    let (inbox, state) = (temp("nolog-inbox"), temp("nolog-state"));
+    let robot = client(&h.base_url);
+    let before = sym(&h, TOOL);
+    let s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    // The session-log directory becomes unusable (a full or broken disk looks
+    // the same to the service: the log cannot be created).
+    std::fs::remove_dir_all(state.join("sessions")).unwrap();
+    std::fs::write(state.join("sessions"), b"not a directory").unwrap();
+    drop_set(&inbox, "set-1", &Scene::thesis_like(), 71);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 2);
+    assert!(sym(&h, "tcMessage").contains("nothing was written"), "{}", sym(&h, "tcMessage"));
+    assert_eq!(sym(&h, TOOL), before);
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 0);
+    assert!(ended(&s, 1).await["message"].as_str().unwrap().contains("sessions"));
+    drop(s);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn credentials_come_from_a_file_or_the_environment_and_are_never_shown() {
+    let mut c = Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).unwrap();
+    c.running = true;
+    let secret = "Xq7-cell-password-4411";
+    let h =
+        Handle::start(c, ServerConfig { password: secret.into(), ..ServerConfig::default() }).await.unwrap();
+    let (inbox, state) = (temp("cred-inbox"), temp("cred-state"));
+    // A wrong password: the link is down with a 401, the password is in no output.
+    let wrong = "Zz9-wrong-password-0007";
+    let s = spawn(&h.base_url, &inbox, &state, &[], &[("TOOLCAL_RWS_PASSWORD", wrong)]).unwrap();
+    wait_for("the link down", 20, &s, async || {
+        get_json(&format!("{}/api/status", s.url)).await["controller"]["link"]["mode"] == "down"
+    })
+    .await;
+    let st = reqwest::get(format!("{}/api/status", s.url)).await.unwrap().text().await.unwrap();
+    assert!(st.contains("401"), "{st}");
+    let page = reqwest::get(format!("{}/", s.url)).await.unwrap().text().await.unwrap();
+    let log = s.stderr();
+    drop(s);
+    for text in [&st, &page, &log] {
+        assert!(!text.contains(wrong) && !text.contains(secret));
+    }
+    // The right one from a credentials file named in cell.toml.
+    let dir = temp("cred-cfg");
+    std::fs::write(
+        dir.join("rws.credentials"),
+        format!("user = \"Default User\"\npassword = \"{secret}\"\n"),
+    )
+    .unwrap();
+    std::fs::write(dir.join("cell.toml"), "[controller]\ncredentials_file = \"rws.credentials\"\n").unwrap();
+    let cfg = dir.join("cell.toml").display().to_string();
+    let s = spawn(&h.base_url, &inbox, &temp("cred-state2"), &["--config", &cfg], &[]).unwrap();
+    wait_for("the subscription", 20, &s, async || {
+        get_json(&format!("{}/api/status", s.url)).await["controller"]["link"]["mode"] == "subscription"
+    })
+    .await;
+    assert!(!s.stderr().contains(secret));
+    drop(s);
+    h.stop().await;
+}
