@@ -145,6 +145,17 @@ pub fn owed(tc_request: i64, last_answered: i64) -> Option<i64> {
     (tc_request > last_answered).then_some(tc_request)
 }
 
+/// Whether the robot's numbering restarted: `tcRequest` below the last
+/// answered request. Request numbers only grow while the module stays
+/// loaded, but reloading `TcExchange` (or a program reset that reinitialises
+/// its PERS) sets `tcRequest` and `tcReply` back to 0; the service then
+/// counts from the controller's value again, or the next request would
+/// never be owed an answer and the robot would time out.
+#[must_use]
+pub fn renumbered(tc_request: i64, last_answered: i64) -> bool {
+    tc_request < last_answered
+}
+
 /// A tool's change at one session, for its history.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Step {
@@ -222,6 +233,15 @@ mod tests {
         assert_eq!(owed(4, 4), None);
         assert_eq!(owed(3, 4), None);
         assert_eq!(owed(7, 4), Some(7));
+    }
+
+    #[test]
+    fn a_reloaded_module_restarts_the_numbering() {
+        assert!(renumbered(0, 57));
+        assert!(!renumbered(57, 57));
+        assert!(!renumbered(58, 57));
+        // After the restart, the robot's next request is owed again.
+        assert_eq!(owed(1, 0), Some(1));
     }
 
     #[test]

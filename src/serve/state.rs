@@ -482,6 +482,21 @@ impl Store {
             .map_err(|e| self.err(e))
     }
 
+    /// The robot's numbering restarted ([`super::rules::renumbered`]): the
+    /// last answered request becomes `n`.
+    ///
+    /// # Errors
+    /// The database cannot be written.
+    pub fn restart_numbering(&mut self, n: i64) -> Result<(), StateError> {
+        self.conn
+            .execute(
+                "INSERT INTO meta (key, value) VALUES ('last_answered', ?1) ON CONFLICT(key) DO UPDATE SET value = ?1",
+                params![n.to_string()],
+            )
+            .map(|_| ())
+            .map_err(|e| self.err(e))
+    }
+
     /// One session.
     ///
     /// # Errors

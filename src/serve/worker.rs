@@ -40,7 +40,17 @@ pub(super) async fn worker(sh: Arc<Shared>) {
             handle_held(&sh, h).await;
             continue;
         }
-        let last = sh.store().last_answered().unwrap_or(i64::MAX);
+        let mut last = sh.store().last_answered().unwrap_or(i64::MAX);
+        // The watch starts at `last`; a lower value came from the controller.
+        let now_seen = sh.latest();
+        if last != i64::MAX && rules::renumbered(now_seen, last) {
+            tracing::warn!(
+                "tcRequest went back from {last} to {now_seen}: TcExchange was reloaded or reset; counting from {now_seen}"
+            );
+            if sh.store().restart_numbering(now_seen).is_ok() {
+                last = now_seen;
+            }
+        }
         sh.set_status(|s| s.last_answered = last);
         if let Some(n) = rules::owed(sh.latest(), last) {
             handle_request(&sh, n).await;

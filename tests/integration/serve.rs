@@ -395,7 +395,24 @@ async fn a_newer_request_supersedes_a_waiting_one_and_each_request_is_answered_o
     wait_reply(&h, 3, 30, &s).await;
     assert_eq!(num(&h, "tcStatus"), 1);
     assert_eq!(ended(&s, 3).await["set_name"], "set-y");
-    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 2);
+    // The robot's module is reloaded: tcRequest and tcReply are 0 again, and
+    // the next request (1) is served, not ignored as an old one.
+    robot
+        .with_mastership("rapid", || async {
+            robot.set_symbol("T_ROB1", Some("TcExchange"), "tcReply", "0").await?;
+            robot.set_symbol("T_ROB1", Some("TcExchange"), "tcRequest", "0").await
+        })
+        .await
+        .unwrap();
+    wait_for("the numbering restarted", 20, &s, async || {
+        get_json(&format!("{}/api/status", s.url)).await["handshake"]["last_answered"] == 0
+    })
+    .await;
+    drop_set(&inbox, "set-z", &Scene::thesis_like(), 11);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1);
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 3, "{}", s.stderr());
     drop(s);
     h.stop().await;
 }
