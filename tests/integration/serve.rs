@@ -297,7 +297,10 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     s.child.kill().unwrap(); // SIGKILL
     s.child.wait().unwrap();
     assert_eq!(num(&h, "tcReply"), 2, "the killed service did not answer");
-    tokio::time::sleep(Duration::from_millis(1600)).await; // the delayed write lands (or not)
+    // The write was applied at once and its answer held back 1.5 s; the
+    // killed service's connections are gone, and its mastership with them
+    // a second later.
+    tokio::time::sleep(Duration::from_millis(1600)).await;
     let s2 = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
     wait_reply(&h, 3, 30, &s2).await;
     let holds = tool_of(&h);
