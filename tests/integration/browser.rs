@@ -122,7 +122,13 @@ async fn an_operator_approves_a_held_session_in_chromium_and_the_robot_gets_the_
     let now = ToolData::parse(&sym(&h, TOOL)).unwrap();
     assert!(!same_at_controller_precision(&now, &before), "the approved value was written");
     assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &now));
-    // The page came back (the form redirects to it) and shows the history with the jump.
+    // The journal closes the session just after the reply; then the page
+    // (the form redirects to it) shows the history with the jump.
+    wait_for("the session closed", 10, &s, async || {
+        let v = crate::serve::get_json(&sessions_url).await;
+        v.as_array().is_some_and(|a| a.iter().any(|x| x["id"] == held && x["state"] == "done"))
+    })
+    .await;
     b.goto(&format!("{}/", s.url)).await.unwrap();
     let page = b.source().await.unwrap();
     assert!(!page.contains(&format!("approve-{held}")), "no longer held");

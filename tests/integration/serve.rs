@@ -210,8 +210,18 @@ fn tool_of(h: &Handle) -> ToolData {
     ToolData::parse(&sym(h, TOOL)).unwrap()
 }
 
-fn nobody_holds_mastership(h: &Handle) -> bool {
-    h.with_controller(|c| c.mastership.is_empty())
+/// Nobody holds mastership once the service is done: it releases it just
+/// after writing `tcReply`, so the robot may see the reply a moment before
+/// the release lands.
+async fn nobody_holds_mastership(h: &Handle) -> bool {
+    let t = Instant::now();
+    while !h.with_controller(|c| c.mastership.is_empty()) {
+        if t.elapsed() > Duration::from_secs(5) {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    true
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -232,7 +242,7 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     assert!(!same_at_controller_precision(&new, &before), "the tool changed");
     assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &new));
     assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 1);
-    assert!(nobody_holds_mastership(&h));
+    assert!(nobody_holds_mastership(&h).await);
     let v = ended(&s, 1).await;
     assert_eq!(
         (v["state"].as_str(), v["outcome"].as_str(), v["status"].as_i64()),
@@ -313,7 +323,7 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
         2 => assert!(same_at_controller_precision(&holds, &new), "the old value is back"),
         other => panic!("tcStatus {other}"),
     }
-    assert!(nobody_holds_mastership(&h));
+    assert!(nobody_holds_mastership(&h).await);
     let v = ended(&s2, 3).await;
     assert_eq!(v["state"], "done", "{v}");
     assert!(["verified", "not_written", "rolled_back"].contains(&v["outcome"].as_str().unwrap()), "{v}");
@@ -497,7 +507,7 @@ async fn bad_sets_are_refused_with_the_reason_and_the_tool_is_untouched() {
         }
     }
     assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 0);
-    assert!(nobody_holds_mastership(&h));
+    assert!(nobody_holds_mastership(&h).await);
     drop(s);
     h.stop().await;
 }
@@ -617,6 +627,7 @@ async fn an_uploaded_set_is_taken_and_the_history_shows_a_jump() {
         raise(&robot, n as i64 + 1).await;
         wait_reply(&h, n as i64 + 1, 30, &s).await;
         assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
+        ended(&s, n as i64 + 1).await;
     }
     let hist = get_json(&format!("{}/api/history", s.url)).await;
     let jumps: Vec<bool> = hist.as_array().unwrap().iter().map(|p| p["jump"].as_bool().unwrap()).collect();
@@ -719,7 +730,7 @@ async fn write_faults_end_answered_with_the_controller_holding_one_known_value()
         2 => assert_eq!(holds, ToolData::parse(&before).unwrap()),
         other => panic!("tcStatus {other}: {}", s.stderr()),
     }
-    assert!(nobody_holds_mastership(&h));
+    assert!(nobody_holds_mastership(&h).await);
     let v = ended(&s, 3).await;
     assert!(["verified", "rolled_back"].contains(&v["outcome"].as_str().unwrap()), "{v}");
     drop(s);
@@ -744,7 +755,7 @@ async fn sigterm_answers_the_waiting_robot_and_logs_out() {
     assert_eq!(num(&h, "tcStatus"), 2);
     assert!(sym(&h, "tcMessage").contains("stopped"), "{}", sym(&h, "tcMessage"));
     assert_eq!(h.sessions(), baseline, "every RWS session of the service logged out");
-    assert!(nobody_holds_mastership(&h));
+    assert!(nobody_holds_mastership(&h).await);
     h.stop().await;
 }
 
@@ -852,7 +863,7 @@ async fn a_held_result_expires_is_superseded_or_survives_a_kill() {
     assert!(
         (now.tframe.trans.0[0] - ToolData::parse(&verified).unwrap().tframe.trans.0[0] - 8.0).abs() < 0.5
     );
-    assert!(nobody_holds_mastership(&h));
+    assert!(nobody_holds_mastership(&h).await);
     drop(s2);
     h.stop().await;
 }
