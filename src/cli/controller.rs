@@ -92,11 +92,7 @@ pub(crate) fn client(url: &str, format: Format, connect: &ConnectArgs) -> Result
 /// Credentials from the environment (`TOOLCAL_RWS_USER`, `TOOLCAL_RWS_PASSWORD`),
 /// else ABB's documented default user. Never from the command line.
 pub(crate) fn credentials() -> Credentials {
-    let d = Credentials::default();
-    Credentials {
-        user: std::env::var("TOOLCAL_RWS_USER").unwrap_or(d.user),
-        password: std::env::var("TOOLCAL_RWS_PASSWORD").unwrap_or(d.password),
-    }
+    Credentials::from_env()
 }
 
 pub(crate) fn run_vc(args: &VcArgs) -> Result<Outcome, Failure> {

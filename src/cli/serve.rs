@@ -84,45 +84,28 @@ fn load_config(path: Option<&Path>) -> Result<CellConfig, Failure> {
 
 fn resolve(args: &ServeArgs) -> Result<CellConfig, Failure> {
     let mut c = load_config(args.config.as_deref())?;
+    // The command line wins over the file, key by key.
     macro_rules! set {
-        ($field:ident, $val:expr) => {
+        ($($field:ident).+, $val:expr) => {
             if let Some(v) = $val {
-                c.$field = v;
+                c.$($field).+ = v;
             }
         };
     }
-    if args.controller.is_some() {
-        c.controller_url.clone_from(&args.controller);
-    }
-    if args.tool.is_some() {
-        c.tool.clone_from(&args.tool);
-    }
-    if args.module.is_some() {
-        c.module.clone_from(&args.module);
-    }
-    if args.inbox.is_some() {
-        c.inbox.clone_from(&args.inbox);
-    }
-    if args.state.is_some() {
-        c.state.clone_from(&args.state);
-    }
-    if args.trust_cert.is_some() {
-        c.trust_cert.clone_from(&args.trust_cert);
-    }
-    if args.locked_signal.is_some() {
-        c.tool_locked_signal.clone_from(&args.locked_signal);
-    }
+    set!(controller_url, args.controller.clone().map(Some));
+    set!(tool, args.tool.clone().map(Some));
+    set!(module, args.module.clone().map(Some));
+    set!(inbox, args.inbox.clone().map(Some));
+    set!(state, args.state.clone().map(Some));
+    set!(trust_cert, args.trust_cert.clone().map(Some));
+    set!(tool_locked_signal, args.locked_signal.clone().map(Some));
     set!(task, args.task.clone());
     set!(listen, args.listen.clone());
     set!(poll_ms, args.poll_ms);
     set!(approval_timeout_s, args.approval_timeout);
     set!(set_timeout_s, args.set_timeout);
-    if let Some(v) = args.bounds_mm {
-        c.bounds.position_mm = v;
-    }
-    if let Some(v) = args.bounds_deg {
-        c.bounds.angle_deg = v;
-    }
+    set!(bounds.position_mm, args.bounds_mm);
+    set!(bounds.angle_deg, args.bounds_deg);
     if args.rws2 {
         c.rws2 = true;
     }

@@ -88,19 +88,25 @@ pub fn digest(files: &[(String, Vec<u8>)]) -> String {
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// What a scan found: the candidates, and the sets that could not be read.
-pub type Scan = (Vec<Candidate>, Vec<(String, InboxError)>);
+/// A complete set the scan found: its candidate (ready time, digest) and
+/// its files as they were read for the digest — the bytes a session then
+/// calibrates, so the digest journaled is the digest of what was used.
+#[derive(Debug)]
+pub struct Found {
+    /// Name, ready time, digest (empty when the set cannot be read).
+    pub candidate: Candidate,
+    /// The files, or why the set cannot be read (it is refused, and said,
+    /// rather than ignored).
+    pub files: Result<Vec<(String, Vec<u8>)>, InboxError>,
+}
 
 /// The complete sets of the inbox not in `known` (names already taken or
-/// passed over), with their ready time and digest. A set that cannot be
-/// read is returned as a candidate with an empty digest and reported in
-/// the second list, so that it is refused (and said) rather than ignored.
+/// passed over), read whole.
 ///
 /// # Errors
 /// The inbox itself cannot be listed.
-pub fn scan(inbox: &Path, ready_file: &str, known: &[(String, String)]) -> Result<Scan, InboxError> {
+pub fn scan(inbox: &Path, ready_file: &str, known: &[(String, String)]) -> Result<Vec<Found>, InboxError> {
     let mut out = Vec::new();
-    let mut bad = Vec::new();
     for entry in std::fs::read_dir(inbox).map_err(|e| err(inbox, e))? {
         let Ok(entry) = entry else { continue };
         let name = entry.file_name().to_string_lossy().into_owned();
@@ -115,15 +121,11 @@ pub fn scan(inbox: &Path, ready_file: &str, known: &[(String, String)]) -> Resul
             continue; // incomplete: the digitizer is still writing it
         };
         let ready_ms = ready.modified().map(ms_of).unwrap_or(0);
-        match read_set(&dir, ready_file) {
-            Ok(files) => out.push(Candidate { name, ready_ms, digest: digest(&files) }),
-            Err(e) => {
-                out.push(Candidate { name: name.clone(), ready_ms, digest: String::new() });
-                bad.push((name, e));
-            }
-        }
+        let files = read_set(&dir, ready_file);
+        let digest = files.as_ref().map(|f| digest(f)).unwrap_or_default();
+        out.push(Found { candidate: Candidate { name, ready_ms, digest }, files });
     }
-    Ok((out, bad))
+    Ok(out)
 }
 
 /// Check an uploaded set's name and file names (no paths, no hidden files).
@@ -205,17 +207,17 @@ mod tests {
         write_set(&d, "s1", &files, "ready").unwrap();
         std::fs::create_dir_all(d.join("s2")).unwrap(); // no ready yet
         std::fs::write(d.join("s2/a.csv"), b"x").unwrap();
-        let (c, bad) = scan(&d, "ready", &[]).unwrap();
+        let c = scan(&d, "ready", &[]).unwrap();
         assert_eq!(c.len(), 1);
-        assert!(bad.is_empty());
-        assert_eq!(c[0].name, "s1");
-        assert_eq!(c[0].digest, digest(&files));
-        let (c, _) = scan(&d, "ready", &[("s1".into(), c[0].digest.clone())]).unwrap();
+        assert_eq!(c[0].candidate.name, "s1");
+        assert_eq!(c[0].candidate.digest, digest(&files));
+        assert_eq!(c[0].files.as_ref().unwrap(), &files);
+        let c = scan(&d, "ready", &[("s1".into(), c[0].candidate.digest.clone())]).unwrap();
         assert!(c.is_empty());
         // The same files under another name have the same digest.
         write_set(&d, "s1-copy", &files, "ready").unwrap();
-        let (c, _) = scan(&d, "ready", &[]).unwrap();
-        assert_eq!(c[0].digest, c[1].digest);
+        let c = scan(&d, "ready", &[]).unwrap();
+        assert_eq!(c[0].candidate.digest, c[1].candidate.digest);
     }
 
     #[test]
@@ -228,9 +230,10 @@ mod tests {
         assert!(write_set(&d, "empty", &[], "ready").is_err());
         std::fs::create_dir_all(d.join("nested/sub")).unwrap();
         std::fs::write(d.join("nested/ready"), b"").unwrap();
-        let (c, bad) = scan(&d, "ready", &[]).unwrap();
+        let c = scan(&d, "ready", &[]).unwrap();
         assert_eq!(c.len(), 1);
-        assert_eq!(bad.len(), 1);
-        assert!(bad[0].1.to_string().contains("not a regular file"), "{}", bad[0].1);
+        let e = c[0].files.as_ref().unwrap_err();
+        assert!(e.to_string().contains("not a regular file"), "{e}");
+        assert!(c[0].candidate.digest.is_empty());
     }
 }

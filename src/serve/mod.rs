@@ -417,7 +417,6 @@ async fn watcher(sh: Arc<Shared>) {
 /// # Errors
 /// A file that cannot be read or parsed (never quoting a secret).
 pub fn secrets(cfg: &CellConfig) -> Result<(crate::rws::client::Credentials, Option<String>), String> {
-    let d = crate::rws::client::Credentials::default();
     let credentials = match &cfg.credentials_file {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
@@ -425,29 +424,21 @@ pub fn secrets(cfg: &CellConfig) -> Result<(crate::rws::client::Credentials, Opt
                 config::credentials_from_toml(&text, &p.display().to_string()).map_err(|e| e.to_string())?;
             crate::rws::client::Credentials { user, password }
         }
-        None => crate::rws::client::Credentials {
-            user: std::env::var("TOOLCAL_RWS_USER").unwrap_or(d.user),
-            password: std::env::var("TOOLCAL_RWS_PASSWORD").unwrap_or(d.password),
-        },
+        None => crate::rws::client::Credentials::from_env(),
     };
-    let token = match (&cfg.token_file, std::env::var("TOOLCAL_SERVE_TOKEN")) {
+    let (token, from) = match (&cfg.token_file, std::env::var("TOOLCAL_SERVE_TOKEN")) {
         (Some(p), _) => {
             let t = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            let t = t.trim().to_string();
-            if t.len() < 16 {
-                return Err(format!("{}: the token must have at least 16 characters", p.display()));
-            }
-            Some(t)
+            (Some(t), p.display().to_string())
         }
-        (None, Ok(t)) if !t.trim().is_empty() => {
-            let t = t.trim().to_string();
-            if t.len() < 16 {
-                return Err("TOOLCAL_SERVE_TOKEN must have at least 16 characters".into());
-            }
-            Some(t)
-        }
-        _ => None,
+        // An empty variable is no token; an empty token file is refused.
+        (None, Ok(t)) if !t.trim().is_empty() => (Some(t), "TOOLCAL_SERVE_TOKEN".to_string()),
+        (None, _) => (None, String::new()),
     };
+    let token = token.map(|t| t.trim().to_string());
+    if token.as_ref().is_some_and(|t| t.len() < 16) {
+        return Err(format!("{from}: the token must have at least 16 characters"));
+    }
     Ok((credentials, token))
 }
 

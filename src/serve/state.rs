@@ -127,6 +127,11 @@ CREATE TABLE IF NOT EXISTS sets (
 );
 ";
 
+/// `last_answered` := max(itself, ?1): it only grows (a reset is
+/// [`Store::restart_numbering`]'s).
+const RAISE_LAST_ANSWERED: &str = "INSERT INTO meta (key, value) VALUES ('last_answered', ?1) \
+     ON CONFLICT(key) DO UPDATE SET value = CAST(MAX(CAST(value AS INTEGER), ?1) AS TEXT)";
+
 const COLUMNS: &str = "id, tool, request, started, updated, state, stage, set_name, before, new, result, \
                        change_mm, change_deg, outcome, status, message, audit_file, report_file, held_until_ms";
 
@@ -413,12 +418,7 @@ impl Store {
         )
         .map_err(&sql)?;
         if let Some(n) = answered {
-            tx.execute(
-                "INSERT INTO meta (key, value) VALUES ('last_answered', ?1) ON CONFLICT(key) DO UPDATE SET value = \
-                 CAST(MAX(CAST(value AS INTEGER), ?1) AS TEXT)",
-                params![n],
-            )
-            .map_err(&sql)?;
+            tx.execute(RAISE_LAST_ANSWERED, params![n]).map_err(&sql)?;
         }
         tx.commit().map_err(&sql)
     }
@@ -429,14 +429,7 @@ impl Store {
     /// # Errors
     /// The database cannot be written.
     pub fn set_answered(&mut self, request: i64) -> Result<(), StateError> {
-        self.conn
-            .execute(
-                "INSERT INTO meta (key, value) VALUES ('last_answered', ?1) ON CONFLICT(key) DO UPDATE SET value = \
-                 CAST(MAX(CAST(value AS INTEGER), ?1) AS TEXT)",
-                params![request],
-            )
-            .map(|_| ())
-            .map_err(|e| self.err(e))
+        self.conn.execute(RAISE_LAST_ANSWERED, params![request]).map(|_| ()).map_err(|e| self.err(e))
     }
 
     /// Keep the answer about to be written (a restart re-sends exactly it).

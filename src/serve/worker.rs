@@ -93,31 +93,31 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
         }
         let used = sh.store().used_sets().unwrap_or_default();
         match inbox::scan(&sh.inbox, &cfg.ready_file, &used) {
-            Ok((cands, bad)) => {
+            Ok(found) => {
+                let cands: Vec<rules::Candidate> = found.iter().map(|f| f.candidate.clone()).collect();
                 let pick = rules::pick_set(&cands, &used, seen_ms, early_ms);
+                let digest_of = |name: &str| {
+                    cands.iter().find(|c| c.name == name).map(|c| c.digest.clone()).unwrap_or_default()
+                };
                 for (name, why) in &pick.skipped {
-                    let digest =
-                        cands.iter().find(|c| c.name == *name).map(|c| c.digest.clone()).unwrap_or_default();
                     let note = match why {
                         rules::Skip::Stale => "stale: ready before the request's window".to_string(),
                         rules::Skip::Duplicate { of } => format!("duplicate of {of}"),
                     };
                     tracing::warn!(set = %name, "measurement set passed over: {note}");
-                    let _ = sh.store().mark_set(name, &digest, None, &note, &now());
+                    let _ = sh.store().mark_set(name, &digest_of(name), None, &note, &now());
                 }
                 if let Some(name) = pick.chosen {
-                    let digest =
-                        cands.iter().find(|c| c.name == name).map(|c| c.digest.clone()).unwrap_or_default();
-                    // Taken before it is read: a crash never lets two sessions use it.
-                    if let Err(e) = sh.store().mark_set(&name, &digest, Some(id), "taken", &now()) {
+                    // Taken before the session starts: a crash never lets two sessions use it.
+                    if let Err(e) = sh.store().mark_set(&name, &digest_of(&name), Some(id), "taken", &now()) {
                         tracing::error!("journaling the set: {e}");
                     }
-                    // An unreadable set is taken too, and refused with its reason.
-                    if let Some((_, e)) = bad.iter().find(|(b, _)| *b == name) {
-                        return Waited::Got((name, Err(e.to_string())));
-                    }
-                    let files =
-                        inbox::read_set(&sh.inbox.join(&name), &cfg.ready_file).map_err(|e| e.to_string());
+                    // The bytes the digest was computed from; an unreadable
+                    // set is taken too, and refused with its reason.
+                    let files = found.into_iter().find(|f| f.candidate.name == name).map_or_else(
+                        || Err("vanished from the scan".to_string()),
+                        |f| f.files.map_err(|e| e.to_string()),
+                    );
                     return Waited::Got((name, files));
                 }
             }

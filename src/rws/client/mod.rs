@@ -51,6 +51,19 @@ impl Default for Credentials {
     }
 }
 
+impl Credentials {
+    /// `TOOLCAL_RWS_USER` / `TOOLCAL_RWS_PASSWORD`, each falling back to
+    /// ABB's default user. The one place the environment is read for them.
+    #[must_use]
+    pub fn from_env() -> Self {
+        let d = Self::default();
+        Self {
+            user: std::env::var("TOOLCAL_RWS_USER").unwrap_or(d.user),
+            password: std::env::var("TOOLCAL_RWS_PASSWORD").unwrap_or(d.password),
+        }
+    }
+}
+
 /// Body format requested.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
