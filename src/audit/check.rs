@@ -89,12 +89,18 @@ pub fn verify(log: &SessionLog) -> Verification {
         }
     }
     v.steps = log.json_on("/events").iter().filter_map(|e| e["state"].as_str().map(String::from)).collect();
-    let expected: Vec<&str> =
-        if v.steps.iter().any(|s| s == "calibrated") || v.steps.iter().any(|s| s == "inputs_recorded") {
-            CALIBRATION_STEPS.to_vec()
-        } else {
-            vec!["session_started", "session_finished"]
-        };
+    // A session whose task stopped mid-way ends with the recorder's own
+    // `interrupted` event (audit::writer): complete as a record of what
+    // happened, which is what this checks; what it did to a controller is
+    // in its stages.
+    let interrupted = v.steps.last().is_some_and(|s| s == "interrupted");
+    let expected: Vec<&str> = if interrupted {
+        vec!["session_started", "interrupted"]
+    } else if v.steps.iter().any(|s| s == "calibrated") || v.steps.iter().any(|s| s == "inputs_recorded") {
+        CALIBRATION_STEPS.to_vec()
+    } else {
+        vec!["session_started", "session_finished"]
+    };
     v.steps_complete = expected.iter().all(|s| v.steps.iter().any(|x| x == s));
     if !v.steps_complete {
         let last = v.steps.last().map(String::as_str).unwrap_or("nothing");

@@ -101,7 +101,8 @@ pub fn now_ns() -> u64 {
 
 /// Records one session.
 pub struct Recorder {
-    writer: Writer<SyncFile>,
+    /// `None` only once the file is finished (by [`Recorder::finish`] or on drop).
+    writer: Option<Writer<SyncFile>>,
     path: PathBuf,
     channels: HashMap<&'static str, u16>,
     sequence: u32,
@@ -157,7 +158,7 @@ impl Recorder {
             .create(SyncFile(BufWriter::new(file), durability == Durability::Disk))
             .map_err(|source| AuditError::Mcap { path: path.clone(), source })?;
         Ok(Self {
-            writer,
+            writer: Some(writer),
             path,
             channels: HashMap::new(),
             sequence: 0,
@@ -191,10 +192,9 @@ impl Recorder {
         let id = match self.channels.get(channel.topic) {
             Some(id) => *id,
             None => {
-                let sid =
-                    self.writer.add_schema(channel.schema_name, "jsonschema", channel.schema.as_bytes());
+                let sid = self.w().add_schema(channel.schema_name, "jsonschema", channel.schema.as_bytes());
                 let sid = self.mcap(sid)?;
-                let cid = self.writer.add_channel(sid, channel.topic, "json", &BTreeMap::new());
+                let cid = self.w().add_channel(sid, channel.topic, "json", &BTreeMap::new());
                 let cid = self.mcap(cid)?;
                 self.channels.insert(channel.topic, cid);
                 cid
@@ -206,7 +206,7 @@ impl Recorder {
         self.sequence += 1;
         let header =
             MessageHeader { channel_id: id, sequence: self.sequence, log_time: ns, publish_time: ns };
-        let r = self.writer.write_to_known_channel(&header, &data);
+        let r = self.w().write_to_known_channel(&header, &data);
         self.mcap(r)
     }
 
@@ -233,7 +233,7 @@ impl Recorder {
             media_type: media_type.into(),
             data: data.into(),
         };
-        let r = self.writer.attach(&a);
+        let r = self.w().attach(&a);
         self.mcap(r)
     }
 
@@ -242,7 +242,7 @@ impl Recorder {
     /// # Errors
     /// Writing fails.
     pub fn metadata(&mut self, name: &str, values: BTreeMap<String, String>) -> Result<(), AuditError> {
-        let r = self.writer.write_metadata(&mcap::records::Metadata { name: name.into(), metadata: values });
+        let r = self.w().write_metadata(&mcap::records::Metadata { name: name.into(), metadata: values });
         self.mcap(r)
     }
 
@@ -254,7 +254,7 @@ impl Recorder {
         let e = schema::event(self.step, state, detail);
         self.step += 1;
         self.publish(schema::EVENTS, &e)?;
-        let r = self.writer.flush();
+        let r = self.w().flush();
         self.mcap(r)?;
         if std::env::var("TOOLCAL_TEST_ABORT_AFTER").is_ok_and(|s| s == state) {
             // Test hook: die like `kill -9` right after this step is durable.
@@ -263,20 +263,81 @@ impl Recorder {
         Ok(())
     }
 
+    /// The writer; present from `create` until the file is finished, and
+    /// finishing takes `self` (or happens in `drop`), so it is always here.
+    fn w(&mut self) -> &mut Writer<SyncFile> {
+        self.writer.as_mut().expect("the writer is present until the recorder is finished")
+    }
+
     /// Write the attachment digests, the final event, the summary and the
     /// footer; sync the file; return its path.
     ///
     /// # Errors
     /// Writing or syncing fails.
     pub fn finish(mut self) -> Result<PathBuf, AuditError> {
+        self.close("session_finished", "")?;
+        Ok(self.path.clone())
+    }
+
+    /// Digests, the last event (`state`), summary and footer, then sync.
+    fn close(&mut self, state: &str, detail: &str) -> Result<(), AuditError> {
         let digests = std::mem::take(&mut self.digests);
         self.metadata("attachments", digests)?;
-        self.step("session_finished", "")?;
-        let r = self.writer.finish();
+        self.step(state, detail)?;
+        // Taken first: a failure below is not retried by `drop`.
+        let Some(mut writer) = self.writer.take() else { return Ok(()) };
+        let r = writer.finish();
         self.mcap(r)?;
-        let path = self.path;
-        let mut inner = self.writer.into_inner();
-        inner.flush().map_err(|source| AuditError::Io { path: path.clone(), source })?;
-        Ok(path)
+        let mut inner = writer.into_inner();
+        inner.flush().map_err(|source| AuditError::Io { path: self.path.clone(), source })
+    }
+}
+
+/// A recorder dropped before [`Recorder::finish`] (its session's task was
+/// cancelled, or it panicked) still leaves a whole, verifiable file: the
+/// digests, an `interrupted` event as the last state, the summary and the
+/// footer. What was recorded before stays; nothing is invented after it.
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        if self.writer.is_some() {
+            if let Err(e) =
+                self.close("interrupted", "the session stopped before it finished (cancelled or crashed)")
+            {
+                tracing::warn!(path = %self.path.display(), "closing an interrupted session log: {e}");
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::audit::{check::verify, read_log};
+
+    #[test]
+    fn a_recorder_dropped_midway_leaves_a_whole_file_that_says_interrupted() {
+        let dir = std::env::temp_dir().join(format!("toolcal-rec-drop-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = {
+            let mut r = Recorder::create(&dir, "dropped", Durability::Process).unwrap();
+            r.step("session_started", "").unwrap();
+            r.attach("measurement.toml", "text/plain", b"sigma_mm = 0.1\n").unwrap();
+            r.step("inputs_recorded", "").unwrap();
+            r.path().to_path_buf()
+            // dropped here, as a cancelled session's future drops it
+        };
+        let log = read_log(&std::fs::read(&path).unwrap(), true);
+        assert!(log.complete && log.stopped.is_none(), "{:?}", log.stopped);
+        let v = verify(&log);
+        assert!(v.problems.is_empty(), "{:?}", v.problems);
+        assert_eq!(v.steps, ["session_started", "inputs_recorded", "interrupted"]);
+        assert_eq!(v.attachments_ok, 1);
+        // A finished one is not marked interrupted.
+        let mut r = Recorder::create(&dir, "finished", Durability::Process).unwrap();
+        r.step("session_started", "").unwrap();
+        let path = r.finish().unwrap();
+        let v = verify(&read_log(&std::fs::read(&path).unwrap(), true));
+        assert_eq!(v.steps, ["session_started", "session_finished"]);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -358,7 +358,6 @@ fn export(a: &ExportArgs) -> Result<Outcome, Failure> {
 }
 
 fn recover(a: &RecoverArgs) -> Result<Outcome, Failure> {
-    use std::collections::BTreeMap;
     let path = a.input.display().to_string();
     let log = load(&a.input, false)?;
     if !log.has_header {
@@ -371,49 +370,8 @@ fn recover(a: &RecoverArgs) -> Result<Outcome, Failure> {
         return Err(Failure::Input(anyhow!("{} exists; choose a new output file", a.output.display())));
     }
     let file = std::fs::File::create(&a.output).input(|| format!("creating {}", a.output.display()))?;
-    let err = |e: mcap::McapError| Failure::Other(anyhow!("writing {}: {e}", a.output.display()));
-    let mut w = mcap::WriteOptions::new()
-        .compression_threads(1)
-        .create(std::io::BufWriter::new(file))
-        .map_err(err)?;
-    let mut schema_ids = BTreeMap::new();
-    for (id, s) in &log.schemas {
-        schema_ids.insert(*id, w.add_schema(&s.name, &s.encoding, &s.data).map_err(err)?);
-    }
-    let mut channel_ids = BTreeMap::new();
-    for (id, c) in &log.channels {
-        let sid = schema_ids.get(&c.schema_id).copied().unwrap_or(0);
-        channel_ids
-            .insert(*id, w.add_channel(sid, &c.topic, &c.message_encoding, &BTreeMap::new()).map_err(err)?);
-    }
-    let mut kept = 0;
-    for m in &log.messages {
-        if let Some(cid) = channel_ids.get(&m.channel_id) {
-            let h = mcap::records::MessageHeader {
-                channel_id: *cid,
-                sequence: m.sequence,
-                log_time: m.log_time,
-                publish_time: m.log_time,
-            };
-            w.write_to_known_channel(&h, &m.data).map_err(err)?;
-            kept += 1;
-        }
-    }
-    for (name, md) in &log.metadata {
-        w.write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: md.clone() })
-            .map_err(err)?;
-    }
-    for att in &log.attachments {
-        w.attach(&mcap::Attachment {
-            log_time: att.log_time,
-            create_time: att.log_time,
-            name: att.name.clone(),
-            media_type: att.media_type.clone(),
-            data: att.data.as_slice().into(),
-        })
-        .map_err(err)?;
-    }
-    w.finish().map_err(err)?;
+    let kept = toolcal::audit::recover::rewrite(&log, std::io::BufWriter::new(file))
+        .map_err(|e| Failure::Other(anyhow!("writing {}: {e}", a.output.display())))?;
     if a.json {
         let v = json!({"input": path, "output": a.output.display().to_string(), "messages": kept,
                        "attachments": log.attachments.len(), "metadata": log.metadata.len(), "stopped": log.stopped});
