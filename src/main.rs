@@ -18,12 +18,18 @@ fn main() -> ExitCode {
         .with_ansi(std::io::stderr().is_terminal())
         .with_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
             // A service logs what it does; a command only what went wrong.
-            let serving = std::env::args().nth(1).as_deref() == Some("serve");
-            tracing_subscriber::EnvFilter::new(if serving { "info" } else { "warn" })
+            // The soak's sessions warn by design (each has faults); their
+            // logs are in their MCAP files.
+            let level = match std::env::args().nth(1).as_deref() {
+                Some("serve") => "info",
+                Some("soak") => "off",
+                _ => "warn",
+            };
+            tracing_subscriber::EnvFilter::new(level)
         }));
     // Session logs get INFO and above from toolcal whatever RUST_LOG says,
     // each session its own events (toolcal::service::logcapture).
     let (capture, captures) = toolcal::service::logcapture::layer();
     tracing_subscriber::registry().with(stderr).with(capture).init();
-    cli::main(toolcal::service::Context { captures })
+    cli::main(toolcal::service::Context { captures, ..Default::default() })
 }

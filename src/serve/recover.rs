@@ -12,8 +12,8 @@ use super::state::{SessionRow, SessionState, StateError};
 use super::worker::{end_with, supersede};
 use super::{now, Shared};
 use crate::rapid::{Record as _, ToolData};
-use crate::service::apply::same_at_controller_precision;
 use crate::service::record::SessionLog;
+use crate::service::writeback::{settle_interrupted, Settlement};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -128,34 +128,27 @@ async fn settle_write(
             return ("unknown".into(), a, why, None);
         }
     };
-    let (task, module, tool) = (&sh.opts.config.task, sh.opts.config.module.as_deref(), sh.tool.as_str());
-    async fn read(
-        c: &crate::rws::client::RwsClient,
-        (task, module, tool): (&str, Option<&str>, &str),
-    ) -> Result<(ToolData, String), String> {
-        let v = c.symbol_value(task, module, tool).await.map_err(|e| e.to_string())?;
-        ToolData::parse(&v).map(|t| (t, v.clone())).map_err(|e| format!("{v:?}: {e}"))
-    }
-    let at = (task.as_str(), module, tool);
-    let mut tries = 0;
-    let current = loop {
-        match read(&client, at).await {
-            Ok(v) => break Ok(v),
-            // A controller restarting with the service gets 30 s to come back.
-            Err(e) if tries >= 75 || sh.stopping() => break Err(e),
-            Err(_) => {
-                tries += 1;
-                tokio::time::sleep(Duration::from_millis(400)).await;
-            }
-        }
-    };
-    let out = match current {
-        Err(e) => {
-            let (a, why) =
-                refuse(format!("interrupted during the write and {tool} cannot be read ({e}); check it"));
+    let (task, module, tool) =
+        (sh.opts.config.task.as_str(), sh.opts.config.module.as_deref(), sh.tool.as_str());
+    let backup = before.to_string();
+    // A controller restarting with the service gets 30 s to come back.
+    let settled = settle_interrupted(
+        &client,
+        (task, module, tool),
+        &before,
+        &backup,
+        new.as_ref(),
+        75,
+        Duration::from_millis(400),
+        &|| sh.stopping(),
+    )
+    .await;
+    let out = match settled {
+        Settlement::Unknown(e) => {
+            let (a, why) = refuse(format!("interrupted during the write and {e}; check it"));
             ("unknown".into(), a, why, None)
         }
-        Ok((cur, text)) if new.as_ref().is_some_and(|nw| same_at_controller_precision(&cur, nw)) => {
+        Settlement::New(text) => {
             step("read_back", &format!("{tool} holds the new value: verified"));
             (
                 "verified".into(),
@@ -164,28 +157,16 @@ async fn settle_write(
                 Some(text),
             )
         }
-        Ok((cur, _)) if same_at_controller_precision(&cur, &before) => {
+        Settlement::Old => {
             step("read_back", &format!("{tool} holds the old value; nothing to restore"));
             let (a, why) = refuse("interrupted during the write; the old tool is kept".into());
             ("not_written".into(), a, why, None)
         }
-        Ok((_, text)) => {
-            step("read_back", &format!("{tool} holds neither value ({text}); restoring the backup"));
-            let b = before.to_string();
-            let restore = client.with_mastership("rapid", || client.set_symbol(task, module, tool, &b)).await;
-            match (restore, read(&client, at).await) {
-                (_, Ok((cur, _))) if same_at_controller_precision(&cur, &before) => {
-                    step("rolled_back", "backup restored and verified");
-                    let (a, why) = refuse("interrupted during the write; backup restored".into());
-                    ("rolled_back".into(), a, why, None)
-                }
-                (r, _) => {
-                    let (a, why) = refuse(format!(
-                        "interrupted during the write; restoring the backup failed ({r:?}); load the backup module"
-                    ));
-                    ("unknown".into(), a, why, None)
-                }
-            }
+        Settlement::Restored(text) => {
+            step("read_back", &format!("{tool} held neither value ({text})"));
+            step("rolled_back", "backup restored and verified");
+            let (a, why) = refuse("interrupted during the write; backup restored".into());
+            ("rolled_back".into(), a, why, None)
         }
     };
     let _ = crate::service::writeback::logout(&client).await;

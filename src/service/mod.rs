@@ -11,12 +11,14 @@
 //! page). Shells: [`session`] (async, over `rws::client` and the
 //! recorder), [`writeback`] (safe write-back), [`record`] (what goes into
 //! the MCAP log), [`files`], [`demo`] (a whole session against the
-//! embedded virtual controller). [`logcapture`] routes `tracing` events to
+//! embedded virtual controller), [`guard`] (what a cancelled session
+//! leaves on a controller). [`logcapture`] routes `tracing` events to
 //! the session they belong to.
 
 pub mod apply;
 pub mod demo;
 pub mod files;
+pub mod guard;
 pub mod html;
 pub mod logcapture;
 pub mod measurement;

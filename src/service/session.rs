@@ -30,6 +30,8 @@ use tracing::Instrument as _;
 pub struct Context {
     /// Captures of `tracing` events per session.
     pub captures: Captures,
+    /// The settlements of sessions cancelled mid-way ([`super::guard`]).
+    pub aborts: super::guard::Aborts,
 }
 
 /// Where the measurement comes from.
@@ -213,6 +215,34 @@ struct CellReading {
     tooldata: String,
 }
 
+/// Reads are idempotent: a lost, garbled or 5xx answer is asked again
+/// (twice, 100 and 200 ms later); a refusal (4xx, credentials) is final.
+/// A session that reads through one glitch is a tool exchange the robot
+/// does not have to repeat.
+async fn read_again<T, F, Fut>(mut f: F) -> Result<T, crate::rws::client::RwsError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, crate::rws::client::RwsError>>,
+{
+    use crate::rws::client::RwsError as E;
+    let transient = |e: &E| match e {
+        E::Transport { .. } | E::Wire { .. } => true,
+        E::Controller { http_status: s, .. } | E::Http { status: s, .. } => *s >= 500,
+        _ => false,
+    };
+    let mut attempt = 0u32;
+    loop {
+        match f().await {
+            Ok(v) => return Ok(v),
+            Err(e) if attempt < 2 && transient(&e) => {
+                tokio::time::sleep(std::time::Duration::from_millis(100 << attempt)).await;
+                attempt += 1;
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
+
 async fn read_cell(
     client: &RwsClient,
     t: &ControllerTarget,
@@ -228,13 +258,14 @@ async fn read_cell(
             error: Box::new(source),
         }
     };
-    let system = client.system().await.map_err(ctx("the system identity"))?;
-    let opmode = client.opmode().await.map_err(ctx("the operating mode"))?;
-    let pose = client
-        .robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base)
+    let system = read_again(|| client.system()).await.map_err(ctx("the system identity"))?;
+    let opmode = read_again(|| client.opmode()).await.map_err(ctx("the operating mode"))?;
+    let pose = read_again(|| client.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base))
         .await
         .map_err(ctx("the flange pose"))?;
-    let tooldata = client.symbol_value(task, module, tool).await.map_err(ctx(&format!("{task}/{tool}")))?;
+    let tooldata = read_again(|| client.symbol_value(task, module, tool))
+        .await
+        .map_err(ctx(&format!("{task}/{tool}")))?;
     let mut identity = BTreeMap::new();
     for k in ["name", "rwversion", "rwversionname", "sysid"] {
         if let Some(v) = system.field(k) {
@@ -292,12 +323,13 @@ fn nominal_from_module(path: &str, text: &str, tool: &str) -> Result<ToolData, S
 pub async fn run(req: SessionRequest, ctx: &Context) -> Result<Report, SessionFailure> {
     let capture = ctx.captures.open();
     let span = capture.span();
-    run_inner(req, capture).instrument(span).await
+    run_inner(req, capture, ctx.aborts.clone()).instrument(span).await
 }
 
 async fn run_inner(
     req: SessionRequest,
     capture: super::logcapture::Capture,
+    aborts: super::guard::Aborts,
 ) -> Result<Report, SessionFailure> {
     let t0 = Instant::now();
     let mut timings: Vec<(String, f64)> = Vec::new();
@@ -320,10 +352,15 @@ async fn run_inner(
     };
     let mut t = Instant::now();
     let client = match &req.controller {
-        Some(c) => Some(c.client()?),
+        Some(c) => Some(std::sync::Arc::new(c.client()?)),
         None => None,
     };
-    let result = session_body(&req, log.as_mut(), client.as_ref(), &mut timings, &mut t).await;
+    // Cancelled at any await from here, the guard settles the controller.
+    let flight = super::guard::SharedFlight::default();
+    let mut guard = client.as_ref().map(|c| {
+        super::guard::AbortGuard::new(c.clone(), req.task.clone(), req.module.clone(), flight.clone(), aborts)
+    });
+    let result = session_body(&req, log.as_mut(), client.as_deref(), &flight, &mut timings, &mut t).await;
     // Log out on every path.
     if let (Some(c), Some(target)) = (&client, &req.controller) {
         if let Err(e) = writeback::logout(c).await {
@@ -332,6 +369,9 @@ async fn run_inner(
         if let Some(l) = log.as_mut() {
             let _ = l.exchanges(&c.take_exchanges());
         }
+    }
+    if let Some(g) = guard.as_mut() {
+        g.disarm();
     }
     let Some(mut log) = log else {
         return result.map(|(r, _)| r).map_err(SessionFailure::from);
@@ -368,6 +408,7 @@ async fn session_body(
     req: &SessionRequest,
     mut log: Option<&mut SessionLog>,
     client: Option<&RwsClient>,
+    flight: &std::sync::Mutex<super::guard::Flight>,
     timings: &mut Vec<(String, f64)>,
     t: &mut Instant,
 ) -> Result<(Report, MeasurementSet), SessionError> {
@@ -538,6 +579,7 @@ async fn session_body(
             }
             None => &mut no_log,
         };
+        let mut observed = super::guard::Observed { inner: sink, flight };
         let wb = writeback::write_back(
             cl,
             &target.url,
@@ -545,9 +587,10 @@ async fn session_body(
             report.tool_name.as_deref(),
             &c.tooldata,
             &policy,
-            sink,
+            &mut observed,
         )
         .await;
+        super::guard::ended(flight, &wb);
         if let Some(l) = log.as_deref_mut() {
             l.exchanges(&cl.take_exchanges())?;
             l.step("write_back", &wb.summary())?;
@@ -645,7 +688,15 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
         let audit_path = log.rec.path().to_path_buf();
         let fail = |e: SessionError| SessionFailure { error: e, audit_file: Some(audit_path.clone()) };
         log.rec.attach("result.json", "application/json", &req.report_bytes).map_err(|e| fail(e.into()))?;
-        let client = req.controller.client().map_err(&fail)?;
+        let client = std::sync::Arc::new(req.controller.client().map_err(&fail)?);
+        let flight = super::guard::SharedFlight::default();
+        let mut guard = super::guard::AbortGuard::new(
+            client.clone(),
+            req.target.task.clone(),
+            req.target.module.clone(),
+            flight.clone(),
+            ctx.aborts.clone(),
+        );
         let mut report = req.report.clone();
         let calibrated = report
             .calibrated()
@@ -657,20 +708,24 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
                 client: Some(&client),
                 hook: req.stage_hook.clone(),
             };
-            writeback::write_back(
+            let mut observed = super::guard::Observed { inner: &mut sink, flight: &flight };
+            let wb = writeback::write_back(
                 &client,
                 &req.controller.url,
                 &req.target,
                 report.tool_name.as_deref(),
                 &calibrated,
                 &req.policy,
-                &mut sink,
+                &mut observed,
             )
-            .await
+            .await;
+            super::guard::ended(&flight, &wb);
+            wb
         };
         if let Err(e) = writeback::logout(&client).await {
             tracing::warn!(url = %req.controller.url, "logout failed: {e}");
         }
+        guard.disarm();
         let mut id = BTreeMap::new();
         id.insert("task".into(), req.target.task.clone());
         id.insert("tool".into(), req.target.tool.clone());

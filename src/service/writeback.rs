@@ -709,6 +709,7 @@ pub async fn write_back(
                         run,
                         format!("the write's answer was lost ({e}) and {tool} cannot be read ({r})"),
                         &before_text,
+                        None,
                     );
                 }
             }
@@ -799,24 +800,38 @@ async fn settle_not_written(
             run.report.outcome = WriteBackOutcome::NotWritten { message: why };
             run.report
         }
-        Ok(v) => unknown(
-            run,
-            format!("{why}, yet {tool} now holds {v}, neither the old nor the new value"),
-            backup,
-        ),
-        Err(e) => unknown(run, format!("{why}, and {tool} cannot be read back ({e})"), backup),
+        Ok(v) => {
+            unknown(run, format!("{why}, yet {tool} now holds {v}, not the old value"), backup, Some(&v))
+        }
+        Err(e) => unknown(run, format!("{why}, and {tool} cannot be read back ({e})"), backup, None),
     }
 }
 
-fn unknown(mut run: Run<'_>, message: String, backup: &str) -> WriteBackReport {
+/// The outcome is not what was wanted and the write-back cannot say more
+/// than `message`. `read` is the tool's value as last read, if a read
+/// answered: when it is the value sent (or the backup), `holds` says so —
+/// that read verified it — and the operator is still asked to check,
+/// because the persisted module copy or the rollback did not verify.
+fn unknown(mut run: Run<'_>, message: String, backup: &str, read: Option<&ToolData>) -> WriteBackReport {
     let tool = run.report.target.tool.clone();
+    let is = |text: &Option<String>| {
+        let t = text.as_deref().and_then(|t| ToolData::parse(t).ok());
+        matches!((read, t), (Some(r), Some(t)) if same_at_controller_precision(r, &t))
+    };
+    let holds = if is(&run.report.new) {
+        "new"
+    } else if is(&run.report.before) {
+        "old"
+    } else {
+        "unknown"
+    };
     let check = format!(
         "Check {tool} on the FlexPendant (Program Data › tooldata) before running the robot; the value before \
          this session was {backup}{}",
         run.report.backup_file.as_ref().map(|f| format!(" (backup module {f})")).unwrap_or_default()
     );
-    tracing::error!(tool, "write-back state unknown: {message}");
-    run.report.holds = "unknown".into();
+    tracing::error!(tool, holds, "write-back state unknown: {message}");
+    run.report.holds = holds.into();
     run.report.outcome = WriteBackOutcome::Unknown { message, check };
     run.report
 }
@@ -835,23 +850,39 @@ async fn rollback(
     tracing::warn!(tool, "rolling back: {why}");
     let client = run.client;
     let backup = backup_text.to_string();
-    let mut problem = None;
-    if let Err(e) = client.request_mastership("rapid").await {
-        problem = Some(format!("mastership for the rollback: {e}"));
-    } else {
-        match client.set_symbol(task, Some(module), tool, &backup).await {
-            Ok(()) => {
-                if let Err(e) = persist.run(client, task, module).await {
-                    problem = Some(format!("persisting the rollback: {e}"));
+    let mut problem;
+    // Up to three attempts: a rollback meets the same transient faults as
+    // the write (a 503, a lost answer, mastership busy for a moment). Each
+    // attempt is settled by reading, never by assuming.
+    let (mut value, mut persisted);
+    let mut attempt = 0u32;
+    loop {
+        problem = None;
+        if let Err(e) = client.request_mastership("rapid").await {
+            problem = Some(format!("mastership for the rollback: {e}"));
+        } else {
+            match client.set_symbol(task, Some(module), tool, &backup).await {
+                Ok(()) => {
+                    if let Err(e) = persist.run(client, task, module).await {
+                        problem = Some(format!("persisting the rollback: {e}"));
+                    }
                 }
+                // Settled by reading below, not by sending again.
+                Err(e) => problem = Some(format!("writing the backup: {e}")),
             }
-            // Settled by reading below, not by sending again.
-            Err(e) => problem = Some(format!("writing the backup: {e}")),
         }
+        let _ = run.release().await;
+        value = run.read(task, module, tool).await;
+        persisted = persist.read(client, task, module, tool).await;
+        let done = matches!(&value, Ok(v) if same_at_controller_precision(v, before))
+            && !matches!(&persisted, Some(Ok(p)) if !same_at_controller_precision(p, before))
+            && !matches!(&persisted, Some(Err(_)));
+        attempt += 1;
+        if done || attempt >= 3 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100 << attempt)).await;
     }
-    let _ = run.release().await;
-    let value = run.read(task, module, tool).await;
-    let persisted = persist.read(client, task, module, tool).await;
     match (value, persisted) {
         (Ok(v), p) if same_at_controller_precision(&v, before) => {
             let persisted_ok = match &p {
@@ -876,7 +907,7 @@ async fn rollback(
                     "{why}; {tool} was restored but the persisted module {module} may still hold the new value{}",
                     problem.map(|p| format!(" ({p})")).unwrap_or_default()
                 );
-                unknown(run, m, &backup)
+                unknown(run, m, &backup, Some(&v))
             }
         }
         (v, _) => {
@@ -886,9 +917,9 @@ async fn rollback(
                 problem.clone().unwrap_or_default(),
                 v.as_ref().ok().map(ToString::to_string),
             );
-            let now = match v {
-                Ok(v) => format!("holds {v}"),
-                Err(e) => format!("cannot be read ({e})"),
+            let (now, read) = match v {
+                Ok(v) => (format!("holds {v}"), Some(v)),
+                Err(e) => (format!("cannot be read ({e})"), None),
             };
             unknown(
                 run,
@@ -897,6 +928,7 @@ async fn rollback(
                     problem.map(|p| format!(" ({p})")).unwrap_or_default()
                 ),
                 &backup,
+                read.as_ref(),
             )
         }
     }
@@ -915,4 +947,87 @@ pub async fn logout(client: &RwsClient) -> Result<(), RwsError> {
         tokio::time::sleep(Duration::from_millis(50 << attempt)).await;
     }
     Err(last.expect("three attempts"))
+}
+
+/// How an interrupted write was settled by reading the controller back.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "holds", content = "detail", rename_all = "snake_case")]
+pub enum Settlement {
+    /// The controller holds the new value (read back: verified); the literal read.
+    New(String),
+    /// It holds the backup; nothing to restore.
+    Old,
+    /// It held neither (the literal it held); the backup was written back
+    /// and verified.
+    Restored(String),
+    /// It could not be read, or the backup could not be restored: why.
+    Unknown(String),
+}
+
+/// Settle a write that was interrupted (the process was killed, the
+/// session's task cancelled) after the backup was recorded: read the tool;
+/// the new value is verified by that read, the backup needs nothing, any
+/// other value is replaced by the backup under mastership and read back.
+/// Reads are retried `read_attempts` times `pause` apart (a controller
+/// restarting with the service needs tens of seconds) unless `give_up`
+/// says stop; the restore is tried three times.
+///
+/// The persisted module copy is not touched: `set-syncpers` or a module
+/// save after a restore is left to the next write-back (docs/OPERATIONS.md).
+#[allow(clippy::too_many_arguments)]
+pub async fn settle_interrupted(
+    client: &RwsClient,
+    (task, module, tool): (&str, Option<&str>, &str),
+    backup: &ToolData,
+    backup_text: &str,
+    new: Option<&ToolData>,
+    read_attempts: u32,
+    pause: Duration,
+    give_up: &(dyn Fn() -> bool + Send + Sync),
+) -> Settlement {
+    async fn read(
+        c: &RwsClient,
+        task: &str,
+        module: Option<&str>,
+        tool: &str,
+    ) -> Result<(ToolData, String), String> {
+        let v = c.symbol_value(task, module, tool).await.map_err(|e| e.to_string())?;
+        ToolData::parse(&v).map(|t| (t, v.clone())).map_err(|e| format!("{v:?}: {e}"))
+    }
+    let mut tries = 1;
+    let current = loop {
+        match read(client, task, module, tool).await {
+            Ok(v) => break Ok(v),
+            Err(e) if tries >= read_attempts.max(1) || give_up() => break Err(e),
+            Err(_) => {
+                tries += 1;
+                tokio::time::sleep(pause).await;
+            }
+        }
+    };
+    let (cur, text) = match current {
+        Err(e) => return Settlement::Unknown(format!("{tool} cannot be read ({e})")),
+        Ok(v) => v,
+    };
+    if new.is_some_and(|nw| same_at_controller_precision(&cur, nw)) {
+        return Settlement::New(text);
+    }
+    if same_at_controller_precision(&cur, backup) {
+        return Settlement::Old;
+    }
+    let mut last = String::new();
+    for attempt in 0..3u32 {
+        let restore =
+            client.with_mastership("rapid", || client.set_symbol(task, module, tool, backup_text)).await;
+        match (restore, read(client, task, module, tool).await) {
+            (_, Ok((now, _))) if same_at_controller_precision(&now, backup) => {
+                return Settlement::Restored(text)
+            }
+            (r, v) => last = format!("{r:?}, read back {:?}", v.map(|(_, t)| t)),
+        }
+        tokio::time::sleep(Duration::from_millis(100 << attempt)).await;
+    }
+    Settlement::Unknown(format!(
+        "{tool} held {text}, neither value, and restoring the backup failed ({last})"
+    ))
 }

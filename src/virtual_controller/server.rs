@@ -93,6 +93,11 @@ struct Shared {
     /// not model the stricter rule, under which a client whose connection
     /// pool replaces a connection mid-mastership loses it.
     conn_session: HashMap<u64, SessionId>,
+    /// Sessions whose cookie no request has presented since the one that
+    /// opened them: a client that lost that answer never learned the
+    /// cookie and cannot log the session out (only the controller's own
+    /// timeout ends it).
+    unseen: HashSet<SessionId>,
 }
 
 type State = Arc<Mutex<Shared>>;
@@ -115,6 +120,7 @@ impl Shared {
             nonces: HashSet::new(),
             next: 0,
             conn_session: HashMap::new(),
+            unseen: HashSet::new(),
         }))
     }
 }
@@ -258,7 +264,10 @@ async fn handle(
             }
         }
         let session = match cookie_session(&s, &headers) {
-            Some(id) => id,
+            Some(id) => {
+                s.unseen.remove(&id);
+                id
+            }
             None => {
                 let auth = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).unwrap_or("");
                 let ok = if s.config.rws2 {
@@ -281,6 +290,7 @@ async fn handle(
                 );
                 let abbcx = (id % 100).to_string();
                 s.sessions.insert(sid.clone(), (id, abbcx.clone()));
+                s.unseen.insert(id);
                 new_cookies = Some((sid, abbcx));
                 id
             }
@@ -305,6 +315,7 @@ async fn handle(
                     s.controller.end_session(id);
                 }
                 s.sessions.clear();
+                s.unseen.clear();
                 s.nonces.clear();
                 // Subscription groups die with the sessions; wake their
                 // sockets so that they close now, not on the next event.
@@ -315,7 +326,14 @@ async fn handle(
             Some(Fault::MastershipTaken) => {
                 s.controller.mastership.insert("rapid".into(), Holder::Pendant);
             }
-            Some(Fault::DropBefore) => return aborted(),
+            Some(Fault::DropBefore) => {
+                // The request never reached the controller: it opened no session.
+                if new_cookies.take().is_some() {
+                    s.sessions.retain(|_, (id, _)| *id != session);
+                    s.unseen.remove(&session);
+                }
+                return aborted();
+            }
             Some(Fault::StoreAltered) => s.controller.alter_next_write(),
             _ => {}
         }
@@ -384,6 +402,7 @@ async fn handle(
         } else if uri.path() == "/logout" {
             s.controller.end_session(session);
             s.sessions.retain(|_, (id, _)| *id != session);
+            s.unseen.remove(&session);
             let r = if s.config.rws2 {
                 // RW 7 answers 204 (rws.md §15).
                 Response { status: 204, content_type: "application/xhtml+xml;v=2.0", body: String::new() }
@@ -860,6 +879,16 @@ impl Handle {
     #[must_use]
     pub fn sessions(&self) -> usize {
         lock(&self.state).sessions.len()
+    }
+
+    /// Open sessions whose cookie no request presented after the one that
+    /// opened them: their client lost that answer (dropped after handling,
+    /// or answered after its timeout), never learned the cookie, and
+    /// cannot log them out.
+    #[must_use]
+    pub fn sessions_never_seen_again(&self) -> usize {
+        let s = lock(&self.state);
+        s.sessions.values().filter(|(id, _)| s.unseen.contains(id)).count()
     }
 
     /// Stop and wait for the server.
