@@ -24,9 +24,12 @@
 //!   observability, uncertainty; multi-pose TCP, registration, self-calibration rank.
 //! * [`cell`] — the virtual cell: synthetic digitizer data from known truth,
 //!   depending only on [`math`] so it cannot share a bug with the fits.
+//! * [`study`] — the thesis' chapter 5 simulations rerun against the
+//!   Cramér-Rao bounds (`toolcal study`; CPU only, seeded, parallel).
 //!
 //! * [`service`] — the cell service: one session (calibrate, write back with
-//!   verification, export, record) that every command uses.
+//!   verification, export, record) that every command uses; the guard of a
+//!   cancelled session; the fault soak of whole sessions (`toolcal soak`).
 //! * [`audit`] — MCAP session logs: schemas and builders, a validator and a
 //!   reader (pure), and the crash-safe recorder (an I/O shell).
 //!
@@ -47,4 +50,5 @@ pub mod rapid;
 pub mod rws;
 pub mod serve;
 pub mod service;
+pub mod study;
 pub mod virtual_controller;

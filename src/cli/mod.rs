@@ -5,6 +5,7 @@
 mod audit;
 mod calibrate;
 mod controller;
+mod evidence;
 mod fit;
 mod push;
 mod rapid;
@@ -61,6 +62,12 @@ enum Command {
     /// The cell's settings (cell.toml).
     #[command(subcommand)]
     Config(serve::ConfigCommand),
+    /// Whole calibrate-and-write-back sessions against virtual controllers
+    /// with random faults and cancellations; checks every controller and log.
+    Soak(evidence::SoakArgs),
+    /// The thesis' chapter 5 simulation studies against the Cramér-Rao
+    /// bounds: SVG plots, CSV and RESULTS.md.
+    Study(evidence::StudyArgs),
     /// Analyses of the thesis' formulations.
     #[command(subcommand)]
     Analyze(Analyze),
@@ -175,6 +182,8 @@ pub(crate) fn main(ctx: toolcal::service::Context) -> ExitCode {
         Command::Serve(args) => serve::run_serve(&args, &ctx),
         Command::History(args) => serve::run_history(&args),
         Command::Config(cmd) => serve::run_config(&cmd),
+        Command::Soak(args) => evidence::run_soak(&args),
+        Command::Study(args) => evidence::run_study(&args),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,

@@ -9,6 +9,7 @@
 //! Methods and their sources: `docs/FITTING.md`; accuracy is tested against
 //! the closed-form Cramér-Rao bounds of `fitting.md` in `tests/integration`.
 
+pub mod bounds;
 pub mod circle;
 pub mod cylinder;
 pub mod plane;

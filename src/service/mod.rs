@@ -26,6 +26,7 @@ pub mod method;
 pub mod record;
 pub mod report;
 pub mod session;
+pub mod soak;
 pub mod writeback;
 
 pub use report::Report;

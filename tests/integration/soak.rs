@@ -1,0 +1,149 @@
+//! Cancelled sessions and the fault soak (issue #13): a session task
+//! aborted at each write-back stage leaves the controller holding the
+//! backup or the new value it verified, no session of ours open, nobody
+//! remote holding mastership, and a session log that verifies (ending in
+//! `interrupted`); `toolcal soak --sessions 200 --seed 11 --json` finds no
+//! loss with faults injected.
+
+use crate::cli::{temp_dir, toolcal};
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+use toolcal::audit::{check::verify, read_log};
+use toolcal::rapid::{Record as _, ToolData};
+use toolcal::rws::client::{ClientOptions, Credentials, Format};
+use toolcal::service::apply::same_at_controller_precision;
+use toolcal::service::demo::virtual_cell_files;
+use toolcal::service::session::{self, AuditOptions, ControllerTarget, MeasurementSource, SessionRequest};
+use toolcal::service::writeback::{Settlement, StageHook, WriteBackPolicy};
+use toolcal::service::Context;
+use toolcal::virtual_controller::controller::Holder;
+use toolcal::virtual_controller::{Controller, Handle, ServerConfig, DEFAULT_MODULES};
+
+const NOMINAL: &str = "[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_cancelled_at_any_write_stage_leaves_the_controller_settled() {
+    let files = virtual_cell_files(&toolcal::cell::Scene::thesis_like(), 5);
+    for stage in ["read_before", "writing", "written", "persisted", "read_back"] {
+        let h = Handle::start(
+            Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).unwrap(),
+            ServerConfig::default(),
+        )
+        .await
+        .unwrap();
+        let dir = temp_dir(&format!("cancel-{stage}"));
+        let mut req = SessionRequest::offline(MeasurementSource::Files {
+            source: "virtual cell".into(),
+            files: files.clone(),
+        });
+        req.tool = Some("tRivetGun".into());
+        req.controller = Some(ControllerTarget {
+            url: h.base_url.clone(),
+            options: ClientOptions::rws1(Format::Xhtml, Duration::from_secs(2)),
+            credentials: Credentials::default(),
+        });
+        req.write_back = Some(WriteBackPolicy::default());
+        req.audit = Some(AuditOptions {
+            dir: dir.clone(),
+            durability: toolcal::audit::Durability::Disk,
+            command: "test".into(),
+            html: false,
+        });
+        let slot: Arc<OnceLock<tokio::task::AbortHandle>> = Arc::default();
+        let s2 = slot.clone();
+        req.stage_hook = Some(StageHook(Arc::new(move |r| {
+            if r.stage == stage {
+                s2.get().unwrap().abort();
+            }
+            Ok(())
+        })));
+        let ctx = Context::default();
+        let (go, ready) = tokio::sync::oneshot::channel::<()>();
+        let c2 = ctx.clone();
+        let task = tokio::spawn(async move {
+            ready.await.unwrap();
+            session::run(req, &c2).await
+        });
+        slot.set(task.abort_handle()).unwrap();
+        go.send(()).unwrap();
+        let joined = task.await;
+        assert!(joined.as_ref().is_err_and(|e| e.is_cancelled()), "{stage}: the task was cancelled");
+        let settled = ctx.aborts.settle().await;
+        assert_eq!(settled.len(), 1, "{stage}: one guard ran");
+        let s = &settled[0];
+        assert!(s.logged_out, "{stage}: the guard logged out");
+        // The protected state, read from the controller itself.
+        assert_eq!(h.sessions(), 0, "{stage}: no session left open");
+        let held = h.with_controller(|c| c.mastership.get("rapid").copied());
+        assert!(!matches!(held, Some(Holder::Session(_))), "{stage}: mastership {held:?}");
+        let now =
+            ToolData::parse(&h.with_controller(|c| c.symbol("tRivetGun").unwrap().to_string())).unwrap();
+        let backup = ToolData::parse(NOMINAL).unwrap();
+        match (&s.settlement, stage) {
+            // Nothing had been sent yet.
+            (None, "read_before" | "writing") => {
+                assert!(same_at_controller_precision(&now, &backup), "{stage}: {now}")
+            }
+            (Some(Settlement::New(v)), _) => {
+                assert!(same_at_controller_precision(&now, &ToolData::parse(v).unwrap()), "{stage}");
+                assert!(!same_at_controller_precision(&now, &backup), "{stage}: a new value");
+            }
+            (Some(Settlement::Old), _) => assert!(same_at_controller_precision(&now, &backup), "{stage}"),
+            // The read-back was the write-back's last step: it returned
+            // verified before the cancellation took effect, and its report
+            // stands; the guard only logged out.
+            (None, "read_back") => {
+                assert_eq!(s.write_back_holds.as_deref(), Some("new"), "{stage}");
+                assert!(!same_at_controller_precision(&now, &backup), "{stage}: a new value");
+            }
+            other => panic!("{stage}: {other:?}"),
+        }
+        if matches!(stage, "written" | "persisted") {
+            // The write had been applied: the guard verified the new value.
+            assert!(matches!(s.settlement, Some(Settlement::New(_))), "{stage}: {:?}", s.settlement);
+        }
+        // The log is whole and says it was interrupted after the stage.
+        let logs: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+            .collect();
+        assert_eq!(logs.len(), 1, "{stage}");
+        let log = read_log(&std::fs::read(&logs[0]).unwrap(), true);
+        let v = verify(&log);
+        assert!(v.problems.is_empty(), "{stage}: {:?}", v.problems);
+        assert_eq!(v.steps.last().map(String::as_str), Some("interrupted"), "{stage}: {:?}", v.steps);
+        // The stage the task was cancelled after is the last write-back
+        // stage it recorded (after `read_back` the session also recorded
+        // the write-back's end before the cancellation took effect).
+        let last_stage = v.steps.iter().rev().find(|s| *s != "interrupted" && *s != "write_back");
+        assert_eq!(last_stage.map(String::as_str), Some(stage), "{stage}: {:?}", v.steps);
+        h.stop().await;
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+#[test]
+fn the_soak_of_200_sessions_finds_no_loss() {
+    let out = toolcal().args(["soak", "--sessions", "200", "--seed", "11", "--json"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(v["sessions"], 200);
+    assert!(v["faults_injected"].as_u64().unwrap() > 100, "{v}");
+    for loss in ["corrupted_tooldata", "not_logged_out", "mastership_left_held", "mcap_unrecoverable"] {
+        assert_eq!(v[loss], 0, "{loss}: {}", v["losses"]);
+    }
+    assert_eq!(v["logs_checked"], 200);
+    let outcomes = v["outcomes"].as_object().unwrap();
+    // The run met each kind of ending, not only the clean one.
+    for kind in
+        ["verified", "rolled_back", "refused:rmmp_denied", "aborted:settled_new", "aborted:before_write"]
+    {
+        assert!(outcomes.contains_key(kind), "{kind} missing from {outcomes:?}");
+    }
+    // Every fault kind fired at least once in 200 sessions of seed 11.
+    let kinds = v["faults_by_kind"].as_object().unwrap();
+    assert!(kinds.len() >= 14, "{kinds:?}");
+}
