@@ -63,6 +63,10 @@ pub(crate) struct FitArgs {
     /// GA: generations (thesis: 1000).
     #[arg(long, default_value_t = 1000)]
     generations: usize,
+    /// Time the fit in-process: repeat it N times on the parsed points and
+    /// report the median, minimum and mean time per fit (not the GA).
+    #[arg(long, value_name = "N")]
+    repeat: Option<usize>,
 }
 
 fn parse_robust(s: Option<&str>) -> Result<RobustLoss, Failure> {
@@ -100,9 +104,21 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
     let fit_options = FitOptions { robust: RobustLossOption(parse_robust(args.robust.as_deref())?), noise };
     let pts = &set.points;
     let context = || format!("fitting {path}");
+    if args.repeat == Some(0) {
+        return Err(Failure::Usage(anyhow!("--repeat must be at least 1")));
+    }
+    if args.repeat.is_some() && matches!(args.method.as_deref(), Some("ga" | "ga-intermediate")) {
+        return Err(Failure::Usage(anyhow!("--repeat times the least-squares fits, not the GA")));
+    }
+    let mut timed: Option<Timing> = None;
     let value = match args.shape {
         Shape::Plane => {
             let f = fit_plane(pts, noise).input(context)?;
+            timed = args.repeat.map(|n| {
+                time_fit(n, || {
+                    let _ = std::hint::black_box(fit_plane(std::hint::black_box(pts), noise));
+                })
+            });
             gate(args, &path, "plane", f.residuals.rms, pts.len(), 1, 3)?;
             report_plane(&f, &path, args.json)
         }
@@ -120,6 +136,11 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
             };
             let opts = CircleOptions { method, fit: fit_options, sensor, ..Default::default() };
             let f = fit_circle_3d(pts, &opts).input(context)?;
+            timed = args.repeat.map(|n| {
+                time_fit(n, || {
+                    let _ = std::hint::black_box(fit_circle_3d(std::hint::black_box(pts), &opts));
+                })
+            });
             if matches!(opts.sensor, SensorNoise::Isotropic) {
                 // The residual is the distance from the circle: two components.
                 gate(args, &path, "circle", f.residuals.rms, f.n_points - f.rejected.len(), 2, 6)?;
@@ -139,8 +160,14 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                             )))
                         }
                     };
-                    fit_cylinder(pts, &CylinderOptions { fit: fit_options, init, direction_hint: None })
-                        .input(context)?
+                    let opts = CylinderOptions { fit: fit_options, init, direction_hint: None };
+                    let f = fit_cylinder(pts, &opts).input(context)?;
+                    timed = args.repeat.map(|n| {
+                        time_fit(n, || {
+                            let _ = std::hint::black_box(fit_cylinder(std::hint::black_box(pts), &opts));
+                        })
+                    });
+                    f
                 }
                 m @ ("ga" | "ga-intermediate") => {
                     let ga = GaSettings {
@@ -213,10 +240,43 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
             report_cylinder(&f, &path, args.json)
         }
     };
-    if let Some(v) = value {
-        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+    match (value, timed) {
+        (Some(mut v), t) => {
+            if let Some(t) = t {
+                v["timing"] = json!(t);
+            }
+            println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+        }
+        (None, Some(t)) => println!(
+            "  timing: {} fits in-process, median {:.1} µs, min {:.1} µs, mean {:.1} µs per fit",
+            t.repeat, t.median_us, t.min_us, t.mean_us
+        ),
+        (None, None) => {}
     }
     Ok(Outcome::Success)
+}
+
+/// Time per fit of `--repeat N`, µs.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+struct Timing {
+    repeat: usize,
+    median_us: f64,
+    min_us: f64,
+    mean_us: f64,
+}
+
+/// Run `fit` `n` times on the already-parsed points (parsing and printing
+/// are not timed) and summarise the wall time of each call.
+fn time_fit(n: usize, mut fit: impl FnMut()) -> Timing {
+    let mut t: Vec<f64> = (0..n)
+        .map(|_| {
+            let s = std::time::Instant::now();
+            fit();
+            s.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    Timing { repeat: n, median_us: t[n / 2], min_us: t[0], mean_us: t.iter().sum::<f64>() / n as f64 }
 }
 
 /// With `--sigma`: the χ² test of the residuals against it
