@@ -63,18 +63,25 @@ pub fn controller_resave(x: f64) -> f64 {
 }
 
 /// Text of a unit quaternion with 6 significant digits per component whose
-/// rounded values still satisfy `|‖q‖ − 1| < 1e-6`: each component is tried
-/// at its rounded value and one unit of the last digit either side, and the
-/// combination with the smallest norm error wins (81 candidates).
+/// rounded values still satisfy `|‖q‖ − 1| < 1e-6` (rapid-tooldata.md §3,
+/// the writer procedure): the input rounded as given when that is within
+/// the tolerance — so printing what was printed gives the same text
+/// (found by fuzzing: re-normalising first let the last digits walk by one
+/// unit at every round trip) — else the normalised input, each component
+/// tried at its rounded value and one unit of the last digit either side,
+/// the combination with the smallest norm error winning (81 candidates).
 ///
-/// The input is normalised first and its sign made canonical (`q1 ≥ 0`).
+/// The sign is made canonical (`q1 ≥ 0`).
 #[must_use]
 pub fn format_orient(q: [f64; 4]) -> ([String; 4], f64) {
-    let n = q.iter().map(|c| c * c).sum::<f64>().sqrt();
-    let mut q = q.map(|c| c / n);
-    if q[0] < 0.0 {
-        q = q.map(|c| -c);
+    let norm_error = |v: &[f64; 4]| (v.iter().map(|x| x * x).sum::<f64>().sqrt() - 1.0).abs();
+    let q = if q[0] < 0.0 { q.map(|c| -c) } else { q };
+    let plain = q.map(|c| format_num(c).parse::<f64>().unwrap_or(c));
+    if norm_error(&plain) < 1e-6 {
+        return (plain.map(format_num), norm_error(&plain));
     }
+    let n = q.iter().map(|c| c * c).sum::<f64>().sqrt();
+    let q = q.map(|c| c / n);
     let candidates: Vec<[f64; 3]> = q
         .iter()
         .map(|&c| {
@@ -119,6 +126,15 @@ mod tests {
     use proptest::prelude::*;
 
     #[test]
+    fn a_printed_quaternion_prints_the_same() {
+        // The input fuzzing found: normalising before rounding walked the
+        // last digits by one unit at every round trip.
+        let q = [0.99995, -0.0100008, -0.000614199, -6.14292e-6];
+        let (a, _) = format_orient(q);
+        assert_eq!(a, ["0.99995", "-0.0100008", "-0.000614199", "-6.14292E-06"]);
+    }
+
+    #[test]
     fn like_the_controller_saves() {
         assert_eq!(format_num(-1.85403e-6), "-1.85403E-06");
         assert_eq!(format_num(9e9), "9E+09");
@@ -158,6 +174,10 @@ mod tests {
             prop_assert!((n - 1.0).abs() < 1e-6, "{text:?} {n}");
             prop_assert!((n - 1.0).abs() - err < 1e-15);
             prop_assert!(v[0] >= 0.0);
+            // Printing what was printed changes nothing (a backup read
+            // back and written again is the same text).
+            let (again, _) = format_orient([v[0], v[1], v[2], v[3]]);
+            prop_assert_eq!(again, text);
         }
     }
 }

@@ -1,0 +1,6 @@
+//! Fuzz target `points`: the property is `tests/fuzz_checks.rs::points`.
+#![no_main]
+mod checks {
+    include!("../../tests/fuzz_checks.rs");
+}
+libfuzzer_sys::fuzz_target!(|data: &[u8]| checks::points(data));

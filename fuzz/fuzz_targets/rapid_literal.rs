@@ -1,0 +1,6 @@
+//! Fuzz target `rapid_literal`: the property is `tests/fuzz_checks.rs::rapid_literal`.
+#![no_main]
+mod checks {
+    include!("../../tests/fuzz_checks.rs");
+}
+libfuzzer_sys::fuzz_target!(|data: &[u8]| checks::rapid_literal(data));

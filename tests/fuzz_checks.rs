@@ -1,0 +1,104 @@
+// The properties the fuzz targets check, one function per target, shared by
+// the libFuzzer binaries (`fuzz/fuzz_targets/*.rs` include this file) and by
+// the integration test that replays the seed corpora and every input a
+// fuzzer once crashed on (`tests/integration/fuzz_corpus.rs`). A property
+// that fails panics: libFuzzer records the input; the test names it.
+
+use toolcal::pointset::{parse_points, to_csv};
+use toolcal::rapid::literal::parse_value;
+use toolcal::rapid::module::{check_tools, parse_module, replace_tooldata};
+use toolcal::rapid::{Record as _, ToolData};
+use toolcal::rws::digest::parse_challenge;
+use toolcal::rws::wire::{parse_json, parse_xhtml};
+use toolcal::virtual_controller::controller::{Method, Request};
+use toolcal::virtual_controller::{Controller, DEFAULT_MODULES};
+
+/// The digitizer point-file parser: any text gives points or a clear
+/// error; what parses is finite and round-trips through `to_csv`.
+pub(crate) fn points(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else { return };
+    if let Ok(set) = parse_points(text) {
+        assert!(set.points.iter().all(|p| p.coords.iter().all(|c| c.is_finite())));
+        let again = parse_points(&to_csv(&set.points)).expect("to_csv output parses");
+        assert_eq!(again.points.len(), set.points.len());
+    }
+}
+
+/// RAPID literals: the value grammar and the tooldata record; a tooldata
+/// that parses prints to a literal that parses and prints the same.
+pub(crate) fn rapid_literal(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else { return };
+    let _ = parse_value(text);
+    if let Ok(t) = ToolData::parse(text) {
+        let printed = t.to_string();
+        let back = ToolData::parse(&printed).expect("a printed tooldata parses");
+        assert_eq!(back.to_string(), printed, "printing is stable");
+    }
+}
+
+/// RAPID modules: parse, check the tools, replace a tooldata in place; a
+/// module with a replaced tooldata parses again.
+pub(crate) fn rapid_module(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else { return };
+    let Ok(m) = parse_module(text) else { return };
+    let _ = check_tools(&m);
+    let new = ToolData::parse("[TRUE,[[1,2,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").expect("literal");
+    for d in m.declarations.iter().filter(|d| d.type_name.eq_ignore_ascii_case("tooldata")).take(2) {
+        if let Ok(out) = replace_tooldata(text, &d.name, &new) {
+            parse_module(&out).expect("a module with a replaced tooldata parses");
+        }
+    }
+}
+
+/// What a controller sends: RWS 1.0 XHTML, RWS 2.0 JSON, a Digest challenge.
+pub(crate) fn rws_wire(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else { return };
+    let _ = parse_xhtml(text);
+    let _ = parse_json(text);
+    let _ = parse_challenge(text);
+}
+
+fn pairs(s: &str) -> Vec<(String, String)> {
+    s.split('&')
+        .filter(|p| !p.is_empty())
+        .map(|p| match p.split_once('=') {
+            Some((k, v)) => (k.to_string(), v.to_string()),
+            None => (p.to_string(), String::new()),
+        })
+        .collect()
+}
+
+/// The virtual controller's request handling, statefully: each line is one
+/// request `METHOD path?query#form|body` (`G`, `P`, `U`, else DELETE; a
+/// backslash-n in the body is a newline) against one controller, so
+/// sequences (load a module, write a symbol, take mastership, …) are
+/// explored. Every request gets an answer with a real HTTP status.
+pub(crate) fn vc_request(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else { return };
+    let Ok(mut c) = Controller::new("IRB4400-fuzz", &DEFAULT_MODULES) else { return };
+    for (i, line) in text.lines().take(32).enumerate() {
+        let split = line.char_indices().nth(1).map_or(line.len(), |(k, _)| k);
+        let (m, rest) = line.split_at(split);
+        let method = match m {
+            "G" => Method::Get,
+            "P" => Method::Post,
+            "U" => Method::Put,
+            _ => Method::Delete,
+        };
+        let (rest, body) = rest.split_once('|').unwrap_or((rest, ""));
+        let (rest, form) = rest.split_once('#').unwrap_or((rest, ""));
+        let (path, query) = rest.split_once('?').unwrap_or((rest, ""));
+        let req = Request {
+            method,
+            path: path.to_string(),
+            query: pairs(query),
+            form: pairs(form),
+            body: body.replace("\\n", "\n").into_bytes(),
+            now: "2026-12-16 T 12:00:00".into(),
+            session: 1 + (i as u64 % 2),
+            rws2: i % 5 == 4,
+        };
+        let r = c.handle(&req);
+        assert!((100..600).contains(&r.status), "status {} for {line:?}", r.status);
+    }
+}
