@@ -38,4 +38,5 @@ for t in "${targets[@]}"; do
     grep -E "^(#[0-9]+\s+DONE|stat::number_of_executed_units|stat::average_exec_per_sec|stat::new_units_added|stat::peak_rss_mb)" "$here/$t.log" || true
     tail -n 20 "$here/$t.log" | grep -E "cov: [0-9]+ ft: [0-9]+" | tail -n 1 || true
 done
+"$here/summary.sh"
 exit $status

@@ -1,5 +1,6 @@
 //! Fuzz target `points`: the property is `tests/fuzz_checks.rs::points`.
 #![no_main]
+#[allow(dead_code)] // each target uses one of the shared checks
 mod checks {
     include!("../../tests/fuzz_checks.rs");
 }

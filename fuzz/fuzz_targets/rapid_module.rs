@@ -1,5 +1,6 @@
 //! Fuzz target `rapid_module`: the property is `tests/fuzz_checks.rs::rapid_module`.
 #![no_main]
+#[allow(dead_code)] // each target uses one of the shared checks
 mod checks {
     include!("../../tests/fuzz_checks.rs");
 }

@@ -1,5 +1,6 @@
 //! Fuzz target `vc_request`: the property is `tests/fuzz_checks.rs::vc_request`.
 #![no_main]
+#[allow(dead_code)] // each target uses one of the shared checks
 mod checks {
     include!("../../tests/fuzz_checks.rs");
 }

@@ -170,8 +170,10 @@ fn parse_number(cur: &mut Cursor<'_>) -> Result<f64, SyntaxError> {
     }
     // Rust's parser accepts "5." and ".5" and exponents, as RAPID does.
     let v: f64 = text.parse().map_err(|_| start.error(format!("invalid number {text:?}")))?;
-    if !v.is_finite() {
-        return Err(start.error(format!("number {text:?} is out of range")));
+    // RAPID `num` is a 32-bit float: beyond its range the controller
+    // cannot hold the value, and printing it would not be what it keeps.
+    if !v.is_finite() || v > f64::from(f32::MAX) {
+        return Err(start.error(format!("number {text:?} is out of range (RAPID num is a 32-bit float)")));
     }
     Ok(sign * v)
 }

@@ -80,8 +80,17 @@ pub fn format_orient(q: [f64; 4]) -> ([String; 4], f64) {
     if norm_error(&plain) < 1e-6 {
         return (plain.map(format_num), norm_error(&plain));
     }
-    let n = q.iter().map(|c| c * c).sum::<f64>().sqrt();
-    let q = q.map(|c| c / n);
+    // Scaled by the largest component first, so that neither huge nor tiny
+    // components overflow or underflow the norm.
+    let m = q.iter().fold(0.0f64, |m, c| m.max(c.abs()));
+    if m == 0.0 || !m.is_finite() {
+        // No direction to normalise to (found by fuzzing: `[0,0,0,0]` as a
+        // load's `aom` made NaN here): written as given, the norm error said.
+        return (plain.map(format_num), norm_error(&plain));
+    }
+    let s = q.map(|c| c / m);
+    let n = s.iter().map(|c| c * c).sum::<f64>().sqrt();
+    let q = s.map(|c| c / n);
     let candidates: Vec<[f64; 3]> = q
         .iter()
         .map(|&c| {
@@ -92,6 +101,12 @@ pub fn format_orient(q: [f64; 4]) -> ([String; 4], f64) {
         .collect();
     let mut best = ([0.0; 4], f64::INFINITY);
     for a in 0..3 {
+        // q1 ≥ 0 is the canonical sign: a nudge must not take it below 0
+        // (found by fuzzing: q1 = 0 nudged to −1E-06 printed as a sign flip
+        // on the next round trip).
+        if candidates[0][a] < 0.0 {
+            continue;
+        }
         for b in 0..3 {
             for c in 0..3 {
                 for d in 0..3 {
@@ -132,6 +147,20 @@ mod tests {
         let q = [0.99995, -0.0100008, -0.000614199, -6.14292e-6];
         let (a, _) = format_orient(q);
         assert_eq!(a, ["0.99995", "-0.0100008", "-0.000614199", "-6.14292E-06"]);
+        // A quaternion with no direction is written as it is, not as NaN.
+        let (z, err) = format_orient([0.0; 4]);
+        assert_eq!((z, err), (["0", "0", "0", "0"].map(String::from), 1.0));
+        // Huge or tiny components normalise without overflow.
+        let (h, _) = format_orient([3e38, 0.0, 0.0, 3e38]);
+        assert_eq!(h, ["0.707107", "0", "0", "0.707107"]);
+        let (t, _) = format_orient([1e-300, 0.0, 0.0, 0.0]);
+        assert_eq!(t, ["1", "0", "0", "0"]);
+        // q1 = 0 stays ≥ 0 through the search, and the round trip holds.
+        let q = [0.0, -0.242537, 1e-6, -0.970142];
+        let (a, _) = format_orient(q);
+        assert!(!a[0].starts_with('-'), "{a:?}");
+        let v = a.clone().map(|t| t.parse::<f64>().unwrap());
+        assert_eq!(format_orient(v).0, a);
     }
 
     #[test]
