@@ -162,6 +162,9 @@ impl Sink {
         t: usize,
         failed: usize,
     ) {
+        // RFC 4180: a name with a comma or a quote is quoted.
+        let est =
+            if est.contains([',', '"']) { format!("\"{}\"", est.replace('"', "\"\"")) } else { est.into() };
         let _ = writeln!(self.csv, "{est},{n},{arc},{metric},{v:.6},{crlb:.6},{t},{failed}");
     }
 }
@@ -203,7 +206,7 @@ pub fn work(id: &str, opts: &StudyOptions) -> u64 {
         "cylinder_points" => CYL_NS.len() * (trials(500, s) + trials(30, s)),
         "partial_arcs" => ARCS.len() * (FLANGE_NS.len() * trials(1000, s) + BARREL_NS.len() * trials(400, s)),
         "real_geometry" => REAL_NS.len() * (trials(400, s) + 2 * trials(20, s)),
-        "planning" => PLAN_FLANGE.len() * PLAN_BARREL.len() * trials(400, s),
+        "planning" => PLAN_TIPS.len() * PLAN_FLANGE.len() * PLAN_BARREL.len() * trials(400, s),
         _ => 0,
     };
     n as u64
@@ -292,10 +295,12 @@ fn circle_points(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
             kasa_rms.map_or("no tested".into(), |n| format!("{n:.0}"))
         ),
         format!(
-            "On a full circle Kasa and Hyper are the same to within {:.1}% from 10 points on, and both sit on the Cramér-Rao bound (RMS/bound {:.2} and {:.2} at 15 points): the number of points, not the method, sets the accuracy — the error falls as 1/√N and has no knee at 15.",
+            "On a full circle Kasa and Hyper are the same to within {:.1}% from 10 points on, and both follow the Cramér-Rao bound (RMS/bound {:.2} and {:.2} at 15 points, {:.2} and {:.2} at 100): the number of points, not the method, sets the accuracy — the error falls as 1/√N, with no knee at 15.",
             rms_lines[0].iter().zip(&rms_lines[1]).filter(|(a, _)| a.0 >= 10.0).map(|(a, b)| ((a.1 - b.1) / b.1).abs() * 100.0).fold(0.0, Real::max),
             at(&rms_lines[0], 15.0) / at(&crlb, 15.0),
-            at(&rms_lines[1], 15.0) / at(&crlb, 15.0)
+            at(&rms_lines[1], 15.0) / at(&crlb, 15.0),
+            at(&rms_lines[0], 100.0) / at(&crlb, 100.0),
+            at(&rms_lines[1], 100.0) / at(&crlb, 100.0)
         ),
     ];
     let mut tables =
@@ -313,7 +318,7 @@ fn circle_points(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
             id: "circle_points".into(),
             title: format!("Circle centre error vs points (R 5, σ {SIGMA}, full circle, {t} trials each)"),
             x_label: "points on the circle".into(),
-            y_label: "3-D centre error".into(),
+            y_label: "3-D centre error (mm)".into(),
             lines,
         }],
         csv: sink.csv,
@@ -360,11 +365,22 @@ fn cylinder_points(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
     let params =
         [truth.x_mm, truth.y_mm, truth.radius_mm, truth.theta_deg.to_radians(), truth.phi_deg.to_radians()];
     let mut sink = Sink::new();
-    // (estimator, metric) -> line
-    let names = ["GA (thesis: pop 500, 1000 gen, stall 1000)", "LM (toolcal default)"];
+    // Each estimator twice: every fit, and only the fits the χ² test of the
+    // residuals against σ accepts (calibration::quality, what `calibrate`
+    // and `fit --sigma` apply) — a wrong minimum must not pass silently.
+    let names = [
+        "GA (thesis: pop 500, 1000 gen, stall 1000)",
+        "GA, fits passing the χ² gate",
+        "LM (toolcal default)",
+        "LM, fits passing the χ² gate",
+    ];
     let metrics = ["RMSPE mm", "RMSOE deg", "radius RMS mm"];
-    let mut lines: Vec<Vec<Vec<(Real, Real)>>> = vec![vec![Vec::new(); 3]; 2];
+    let mut lines: Vec<Vec<Vec<(Real, Real)>>> = vec![vec![Vec::new(); 3]; 4];
+    let mut refused: Vec<[usize; 2]> = Vec::new();
     let mut crlb: Vec<Vec<(Real, Real)>> = vec![Vec::new(); 3];
+    let gate = |rms_mm: Real, kept: usize| {
+        crate::calibration::quality::residual_test(rms_mm, kept, 1, 5, SIGMA).passed
+    };
     for &n in &CYL_NS {
         let errors = |p: &ThesisCylinderParams| -> [Real; 3] {
             let dp = ((p.x_mm - truth.x_mm).powi(2) + (p.y_mm - truth.y_mm).powi(2)).sqrt();
@@ -375,14 +391,16 @@ fn cylinder_points(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
         let (ls, ls_failed) = run_trials(t_ls, tick, |k| {
             let pts = draw(&mut rng(opts.seed, 2, n, k), n, Noise::Isotropic(SIGMA));
             let f = fit_cylinder(&pts, &CylinderOptions::default()).ok()?;
-            ThesisCylinderParams::from_cylinder(&f.cylinder()).map(|p| errors(&p))
+            let ok = gate(f.residuals.rms, f.n_points - f.rejected.len());
+            ThesisCylinderParams::from_cylinder(&f.cylinder()).map(|p| (errors(&p), ok))
         });
         let (ga, ga_failed) = run_trials(t_ga, tick, |k| {
             let pts = draw(&mut rng(opts.seed, 2, n, k), n, Noise::Isotropic(SIGMA));
             let mut o = ThesisGaOptions::default();
             o.ga.seed = opts.seed ^ (k as u64) << 20 ^ n as u64;
             let f = fit_cylinder_thesis_ga(&pts, &o, |_| {}).ok()?;
-            ThesisCylinderParams::from_cylinder(&f.fit.cylinder()).map(|p| errors(&p))
+            let ok = gate(f.fit.residuals.rms, f.fit.n_points - f.fit.rejected.len());
+            ThesisCylinderParams::from_cylinder(&f.fit.cylinder()).map(|p| (errors(&p), ok))
         });
         let cov = bounds::numeric(thesis_residual, &params, &sample, n, SIGMA);
         let b = cov.map_or([Real::NAN; 3], |c| {
@@ -395,13 +413,20 @@ fn cylinder_points(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
         for m in 0..3 {
             crlb[m].push((n as Real, b[m]));
         }
-        for (j, (res, failed, t)) in [(&ga, ga_failed, t_ga), (&ls, ls_failed, t_ls)].into_iter().enumerate()
-        {
+        refused.push([ga.iter().filter(|e| !e.1).count(), ls.iter().filter(|e| !e.1).count()]);
+        let series = [
+            (&ga, ga_failed, t_ga, false),
+            (&ga, ga_failed, t_ga, true),
+            (&ls, ls_failed, t_ls, false),
+            (&ls, ls_failed, t_ls, true),
+        ];
+        for (j, (res, failed, t, gated)) in series.into_iter().enumerate() {
             for m in 0..3 {
-                let v: Vec<Real> = res.iter().map(|e| e[m]).collect();
+                let v: Vec<Real> = res.iter().filter(|e| !gated || e.1).map(|e| e.0[m]).collect();
                 let r = rms(&v);
                 lines[j][m].push((n as Real, r));
-                sink.row(names[j], n, 360.0, metrics[m], r, b[m], t, failed);
+                let refused_here = if gated { res.iter().filter(|e| !e.1).count() } else { 0 };
+                sink.row(names[j], n, 360.0, metrics[m], r, b[m], t, failed + refused_here);
             }
         }
         sink.trials += (t_ls + t_ga) as u64;
@@ -412,60 +437,96 @@ fn cylinder_points(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
             .iter()
             .enumerate()
     {
+        let mut l: Vec<Line> = (0..4).map(|j| line(names[j], lines[j][m].clone(), false)).collect();
+        l.push(line("Cramér-Rao bound", crlb[m].clone(), true));
         figures.push(Figure {
             id: (*fig).into(),
             title: format!("{} vs points ({thesis}; Table 5-2 cylinder, σ {SIGMA})", metrics[m]),
             x_label: "points on the cylinder".into(),
             y_label: metrics[m].into(),
-            lines: vec![
-                line(names[0], lines[0][m].clone(), false),
-                line(names[1], lines[1][m].clone(), false),
-                line("Cramér-Rao bound", crlb[m].clone(), true),
-            ],
+            lines: l,
         });
     }
     let at = |l: &[(Real, Real)], n: Real| l.iter().find(|p| p.0 == n).map_or(Real::NAN, |p| p.1);
     let ratio = |j: usize, m: usize, n: Real| at(&lines[j][m], n) / at(&crlb[m], n);
+    let below = |j: usize, m: usize, limit: Real| {
+        first_below(&lines[j][m], limit).map_or("no tested count".into(), |n| format!("{n:.0} points"))
+    };
+    let idx = |n: usize| CYL_NS.iter().position(|&x| x == n).unwrap_or(0);
+    let worst_ga = CYL_NS
+        .iter()
+        .enumerate()
+        .filter(|(_, &n)| n >= 200)
+        .map(|(i, &n)| (n, lines[0][0][i].1 / crlb[0][i].1))
+        .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+    let lm_refused_small: usize =
+        CYL_NS.iter().zip(&refused).filter(|(&n, _)| n <= 75).map(|(_, r)| r[1]).sum();
+    let lm_small = CYL_NS.iter().filter(|&&n| n <= 75).count() * t_ls;
+    let lm_small_worst = CYL_NS
+        .iter()
+        .enumerate()
+        .filter(|(_, &n)| (10..=75).contains(&n))
+        .map(|(i, _)| lines[2][0][i].1 / crlb[0][i].1)
+        .fold(0.0, Real::max);
     let findings = vec![
         format!(
-            "RMSPE at 5 points: GA {:.3} mm (thesis 0.07), at 300: GA {:.4}, LM {:.4}, bound {:.4} mm; the thesis' 0.01 mm is reached from {} points (GA) and {} (LM).",
-            at(&lines[0][0], 5.0), at(&lines[0][0], 300.0), at(&lines[1][0], 300.0), at(&crlb[0], 300.0),
-            first_below(&lines[0][0], 0.01).map_or("none tested".into(), |n| format!("{n:.0}")),
-            first_below(&lines[1][0], 0.01).map_or("none tested".into(), |n| format!("{n:.0}"))
+            "RMSPE at 5 points: GA {:.3} mm (thesis 0.07); at 300: GA {:.4}, LM {:.4}, bound {:.4} mm. The thesis' 0.01 mm at 250–300 points is below the bound at 300 ({:.4} mm): no unbiased estimator reaches it at σ {SIGMA}; the bound itself falls below 0.01 mm only past the 1000 points tested ({:.4} mm at 1000).",
+            at(&lines[0][0], 5.0), at(&lines[0][0], 300.0), at(&lines[2][0], 300.0), at(&crlb[0], 300.0),
+            at(&crlb[0], 300.0), at(&crlb[0], 1000.0)
         ),
         format!(
-            "RMSOE at 5 points: GA {:.2}° (thesis above 30°), at 20: {:.2}° (thesis below 5°), at 200: {:.3}° (thesis below 1°); below 1° from {} points.",
+            "RMSOE of the GA at 5 points {:.1}° (thesis above 30°), at 20 {:.1}° (thesis below 5°), at 200 {:.2}° (thesis below 1°); it stays below 1° from {} on, LM from {}, the bound from {}.",
             at(&lines[0][1], 5.0), at(&lines[0][1], 20.0), at(&lines[0][1], 200.0),
-            first_below(&lines[0][1], 1.0).map_or("none tested".into(), |n| format!("{n:.0}"))
+            below(0, 1, 1.0), below(2, 1, 1.0),
+            first_below(&crlb[1], 1.0).map_or("no tested count".into(), |n| format!("{n:.0} points"))
         ),
         format!(
-            "Radius RMS at 5 points: GA {:.3} mm (thesis 0.2), below 0.02 mm from {} points (thesis 250–300).",
-            at(&lines[0][2], 5.0),
-            first_below(&lines[0][2], 0.02).map_or("none tested".into(), |n| format!("{n:.0}"))
+            "Radius RMS of the GA at 5 points {:.3} mm (thesis 0.2); below 0.02 mm from {} (thesis 250–300), LM from {}.",
+            at(&lines[0][2], 5.0), below(0, 2, 0.02), below(2, 2, 0.02)
         ),
         format!(
-            "At 300 points the GA is at {:.2}/{:.2}/{:.2} × the bound (position/orientation/radius) and LM at {:.2}/{:.2}/{:.2}: both are efficient on this well-conditioned geometry, and the error keeps falling as 1/√N past 300 — there is no point count that 'drives the errors to zero'; 300 points give {:.4} mm, 1000 give {:.4} mm.",
+            "At 300 points the GA is at {:.2}/{:.2}/{:.2} × the bound (position/orientation/radius) and LM at {:.2}/{:.2}/{:.2}. From 200 points up the GA's RMSPE is at most {:.1} × the bound (at {} points){}; {} of its fits there fail the χ² gate.",
             ratio(0, 0, 300.0), ratio(0, 1, 300.0), ratio(0, 2, 300.0),
-            ratio(1, 0, 300.0), ratio(1, 1, 300.0), ratio(1, 2, 300.0),
+            ratio(2, 0, 300.0), ratio(2, 1, 300.0), ratio(2, 2, 300.0),
+            worst_ga.1, worst_ga.0,
+            if worst_ga.1 > 2.0 {
+                format!(": the GA at the thesis' settings is not reliable — some of its {t_ga} runs per count end in a wrong minimum")
+            } else {
+                String::new()
+            },
+            CYL_NS.iter().zip(&refused).filter(|(&n, _)| n >= 200).map(|(_, r)| r[0]).sum::<usize>()
+        ),
+        format!(
+            "LM on this short cylinder (length = radius) below 100 points: RMSPE up to {:.1} × the bound ({:.2} mm at 30 points against {:.3}){}; the χ² gate refuses {lm_refused_small} of its {lm_small} fits at 5–75 points, and the fits it passes have RMSPE {:.3} mm at 30 and {:.4} at 100 (bound {:.4}).",
+            lm_small_worst,
+            lines[2][0][idx(30)].1, crlb[0][idx(30)].1,
+            if lm_small_worst > 3.0 { ": some trials end in a wrong minimum" } else { "" },
+            lines[3][0][idx(30)].1, lines[3][0][idx(100)].1, crlb[0][idx(100)].1
+        ),
+        format!(
+            "Past 300 points the errors keep falling as 1/√N (bound {:.4} mm at 300, {:.4} at 1000): no point count drives them to zero; the count follows from the accuracy wanted.",
             at(&crlb[0], 300.0), at(&crlb[0], 1000.0)
         ),
     ];
     let mut tables = String::from(
-        "| N | GA RMSPE mm | LM RMSPE mm | bound | GA RMSOE ° | LM RMSOE ° | bound | GA radius mm | LM radius mm | bound |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "| N | GA RMSPE mm | LM RMSPE mm | LM gated | bound | GA RMSOE ° | LM RMSOE ° | bound | GA radius mm | LM radius mm | bound | refused by the χ² gate GA / LM |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for (i, &n) in CYL_NS.iter().enumerate() {
         let _ = writeln!(
             tables,
-            "| {n} | {:.4} | {:.4} | {:.4} | {:.3} | {:.3} | {:.3} | {:.4} | {:.4} | {:.4} |",
+            "| {n} | {:.4} | {:.4} | {:.4} | {:.4} | {:.3} | {:.3} | {:.3} | {:.4} | {:.4} | {:.4} | {}/{t_ga} · {}/{t_ls} |",
             lines[0][0][i].1,
-            lines[1][0][i].1,
+            lines[2][0][i].1,
+            lines[3][0][i].1,
             crlb[0][i].1,
             lines[0][1][i].1,
-            lines[1][1][i].1,
+            lines[2][1][i].1,
             crlb[1][i].1,
             lines[0][2][i].1,
-            lines[1][2][i].1,
-            crlb[2][i].1
+            lines[2][2][i].1,
+            crlb[2][i].1,
+            refused[i][0],
+            refused[i][1]
         );
     }
     Study { id: "cylinder_points", figures, csv: sink.csv, findings, tables, trials: sink.trials }
@@ -598,7 +659,7 @@ fn partial_arcs(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
                     "Flange centre RMS / Cramér-Rao bound on partial arcs (R 63, σ {SIGMA}, {tf} trials)"
                 ),
                 x_label: "points on the flange".into(),
-                y_label: "RMS / bound".into(),
+                y_label: "centre RMS / bound".into(),
                 lines: flange_lines,
             },
             Figure {
@@ -607,7 +668,7 @@ fn partial_arcs(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
                     "Barrel axis RMS / Cramér-Rao bound on partial arcs (r 17.44, L 150, {tb} trials)"
                 ),
                 x_label: "points on the barrel".into(),
-                y_label: "RMS / bound".into(),
+                y_label: "axis RMS / bound".into(),
                 lines: barrel_lines,
             },
         ],
@@ -716,8 +777,9 @@ fn real_geometry(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
     }
 }
 
-const PLAN_FLANGE: [usize; 6] = [8, 15, 30, 58, 120, 250];
+const PLAN_FLANGE: [usize; 7] = [8, 15, 30, 58, 120, 250, 500];
 const PLAN_BARREL: [usize; 6] = [50, 150, 300, 549, 1000, 2000];
+const PLAN_TIPS: [usize; 2] = [5, 20];
 /// The CAD nominal of the thesis' rivet gun (rapid/TcToolData.mod).
 const NOMINAL: &str = "[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
 
@@ -729,83 +791,123 @@ fn planning(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
     let nominal = ToolData::parse(NOMINAL).expect("the nominal literal parses");
     let mut sink = Sink::new();
     let mut tcp_lines = Vec::new();
-    let mut tables = String::from(
-        "TCP error RMS mm (axis error RMS °) [reported 1σ TCP mm, mean]:\n\n| flange \\ barrel |",
-    );
-    for nb in PLAN_BARREL {
-        let _ = write!(tables, " {nb} |");
-    }
-    tables.push_str("\n|---|");
-    tables.push_str(&"---|".repeat(PLAN_BARREL.len()));
-    tables.push('\n');
+    let mut tables = String::new();
     let mut grid = Vec::new();
-    for &nf in &PLAN_FLANGE {
-        let _ = write!(tables, "| {nf} |");
-        let mut l = Vec::new();
-        for &nb in &PLAN_BARREL {
-            let (res, failed) = run_trials(t, tick, |k| {
-                let mut scene = Scene::thesis_like();
-                scene.n_flange = nf;
-                scene.n_barrel = nb;
-                let mut g = rng(opts.seed, 6, nf * 10_000 + nb, k);
-                let m = scene.measure(&mut g);
-                let set = MeasurementSet {
-                    flange_circle: &m.flange_circle,
-                    flange_x_points: &m.flange_x_points,
-                    barrel_cylinder: &m.barrel_cylinder,
-                    tool_tip: Some(&m.tool_tip),
-                    tool_roll: None,
-                };
-                let c = calibrate(&set, &nominal, &CalibrationSettings::default()).ok()?;
-                let truth = scene.flange_from_tool;
-                let tcp = (c.flange_from_tool.translation.vector - truth.translation.vector).norm();
-                let z = |i: &crate::math::Iso3| i.rotation * Vector3::z();
-                let axis = angle_between(&z(&c.flange_from_tool), &z(&truth)).to_degrees();
-                let sd = c.stddev[..3].iter().flatten().map(|s| s * s).sum::<Real>().sqrt();
-                Some([tcp, axis, sd])
-            });
-            let r = [0, 1].map(|m| rms(&res.iter().map(|e| e[m]).collect::<Vec<_>>()));
-            let reported = res.iter().map(|e| e[2]).sum::<Real>() / res.len().max(1) as Real;
-            sink.row("LM calibration", nf * 10_000 + nb, 360.0, "tcp_rms_mm", r[0], reported, t, failed);
-            sink.row("LM calibration", nf * 10_000 + nb, 360.0, "axis_rms_deg", r[1], Real::NAN, t, failed);
-            let _ = write!(tables, " {:.3} ({:.3}°) [{reported:.3}] |", r[0], r[1]);
-            l.push((nb as Real, r[0]));
-            grid.push((nf, nb, r[0], r[1], reported, failed));
-            sink.trials += t as u64;
+    let refusal = std::sync::Mutex::new(None::<String>);
+    for &nt in &PLAN_TIPS {
+        let _ = write!(
+            tables,
+            "\n{nt} tip digitizations — TCP error RMS mm (axis error RMS °) [reported 1σ TCP mm, mean]:\n\n| flange \\ barrel |"
+        );
+        for nb in PLAN_BARREL {
+            let _ = write!(tables, " {nb} |");
         }
+        tables.push_str("\n|---|");
+        tables.push_str(&"---|".repeat(PLAN_BARREL.len()));
         tables.push('\n');
-        tcp_lines.push(line(&format!("{nf} flange points"), l, false));
+        for &nf in &PLAN_FLANGE {
+            let _ = write!(tables, "| {nf} |");
+            let mut l = Vec::new();
+            for &nb in &PLAN_BARREL {
+                let (res, failed) = run_trials(t, tick, |k| {
+                    let mut scene = Scene::thesis_like();
+                    scene.n_flange = nf;
+                    scene.n_barrel = nb;
+                    scene.n_tip = nt;
+                    let mut g = rng(opts.seed, 6, (nt * 1000 + nf) * 10_000 + nb, k);
+                    let m = scene.measure(&mut g);
+                    let set = MeasurementSet {
+                        flange_circle: &m.flange_circle,
+                        flange_x_points: &m.flange_x_points,
+                        barrel_cylinder: &m.barrel_cylinder,
+                        tool_tip: Some(&m.tool_tip),
+                        tool_roll: None,
+                    };
+                    let c = match calibrate(&set, &nominal, &CalibrationSettings::default()) {
+                        Ok(c) => c,
+                        Err(e) => {
+                            let mut r = refusal.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                            r.get_or_insert_with(|| format!("{nf} flange points: {e}"));
+                            return None;
+                        }
+                    };
+                    let truth = scene.flange_from_tool;
+                    let tcp = (c.flange_from_tool.translation.vector - truth.translation.vector).norm();
+                    let z = |i: &crate::math::Iso3| i.rotation * Vector3::z();
+                    let axis = angle_between(&z(&c.flange_from_tool), &z(&truth)).to_degrees();
+                    let sd = c.stddev[..3].iter().flatten().map(|s| s * s).sum::<Real>().sqrt();
+                    Some([tcp, axis, sd])
+                });
+                let key = (nt * 1000 + nf) * 10_000 + nb;
+                sink.trials += t as u64;
+                if res.is_empty() {
+                    sink.row("LM calibration", key, 360.0, "tcp_rms_mm", Real::NAN, Real::NAN, t, failed);
+                    tables.push_str(" refused |");
+                    continue;
+                }
+                let r = [0, 1].map(|m| rms(&res.iter().map(|e| e[m]).collect::<Vec<_>>()));
+                let reported = res.iter().map(|e| e[2]).sum::<Real>() / res.len() as Real;
+                sink.row("LM calibration", key, 360.0, "tcp_rms_mm", r[0], reported, t, failed);
+                sink.row("LM calibration", key, 360.0, "axis_rms_deg", r[1], Real::NAN, t, failed);
+                let _ = write!(tables, " {:.3} ({:.3}°) [{reported:.3}] |", r[0], r[1]);
+                l.push((nb as Real, r[0]));
+                grid.push((nt, nf, nb, r[0], r[1], reported, failed));
+            }
+            tables.push('\n');
+            if !l.is_empty() {
+                tcp_lines.push(line(&format!("{nf} flange, {nt} tip"), l, nt != PLAN_TIPS[0]));
+            }
+        }
     }
-    let cheapest = |limit: Real| {
-        grid.iter().filter(|g| g.2 <= limit && g.5 == 0).min_by_key(|g| g.0 + g.1).map_or_else(
+    let cheapest = |limit: Real, tips: usize| {
+        grid.iter().filter(|g| g.0 == tips && g.3 <= limit && g.6 == 0).min_by_key(|g| g.1 + g.2).map_or_else(
             || format!("no tested combination reaches {limit} mm"),
-            |g| format!("{} flange and {} barrel points ({:.3} mm, axis {:.3}°)", g.0, g.1, g.2, g.3),
+            |g| format!("{} flange and {} barrel points ({:.3} mm, axis {:.3}°)", g.1, g.2, g.3, g.4),
         )
     };
     let honest =
-        grid.iter().map(|g| g.2 / g.4).fold((Real::MAX, 0.0), |(a, b), r| (a.min(r), Real::max(b, r)));
+        grid.iter().map(|g| g.3 / g.5).fold((Real::MAX, 0.0), |(a, b), r| (a.min(r), Real::max(b, r)));
     let under: Vec<String> =
-        grid.iter().filter(|g| g.2 / g.4 > 1.2).map(|g| format!("{}/{}", g.0, g.1)).collect();
-    let findings = vec![
-        format!("For 0.1 mm RMS at the TCP the fewest points tested are {}.", cheapest(0.1)),
-        format!("For 0.2 mm: {}.", cheapest(0.2)),
-        format!(
-            "Observed TCP RMS / reported 1σ (the root-sum-square of the three TCP sds, averaged over trials) ranges {:.2}–{:.2} across the grid (1.0 = the reported σ is right){}.",
-            honest.0,
-            honest.1,
-            if under.is_empty() {
-                String::new()
-            } else {
-                format!("; above 1.2 (σ reported too small) at flange/barrel {}", under.join(", "))
-            }
-        ),
-    ];
+        grid.iter().filter(|g| g.3 / g.5 > 1.2).map(|g| format!("{}/{}/{}", g.1, g.2, g.0)).collect();
+    let cell = |nt: usize, nf: usize, nb: usize| {
+        grid.iter().find(|g| (g.0, g.1, g.2) == (nt, nf, nb)).map_or(Real::NAN, |g| g.3)
+    };
+    let (t0, t1) = (PLAN_TIPS[0], PLAN_TIPS[1]);
+    let mut findings = vec![];
+    for &nt in &PLAN_TIPS {
+        findings.push(format!(
+            "With {nt} tip digitizations: for 0.1 mm RMS at the TCP the fewest points tested are {}; for 0.2 mm, {}.",
+            cheapest(0.1, nt),
+            cheapest(0.2, nt)
+        ));
+    }
+    findings.push(format!(
+        "The flange count sets the TCP error (its normal tilts the {:.0} mm lever to the TCP): with {t0} tips, at 549 barrel points, {:.3} mm at 15 flange points, {:.3} at 58, {:.3} at 250, {:.3} at 500; the barrel count hardly changes it ({:.3}–{:.3} mm at 58 flange points over 50–2000 barrel points) but sets the axis error. At 500 flange points {t1} tips instead of {t0} take the TCP from {:.3} to {:.3} mm.",
+        Scene::thesis_like().flange_from_tool.translation.vector.norm(),
+        cell(t0, 15, 549), cell(t0, 58, 549), cell(t0, 250, 549), cell(t0, 500, 549),
+        PLAN_BARREL.iter().map(|&b| cell(t0, 58, b)).fold(Real::MAX, Real::min),
+        PLAN_BARREL.iter().map(|&b| cell(t0, 58, b)).fold(0.0, Real::max),
+        cell(t0, 500, 549), cell(t1, 500, 549)
+    ));
+    findings.push(format!(
+        "Observed TCP RMS / reported 1σ (the root-sum-square of the three TCP sds, averaged over trials) ranges {:.2}–{:.2} across the grid (1.0 = the reported σ is right; above 1 it would be too small){}.",
+        honest.0,
+        honest.1,
+        if under.is_empty() {
+            String::new()
+        } else {
+            format!("; above 1.2 at flange/barrel/tips {}", under.join(", "))
+        }
+    ));
+    if let Some(r) = refusal.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner) {
+        findings.push(format!("Refused by the calibration (the whole row): {r}."));
+    }
     Study {
         id: "planning",
         figures: vec![Figure {
             id: "planning".into(),
             title: format!(
-                "Tool TCP error vs barrel points, per flange count (thesis cell, σ {SIGMA}, {t} trials)"
+                "Tool TCP error vs barrel points (thesis cell, σ {SIGMA}, {t} trials; dashed: {t1} tips)"
             ),
             x_label: "points on the barrel".into(),
             y_label: "TCP RMS error (mm)".into(),

@@ -3,7 +3,8 @@
 //! backup or the new value it verified, no session of ours open, nobody
 //! remote holding mastership, and a session log that verifies (ending in
 //! `interrupted`); `toolcal soak --sessions 200 --seed 11 --json` finds no
-//! loss with faults injected.
+//! loss with faults injected. Also the other evidence commands' shells:
+//! `toolcal study` and `toolcal fit --repeat`.
 
 use crate::cli::{temp_dir, toolcal};
 use std::sync::{Arc, OnceLock};
@@ -146,4 +147,57 @@ fn the_soak_of_200_sessions_finds_no_loss() {
     // Every fault kind fired at least once in 200 sessions of seed 11.
     let kinds = v["faults_by_kind"].as_object().unwrap();
     assert!(kinds.len() >= 14, "{kinds:?}");
+}
+
+#[test]
+fn the_study_command_writes_its_figures_tables_and_data() {
+    let dir = temp_dir("study-cli");
+    let out = toolcal()
+        .args([
+            "study",
+            "--scale",
+            "0.01",
+            "--only",
+            "circle_points,planning",
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in ["circle_points.csv", "circle_points.svg", "planning.csv", "planning.svg", "RESULTS.md"] {
+        let text = std::fs::read_to_string(dir.join(f)).unwrap_or_default();
+        assert!(text.len() > 100, "{f}: {} bytes", text.len());
+    }
+    let md = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
+    assert!(
+        md.contains("## circle_points") && md.contains("## planning") && !md.contains("## cylinder_points")
+    );
+    // The CSV's header and one row per estimator, point count and metric.
+    let csv = std::fs::read_to_string(dir.join("circle_points.csv")).unwrap();
+    assert!(csv.starts_with("estimator,n,arc_deg,metric,value,crlb,trials,failed\n"));
+    assert_eq!(csv.lines().count(), 1 + 16 * 2 * 3, "16 counts × 2 estimators × 3 statistics");
+    let bad = toolcal().args(["study", "--only", "nope"]).output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown study"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn fit_repeat_times_the_fit_in_process() {
+    let file = crate::cli::fixture("virtual-cell/barrel_cylinder.csv");
+    let out = toolcal().args(["fit", "cylinder", &file, "--json", "--repeat", "20"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let t = &v["timing"];
+    assert_eq!(t["repeat"], 20);
+    let (min, med, mean) =
+        (t["min_us"].as_f64().unwrap(), t["median_us"].as_f64().unwrap(), t["mean_us"].as_f64().unwrap());
+    assert!(min > 0.0 && min <= med && min <= mean, "{t}");
+    // The fit itself is unchanged by timing it.
+    let plain = toolcal().args(["fit", "cylinder", &file, "--json"]).output().unwrap();
+    let p: serde_json::Value = serde_json::from_slice(&plain.stdout).unwrap();
+    assert_eq!(p["radius"], v["radius"]);
+    let bad = toolcal().args(["fit", "cylinder", &file, "--repeat", "3", "--method", "ga"]).output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
 }
