@@ -715,6 +715,26 @@ pub async fn write_back(
             }
         }
     }
+    // The value is checked while this session still holds mastership and
+    // before it is persisted: a controller that stored something else is
+    // rolled back before the module file holds the wrong value and before
+    // another client can take mastership away (found by the soak: the
+    // pendant took mastership at `set-syncpers`, and the rollback of an
+    // altered value could not write). A read that fails here is settled by
+    // the read-back after persisting.
+    if failure.is_none() {
+        if let Ok(v) = run.read(task, &module, tool).await {
+            if !same_at_controller_precision(&v, &sent) {
+                let _ = run.stage(
+                    "read_back",
+                    false,
+                    "differs from the value written".into(),
+                    Some(v.to_string()),
+                );
+                failure = Some(format!("read-back differs: wrote {new_text}, the controller holds {v}"));
+            }
+        }
+    }
     if failure.is_none() {
         match persist.run(client, task, &module).await {
             Ok(how) => {

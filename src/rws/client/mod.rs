@@ -124,6 +124,15 @@ pub struct RwsClient {
     /// The TLS configuration, shared with the subscription socket.
     tls: std::sync::Arc<rustls::ClientConfig>,
     challenge: tokio::sync::Mutex<Option<(digest::Challenge, u32)>>,
+    /// Held while a request authenticates (RWS 1.0): every Digest answer
+    /// the controller accepts opens a session, so requests that find their
+    /// session gone at the same moment (a restart under `try_join!`) must
+    /// not each open one — the cookie jar keeps only the last, and the
+    /// others could never be logged out (found by the soak).
+    login: tokio::sync::Mutex<()>,
+    /// Sessions this client has opened; a request that waited for `login`
+    /// and sees it changed retries with the new cookie first.
+    logins: std::sync::atomic::AtomicU64,
 }
 
 impl std::fmt::Debug for RwsClient {
@@ -192,6 +201,8 @@ impl RwsClient {
             dialect: options.dialect,
             tls,
             challenge: tokio::sync::Mutex::new(None),
+            login: tokio::sync::Mutex::new(()),
+            logins: std::sync::atomic::AtomicU64::new(0),
         })
     }
 
@@ -379,6 +390,7 @@ impl RwsClient {
                 Dialect::Rws1 => None,
                 Dialect::Rws2 => Some(self.basic()),
             };
+            let logins_before = self.logins.load(std::sync::atomic::Ordering::Acquire);
             let first = self.send_once(method, &uri, form, preemptive).await;
             let answer = match first {
                 // An RWS 1.0 controller asks for Digest, an OmniCore for
@@ -410,6 +422,15 @@ impl RwsClient {
                     });
                 }
                 Ok(a) if a.status == 401 => {
+                    // One authentication at a time; a request that waited
+                    // while another opened a session uses that one.
+                    let _login = self.login.lock().await;
+                    if self.logins.load(std::sync::atomic::Ordering::Acquire) != logins_before {
+                        let again = self.send_once(method, &uri, form, None).await.map_err(transport)?;
+                        if again.status != 401 {
+                            return Ok(again);
+                        }
+                    }
                     let nonce =
                         || async { self.challenge.lock().await.as_ref().map(|(c, _)| c.nonce.clone()) };
                     let used = nonce().await;
@@ -433,6 +454,7 @@ impl RwsClient {
                             status: 401,
                         });
                     }
+                    self.logins.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
                     Ok(a)
                 }
                 other => other,
@@ -502,8 +524,32 @@ impl RwsClient {
     /// # Errors
     /// Transport failures.
     pub async fn logout(&self) -> Result<(), RwsError> {
-        let a = self.send("GET", "/logout", None).await?;
-        if a.status >= 400 {
+        // Not through `send`: a 401 here means the controller holds no
+        // session for our cookie (it ended, the controller restarted, a
+        // lost answer of an earlier logout) — done. Authenticating again
+        // would open a session only to close it, and a lost answer to
+        // that would leak one (found by the soak).
+        let preemptive = match self.dialect {
+            Dialect::Rws1 => None,
+            Dialect::Rws2 => Some(self.basic()),
+        };
+        let t = std::time::Instant::now();
+        let sent = self.send_once("GET", "/logout", None, preemptive).await;
+        if let Ok(mut v) = self.exchanges.lock() {
+            v.push(Exchange {
+                method: "GET",
+                path: "/logout".into(),
+                status: sent.as_ref().map_or(0, |a| a.status),
+                controller_code: String::new(),
+                duration_ms: t.elapsed().as_secs_f64() * 1e3,
+            });
+        }
+        let a = sent.map_err(|e| RwsError::Transport {
+            method: "GET",
+            path: "/logout".into(),
+            message: with_hint(&chain(&e.without_url()), self.dialect),
+        })?;
+        if a.status >= 400 && a.status != 401 {
             return Err(RwsError::Http { path: "/logout".into(), status: a.status });
         }
         *self.challenge.lock().await = None;
