@@ -333,6 +333,13 @@ impl Run<'_> {
         result
     }
 
+    /// A read-back that is not the value sent: recorded, and the failure's words.
+    fn differs(&mut self, sent: &str, read: &ToolData) -> String {
+        let _ =
+            self.stage("read_back", false, "differs from the value written".into(), Some(read.to_string()));
+        format!("read-back differs: wrote {sent}, the controller holds {read}")
+    }
+
     /// Read the tool's value, retrying a lost answer (reads are idempotent).
     async fn read(&self, task: &str, module: &str, tool: &str) -> Result<ToolData, String> {
         self.read_raw(task, module, tool).await.map(|(t, _)| t)
@@ -725,13 +732,7 @@ pub async fn write_back(
     if failure.is_none() {
         if let Ok(v) = run.read(task, &module, tool).await {
             if !same_at_controller_precision(&v, &sent) {
-                let _ = run.stage(
-                    "read_back",
-                    false,
-                    "differs from the value written".into(),
-                    Some(v.to_string()),
-                );
-                failure = Some(format!("read-back differs: wrote {new_text}, the controller holds {v}"));
+                failure = Some(run.differs(&new_text, &v));
             }
         }
     }
@@ -781,15 +782,7 @@ pub async fn write_back(
                     return run.report;
                 }
             }
-            Ok(v) => {
-                let _ = run.stage(
-                    "read_back",
-                    false,
-                    "differs from the value written".into(),
-                    Some(v.to_string()),
-                );
-                failure = Some(format!("read-back differs: wrote {new_text}, the controller holds {v}"));
-            }
+            Ok(v) => failure = Some(run.differs(&new_text, &v)),
             Err(e) => {
                 let _ = run.stage("read_back", false, e.clone(), None);
                 failure = Some(format!("the read-back failed: {e}"));

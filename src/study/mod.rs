@@ -169,6 +169,11 @@ impl Sink {
     }
 }
 
+/// The value of a line at `x = n` (NaN when the line has no such point).
+fn at(l: &[(Real, Real)], n: Real) -> Real {
+    l.iter().find(|p| p.0 == n).map_or(Real::NAN, |p| p.1)
+}
+
 /// The first `n` of `ns` whose value is below `limit` and stays below for
 /// every larger `n`.
 fn first_below(points: &[(Real, Real)], limit: Real) -> Option<Real> {
@@ -281,7 +286,6 @@ fn circle_points(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
     let kasa_rms = first_below(&rms_lines[0], 0.05);
     let kasa_mean = first_below(&mean_lines[0], 0.05);
     let kasa_median = first_below(&median_lines[0], 0.05);
-    let at = |l: &[(Real, Real)], n: Real| l.iter().find(|p| p.0 == n).map_or(Real::NAN, |p| p.1);
     let findings = vec![
         format!(
             "Kasa's 3-D centre error at 3 points: RMS {:.3} mm, mean {:.3}, median {:.3} (thesis: about 0.24); at 15 points: RMS {:.3}, mean {:.3}, median {:.3} (thesis: below 0.05). Three random points often bunch on one side of the circle, so the RMS at 3 is dominated by a few near-degenerate triples.",
@@ -447,7 +451,6 @@ fn cylinder_points(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
             lines: l,
         });
     }
-    let at = |l: &[(Real, Real)], n: Real| l.iter().find(|p| p.0 == n).map_or(Real::NAN, |p| p.1);
     let ratio = |j: usize, m: usize, n: Real| at(&lines[j][m], n) / at(&crlb[m], n);
     let below = |j: usize, m: usize, limit: Real| {
         first_below(&lines[j][m], limit).map_or("no tested count".into(), |n| format!("{n:.0} points"))
@@ -585,7 +588,6 @@ fn partial_arcs(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
             let _ = writeln!(tables, "| {arc:.0}° | {n} | {:.2} | {:.2} | {b:.4} |", rk / b, rh / b);
             sink.trials += tf as u64;
         }
-        let at = |l: &[(Real, Real)], n: Real| l.iter().find(|p| p.0 == n).map_or(Real::NAN, |p| p.1);
         findings.push(format!(
             "Flange on a {arc:.0}° arc, centre RMS / bound: at 15 points Kasa {:.2}, Hyper {:.2}; at 58 (the thesis' count) Kasa {:.2}, Hyper {:.2}; at 800 Kasa {:.2}, Hyper {:.2}.",
             at(&kasa, 15.0), at(&hyper, 15.0), at(&kasa, 58.0), at(&hyper, 58.0), at(&kasa, 800.0), at(&hyper, 800.0)
@@ -641,7 +643,6 @@ fn partial_arcs(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
             );
             sink.trials += tb as u64;
         }
-        let at = |l: &[(Real, Real)], n: Real| l.iter().find(|p| p.0 == n).map_or(Real::NAN, |p| p.1);
         findings.push(format!(
             "Barrel on a {arc:.0}° arc, LM RMS / bound: axis position {:.2} at 50 points, {:.2} at 549, {:.2} at 2000; axis angle {:.2} at 549.",
             at(&pos, 50.0), at(&pos, 549.0), at(&pos, 2000.0), at(&ang, 549.0)
@@ -748,7 +749,6 @@ fn real_geometry(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
             sink.trials += t as u64;
         }
     }
-    let at = |l: &[(Real, Real)], n: Real| l.iter().find(|p| p.0 == n).map_or(Real::NAN, |p| p.1);
     let findings = vec![
         format!(
             "At 549 points the axis angle RMS is {:.3}° for the GA in the data frame ({} of {} fits ended on the search box or were refused), {:.4}° in the intermediate frame and {:.4}° for LM, against a bound of {:.4}°.",

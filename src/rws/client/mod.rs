@@ -25,7 +25,7 @@ pub use super::error::RwsError;
 use super::error::{chain, check_url, with_hint};
 use super::wire::{self, Body, Coordinate, Dialect, Item, JointTarget, Mastership, RobTarget, WireError};
 pub use files::DirEntry;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 pub use subscription::Subscription;
 
 /// User and password (from the environment or a config file, never the
@@ -339,7 +339,7 @@ impl RwsClient {
         path: &str,
         form: Option<&[u8]>,
     ) -> Result<Answer, RwsError> {
-        let t = std::time::Instant::now();
+        let t = Instant::now();
         let r = self.send_inner(method, path, form).await;
         let (status, controller_code) = match &r {
             Ok(a) => {
@@ -356,16 +356,38 @@ impl RwsClient {
             Err(RwsError::Auth { status, .. }) => (*status, String::new()),
             Err(_) => (0, String::new()),
         };
+        self.record(method, self.with_format(path), status, controller_code, t);
+        r
+    }
+
+    /// Add one request to the exchange log.
+    fn record(&self, method: &'static str, path: String, status: u16, controller_code: String, t: Instant) {
         if let Ok(mut v) = self.exchanges.lock() {
             v.push(Exchange {
                 method,
-                path: self.with_format(path),
+                path,
                 status,
                 controller_code,
                 duration_ms: t.elapsed().as_secs_f64() * 1e3,
             });
         }
-        r
+    }
+
+    /// The credentials sent with the first request: Basic on RWS 2.0;
+    /// none on RWS 1.0, whose Digest needs the controller's challenge.
+    fn preemptive(&self) -> Option<String> {
+        match self.dialect {
+            Dialect::Rws1 => None,
+            Dialect::Rws2 => Some(self.basic()),
+        }
+    }
+
+    fn transport_error(&self, method: &'static str, path: &str, e: reqwest::Error) -> RwsError {
+        RwsError::Transport {
+            method,
+            path: path.to_string(),
+            message: with_hint(&chain(&e.without_url()), self.dialect),
+        }
     }
 
     async fn send_inner(
@@ -375,23 +397,15 @@ impl RwsClient {
         form: Option<&[u8]>,
     ) -> Result<Answer, RwsError> {
         let uri = self.with_format(path);
-        let transport = |e: reqwest::Error| RwsError::Transport {
-            method,
-            path: path.to_string(),
-            message: with_hint(&chain(&e.without_url()), self.dialect),
-        };
+        let transport = |e: reqwest::Error| self.transport_error(method, path, e);
         let offers = |a: &Answer, scheme: &str| {
             a.www.as_deref().is_some_and(|w| w.trim_start().to_ascii_lowercase().starts_with(scheme))
         };
         let retries = if method == "GET" { 2 } else { 0 };
         let mut attempt = 0;
         loop {
-            let preemptive = match self.dialect {
-                Dialect::Rws1 => None,
-                Dialect::Rws2 => Some(self.basic()),
-            };
             let logins_before = self.logins.load(std::sync::atomic::Ordering::Acquire);
-            let first = self.send_once(method, &uri, form, preemptive).await;
+            let first = self.send_once(method, &uri, form, self.preemptive()).await;
             let answer = match first {
                 // An RWS 1.0 controller asks for Digest, an OmniCore for
                 // Basic: the other one means the other dialect, not bad
@@ -529,26 +543,10 @@ impl RwsClient {
         // lost answer of an earlier logout) — done. Authenticating again
         // would open a session only to close it, and a lost answer to
         // that would leak one (found by the soak).
-        let preemptive = match self.dialect {
-            Dialect::Rws1 => None,
-            Dialect::Rws2 => Some(self.basic()),
-        };
-        let t = std::time::Instant::now();
-        let sent = self.send_once("GET", "/logout", None, preemptive).await;
-        if let Ok(mut v) = self.exchanges.lock() {
-            v.push(Exchange {
-                method: "GET",
-                path: "/logout".into(),
-                status: sent.as_ref().map_or(0, |a| a.status),
-                controller_code: String::new(),
-                duration_ms: t.elapsed().as_secs_f64() * 1e3,
-            });
-        }
-        let a = sent.map_err(|e| RwsError::Transport {
-            method: "GET",
-            path: "/logout".into(),
-            message: with_hint(&chain(&e.without_url()), self.dialect),
-        })?;
+        let t = Instant::now();
+        let sent = self.send_once("GET", "/logout", None, self.preemptive()).await;
+        self.record("GET", "/logout".into(), sent.as_ref().map_or(0, |a| a.status), String::new(), t);
+        let a = sent.map_err(|e| self.transport_error("GET", "/logout", e))?;
         if a.status >= 400 && a.status != 401 {
             return Err(RwsError::Http { path: "/logout".into(), status: a.status });
         }
