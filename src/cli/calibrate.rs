@@ -82,20 +82,49 @@ pub(crate) struct PolicyArgs {
     /// Seconds to wait for the operator to answer RMMP at the FlexPendant.
     #[arg(long, default_value_t = 10.0)]
     pub(crate) rmmp_timeout: f64,
+    /// The cell's settings: the write gate's bounds ([bounds]) and hard
+    /// envelope ([envelope]) come from here (default: the documented
+    /// defaults, 5 mm, 2°, |tframe.trans| ≤ 2000 mm, mass in (0, 1000] kg).
+    #[arg(long, value_name = "cell.toml")]
+    pub(crate) cell: Option<PathBuf>,
+    /// The largest TCP change from the controller's current value written
+    /// without --allow-out-of-bounds, mm (over the cell's [bounds]).
+    #[arg(long, value_name = "MM")]
+    pub(crate) max_change_mm: Option<f64>,
+    /// The largest orientation change, degrees (over the cell's [bounds]).
+    #[arg(long, value_name = "DEG")]
+    pub(crate) max_change_deg: Option<f64>,
 }
 
 impl PolicyArgs {
-    pub(crate) fn policy(&self) -> WriteBackPolicy {
+    /// The write policy: bounds and envelope from the cell configuration and
+    /// the command line only (a result file's or a measurement set's own
+    /// bounds are data, not policy).
+    pub(crate) fn policy(&self) -> Result<WriteBackPolicy, Failure> {
         let d = WriteBackPolicy::default();
+        let cell = super::serve::load_config(self.cell.as_deref())?;
         let polls = ((self.rmmp_timeout.max(0.0) * 1e3) / d.rmmp_interval.as_millis() as f64).ceil() as usize;
-        WriteBackPolicy {
+        let positive = |flag: &str, v: Option<f64>, default: f64| match v {
+            Some(x) if !(x.is_finite() && x > 0.0) => {
+                Err(Failure::Usage(anyhow::anyhow!("{flag} {x}: must be a positive number")))
+            }
+            Some(x) => Ok(x),
+            None => Ok(default),
+        };
+        let bounds = toolcal::calibration::pipeline::Bounds {
+            position_mm: positive("--max-change-mm", self.max_change_mm, cell.bounds.position_mm)?,
+            angle_deg: positive("--max-change-deg", self.max_change_deg, cell.bounds.angle_deg)?,
+        };
+        Ok(WriteBackPolicy {
+            bounds,
+            envelope: cell.envelope,
             allow_out_of_bounds: self.allow_out_of_bounds,
             allow_running: self.allow_running,
             allow_manual: !self.auto_only,
             allow_motors_on: !self.require_motors_off,
             rmmp_polls: polls.max(1),
             ..d
-        }
+        })
     }
 }
 
@@ -174,7 +203,7 @@ impl CalibrateArgs {
         req.method = self.method.choice();
         req.no_tip = self.no_tip;
         req.robust = self.robust.clone();
-        req.write_back = self.write_back.then(|| self.policy.policy());
+        req.write_back = if self.write_back { Some(self.policy.policy()?) } else { None };
         req.audit = audited.then(|| self.audit.options("calibrate"));
         Ok(req)
     }

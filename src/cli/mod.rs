@@ -88,6 +88,9 @@ pub(crate) enum Failure {
     Usage(anyhow::Error),
     /// A quality gate refused the data (χ², stray points, counts, units): exit 8.
     Quality(anyhow::Error),
+    /// The write gate refused before anything was sent or written: exit 5
+    /// (3 when the cause is the bounds).
+    Refused(toolcal::service::gate::Cause, anyhow::Error),
     /// Anything else: exit 1.
     Other(anyhow::Error),
 }
@@ -126,6 +129,7 @@ impl From<toolcal::service::SessionError> for Failure {
                 Failure::Quality(anyhow::Error::new(e))
             }
             E::Usage(_) => Failure::Usage(anyhow::Error::new(e)),
+            E::Refused { cause, .. } => Failure::Refused(cause, anyhow::Error::new(e)),
             E::Input(_) | E::Calibration { .. } | E::Controller { .. } => {
                 Failure::Input(anyhow::Error::new(e))
             }
@@ -194,6 +198,8 @@ pub(crate) fn main(ctx: toolcal::service::Context) -> ExitCode {
                 Failure::Input(e) => (4, e),
                 Failure::Usage(e) => (2, e),
                 Failure::Quality(e) => (8, e),
+                Failure::Refused(toolcal::service::gate::Cause::OutOfBounds, e) => (3, e),
+                Failure::Refused(_, e) => (5, e),
                 Failure::Other(e) => (1, e),
             };
             eprintln!("error: {e:#}");

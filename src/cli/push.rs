@@ -51,13 +51,15 @@ pub(crate) struct PushArgs {
 
 pub(crate) fn run_push(args: &PushArgs, ctx: &Context) -> Result<Outcome, Failure> {
     let (text, report) = super::rapid::read_result(&args.result)?;
-    let mut policy = args.policy.policy();
+    // The bounds are the cell's and the command line's: the result's own
+    // `bounds` and `within_bounds` are data, never policy.
+    let mut policy = args.policy.policy()?;
     policy.dry_run = args.dry_run;
-    policy.bounds = report.bounds;
     policy.retarget = match &args.retarget {
         Some(r) => Some(Retarget::parse(r).map_err(|e| Failure::Usage(anyhow!(e)))?),
         None => None,
     };
+    let policy_bounds = policy.bounds;
     let req = PushRequest {
         report,
         report_bytes: text.into_bytes(),
@@ -89,7 +91,7 @@ pub(crate) fn run_push(args: &PushArgs, ctx: &Context) -> Result<Outcome, Failur
         if let Some(c) = &wb.change_from_current {
             println!(
                 "  change from the current value: {:.4} mm, {:.4}° (bounds {} mm, {}°)",
-                c.position_mm, c.angle_deg, r.bounds.position_mm, r.bounds.angle_deg
+                c.position_mm, c.angle_deg, policy_bounds.position_mm, policy_bounds.angle_deg
             );
         }
         for s in &wb.stages {

@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 use toolcal::rapid::export::header_lines;
 use toolcal::rapid::module::{check_tools, parse_module, replace_tooldata, write_tool_module, ToolModule};
 use toolcal::rapid::{Record, ToolData};
-use toolcal::service::apply::{apply, check_target, Retarget};
+use toolcal::service::apply::{apply, Retarget};
+use toolcal::service::gate::{self, Identity};
 use toolcal::service::record::SessionLog;
 use toolcal::service::{Context, Report};
 
@@ -80,14 +81,26 @@ pub(crate) fn run_export(args: &ExportArgs, ctx: &Context) -> Result<Outcome, Fa
     let _entered = capture.span().entered();
     let mut log = SessionLog::start(
         &args.audit.dir(),
-        &format!("export_{}", args.tool),
+        // A name the gate will refuse names no file.
+        &if gate::check_name("tool", &args.tool).is_ok() {
+            format!("export_{}", args.tool)
+        } else {
+            "export".into()
+        },
         args.audit.durability(),
         "export",
         Some(capture),
     )
     .map_err(|e| Failure::Other(anyhow!(e)))?;
     let outcome = export_recorded(args, &mut log);
-    if let Err(Failure::Input(e) | Failure::Usage(e) | Failure::Quality(e) | Failure::Other(e)) = &outcome {
+    if let Err(
+        Failure::Input(e)
+        | Failure::Usage(e)
+        | Failure::Quality(e)
+        | Failure::Refused(_, e)
+        | Failure::Other(e),
+    ) = &outcome
+    {
         let _ = log.refused(&format!("{e:#}"));
     }
     let path = log.finish().map_err(|e| Failure::Other(anyhow!(e)))?;
@@ -119,9 +132,29 @@ fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<(Outcome, 
         Some(r) => Some(Retarget::parse(r).map_err(|e| Failure::Usage(anyhow!(e)))?),
         None => None,
     };
-    // A result goes only to its own tool, whatever --force says.
-    check_target(report.tool_name.as_deref(), &args.tool, retarget.as_ref())
-        .map_err(|e| Failure::Input(anyhow!("{src}: {e}")))?;
+    // The gate's checks that need no controller: the name, whose result it
+    // is (a result that names no tool takes --tool's name, and the log
+    // says so; another tool's needs --retarget, whatever --force says),
+    // the proposed tframe (finite, unit quaternion: never normalised in
+    // silence) and the envelope.
+    let refused = |r: gate::Refusal| Failure::Refused(r.cause(), anyhow!("{src}: {r}"));
+    gate::check_name("tool", &args.tool).map_err(refused)?;
+    let identity =
+        gate::check_identity(report.tool_name.as_deref(), &args.tool, retarget.as_ref()).map_err(refused)?;
+    let proposed = report.calibrated().input(|| format!("{src}: tooldata"))?;
+    gate::check_envelope(&proposed, &gate::Envelope::default()).map_err(refused)?;
+    match &identity {
+        Identity::Own => {}
+        Identity::Adopted => {
+            let m = format!("the result names no tool; exported as {}", args.tool);
+            eprintln!("note: {m}");
+            audit(log.rec.log(toolcal::audit::schema::LogLevel::Info, &m))?;
+        }
+        Identity::Retargeted(from) => {
+            let m = format!("a result calibrated for {from} exported as {} (--retarget)", args.tool);
+            audit(log.rec.log(toolcal::audit::schema::LogLevel::Warning, &m))?;
+        }
+    }
     let when = match &args.timestamp {
         Some(t) => t.clone(),
         None => toolcal::service::session::now_utc(),
@@ -161,6 +194,7 @@ fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<(Outcome, 
                 ))
             })?;
         let applied = apply(&calibrated, &current);
+        gate::check_envelope(&applied.after, &gate::Envelope::default()).map_err(refused)?;
         let new = replace_tooldata(&old, &args.tool, &applied.after)
             .input(|| format!("updating {} in {}", args.tool, existing.display()))?;
         let out = args.out.clone().unwrap_or_else(|| existing.clone());

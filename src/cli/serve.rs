@@ -73,7 +73,7 @@ pub(crate) struct ServeArgs {
     locked_signal: Option<String>,
 }
 
-fn load_config(path: Option<&Path>) -> Result<CellConfig, Failure> {
+pub(crate) fn load_config(path: Option<&Path>) -> Result<CellConfig, Failure> {
     let Some(p) = path else { return Ok(CellConfig::default()) };
     let text = super::read_text(p)?;
     let base = p.parent().map(Path::to_path_buf).unwrap_or_default();
@@ -374,9 +374,9 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
                 }
                 let (o, s) = match &wb.outcome {
                     WriteBackOutcome::Verified => ("verified", 1),
-                    WriteBackOutcome::Refused { cause, .. } if cause == "out_of_bounds" => {
-                        ("out_of_bounds", 3)
-                    }
+                    WriteBackOutcome::Refused {
+                        cause: toolcal::service::gate::Cause::OutOfBounds, ..
+                    } => ("out_of_bounds", 3),
                     WriteBackOutcome::RolledBack { .. } => ("rolled_back", 2),
                     WriteBackOutcome::Unknown { .. } => ("unknown", 2),
                     _ => ("refused", 2),

@@ -567,6 +567,12 @@ pub struct Problem {
     pub message: String,
 }
 
+/// How far |‖q‖−1| of a stored quaternion may be from 0: `num` is an f32
+/// printed with 6 significant digits (docs/RAPID.md), so a unit quaternion
+/// as the controller saves it is off by up to a few 1e-6. `rapid check` and
+/// the write gate (`service::gate`) both use this one number.
+pub const QUATERNION_TOLERANCE: f64 = 1e-5;
+
 /// Check every tooldata declaration: identifiers, duplicates, literal
 /// values, quaternion normalisation, mass, declaration kind.
 #[must_use]
@@ -607,11 +613,11 @@ pub fn check_tools(m: &Module) -> Vec<Problem> {
             Err(e) => push(d, "error", e.to_string()),
             Ok(t) => {
                 let q = t.tframe.rot.norm_error();
-                if q > 1e-5 {
-                    push(d, "error", format!("tframe.rot is not normalised: |‖q‖−1| = {q:.2e} (above 1e-5)"));
+                if q > QUATERNION_TOLERANCE {
+                    push(d, "error", format!("tframe.rot is not normalised: |‖q‖−1| = {q:.2e} (above {QUATERNION_TOLERANCE:.0e})"));
                 }
                 let a = t.tload.aom.norm_error();
-                if a > 1e-5 {
+                if a > QUATERNION_TOLERANCE {
                     push(d, "error", format!("tload.aom is not normalised: |‖q‖−1| = {a:.2e}"));
                 }
                 if t.tload.mass <= 0.0 {

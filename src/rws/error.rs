@@ -90,6 +90,38 @@ pub enum RwsError {
     },
 }
 
+/// Whether an answer to `GET /rw/system` shows that the server is not Robot
+/// Web Services at all: every IRC5 and OmniCore has that resource, so a
+/// status without an RWS error body (other than 503, the session cap) or a
+/// body that is neither RWS XHTML nor JSON means another kind of server
+/// (another service's port, a web page, a proxy's error).
+#[must_use]
+pub fn not_rws(e: &RwsError) -> bool {
+    match e {
+        RwsError::Http { status, .. } => *status != 503,
+        RwsError::Wire { .. } => true,
+        _ => false,
+    }
+}
+
+/// Whether a failed read may be asked again: the answer was lost, garbled
+/// or a 5xx. A refusal (4xx, credentials, a URL) is final.
+#[must_use]
+pub fn transient(e: &RwsError) -> bool {
+    match e {
+        RwsError::Transport { .. } | RwsError::Wire { .. } => true,
+        RwsError::Controller { http_status: s, .. } | RwsError::Http { status: s, .. } => *s >= 500,
+        _ => false,
+    }
+}
+
+/// The client's one retry rule for idempotent reads (GETs): a
+/// [`transient`] failure is asked again, at most [`READ_TRIES`] tries in
+/// all, 100 and 200 ms apart. Writes (POSTs) are never resent: the
+/// write-back learns a write's fate by reading back. Callers do not wrap
+/// this in a retry of their own.
+pub const READ_TRIES: u32 = 3;
+
 /// An error and its sources, `a: b: c` (reqwest's own text stops at "error
 /// sending request", hiding e.g. the certificate refusal). URLs are removed
 /// by the caller, so no query reaches the text.

@@ -45,6 +45,8 @@ pub struct CellConfig {
     pub bounds: Bounds,
     /// A result outside the bounds: refused or held.
     pub out_of_bounds: OutOfBounds,
+    /// The hard limits no option or approval crosses (`[envelope]`).
+    pub envelope: crate::service::gate::Envelope,
     /// How long a held result waits for an operator before it is refused, s.
     pub approval_timeout_s: f64,
     /// How long a request waits for its measurement set, s.
@@ -87,6 +89,7 @@ impl Default for CellConfig {
             handshake_module: "TcExchange".into(),
             bounds: Bounds::default(),
             out_of_bounds: OutOfBounds::Hold,
+            envelope: crate::service::gate::Envelope::default(),
             // The robot waits tcTimeout = 300 s (rapid/TcExchange.mod): a
             // set, the session and an operator's answer must fit in it.
             approval_timeout_s: 180.0,
@@ -130,6 +133,7 @@ struct Raw {
     controller: Option<RawController>,
     tool: Option<RawTool>,
     bounds: Option<RawBounds>,
+    envelope: Option<RawEnvelope>,
     policy: Option<RawPolicy>,
     inbox: Option<RawInbox>,
     state: Option<RawState>,
@@ -163,6 +167,14 @@ struct RawTool {
 struct RawBounds {
     position_mm: Option<f64>,
     angle_deg: Option<f64>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawEnvelope {
+    max_tcp_mm: Option<f64>,
+    max_mass_kg: Option<f64>,
+    max_cog_mm: Option<f64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -232,6 +244,7 @@ impl CellConfig {
         let c = raw.controller.unwrap_or_default();
         let t = raw.tool.unwrap_or_default();
         let b = raw.bounds.unwrap_or_default();
+        let e = raw.envelope.unwrap_or_default();
         let p = raw.policy.unwrap_or_default();
         let i = raw.inbox.unwrap_or_default();
         let s = raw.state.unwrap_or_default();
@@ -259,6 +272,9 @@ impl CellConfig {
         take("bounds.position_mm", b.position_mm.is_some(), format!("{}", d.bounds.position_mm));
         take("bounds.angle_deg", b.angle_deg.is_some(), format!("{}", d.bounds.angle_deg));
         take("policy.out_of_bounds", p.out_of_bounds.is_some(), "\"hold\"".into());
+        take("envelope.max_tcp_mm", e.max_tcp_mm.is_some(), format!("{}", d.envelope.max_tcp_mm));
+        take("envelope.max_mass_kg", e.max_mass_kg.is_some(), format!("{}", d.envelope.max_mass_kg));
+        take("envelope.max_cog_mm", e.max_cog_mm.is_some(), format!("{}", d.envelope.max_cog_mm));
         take(
             "policy.approval_timeout_s",
             p.approval_timeout_s.is_some(),
@@ -321,6 +337,11 @@ impl CellConfig {
                 angle_deg: positive("bounds.angle_deg", b.angle_deg, d.bounds.angle_deg)?,
             },
             out_of_bounds,
+            envelope: crate::service::gate::Envelope {
+                max_tcp_mm: positive("envelope.max_tcp_mm", e.max_tcp_mm, d.envelope.max_tcp_mm)?,
+                max_mass_kg: positive("envelope.max_mass_kg", e.max_mass_kg, d.envelope.max_mass_kg)?,
+                max_cog_mm: positive("envelope.max_cog_mm", e.max_cog_mm, d.envelope.max_cog_mm)?,
+            },
             approval_timeout_s: positive(
                 "policy.approval_timeout_s",
                 p.approval_timeout_s,
@@ -405,7 +426,8 @@ mod tests {
         let (c, d) = CellConfig::from_toml("", "cell.toml", Path::new("/etc/toolcal")).unwrap();
         assert_eq!(c, CellConfig::default());
         assert!(d.iter().any(|k| k.key == "policy.out_of_bounds" && k.value == "\"hold\""));
-        assert_eq!(d.len(), 24);
+        assert_eq!(d.len(), 27);
+        assert!(d.iter().any(|k| k.key == "envelope.max_tcp_mm" && k.value == "2000"));
     }
 
     #[test]

@@ -2,7 +2,8 @@
 //! journal holds open is settled before the service serves again. Before
 //! the write: refused and answered. After the write started (the backup
 //! and the value sent were journaled first): read back — the new value is
-//! verified, the old one kept, anything else restored from the backup.
+//! verified, the old one kept, and any other value (someone changed it
+//! since) kept too and reported with both values: recovery never writes.
 //! Nothing is written twice; a robot waiting on a request the service has
 //! seen is answered.
 
@@ -162,11 +163,23 @@ async fn settle_write(
             let (a, why) = refuse("interrupted during the write; the old tool is kept".into());
             ("not_written".into(), a, why, None)
         }
-        Settlement::Restored(text) => {
-            step("read_back", &format!("{tool} held neither value ({text})"));
-            step("rolled_back", "backup restored and verified");
-            let (a, why) = refuse("interrupted during the write; backup restored".into());
-            ("rolled_back".into(), a, why, None)
+        Settlement::Changed(text) => {
+            // Neither the backup nor the value sent: someone else set it
+            // since. Kept as it is, never overwritten; the operator is told
+            // both values (the robot gets the short form).
+            step(
+                "read_back",
+                &format!(
+                    "{tool} holds {text}, neither the backup {backup} nor the value written: changed by someone \
+                     else; kept, nothing written"
+                ),
+            );
+            let (a, _) = refuse(format!("{tool} changed by someone else; kept; check it"));
+            let why = format!(
+                "interrupted during the write; {tool} changed by someone else since: it holds {text} (backup \
+                 {backup}); kept, nothing written"
+            );
+            ("changed".into(), a, why, Some(text))
         }
     };
     let _ = crate::service::writeback::logout(&client).await;

@@ -8,6 +8,7 @@ use super::rules::{self, status, Answer};
 use super::state::{Ending, SessionRow, SessionState};
 use super::{handshake, inbox};
 use super::{now, Decision, OutOfBounds, Shared};
+use crate::service::gate::Cause;
 use crate::service::session::{self, MeasurementSource, PushRequest, SessionRequest};
 use crate::service::writeback::{StageHook, StageRecord, WriteBackOutcome, WriteBackPolicy, WriteTarget};
 use crate::service::{Report, SessionError};
@@ -154,6 +155,7 @@ fn hook(sh: &Arc<Shared>, id: i64) -> StageHook {
 fn policy(sh: &Shared) -> WriteBackPolicy {
     WriteBackPolicy {
         bounds: sh.opts.config.bounds,
+        envelope: sh.opts.config.envelope,
         // The robot program waits in WaitUntil: RAPID runs during the write.
         allow_running: true,
         ..WriteBackPolicy::default()
@@ -269,7 +271,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
             let v = wb.new.clone().unwrap_or_default();
             end_with(sh, id, n, "verified", Answer::verified(n, v.clone()), "", Some(v)).await;
         }
-        WriteBackOutcome::Refused { cause, message } if cause == "out_of_bounds" => {
+        WriteBackOutcome::Refused { cause: Cause::OutOfBounds, message } => {
             match sh.opts.config.out_of_bounds {
                 OutOfBounds::Refuse => {
                     end(
@@ -479,8 +481,16 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64) {
             return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
         }
     };
+    // The approval is of the change the operator was shown: the value read
+    // before and the proposal, by their digest. If the controller's value
+    // has changed since, the gate finds another digest and refuses.
+    let Some(digest) = report.write_back.as_ref().and_then(|w| w.change_digest.clone()) else {
+        let why =
+            "approved, but the held result does not say which change was shown; nothing written".to_string();
+        return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+    };
     let mut policy = policy(sh);
-    policy.allow_out_of_bounds = true;
+    policy.approved = Some(digest);
     let req = PushRequest {
         report_bytes: json.clone().into_bytes(),
         report,

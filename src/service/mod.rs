@@ -18,6 +18,7 @@
 pub mod apply;
 pub mod demo;
 pub mod files;
+pub mod gate;
 pub mod guard;
 pub mod html;
 pub mod logcapture;
@@ -61,6 +62,14 @@ pub enum SessionError {
         context: String,
         /// The client's error (names the path and controller code).
         error: Box<crate::rws::client::RwsError>,
+    },
+    /// The write gate refused before any request was sent ([`gate`]): exit 5.
+    #[error("refused ({cause}): {message}")]
+    Refused {
+        /// The cause.
+        cause: gate::Cause,
+        /// Why, naming the value or tool.
+        message: String,
     },
     /// A file could not be written: exit 1.
     #[error(transparent)]

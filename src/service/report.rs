@@ -244,6 +244,11 @@ pub struct Report {
     pub audit_file: Option<String>,
     /// The HTML report.
     pub report_file: Option<String>,
+    /// The session log or the HTML report could not be finished after the
+    /// controller was written: the write-back above is still what the
+    /// controller holds, and this says what the record lacks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_error: Option<String>,
 }
 
 impl Report {
@@ -317,6 +322,7 @@ impl Report {
             timings_ms: Vec::new(),
             audit_file: None,
             report_file: None,
+            log_error: None,
         }
     }
 

@@ -216,32 +216,10 @@ struct CellReading {
 }
 
 /// Reads are idempotent: a lost, garbled or 5xx answer is asked again
-/// (twice, 100 and 200 ms later); a refusal (4xx, credentials) is final.
-/// A session that reads through one glitch is a tool exchange the robot
-/// does not have to repeat.
-async fn read_again<T, F, Fut>(mut f: F) -> Result<T, crate::rws::client::RwsError>
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = Result<T, crate::rws::client::RwsError>>,
-{
-    use crate::rws::client::RwsError as E;
-    let transient = |e: &E| match e {
-        E::Transport { .. } | E::Wire { .. } => true,
-        E::Controller { http_status: s, .. } | E::Http { status: s, .. } => *s >= 500,
-        _ => false,
-    };
-    let mut attempt = 0u32;
-    loop {
-        match f().await {
-            Ok(v) => return Ok(v),
-            Err(e) if attempt < 2 && transient(&e) => {
-                tokio::time::sleep(std::time::Duration::from_millis(100 << attempt)).await;
-                attempt += 1;
-            }
-            Err(e) => return Err(e),
-        }
-    }
-}
+/// (the client's one rule, [`crate::rws::client::read_retried`]); a
+/// refusal (4xx, credentials) is final. A session that reads through one
+/// glitch is a tool exchange the robot does not have to repeat.
+use crate::rws::client::read_retried as read_again;
 
 async fn read_cell(
     client: &RwsClient,
@@ -258,7 +236,16 @@ async fn read_cell(
             error: Box::new(source),
         }
     };
-    let system = read_again(|| client.system()).await.map_err(ctx("the system identity"))?;
+    let system = read_again(|| client.system()).await.map_err(|e| {
+        if crate::rws::error::not_rws(&e) {
+            SessionError::Controller {
+                context: format!("{} does not answer as an ABB Robot Web Services controller", t.url),
+                error: Box::new(e),
+            }
+        } else {
+            ctx("the system identity")(e)
+        }
+    })?;
     let opmode = read_again(|| client.opmode()).await.map_err(ctx("the operating mode"))?;
     let pose = read_again(|| client.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base))
         .await
@@ -386,13 +373,32 @@ async fn run_inner(
                 report.report_file = Some(html_path.display().to_string());
             }
             report.time("total", ms(t0));
+            // Once a controller was written, the report must say what it
+            // holds whatever happens to the record: a log that cannot be
+            // finished is named, never turned into "nothing was written".
+            let wrote = report.write_back.as_ref().is_some_and(|w| w.written);
             let fin = log.attach_report(&report).and_then(|()| log.finish());
-            let path =
-                fin.map_err(|e| SessionFailure { error: e.into(), audit_file: Some(audit_path.clone()) })?;
+            match fin {
+                Ok(_) => {}
+                Err(e) if wrote => {
+                    let why = format!("the session log {} could not be finished: {e}", audit_path.display());
+                    tracing::error!("{why}; the controller was written (see the write-back)");
+                    report.log_error = Some(why);
+                    return Ok(report);
+                }
+                Err(e) => {
+                    return Err(SessionFailure { error: e.into(), audit_file: Some(audit_path.clone()) })
+                }
+            }
             if html {
                 let page = super::html::render(&report, Some(&set));
-                super::files::write_atomic(&html_path, page.as_bytes(), true)
-                    .map_err(|e| SessionFailure { error: e.into(), audit_file: Some(path.clone()) })?;
+                if let Err(e) = super::files::write_atomic(&html_path, page.as_bytes(), true) {
+                    if !wrote {
+                        return Err(SessionFailure { error: e.into(), audit_file: Some(audit_path.clone()) });
+                    }
+                    report.report_file = None;
+                    report.log_error = Some(format!("the HTML report could not be written: {e}"));
+                }
             }
             Ok(report)
         }
@@ -436,6 +442,31 @@ async fn session_body(
     }
     lap("load", t);
     let tool_name = req.tool.clone().or_else(|| set.config.tool.name.clone());
+    // Names go into RWS paths and file names: checked before any request.
+    if req.controller.is_some() {
+        let refuse =
+            |r: super::gate::Refusal| SessionError::Refused { cause: r.cause(), message: r.to_string() };
+        if let Some(t) = &tool_name {
+            super::gate::check_name("tool", t).map_err(refuse)?;
+        }
+        super::gate::check_name("task", &req.task).map_err(refuse)?;
+        if let Some(m) = &req.module {
+            super::gate::check_name("module", m).map_err(refuse)?;
+        }
+        // A set measured for one tool is written into that tool only.
+        if let (Some(_), Some(asked), Some(set_tool)) = (&req.write_back, &req.tool, &set.config.tool.name) {
+            if !asked.eq_ignore_ascii_case(set_tool) {
+                return Err(SessionError::Refused {
+                    cause: super::gate::Cause::OtherTool,
+                    message: format!(
+                        "{}: the set was measured for {set_tool:?} ([tool] name in measurement.toml), not {asked:?}; \
+                         nothing was read or written (calibrate with --tool {set_tool}, or correct the set)",
+                        set.source
+                    ),
+                });
+            }
+        }
+    }
     let cell = match (client, &req.controller) {
         (Some(c), Some(target)) => {
             let tool = tool_name
@@ -565,10 +596,9 @@ async fn session_body(
         let (Some(cl), Some(target), Some(tool)) = (client, &req.controller, tool_name.as_deref()) else {
             return Err(SessionError::Usage("--write-back needs --controller URL and --tool NAME".into()));
         };
-        let mut policy = policy.clone();
-        if req.bounds.is_none() {
-            policy.bounds = settings.bounds;
-        }
+        // The write gate's bounds are the caller's policy (the cell's, the
+        // command line's), not the measurement set's: a set is data.
+        let policy = policy.clone();
         let wt = WriteTarget { task: req.task.clone(), module: req.module.clone(), tool: tool.into() };
         let mut no_log = writeback::NoSink;
         let mut to_log;
@@ -592,8 +622,15 @@ async fn session_body(
         .await;
         super::guard::ended(flight, &wb);
         if let Some(l) = log.as_deref_mut() {
-            l.exchanges(&cl.take_exchanges())?;
-            l.step("write_back", &wb.summary())?;
+            // Past the write, a record that fails is named in the report
+            // (and by the log's own finish), never a reason to lose `wb`.
+            let recorded =
+                l.exchanges(&cl.take_exchanges()).and_then(|()| l.step("write_back", &wb.summary()));
+            if let Err(e) = recorded {
+                tracing::error!("the write-back could not be recorded: {e}");
+                report.log_error =
+                    Some(format!("the write-back could not be recorded in the session log: {e}"));
+            }
         }
         report.write_back = Some(wb);
         lap("write_back", t);
@@ -606,10 +643,22 @@ async fn session_body(
             Some(wb) if wb.verified => wb.new.clone().unwrap_or_else(|| report.tooldata.clone()),
             _ => report.tooldata.clone(),
         };
-        let text = module_text(&report, &tool, &value, now_utc())?;
-        super::files::write_atomic(&e.path, text.as_bytes(), e.force)?;
-        if let Some(l) = log {
-            l.exported(&e.path.display().to_string(), &text, &tool, &value)?;
+        let exported = module_text(&report, &tool, &value, now_utc()).and_then(|text| {
+            super::files::write_atomic(&e.path, text.as_bytes(), e.force)?;
+            if let Some(l) = log {
+                l.exported(&e.path.display().to_string(), &text, &tool, &value)?;
+            }
+            Ok(())
+        });
+        match exported {
+            Ok(()) => {}
+            // After a write, the report says what the controller holds.
+            Err(err) if report.write_back.as_ref().is_some_and(|w| w.written) => {
+                tracing::error!("the module {} could not be exported: {err}", e.path.display());
+                report.log_error =
+                    Some(format!("the module {} could not be exported: {err}", e.path.display()));
+            }
+            Err(err) => return Err(err),
         }
         lap("export", t);
     }
@@ -681,7 +730,11 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
     let span = capture.span();
     async move {
         let t0 = Instant::now();
-        let label = format!("push_{}", req.target.tool);
+        // A name the gate will refuse names no file.
+        let label = match super::gate::check_name("tool", &req.target.tool) {
+            Ok(()) => format!("push_{}", req.target.tool),
+            Err(_) => "push".to_string(),
+        };
         let mut log =
             SessionLog::start(&req.audit.dir, &label, Durability::Disk, &req.audit.command, Some(capture))
                 .map_err(SessionError::from)?;
@@ -735,17 +788,12 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
             identity: id,
             read: vec![format!("{}/{} (current value, the backup)", req.target.task, req.target.tool)],
         };
-        log.rec
-            .metadata("controller", {
-                let mut m = cr.identity.clone();
-                m.insert("url".into(), cr.url.clone());
-                m.insert("rws".into(), cr.rws.clone());
-                m
-            })
-            .map_err(|e| fail(e.into()))?;
-        log.exchanges(&client.take_exchanges()).map_err(|e| fail(e.into()))?;
-        log.step("write_back", &wb.summary()).map_err(|e| fail(e.into()))?;
-        report.controller = Some(cr);
+        // Past the write-back, what the controller holds is the report's
+        // first fact: a record that fails is named beside it, never in
+        // its place.
+        let wrote = wb.written;
+        let summary = wb.summary();
+        report.controller = Some(cr.clone());
         report.write_back = Some(wb);
         report.timings_ms = vec![("push".into(), ms(t0))];
         report.audit_file = Some(audit_path.display().to_string());
@@ -753,11 +801,38 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
         if req.audit.html {
             report.report_file = Some(html_path.display().to_string());
         }
-        log.attach_report(&report).map_err(|e| fail(e.into()))?;
-        log.finish().map_err(|e| fail(e.into()))?;
+        let recorded = log
+            .rec
+            .metadata("controller", {
+                let mut m = cr.identity.clone();
+                m.insert("url".into(), cr.url.clone());
+                m.insert("rws".into(), cr.rws.clone());
+                m
+            })
+            .and_then(|()| log.exchanges(&client.take_exchanges()))
+            .and_then(|()| log.step("write_back", &summary))
+            .and_then(|()| log.attach_report(&report))
+            .and_then(|()| log.finish().map(|_| ()));
+        match recorded {
+            Ok(()) => {}
+            Err(e) if wrote => {
+                let why = format!("the session log {} could not be finished: {e}", audit_path.display());
+                tracing::error!("{why}; the controller was written (see the write-back)");
+                report.log_error = Some(why);
+                return Ok(report);
+            }
+            Err(e) => return Err(fail(e.into())),
+        }
         if req.audit.html {
-            super::files::write_atomic(&html_path, super::html::render(&report, None).as_bytes(), true)
-                .map_err(|e| fail(e.into()))?;
+            if let Err(e) =
+                super::files::write_atomic(&html_path, super::html::render(&report, None).as_bytes(), true)
+            {
+                if !wrote {
+                    return Err(fail(e.into()));
+                }
+                report.report_file = None;
+                report.log_error = Some(format!("the HTML report could not be written: {e}"));
+            }
         }
         Ok(report)
     }

@@ -30,7 +30,8 @@
 //! value, the old one (untouched, or verified after a refused write or a
 //! rollback), or — loudly — unknown, with what to check.
 
-use super::apply::{apply, check_target, same_at_controller_precision, Change, FieldChange, Retarget};
+use super::apply::{apply, same_at_controller_precision, Change, FieldChange, Retarget};
+use super::gate::{self, Cause, Envelope, GatePolicy, Identity};
 use crate::calibration::pipeline::Bounds;
 use crate::rapid::module::parse_module;
 use crate::rapid::{Record as _, ToolData};
@@ -53,10 +54,18 @@ pub struct WriteTarget {
 /// What a write-back may do.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WriteBackPolicy {
-    /// The largest change from the controller's *current* value.
+    /// The largest change from the controller's *current* value (from the
+    /// cell configuration or the command line; never from a result file).
     pub bounds: Bounds,
-    /// Write a change beyond `bounds` (explicit, and recorded).
+    /// Write a change beyond `bounds` (explicit, and recorded). The
+    /// envelope still holds.
     pub allow_out_of_bounds: bool,
+    /// The cell's hard limits ([`gate::Envelope`]); no flag widens them.
+    pub envelope: Envelope,
+    /// An operator's approval of one change ([`gate::change_digest`] of the
+    /// current and the proposed value as shown): a change beyond the bounds
+    /// is written only if it is still that change.
+    pub approved: Option<String>,
     /// Write in MANUAL mode (after RMMP is granted at the FlexPendant).
     pub allow_manual: bool,
     /// Write while RAPID runs (the tool-exchange handshake does: the program
@@ -79,11 +88,26 @@ pub struct WriteBackPolicy {
     pub save_dir: Option<String>,
 }
 
+impl WriteBackPolicy {
+    /// What the gate decides with.
+    #[must_use]
+    pub fn gate(&self) -> GatePolicy {
+        GatePolicy {
+            bounds: self.bounds,
+            allow_out_of_bounds: self.allow_out_of_bounds,
+            approved: self.approved.clone(),
+            envelope: self.envelope,
+        }
+    }
+}
+
 impl Default for WriteBackPolicy {
     fn default() -> Self {
         Self {
             bounds: Bounds::default(),
             allow_out_of_bounds: false,
+            envelope: Envelope::default(),
+            approved: None,
             allow_manual: true,
             allow_running: false,
             allow_motors_on: true,
@@ -122,11 +146,8 @@ pub enum WriteBackOutcome {
     DryRun,
     /// Refused before anything was written; the controller's value is untouched.
     Refused {
-        /// A short cause: `out_of_bounds`, `other_tool`, `unknown_tool`,
-        /// `not_pers`, `not_tooldata`, `read_only`, `wrong_module`,
-        /// `controller_state`, `rmmp_denied`, `rmmp_unanswered`, `audit`,
-        /// `controller`.
-        cause: String,
+        /// The cause ([`gate::Cause`], serialised in snake case).
+        cause: Cause,
         /// Why, naming the value or controller code.
         message: String,
     },
@@ -168,6 +189,14 @@ pub struct WriteBackReport {
     pub diff: Vec<FieldChange>,
     /// The change from the current value.
     pub change_from_current: Option<Change>,
+    /// Whose result was written: its own tool's, adopted by a result that
+    /// named none, or retargeted (the log says which).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub identity: Option<Identity>,
+    /// [`gate::change_digest`] of the change from the value read before:
+    /// what an operator's approval binds to.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub change_digest: Option<String>,
     /// Whether `--allow-out-of-bounds` was given.
     pub allow_out_of_bounds: bool,
     /// The `…Prev` PERS the backup was also written to.
@@ -224,7 +253,7 @@ impl WriteBackReport {
     pub fn exit_code(&self) -> u8 {
         match &self.outcome {
             WriteBackOutcome::Verified | WriteBackOutcome::DryRun => 0,
-            WriteBackOutcome::Refused { cause, .. } if cause == "out_of_bounds" => 3,
+            WriteBackOutcome::Refused { cause: Cause::OutOfBounds, .. } => 3,
             WriteBackOutcome::Refused { .. } | WriteBackOutcome::NotWritten { .. } => 5,
             WriteBackOutcome::RolledBack { .. } => 6,
             WriteBackOutcome::Unknown { .. } => 7,
@@ -309,11 +338,15 @@ struct Run<'a> {
 }
 
 impl Run<'_> {
-    fn refuse(mut self, cause: &str, message: String) -> WriteBackReport {
-        tracing::warn!(cause, "write-back refused: {message}");
+    fn refuse(mut self, cause: Cause, message: String) -> WriteBackReport {
+        tracing::warn!(cause = cause.as_str(), "write-back refused: {message}");
         self.report.holds = "old".into();
-        self.report.outcome = WriteBackOutcome::Refused { cause: cause.into(), message };
+        self.report.outcome = WriteBackOutcome::Refused { cause, message };
         self.report
+    }
+
+    fn refuse_by(self, r: &gate::Refusal) -> WriteBackReport {
+        self.refuse(r.cause(), r.to_string())
     }
 
     fn stage(&mut self, stage: &str, ok: bool, detail: String, value: Option<String>) -> Result<(), String> {
@@ -455,6 +488,8 @@ pub async fn write_back(
         new: None,
         diff: Vec::new(),
         change_from_current: None,
+        identity: None,
+        change_digest: None,
         allow_out_of_bounds: policy.allow_out_of_bounds,
         prev_symbol: None,
         persisted: None,
@@ -464,27 +499,55 @@ pub async fn write_back(
         verified: false,
         rolled_back: false,
         holds: "old".into(),
-        outcome: WriteBackOutcome::Refused { cause: "internal".into(), message: "not run".into() },
+        outcome: WriteBackOutcome::Refused { cause: Cause::Internal, message: "not run".into() },
     };
     let mut run = Run { client, sink: std::sync::Mutex::new(sink), report, started: Instant::now() };
     let (task, tool) = (target.task.as_str(), target.tool.as_str());
 
-    // 1. Checks that touch nothing.
-    if let Err(e) = check_target(calibrated_for, tool, policy.retarget.as_ref()) {
-        return run.refuse("other_tool", e.to_string());
+    // 1. Checks that touch nothing: names (they go into RWS paths and file
+    // names), whose result it is, the proposed tframe (service::gate).
+    match gate::check_request(
+        (task, target.module.as_deref(), tool),
+        calibrated_for,
+        policy.retarget.as_ref(),
+        calibrated,
+        &policy.envelope,
+    ) {
+        Ok(identity) => {
+            if identity == Identity::Adopted {
+                tracing::info!(
+                    tool,
+                    "the result names no tool; it is written into {tool}, the tool asked for"
+                );
+            }
+            run.report.identity = Some(identity);
+        }
+        Err(r) => return run.refuse_by(&r),
+    }
+    // 2. Is this Robot Web Services at all? A server that is not (another
+    // service's port, a web page) is named as such before any tool is
+    // looked up.
+    if let Err(e) = crate::rws::client::read_retried(|| client.system()).await {
+        let (cause, what) = if crate::rws::error::not_rws(&e) {
+            (Cause::NotRws, format!("{url} does not answer as an ABB Robot Web Services controller ({e})"))
+        } else {
+            (Cause::Controller, format!("reading the controller's identity: {e}"))
+        };
+        return run.refuse(cause, what);
     }
     let props = match client.symbol_properties(task, target.module.as_deref(), tool).await {
         Ok(p) => p,
         Err(e) if is_unknown_symbol(&e) => {
             let place = target.module.as_deref().map_or(task.to_string(), |m| format!("{task}/{m}"));
-            return run.refuse("unknown_tool", format!("no data {tool} in {place} on the controller ({e})"));
+            return run
+                .refuse(Cause::UnknownTool, format!("no data {tool} in {place} on the controller ({e})"));
         }
-        Err(e) => return run.refuse("controller", format!("reading the properties of {tool}: {e}")),
+        Err(e) => return run.refuse(Cause::Controller, format!("reading the properties of {tool}: {e}")),
     };
     let symtyp = props.field("symtyp").unwrap_or("");
     let dattyp = props.field("dattyp").unwrap_or("");
     if !dattyp.eq_ignore_ascii_case("tooldata") {
-        return run.refuse("not_tooldata", format!("{tool} is a {dattyp}, not a tooldata"));
+        return run.refuse(Cause::NotTooldata, format!("{tool} is a {dattyp}, not a tooldata"));
     }
     if symtyp != "per" {
         let kind = match symtyp {
@@ -492,22 +555,22 @@ pub async fn write_back(
             "var" => "a VAR (its value is lost at the next program reset)",
             other => other,
         };
-        return run.refuse("not_pers", format!("{tool} is {kind}; toolcal writes only PERS tooldata"));
+        return run.refuse(Cause::NotPers, format!("{tool} is {kind}; toolcal writes only PERS tooldata"));
     }
     if props.field("ro") == Some("TRUE") {
-        return run.refuse("read_only", format!("{tool} is read-only on the controller"));
+        return run.refuse(Cause::ReadOnly, format!("{tool} is read-only on the controller"));
     }
     // symburl: RAPID/T_ROB1/TcToolData/tRivetGun
     let url_parts: Vec<&str> = props.field("symburl").unwrap_or("").split('/').collect();
     let module = match (url_parts.as_slice(), &target.module) {
         ([_, _, m, _], Some(want)) if !m.eq_ignore_ascii_case(want) => {
-            return run.refuse("wrong_module", format!("{tool} is declared in module {m}, not {want}"));
+            return run.refuse(Cause::WrongModule, format!("{tool} is declared in module {m}, not {want}"));
         }
         ([_, _, m, _], _) => (*m).to_string(),
         (_, Some(want)) => want.clone(),
         _ => {
             return run.refuse(
-                "controller",
+                Cause::Controller,
                 format!(
                     "the controller did not say which module declares {tool} (symburl {:?}); pass --module",
                     props.field("symburl")
@@ -519,7 +582,7 @@ pub async fn write_back(
     let (opmode, execution, ctrlstate) =
         match tokio::try_join!(client.opmode(), client.execution(), client.ctrlstate()) {
             Ok(s) => s,
-            Err(e) => return run.refuse("controller", format!("reading the controller state: {e}")),
+            Err(e) => return run.refuse(Cause::Controller, format!("reading the controller state: {e}")),
         };
     let running = execution == "running";
 
@@ -528,13 +591,13 @@ pub async fn write_back(
     // it back restores exactly what was there.
     let (before, before_text) = match run.read_raw(task, &module, tool).await {
         Ok(t) => t,
-        Err(e) => return run.refuse("controller", format!("reading {tool}: {e}")),
+        Err(e) => return run.refuse(Cause::Controller, format!("reading {tool}: {e}")),
     };
     run.report.before = Some(before_text.clone());
     if let Err(e) =
         run.stage("read_before", true, format!("{task}/{module}/{tool}"), Some(before_text.clone()))
     {
-        return run.refuse("audit", format!("the backup could not be recorded: {e}"));
+        return run.refuse(Cause::Audit, format!("the backup could not be recorded: {e}"));
     }
     let applied = apply(calibrated, &before);
     let new_text = applied.after.to_string();
@@ -543,21 +606,24 @@ pub async fn write_back(
     // so that it stays normalised, rapid::number::format_orient).
     let sent = match ToolData::parse(&new_text) {
         Ok(t) => t,
-        Err(e) => return run.refuse("internal", format!("the new value {new_text:?} does not parse: {e}")),
+        Err(e) => {
+            return run.refuse(Cause::Internal, format!("the new value {new_text:?} does not parse: {e}"))
+        }
     };
     run.report.new = Some(new_text.clone());
     run.report.diff = applied.diff.clone();
     let (dp, da) = applied.change_from_current;
-    run.report.change_from_current = Some(Change { position_mm: dp, angle_deg: da });
-    if (dp > policy.bounds.position_mm || da > policy.bounds.angle_deg) && !policy.allow_out_of_bounds {
-        return run.refuse(
-            "out_of_bounds",
-            format!(
-                "the change from the controller's current {tool} is {dp:.3} mm, {da:.3}° (bounds {} mm, {}°); pass \
-                 --allow-out-of-bounds to write it anyway",
-                policy.bounds.position_mm, policy.bounds.angle_deg
-            ),
-        );
+    let change = Change { position_mm: dp, angle_deg: da };
+    run.report.change_from_current = Some(change);
+    run.report.change_digest = Some(gate::change_digest(&before_text, &new_text));
+    // The gate, on the value as it will be sent and the change from the
+    // value as read: the envelope, the bounds, an approval's change.
+    match gate::decide((&before_text, &new_text), &sent, change, &policy.gate()) {
+        Ok(d) if d.beyond_bounds => {
+            tracing::warn!(tool, "writing a change beyond the bounds ({dp:.3} mm, {da:.3}°): allowed by the policy or an approval");
+        }
+        Ok(_) => {}
+        Err(r) => return run.refuse_by(&r),
     }
     if policy.dry_run {
         run.report.outcome = WriteBackOutcome::DryRun;
@@ -567,40 +633,43 @@ pub async fn write_back(
     // 3. The controller state the policy allows.
     if running && !policy.allow_running {
         return run.refuse(
-            "controller_state",
+            Cause::ControllerState,
             "RAPID is running; stop it, or allow writing while running (the value is then not synced into the module)"
                 .into(),
         );
     }
     if ctrlstate == "motoron" && !policy.allow_motors_on {
-        return run.refuse("controller_state", "the motors are on and the policy requires them off".into());
+        return run
+            .refuse(Cause::ControllerState, "the motors are on and the policy requires them off".into());
     }
     if opmode != "AUTO" {
         if !policy.allow_manual {
             return run.refuse(
-                "controller_state",
+                Cause::ControllerState,
                 format!("the controller is in {opmode}; the policy writes in AUTO only"),
             );
         }
         match client.request_rmmp(policy.rmmp_polls, policy.rmmp_interval).await {
             Ok(s) if s == "GRANTED" => {}
             Ok(s) if s == "DENIED" => {
-                return run
-                    .refuse("rmmp_denied", format!("{opmode}: the operator denied RMMP at the FlexPendant"))
+                return run.refuse(
+                    Cause::RmmpDenied,
+                    format!("{opmode}: the operator denied RMMP at the FlexPendant"),
+                )
             }
             Ok(s) => {
                 return run.refuse(
-                    "rmmp_unanswered",
+                    Cause::RmmpUnanswered,
                     format!("{opmode}: RMMP was not answered at the FlexPendant (last status {s:?})"),
                 )
             }
             Err(RwsError::Unsupported { .. }) => {
                 return run.refuse(
-                    "controller_state",
+                    Cause::ControllerState,
                     format!("{opmode} on RWS 2.0: grant write access on the FlexPendant or switch to AUTO"),
                 )
             }
-            Err(e) => return run.refuse("controller", format!("requesting RMMP: {e}")),
+            Err(e) => return run.refuse(Cause::Controller, format!("requesting RMMP: {e}")),
         }
     }
     let persist = if running {
@@ -621,7 +690,7 @@ pub async fn write_back(
     };
     match backed {
         Ok(path) => run.report.backup_file = path,
-        Err(e) => return run.refuse("audit", format!("the backup module could not be written: {e}")),
+        Err(e) => return run.refuse(Cause::Audit, format!("the backup module could not be written: {e}")),
     }
     let prev = format!("{tool}Prev");
     let prev_ok = match client.symbol_properties(task, Some(&module), &prev).await {
@@ -636,7 +705,7 @@ pub async fn write_back(
     // between here and the read-back settles the write from this record
     // (the backup above and the new value here), never by guessing.
     if let Err(e) = run.stage("writing", true, format!("{task}/{module}/{tool}"), Some(new_text.clone())) {
-        return run.refuse("audit", format!("the write could not be recorded before it was sent: {e}"));
+        return run.refuse(Cause::Audit, format!("the write could not be recorded before it was sent: {e}"));
     }
 
     // 4. Write under mastership.
@@ -647,7 +716,7 @@ pub async fn write_back(
         } else {
             "mastership was refused"
         };
-        return run.refuse("controller_state", format!("{cause}: {e}"));
+        return run.refuse(Cause::ControllerState, format!("{cause}: {e}"));
     }
     if prev_ok {
         if let Err(e) = client.set_symbol(task, Some(&module), &prev, &before_text).await {
@@ -970,23 +1039,25 @@ pub enum Settlement {
     New(String),
     /// It holds the backup; nothing to restore.
     Old,
-    /// It held neither (the literal it held); the backup was written back
-    /// and verified.
-    Restored(String),
+    /// It holds neither the backup nor the value this session wrote (the
+    /// literal it holds): someone else changed it since. Nothing is
+    /// written: that value is kept, and the operator told both.
+    Changed(String),
     /// It could not be read, or the backup could not be restored: why.
     Unknown(String),
 }
 
 /// Settle a write that was interrupted (the process was killed, the
 /// session's task cancelled) after the backup was recorded: read the tool;
-/// the new value is verified by that read, the backup needs nothing, any
-/// other value is replaced by the backup under mastership and read back.
+/// the new value is verified by that read, the backup needs nothing, and
+/// any other value was set by someone else since (a technician at the
+/// FlexPendant, another program): it is kept, never overwritten with the
+/// backup, and reported with both values ([`Settlement::Changed`]).
 /// Reads are retried `read_attempts` times `pause` apart (a controller
 /// restarting with the service needs tens of seconds) unless `give_up`
-/// says stop; the restore is tried three times.
+/// says stop.
 ///
-/// The persisted module copy is not touched: `set-syncpers` or a module
-/// save after a restore is left to the next write-back (docs/OPERATIONS.md).
+/// Nothing is written here: recovery reads, it never writes twice.
 #[allow(clippy::too_many_arguments)]
 pub async fn settle_interrupted(
     client: &RwsClient,
@@ -1028,19 +1099,9 @@ pub async fn settle_interrupted(
     if same_at_controller_precision(&cur, backup) {
         return Settlement::Old;
     }
-    let mut last = String::new();
-    for attempt in 0..3u32 {
-        let restore =
-            client.with_mastership("rapid", || client.set_symbol(task, module, tool, backup_text)).await;
-        match (restore, read(client, task, module, tool).await) {
-            (_, Ok((now, _))) if same_at_controller_precision(&now, backup) => {
-                return Settlement::Restored(text)
-            }
-            (r, v) => last = format!("{r:?}, read back {:?}", v.map(|(_, t)| t)),
-        }
-        tokio::time::sleep(Duration::from_millis(100 << attempt)).await;
-    }
-    Settlement::Unknown(format!(
-        "{tool} held {text}, neither value, and restoring the backup failed ({last})"
-    ))
+    tracing::warn!(
+        tool,
+        "{tool} holds {text}, neither the backup {backup_text} nor the value written: changed by someone else; kept"
+    );
+    Settlement::Changed(text)
 }

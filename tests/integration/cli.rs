@@ -303,7 +303,9 @@ fn export_writes_atomically_and_refuses_to_overwrite() {
         ])
         .output()
         .unwrap();
-    assert_eq!(bad.status.code(), Some(4));
+    // Refused by the write gate (a predefined name): exit 5, nothing written.
+    assert_eq!(bad.status.code(), Some(5));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("predefined"));
     assert!(!dir.join("x.mod").exists());
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -359,7 +361,7 @@ fn export_in_place_preserves_every_other_byte() {
         ])
         .output()
         .unwrap();
-    assert_eq!(wrong.status.code(), Some(4));
+    assert_eq!(wrong.status.code(), Some(5), "another tool's result: refused by the gate");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -419,7 +421,7 @@ fn results_go_to_their_own_tool_and_in_place_keeps_the_load() {
         toolcal().env("TOOLCAL_AUDIT_DIR", &dir).args(&a).output().unwrap()
     };
     let wrong = export("tWeldGun1", &[]);
-    assert_eq!(wrong.status.code(), Some(4));
+    assert_eq!(wrong.status.code(), Some(5));
     let err = String::from_utf8_lossy(&wrong.stderr);
     assert!(
         err.contains("calibrated for \"tRivetGun\"") && err.contains("--retarget tRivetGun:tWeldGun1"),

@@ -20,6 +20,7 @@ mod errors;
 mod fits;
 mod fixtures;
 mod fuzz_corpus;
+mod gate;
 mod quality;
 mod rapid;
 mod rws;

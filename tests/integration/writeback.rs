@@ -10,6 +10,7 @@ use toolcal::rapid::{Record as _, ToolData};
 use toolcal::rws::client::{ClientOptions, Credentials, Format, RwsClient};
 use toolcal::rws::wire::Dialect;
 use toolcal::service::apply::{same_at_controller_precision, Retarget};
+use toolcal::service::gate::Cause;
 use toolcal::service::session::{
     self, AuditOptions, ControllerTarget, MeasurementSource, PushRequest, SessionRequest,
 };
@@ -183,7 +184,7 @@ async fn manual_mode_needs_rmmp_granted() {
         let wb = e.report.write_back.as_ref().unwrap();
         match &wb.outcome {
             WriteBackOutcome::Verified => assert_eq!(want, "verified"),
-            WriteBackOutcome::Refused { cause, .. } => assert_eq!(cause, want, "{}", wb.summary()),
+            WriteBackOutcome::Refused { cause, .. } => assert_eq!(cause.as_str(), want, "{}", wb.summary()),
             o => panic!("{o:?}"),
         }
         assert_eq!(h.with_controller(|c| c.writes_of("tRivetGun")), u32::from(want == "verified"));
@@ -304,7 +305,7 @@ async fn refusals_before_the_write_touch_nothing() {
         let wb = e.report.write_back.as_ref().unwrap();
         match &wb.outcome {
             WriteBackOutcome::Refused { cause: c, message } => {
-                assert_eq!(c, cause, "{name}: {message}");
+                assert_eq!(c.as_str(), cause, "{name}: {message}");
                 assert!(!message.is_empty());
             }
             o => panic!("{name}: {o:?}"),
@@ -335,7 +336,7 @@ async fn bounds_are_measured_from_the_controllers_current_value() {
     let e = push(&h, &r, "tRivetGun", fast_policy(), "bounds").await;
     let wb = e.report.write_back.as_ref().unwrap();
     assert!(
-        matches!(&wb.outcome, WriteBackOutcome::Refused { cause, .. } if cause == "out_of_bounds"),
+        matches!(&wb.outcome, WriteBackOutcome::Refused { cause: Cause::OutOfBounds, .. }),
         "{}",
         wb.summary()
     );
@@ -363,7 +364,7 @@ async fn a_full_session_pool_and_an_unwritable_log_write_nothing() {
     let e = push(&h, &r, "tRivetGun", fast_policy(), "cap").await;
     let wb = e.report.write_back.as_ref().unwrap();
     assert!(
-        matches!(&wb.outcome, WriteBackOutcome::Refused { cause, message } if cause == "controller" && message.contains("503")),
+        matches!(&wb.outcome, WriteBackOutcome::Refused { cause: Cause::Controller, message } if message.contains("503")),
         "{}",
         wb.summary()
     );

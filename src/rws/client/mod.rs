@@ -22,6 +22,30 @@ mod subscription;
 
 use super::digest;
 pub use super::error::RwsError;
+
+/// Run an idempotent read under the client's one retry rule
+/// ([`super::error::READ_TRIES`] tries in all; only a lost, garbled or
+/// 5xx answer is asked again).
+///
+/// # Errors
+/// The last error, or the first that is not transient.
+pub async fn read_retried<T, F, Fut>(mut f: F) -> Result<T, RwsError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, RwsError>>,
+{
+    let mut attempt = 0u32;
+    loop {
+        match f().await {
+            Ok(v) => return Ok(v),
+            Err(e) if attempt + 1 < super::error::READ_TRIES && super::error::transient(&e) => {
+                tokio::time::sleep(std::time::Duration::from_millis(100 << attempt)).await;
+                attempt += 1;
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
 use super::error::{chain, check_url, with_hint};
 use super::wire::{self, Body, Coordinate, Dialect, Item, JointTarget, Mastership, RobTarget, WireError};
 pub use files::DirEntry;

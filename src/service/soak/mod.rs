@@ -234,6 +234,7 @@ fn kind_of(e: &SessionError) -> &'static str {
         SessionError::Audit(_) => "audit",
         SessionError::Controller { .. } => "controller",
         SessionError::File(_) => "file",
+        SessionError::Refused { .. } => "refused",
     }
 }
 
@@ -266,7 +267,7 @@ fn outcome(e: &Ended) -> (String, &'static str) {
             match (a.and_then(|a| a.settlement.as_ref()), a.and_then(|a| a.write_back_holds.as_deref())) {
                 (Some(Settlement::New(_)), _) => ("aborted:settled_new".into(), "new"),
                 (Some(Settlement::Old), _) => ("aborted:settled_old".into(), "old"),
-                (Some(Settlement::Restored(_)), _) => ("aborted:restored".into(), "old"),
+                (Some(Settlement::Changed(_)), _) => ("aborted:changed".into(), "changed"),
                 (Some(Settlement::Unknown(_)), _) => ("aborted:unknown".into(), "new_or_old"),
                 (None, Some("new")) => ("aborted:after_write_back".into(), "new"),
                 (None, Some("old")) => ("aborted:after_write_back".into(), "old"),
@@ -288,7 +289,18 @@ fn check(e: &Ended, backup: &str, new: &str, dir: &Path) -> Checked {
         _ => false,
     };
     let (is_old, is_new) = (same(&now, &old), same(&now, &nw));
+    // A guard that found a third value kept it and said which: that is
+    // truthful if the controller still holds exactly what it reported.
+    let changed_as_reported = claim == "changed"
+        && e.aborts.first().and_then(|a| a.settlement.as_ref()).is_some_and(|s| match s {
+            Settlement::Changed(text) => same(&now, &parse(text)),
+            _ => false,
+        });
     let corrupted = match (claim, is_old, is_new) {
+        ("changed", _, _) if changed_as_reported => None,
+        ("changed", _, _) => {
+            Some(format!("the guard said {TOOL} was changed by someone else; it holds {}", e.value))
+        }
         (_, false, false) => Some(format!("{TOOL} holds {}, neither the backup nor the new value", e.value)),
         ("new", _, false) => {
             Some(format!("the session said it verified the new value; {TOOL} holds the backup"))

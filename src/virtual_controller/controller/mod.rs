@@ -253,6 +253,9 @@ pub struct Controller {
     writes: BTreeMap<String, u32>,
     /// [`Fault::StoreAltered`] armed for the next data write.
     alter_next_write: bool,
+    /// Requests that reached the controller (past authentication): lets a
+    /// test prove that a refusal sent nothing.
+    requests: u64,
 }
 
 /// Controller return codes used here (rws.md §10.3).
@@ -321,6 +324,7 @@ impl Controller {
             symbols: Vec::new(),
             writes: BTreeMap::new(),
             alter_next_write: false,
+            requests: 0,
         };
         c.load_module(SYSTEM_MODULE)?;
         for m in modules {
@@ -329,6 +333,12 @@ impl Controller {
         let thesis = PoseXyzEulerDeg { xyz_mm: [1150.8, 28.7, 1324.9], ezyx_deg: [0.0, 90.0, 0.0] };
         c.move_flange_to(&thesis.to_iso()).map_err(|e| format!("the thesis pose: {e}"))?;
         Ok(c)
+    }
+
+    /// Requests handled so far (every method and path, past authentication).
+    #[must_use]
+    pub fn requests(&self) -> u64 {
+        self.requests
     }
 
     /// Changes since the last call, for subscriptions.
@@ -366,6 +376,7 @@ impl Controller {
 
     /// Handle one authenticated request.
     pub fn handle(&mut self, req: &Request) -> Response {
+        self.requests += 1;
         let parts: Vec<&str> = req.path.trim_end_matches('/').split('/').filter(|p| !p.is_empty()).collect();
         let action = req.query("action");
         match (req.method, parts.as_slice(), action) {

@@ -51,6 +51,29 @@ impl Controller {
         self.writes.get(&name.to_ascii_uppercase()).copied().unwrap_or(0)
     }
 
+    /// Set a data symbol's value as a technician at the FlexPendant would
+    /// (Program Data › Edit): the value changes, the write is counted and
+    /// subscribers are told, but no RWS client was involved.
+    ///
+    /// # Errors
+    /// No such symbol, or the value is not a RAPID literal.
+    pub fn edit_at_pendant(&mut self, name: &str, value: &str) -> Result<(), String> {
+        crate::rapid::parse_value(value).map_err(|e| format!("{value:?}: {e}"))?;
+        let i = self
+            .symbols
+            .iter()
+            .position(|s| s.name.eq_ignore_ascii_case(name))
+            .ok_or_else(|| format!("no symbol {name}"))?;
+        *self.writes.entry(self.symbols[i].name.to_ascii_uppercase()).or_insert(0) += 1;
+        self.symbols[i].value = value.to_string();
+        self.events.push(Change::Data {
+            task: "T_ROB1".into(),
+            symbol: self.symbols[i].name.clone(),
+            value: value.to_string(),
+        });
+        Ok(())
+    }
+
     /// Arm [`Fault::StoreAltered`]: the next data write stores an altered value.
     pub fn alter_next_write(&mut self) {
         self.alter_next_write = true;
