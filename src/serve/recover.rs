@@ -14,7 +14,7 @@ use super::worker::{end_with, supersede};
 use super::{now, Shared};
 use crate::rapid::{Record as _, ToolData};
 use crate::service::record::SessionLog;
-use crate::service::writeback::{settle_interrupted, Settlement};
+use crate::service::writeback::{settle_interrupted, Settlement, Stage};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -62,18 +62,8 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
             }
         };
         step("interrupted", &format!("session {id} for request {n} was at stage {}", row.stage));
-        let wrote = matches!(
-            row.stage.as_str(),
-            "writing"
-                | "written"
-                | "written_failed"
-                | "persisted"
-                | "persisted_failed"
-                | "read_back"
-                | "read_back_failed"
-                | "rolled_back"
-                | "rolled_back_failed"
-        );
+        // From `writing` on, the write may have reached the controller.
+        let wrote = Stage::parse_journal(&row.stage).is_some_and(|(s, _)| s.write_may_have_happened());
         let (outcome, answer, why, result) = if row.stage == "answering" {
             let p = sh.store().pending_answer_of(id).ok().flatten();
             match p {

@@ -59,9 +59,9 @@ impl StageSink for Observed<'_> {
         {
             let mut f = lock(self.flight);
             f.tool = Some(tool.to_string());
-            match record.stage.as_str() {
-                "read_before" if record.ok => f.backup.clone_from(&record.value),
-                "writing" => f.new.clone_from(&record.value),
+            match record.stage {
+                writeback::Stage::ReadBefore if record.ok => f.backup.clone_from(&record.value),
+                writeback::Stage::Writing => f.new.clone_from(&record.value),
                 _ => {}
             }
         }

@@ -337,7 +337,7 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
         h.push_str("</table>\n<h3>Write-back stages</h3>\n<table><tr><th>stage</th><th>ok</th><th>at (ms)</th><th>detail</th></tr>\n");
         for s in &wb.stages {
             h.push_str(&row(&[
-                esc(&s.stage),
+                esc(s.stage.as_str()),
                 if s.ok { "yes".into() } else { "<b>no</b>".into() },
                 format!("{:.1}", s.at_ms),
                 esc(&s.detail),

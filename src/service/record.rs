@@ -365,7 +365,7 @@ impl StageSink for LogSink<'_> {
                 )
                 .map_err(e)?;
         }
-        let state = if r.ok { r.stage.clone() } else { format!("{}_failed", r.stage) };
+        let state = r.stage.journal_name(r.ok);
         self.log.step(&state, &r.detail).map_err(e)?;
         match &self.hook {
             Some(h) => (h.0)(r),

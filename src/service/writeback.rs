@@ -86,6 +86,8 @@ pub struct WriteBackPolicy {
     /// RWS 2.0: the file-service directory the module is saved into
     /// (default: the dialect's home, `HOME`).
     pub save_dir: Option<String>,
+    /// The mechanical unit whose robtarget checks the new TCP (`ROB_1`).
+    pub mechunit: String,
 }
 
 impl WriteBackPolicy {
@@ -116,16 +118,100 @@ impl Default for WriteBackPolicy {
             dry_run: false,
             retarget: None,
             save_dir: None,
+            mechunit: "ROB_1".into(),
         }
+    }
+}
+
+/// The stages of a write-back, in order: one name for the session log, the
+/// service's journal, its page and its recovery (serialised in snake case).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// The current value (the backup) was read and recorded.
+    ReadBefore,
+    /// The value about to be sent, recorded before it is sent.
+    Writing,
+    /// The write was answered (or its answer lost).
+    Written,
+    /// `set-syncpers` or the module save.
+    Persisted,
+    /// The value read back at the controller's precision.
+    ReadBack,
+    /// The controller's own TCP with the new value against toolcal's.
+    TcpCheck,
+    /// The backup written back after a failure.
+    RolledBack,
+}
+
+impl Stage {
+    /// Every stage, in order.
+    pub const ALL: [Stage; 7] = [
+        Stage::ReadBefore,
+        Stage::Writing,
+        Stage::Written,
+        Stage::Persisted,
+        Stage::ReadBack,
+        Stage::TcpCheck,
+        Stage::RolledBack,
+    ];
+
+    /// The snake-case name.
+    #[must_use]
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Stage::ReadBefore => "read_before",
+            Stage::Writing => "writing",
+            Stage::Written => "written",
+            Stage::Persisted => "persisted",
+            Stage::ReadBack => "read_back",
+            Stage::TcpCheck => "tcp_check",
+            Stage::RolledBack => "rolled_back",
+        }
+    }
+
+    /// The name the session log's events and the journal use: the stage,
+    /// or `STAGE_failed`.
+    #[must_use]
+    pub fn journal_name(self, ok: bool) -> String {
+        if ok {
+            self.as_str().to_string()
+        } else {
+            format!("{}_failed", self.as_str())
+        }
+    }
+
+    /// A journal or event name back to its stage and whether it succeeded;
+    /// `None` for names that are not write-back stages (`calibrating`, …).
+    #[must_use]
+    pub fn parse_journal(name: &str) -> Option<(Stage, bool)> {
+        let (base, ok) = match name.strip_suffix("_failed") {
+            Some(b) => (b, false),
+            None => (name, true),
+        };
+        Stage::ALL.into_iter().find(|s| s.as_str() == base).map(|s| (s, ok))
+    }
+
+    /// Whether a write may have reached the controller by this stage: from
+    /// `writing` on (the value is recorded just before it is sent), a
+    /// recovery must read the controller back, never assume.
+    #[must_use]
+    pub fn write_may_have_happened(self) -> bool {
+        self != Stage::ReadBefore
+    }
+}
+
+impl std::fmt::Display for Stage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
     }
 }
 
 /// One stage of a write-back.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StageRecord {
-    /// `read_before`, `writing` (the value about to be sent), `written`,
-    /// `persisted`, `read_back`, `rolled_back`.
-    pub stage: String,
+    /// Which stage.
+    pub stage: Stage,
     /// Whether it succeeded.
     pub ok: bool,
     /// What happened, in words.
@@ -199,6 +285,10 @@ pub struct WriteBackReport {
     pub change_digest: Option<String>,
     /// Whether `--allow-out-of-bounds` was given.
     pub allow_out_of_bounds: bool,
+    /// The controller's own TCP with the new value against toolcal's (read
+    /// after the read-back; a mismatch rolls back).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tcp_check: Option<TcpCheck>,
     /// The `…Prev` PERS the backup was also written to.
     pub prev_symbol: Option<String>,
     /// How the value was persisted (or why not).
@@ -349,14 +439,8 @@ impl Run<'_> {
         self.refuse(r.cause(), r.to_string())
     }
 
-    fn stage(&mut self, stage: &str, ok: bool, detail: String, value: Option<String>) -> Result<(), String> {
-        let r = StageRecord {
-            stage: stage.into(),
-            ok,
-            detail,
-            value,
-            at_ms: self.started.elapsed().as_secs_f64() * 1e3,
-        };
+    fn stage(&mut self, stage: Stage, ok: bool, detail: String, value: Option<String>) -> Result<(), String> {
+        let r = StageRecord { stage, ok, detail, value, at_ms: self.started.elapsed().as_secs_f64() * 1e3 };
         let tool = self.report.target.tool.clone();
         let result = match self.sink.get_mut() {
             Ok(s) => s.stage(&tool, &r),
@@ -368,8 +452,12 @@ impl Run<'_> {
 
     /// A read-back that is not the value sent: recorded, and the failure's words.
     fn differs(&mut self, sent: &str, read: &ToolData) -> String {
-        let _ =
-            self.stage("read_back", false, "differs from the value written".into(), Some(read.to_string()));
+        let _ = self.stage(
+            Stage::ReadBack,
+            false,
+            "differs from the value written".into(),
+            Some(read.to_string()),
+        );
         format!("read-back differs: wrote {sent}, the controller holds {read}")
     }
 
@@ -411,6 +499,65 @@ impl Run<'_> {
         }
         Err(format!("mastership may still be held by this session ({last}); logging out frees it"))
     }
+}
+
+/// The largest difference between the controller's TCP with the new tool
+/// and the one computed here, mm and degrees: well above the controller's
+/// printing (7 significant digits of mm and of the quaternion) and far below
+/// any convention error (a conjugated quaternion or a swapped frame moves
+/// the TCP by the tool's length times the angle).
+pub const TCP_CHECK_MM: f64 = 0.01;
+/// See [`TCP_CHECK_MM`].
+pub const TCP_CHECK_DEG: f64 = 0.001;
+
+/// The controller's own TCP with the new tooldata against toolcal's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TcpCheck {
+    /// The robtarget the controller reports with `tool=NAME` (base frame), mm.
+    pub reported_mm: [f64; 3],
+    /// The flange pose (`tool0`) composed with the new `tframe`, mm.
+    pub expected_mm: [f64; 3],
+    /// Distance between them, mm.
+    pub position_mm: f64,
+    /// Angle between their orientations, degrees.
+    pub angle_deg: f64,
+    /// The mechanical unit's active tool (`?resource=dynamic` `tool-name`).
+    pub active_tool: Option<String>,
+}
+
+/// Read the flange pose and the robtarget with `tool`, and compare the
+/// latter with the former composed with `sent`'s `tframe` (thesis Eq. 3.12:
+/// base_from_tool = base_from_flange · flange_from_tool).
+async fn controller_tcp(
+    client: &RwsClient,
+    mechunit: &str,
+    tool: &str,
+    sent: &ToolData,
+) -> Result<TcpCheck, String> {
+    use crate::rws::client::read_retried;
+    use crate::rws::wire::Coordinate;
+    let flange = read_retried(|| client.robtarget(mechunit, "tool0", "wobj0", Coordinate::Base))
+        .await
+        .map_err(|e| e.to_string())?;
+    let with_tool = read_retried(|| client.robtarget(mechunit, tool, "wobj0", Coordinate::Base))
+        .await
+        .map_err(|e| e.to_string())?;
+    let flange_from_tool =
+        sent.tframe.to_iso().ok_or_else(|| format!("the tframe of {tool} has no usable rotation"))?;
+    let expected = flange.to_iso() * flange_from_tool;
+    let reported = with_tool.to_iso();
+    let d = reported.translation.vector - expected.translation.vector;
+    let angle = reported.rotation.angle_to(&expected.rotation).to_degrees();
+    let active_tool =
+        client.mechunit(mechunit, true).await.ok().and_then(|i| i.field("tool-name").map(str::to_string));
+    let v = |i: &crate::math::Iso3| [i.translation.x, i.translation.y, i.translation.z];
+    Ok(TcpCheck {
+        reported_mm: v(&reported),
+        expected_mm: v(&expected),
+        position_mm: d.norm(),
+        angle_deg: angle,
+        active_tool,
+    })
 }
 
 /// How a value is persisted on this controller.
@@ -490,6 +637,7 @@ pub async fn write_back(
         change_from_current: None,
         identity: None,
         change_digest: None,
+        tcp_check: None,
         allow_out_of_bounds: policy.allow_out_of_bounds,
         prev_symbol: None,
         persisted: None,
@@ -595,7 +743,7 @@ pub async fn write_back(
     };
     run.report.before = Some(before_text.clone());
     if let Err(e) =
-        run.stage("read_before", true, format!("{task}/{module}/{tool}"), Some(before_text.clone()))
+        run.stage(Stage::ReadBefore, true, format!("{task}/{module}/{tool}"), Some(before_text.clone()))
     {
         return run.refuse(Cause::Audit, format!("the backup could not be recorded: {e}"));
     }
@@ -664,10 +812,16 @@ pub async fn write_back(
                 )
             }
             Err(RwsError::Unsupported { .. }) => {
+                // RobotWare 8 has no RMMP over RWS: a remote client writes
+                // in MANUAL only after the operator grants it write access
+                // on the FlexPendant (rws.md §19).
                 return run.refuse(
-                    Cause::ControllerState,
-                    format!("{opmode} on RWS 2.0: grant write access on the FlexPendant or switch to AUTO"),
-                )
+                    Cause::WriteAccess,
+                    format!(
+                        "{opmode} on RobotWare 8 (RWS 2.0): on the FlexPendant grant this client write access \
+                         (Settings › Write access / the request prompt), or switch to AUTO, then run it again"
+                    ),
+                );
             }
             Err(e) => return run.refuse(Cause::Controller, format!("requesting RMMP: {e}")),
         }
@@ -704,7 +858,8 @@ pub async fn write_back(
     // What is about to be sent, recorded before it is: a service that dies
     // between here and the read-back settles the write from this record
     // (the backup above and the new value here), never by guessing.
-    if let Err(e) = run.stage("writing", true, format!("{task}/{module}/{tool}"), Some(new_text.clone())) {
+    if let Err(e) = run.stage(Stage::Writing, true, format!("{task}/{module}/{tool}"), Some(new_text.clone()))
+    {
         return run.refuse(Cause::Audit, format!("the write could not be recorded before it was sent: {e}"));
     }
 
@@ -733,13 +888,13 @@ pub async fn write_back(
         Ok(()) => {
             run.report.written = true;
             if let Err(e) =
-                run.stage("written", true, format!("{task}/{module}/{tool}"), Some(new_text.clone()))
+                run.stage(Stage::Written, true, format!("{task}/{module}/{tool}"), Some(new_text.clone()))
             {
                 failure = Some(format!("the write could not be recorded: {e}"));
             }
         }
         Err(e) if certainly_not_applied(&e) => {
-            let _ = run.stage("written", false, e.to_string(), None);
+            let _ = run.stage(Stage::Written, false, e.to_string(), None);
             let released = run.release().await;
             return settle_not_written(
                 run,
@@ -754,7 +909,7 @@ pub async fn write_back(
         }
         Err(e) => {
             // The answer was lost: read, never resend.
-            let _ = run.stage("written", false, format!("answer lost: {e}"), None);
+            let _ = run.stage(Stage::Written, false, format!("answer lost: {e}"), None);
             let _ = run.release().await;
             match run.read(task, &module, tool).await {
                 Ok(v) if same_at_controller_precision(&v, &before) => {
@@ -810,12 +965,12 @@ pub async fn write_back(
             Ok(how) => {
                 run.report.persisted = Some(how.clone());
                 let ok = !matches!(persist, Persist::Skip(_));
-                if let Err(e) = run.stage("persisted", ok, how, None) {
+                if let Err(e) = run.stage(Stage::Persisted, ok, how, None) {
                     failure = Some(format!("persistence could not be recorded: {e}"));
                 }
             }
             Err(e) => {
-                let _ = run.stage("persisted", false, e.to_string(), None);
+                let _ = run.stage(Stage::Persisted, false, e.to_string(), None);
                 failure = Some(format!("persisting {module} failed: {e}"));
             }
         }
@@ -836,11 +991,39 @@ pub async fn write_back(
                 }
                 if failure.is_none() {
                     let _ = run.stage(
-                        "read_back",
+                        Stage::ReadBack,
                         true,
                         "equal at the controller's precision".into(),
                         Some(v.to_string()),
                     );
+                    // 6. The controller's own reading of the new TCP.
+                    match controller_tcp(client, &policy.mechunit, tool, &sent).await {
+                        Ok(c) => {
+                            let ok = c.position_mm <= TCP_CHECK_MM && c.angle_deg <= TCP_CHECK_DEG;
+                            let detail = format!(
+                                "robtarget with {tool}: {:.4} mm, {:.5}° from the flange pose composed with the new \
+                                 tframe (active tool {})",
+                                c.position_mm,
+                                c.angle_deg,
+                                c.active_tool.as_deref().unwrap_or("?")
+                            );
+                            let _ = run.stage(Stage::TcpCheck, ok, detail.clone(), None);
+                            if !ok {
+                                failure = Some(format!(
+                                    "the controller reads {tool} otherwise than toolcal (a frame or quaternion \
+                                     convention): {detail}, above {TCP_CHECK_MM} mm / {TCP_CHECK_DEG}°"
+                                ));
+                            }
+                            run.report.tcp_check = Some(c);
+                        }
+                        Err(e) => {
+                            let _ = run.stage(Stage::TcpCheck, false, e.clone(), None);
+                            failure =
+                                Some(format!("the controller's TCP with {tool} could not be checked: {e}"));
+                        }
+                    }
+                }
+                if failure.is_none() {
                     if let Err(e) = released {
                         tracing::warn!("{e}");
                     }
@@ -853,7 +1036,7 @@ pub async fn write_back(
             }
             Ok(v) => failure = Some(run.differs(&new_text, &v)),
             Err(e) => {
-                let _ = run.stage("read_back", false, e.clone(), None);
+                let _ = run.stage(Stage::ReadBack, false, e.clone(), None);
                 failure = Some(format!("the read-back failed: {e}"));
             }
         }
@@ -873,7 +1056,7 @@ async fn settle_not_written(
 ) -> WriteBackReport {
     match run.read(task, module, tool).await {
         Ok(v) if same_at_controller_precision(&v, before) => {
-            let _ = run.stage("read_back", true, "the old value, unchanged".into(), Some(v.to_string()));
+            let _ = run.stage(Stage::ReadBack, true, "the old value, unchanged".into(), Some(v.to_string()));
             if let Err(e) = released {
                 tracing::warn!("{e}");
             }
@@ -973,14 +1156,14 @@ async fn rollback(
                 Some(Err(_)) => false,
             };
             if persisted_ok {
-                let _ = run.stage("rolled_back", true, why.clone(), Some(v.to_string()));
+                let _ = run.stage(Stage::RolledBack, true, why.clone(), Some(v.to_string()));
                 run.report.rolled_back = true;
                 run.report.holds = "old".into();
                 run.report.outcome = WriteBackOutcome::RolledBack { message: why };
                 run.report
             } else {
                 let _ = run.stage(
-                    "rolled_back",
+                    Stage::RolledBack,
                     false,
                     "value restored, module copy not".into(),
                     Some(v.to_string()),
@@ -994,7 +1177,7 @@ async fn rollback(
         }
         (v, _) => {
             let _ = run.stage(
-                "rolled_back",
+                Stage::RolledBack,
                 false,
                 problem.clone().unwrap_or_default(),
                 v.as_ref().ok().map(ToString::to_string),
@@ -1104,4 +1287,24 @@ pub async fn settle_interrupted(
         "{tool} holds {text}, neither the backup {backup_text} nor the value written: changed by someone else; kept"
     );
     Settlement::Changed(text)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stage_names_round_trip_through_the_journal_and_json() {
+        for s in Stage::ALL {
+            for ok in [true, false] {
+                assert_eq!(Stage::parse_journal(&s.journal_name(ok)), Some((s, ok)));
+            }
+            assert_eq!(serde_json::to_string(&s).unwrap(), format!("\"{}\"", s.as_str()));
+        }
+        assert_eq!(Stage::parse_journal("calibrating"), None);
+        assert_eq!(Stage::parse_journal("answering"), None);
+        // Recovery reads the controller back from `writing` on.
+        assert!(!Stage::ReadBefore.write_may_have_happened());
+        assert!(Stage::ALL[1..].iter().all(|s| s.write_may_have_happened()));
+    }
 }

@@ -583,3 +583,43 @@ async fn a_verified_write_whose_log_cannot_be_finished_is_reported_verified() {
     assert!(stages.iter().any(|s| s == "read_back"), "{stages:?}");
     h.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_controllers_own_tcp_must_agree_or_the_write_is_rolled_back() {
+    let r = fixture_report().await;
+    let dir = temp_dir("tcp-check");
+    // A controller that reads the tooldata as toolcal does: verified, and
+    // the report carries the check.
+    let h = vc(|_| {}).await;
+    let e = push_lib(&h, &r, WriteBackPolicy::default(), &dir).await;
+    let wb = e.write_back.as_ref().unwrap();
+    assert_eq!(wb.outcome, WriteBackOutcome::Verified, "{}", wb.summary());
+    let c = wb.tcp_check.as_ref().unwrap();
+    assert!(c.position_mm < 0.01 && c.angle_deg < 0.001, "{c:?}");
+    assert_eq!(c.active_tool.as_deref(), Some("tool0"));
+    h.stop().await;
+    // One that conjugates the quaternion: the TCP it would move to is not
+    // toolcal's, so the write is undone.
+    let h = vc(|c| c.misread_tframe = true).await;
+    let e = push_lib(&h, &r, WriteBackPolicy::default(), &dir).await;
+    let wb = e.write_back.as_ref().unwrap();
+    match &wb.outcome {
+        WriteBackOutcome::RolledBack { message } => {
+            assert!(message.contains("otherwise than toolcal"), "{message}")
+        }
+        o => panic!("{o:?}"),
+    }
+    // The TCP position is the same (tframe.trans); its orientation is not.
+    assert!(wb.tcp_check.as_ref().unwrap().angle_deg > 0.01, "{:?}", wb.tcp_check);
+    let st = state(&h, TOOL);
+    assert_eq!(st.value, NOMINAL, "the old tool is back");
+    assert_eq!((st.writes, st.mastership_by_a_session, st.sessions), (2, false, 0));
+    let log = read_log(&std::fs::read(e.audit_file.as_ref().unwrap()).unwrap(), true);
+    let steps: Vec<String> =
+        log.json_on("/events").iter().map(|e| e["state"].as_str().unwrap_or("").to_string()).collect();
+    assert!(
+        steps.iter().any(|s| s == "tcp_check_failed") && steps.iter().any(|s| s == "rolled_back"),
+        "{steps:?}"
+    );
+    h.stop().await;
+}

@@ -53,7 +53,7 @@ async fn a_session_cancelled_at_any_write_stage_leaves_the_controller_settled() 
         let slot: Arc<OnceLock<tokio::task::AbortHandle>> = Arc::default();
         let s2 = slot.clone();
         req.stage_hook = Some(StageHook(Arc::new(move |r| {
-            if r.stage == stage {
+            if r.stage.as_str() == stage {
                 s2.get().unwrap().abort();
             }
             Ok(())

@@ -158,7 +158,7 @@ async fn run_one(
     if let Some(Abort::AtStage(stage)) = sc.abort {
         let slot = slot.clone();
         req.stage_hook = Some(StageHook(Arc::new(move |r| {
-            if r.stage == stage {
+            if r.stage.as_str() == stage {
                 if let Some(a) = slot.get() {
                     a.abort();
                 }

@@ -256,6 +256,10 @@ pub struct Controller {
     /// Requests that reached the controller (past authentication): lets a
     /// test prove that a refusal sent nothing.
     requests: u64,
+    /// Compute robtargets with each tool's `tframe` quaternion conjugated:
+    /// a controller that reads tooldata with another convention than
+    /// toolcal (what the write-back's TCP check must catch).
+    pub misread_tframe: bool,
 }
 
 /// Controller return codes used here (rws.md §10.3).
@@ -325,6 +329,7 @@ impl Controller {
             writes: BTreeMap::new(),
             alter_next_write: false,
             requests: 0,
+            misread_tframe: false,
         };
         c.load_module(SYSTEM_MODULE)?;
         for m in modules {

@@ -126,7 +126,16 @@ impl Controller {
             );
         }
         let (Some(base_from_tcp), Some(world_from_wobj)) = (
-            t.tframe.to_iso().map(|tf| self.base_from_flange() * tf),
+            t.tframe.to_iso().map(|tf| {
+                // A controller that read the quaternion conjugated (the
+                // convention error toolcal's TCP check exists for).
+                let tf = if self.misread_tframe {
+                    Iso3::from_parts(tf.translation, tf.rotation.inverse())
+                } else {
+                    tf
+                };
+                self.base_from_flange() * tf
+            }),
             w.uframe.to_iso().zip(w.oframe.to_iso()).map(|(u, o)| u * o),
         ) else {
             return self.error(
