@@ -8,8 +8,29 @@ use tracing_subscriber::Layer as _;
 
 use std::process::ExitCode;
 
+/// A reader that closes the pipe (`toolcal audit summary F | head`) ends
+/// the command quietly, as other Unix tools do, instead of a panic from
+/// `println!`: the hook recognises std's "failed printing to stdout" with
+/// a broken pipe and exits 0; any other panic is reported as before.
+fn quiet_on_broken_pipe() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let text = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if text.contains("failed printing to stdout") && text.contains("Broken pipe") {
+            std::process::exit(0);
+        }
+        default(info);
+    }));
+}
+
 fn main() -> ExitCode {
     use std::io::IsTerminal as _;
+    quiet_on_broken_pipe();
     use tracing_subscriber::layer::SubscriberExt as _;
     use tracing_subscriber::util::SubscriberInitExt as _;
     // Colour only on a terminal: a log file or a pipe gets plain text.

@@ -65,6 +65,9 @@ pub struct CellConfig {
     pub jump_angle_deg: f64,
     /// The API's address.
     pub listen: String,
+    /// Names the API also answers to (`Host`), besides its listen address
+    /// (`[http] hosts`): the cell PC's name when the page is opened by name.
+    pub http_hosts: Vec<String>,
     /// A file that holds the API token (required off loopback).
     pub token_file: Option<PathBuf>,
     /// Polling interval when the subscription is refused or lost, ms.
@@ -101,6 +104,7 @@ impl Default for CellConfig {
             jump_position_mm: 1.0,
             jump_angle_deg: 0.5,
             listen: "127.0.0.1:0".into(),
+            http_hosts: Vec::new(),
             token_file: None,
             poll_ms: 200,
             tool_locked_signal: None,
@@ -211,6 +215,7 @@ struct RawHistory {
 struct RawHttp {
     listen: Option<String>,
     token_file: Option<PathBuf>,
+    hosts: Option<Vec<String>>,
 }
 
 impl CellConfig {
@@ -367,6 +372,7 @@ impl CellConfig {
             jump_position_mm: positive("history.jump_position_mm", h.jump_position_mm, d.jump_position_mm)?,
             jump_angle_deg: positive("history.jump_angle_deg", h.jump_angle_deg, d.jump_angle_deg)?,
             listen: w.listen.unwrap_or(d.listen),
+            http_hosts: w.hosts.unwrap_or_default(),
             token_file: rel(w.token_file),
             tool_locked_signal: match t.locked_signal {
                 Some(s) if s.split('/').count() != 3 || s.split('/').any(str::is_empty) => {

@@ -1,9 +1,18 @@
 //! The HTTP API and the operator's page (axum shell).
 //!
+//! Every request first passes the browser boundary ([`super::origin`]): a
+//! `Host` this service answers to (else 421), and no state change from a
+//! page of another origin (else 403). The page's forms carry a CSRF token
+//! that a form post must return; an upload must be `application/json`
+//! (else 415: a `text/plain` body is what a cross-site `no-cors` fetch can
+//! send).
+//!
 //! Bound to loopback by default; off loopback every request needs the
-//! token (`Authorization: Bearer …`, or `?token=…` for the page's links and
-//! forms), compared in constant time. Refusals are JSON
-//! `{"error": "…"}` with the status that says why.
+//! token, compared in constant time: API clients send
+//! `Authorization: Bearer …`, a browser signs in once at `/login`, which
+//! sets it as an `HttpOnly`, `SameSite=Strict` cookie. The token is never
+//! in a URL. Refusals are JSON `{"error": "…"}` with the status that says
+//! why.
 
 use super::page::{history, render, PageView};
 use super::{Decision, Shared};
@@ -33,7 +42,9 @@ pub fn router(sh: Arc<Shared>) -> Router {
         .route("/api/measurements", post(upload))
         .route("/api/history", get(history_json))
         .route("/sessions/{id}/report", get(report_page))
+        .route("/login", get(login_page).post(login))
         .layer(middleware::from_fn_with_state(sh.clone(), auth))
+        .layer(middleware::from_fn_with_state(sh.clone(), boundary))
         .layer(DefaultBodyLimit::max(32 << 20))
         .with_state(sh)
 }
@@ -42,29 +53,95 @@ fn error(status: StatusCode, message: impl Into<String>) -> Response {
     (status, Json(json!({"error": message.into()}))).into_response()
 }
 
+fn header_str(h: &HeaderMap, name: header::HeaderName) -> Option<&str> {
+    h.get(name).and_then(|v| v.to_str().ok())
+}
+
+/// The browser boundary: the Host, and the origin of a state change.
+async fn boundary(State(sh): Sh, req: Request, next: Next) -> Response {
+    let h = req.headers();
+    let verdict = sh.hosts().check(
+        req.method().as_str(),
+        header_str(h, header::HOST),
+        header_str(h, header::ORIGIN),
+        header_str(h, header::REFERER),
+    );
+    match verdict {
+        Ok(()) => next.run(req).await,
+        Err(r) => {
+            tracing::warn!(method = %req.method(), path = %req.uri().path(), "refused at the boundary: {r}");
+            error(StatusCode::from_u16(r.status()).unwrap_or(StatusCode::FORBIDDEN), r.to_string())
+        }
+    }
+}
+
+const TOKEN_COOKIE: &str = "toolcal_token";
+
+fn cookie_token(h: &HeaderMap) -> Option<String> {
+    h.get_all(header::COOKIE).iter().filter_map(|v| v.to_str().ok()).flat_map(|v| v.split(';')).find_map(
+        |c| {
+            let (k, v) = c.trim().split_once('=')?;
+            (k == TOKEN_COOKIE).then(|| v.to_string())
+        },
+    )
+}
+
 async fn auth(State(sh): Sh, req: Request, next: Next) -> Response {
     let Some(expected) = sh.token() else { return next.run(req).await };
-    let bearer = req
-        .headers()
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
+    if req.uri().path() == "/login" {
+        return next.run(req).await;
+    }
+    let bearer = header_str(req.headers(), header::AUTHORIZATION)
         .and_then(|v| v.strip_prefix("Bearer "))
         .map(str::to_string);
-    let query = req.uri().query().and_then(|q| {
-        form_urlencoded::parse(q.as_bytes()).find(|(k, _)| k == "token").map(|(_, v)| v.into_owned())
-    });
-    match bearer.or(query) {
+    let browser = req.method() == axum::http::Method::GET && !req.uri().path().starts_with("/api/");
+    match bearer.or_else(|| cookie_token(req.headers())) {
         Some(t) if super::rules::same_token(t.as_bytes(), expected.as_bytes()) => next.run(req).await,
+        _ if browser => Redirect::to("/login").into_response(),
         Some(_) => error(StatusCode::UNAUTHORIZED, "wrong token"),
         None => error(StatusCode::UNAUTHORIZED, "this API needs a token: Authorization: Bearer <token>"),
     }
 }
 
-fn token_query(sh: &Shared) -> String {
-    match sh.token() {
-        Some(t) => format!("?token={}", form_urlencoded::byte_serialize(t.as_bytes()).collect::<String>()),
-        None => String::new(),
+async fn login_page(State(sh): Sh) -> Response {
+    Html(super::page::login(sh.csrf(), None)).into_response()
+}
+
+#[derive(Debug, Deserialize)]
+struct LoginForm {
+    token: String,
+    csrf: String,
+}
+
+async fn login(State(sh): Sh, body: axum::body::Bytes) -> Response {
+    let Ok(f) = serde_urlencoded_form::<LoginForm>(&body) else {
+        return error(StatusCode::BAD_REQUEST, "expected a form with token and csrf");
+    };
+    if !super::rules::same_token(f.csrf.as_bytes(), sh.csrf().as_bytes()) {
+        return error(StatusCode::FORBIDDEN, "the form's CSRF token is not this page's");
     }
+    match sh.token() {
+        Some(t) if super::rules::same_token(f.token.as_bytes(), t.as_bytes()) => {
+            let cookie = format!("{TOKEN_COOKIE}={t}; HttpOnly; SameSite=Strict; Path=/");
+            let mut r = Redirect::to("/").into_response();
+            if let Ok(v) = header::HeaderValue::from_str(&cookie) {
+                r.headers_mut().insert(header::SET_COOKIE, v);
+            }
+            r
+        }
+        Some(_) => (StatusCode::UNAUTHORIZED, Html(super::page::login(sh.csrf(), Some("wrong token"))))
+            .into_response(),
+        None => Redirect::to("/").into_response(),
+    }
+}
+
+/// A form body, `application/x-www-form-urlencoded`.
+fn serde_urlencoded_form<T: serde::de::DeserializeOwned>(body: &[u8]) -> Result<T, String> {
+    let pairs: Vec<(String, String)> = form_urlencoded::parse(body).into_owned().collect();
+    let v = serde_json::Value::Object(
+        pairs.into_iter().map(|(k, v)| (k, serde_json::Value::String(v))).collect(),
+    );
+    serde_json::from_value(v).map_err(|e| e.to_string())
 }
 
 async fn page(State(sh): Sh) -> Response {
@@ -76,13 +153,8 @@ async fn page(State(sh): Sh) -> Response {
     let all = sh.sessions(Some(sh.tool()), 10_000).unwrap_or_default();
     let cfg = sh.config();
     let hist = history(&all, cfg.jump_position_mm, cfg.jump_angle_deg);
-    Html(render(&PageView {
-        status: &status,
-        sessions: &rows,
-        history: &hist,
-        token_query: token_query(&sh),
-    }))
-    .into_response()
+    Html(render(&PageView { status: &status, sessions: &rows, history: &hist, csrf: sh.csrf() }))
+        .into_response()
 }
 
 async fn health() -> Response {
@@ -156,18 +228,28 @@ async fn report_page(State(sh): Sh, Path(id): Path<String>) -> Response {
     }
 }
 
-async fn decide(sh: Arc<Shared>, id: String, headers: HeaderMap, d: Decision) -> Response {
+async fn decide(sh: Arc<Shared>, id: String, headers: HeaderMap, body: &[u8], d: Decision) -> Response {
     let id = match parse_id(&id) {
         Ok(i) => i,
         Err(r) => return r,
     };
-    // A form from the page gets the page back; an API client gets JSON.
-    let from_form = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|c| c.starts_with("application/x-www-form-urlencoded"));
+    // A form from the page gets the page back; an API client gets JSON. A
+    // form must carry the page's CSRF token; any other body is refused.
+    let content_type = header_str(&headers, header::CONTENT_TYPE);
+    let from_form = super::origin::is_content_type(content_type, "application/x-www-form-urlencoded");
+    if from_form {
+        let csrf = form_urlencoded::parse(body).find(|(k, _)| k == "csrf").map(|(_, v)| v.into_owned());
+        if !csrf.is_some_and(|c| super::rules::same_token(c.as_bytes(), sh.csrf().as_bytes())) {
+            return error(StatusCode::FORBIDDEN, "the form's CSRF token is missing or not this page's");
+        }
+    } else if !body.is_empty() && !super::origin::is_content_type(content_type, "application/json") {
+        return error(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "approve and reject take no body, a JSON body or the page's form",
+        );
+    }
     match sh.decide(id, d) {
-        Ok(()) if from_form => Redirect::to(&format!("/{}", token_query(&sh))).into_response(),
+        Ok(()) if from_form => Redirect::to("/").into_response(),
         Ok(()) => (
             StatusCode::ACCEPTED,
             Json(json!({"id": id, "decision": if d == Decision::Approve { "approve" } else { "reject" }})),
@@ -178,12 +260,22 @@ async fn decide(sh: Arc<Shared>, id: String, headers: HeaderMap, d: Decision) ->
     }
 }
 
-async fn approve(State(sh): Sh, Path(id): Path<String>, headers: HeaderMap) -> Response {
-    decide(sh, id, headers, Decision::Approve).await
+async fn approve(
+    State(sh): Sh,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
+    decide(sh, id, headers, &body, Decision::Approve).await
 }
 
-async fn reject(State(sh): Sh, Path(id): Path<String>, headers: HeaderMap) -> Response {
-    decide(sh, id, headers, Decision::Reject).await
+async fn reject(
+    State(sh): Sh,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
+    decide(sh, id, headers, &body, Decision::Reject).await
 }
 
 #[derive(Debug, Deserialize)]
@@ -195,7 +287,12 @@ struct Upload {
     files: BTreeMap<String, String>,
 }
 
-async fn upload(State(sh): Sh, body: axum::body::Bytes) -> Response {
+async fn upload(State(sh): Sh, headers: HeaderMap, body: axum::body::Bytes) -> Response {
+    // The declared type only: a cross-site `no-cors` fetch can send
+    // `text/plain` without a preflight, never `application/json`.
+    if !super::origin::is_content_type(header_str(&headers, header::CONTENT_TYPE), "application/json") {
+        return error(StatusCode::UNSUPPORTED_MEDIA_TYPE, "an upload is application/json");
+    }
     let u: Upload = match serde_json::from_slice(&body) {
         Ok(u) => u,
         Err(e) => {

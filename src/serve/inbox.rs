@@ -12,6 +12,23 @@ use super::rules::Candidate;
 use sha2::{Digest as _, Sha256};
 use std::path::{Path, PathBuf};
 
+/// The marker a set gets in its own directory when a service takes it or
+/// passes it over: a service with a fresh state directory, or a second one,
+/// never takes a consumed set again (the journal alone lives in one state
+/// directory; the inbox is shared).
+pub const CONSUMED: &str = ".toolcal-consumed";
+
+/// Mark a set as consumed (taken or passed over) in the inbox itself.
+///
+/// # Errors
+/// The marker cannot be written (a read-only inbox): the journal still
+/// knows the set, and the caller says so.
+pub fn mark_consumed(inbox: &Path, name: &str, note: &str) -> Result<(), InboxError> {
+    check_name("set", name).map_err(|m| err(inbox, m))?;
+    let path = inbox.join(name).join(CONSUMED);
+    std::fs::write(&path, format!("{note}\n")).map_err(|e| err(&path, e))
+}
+
 /// Most files in one set.
 pub const MAX_FILES: usize = 64;
 /// Largest file of a set, bytes.
@@ -114,7 +131,7 @@ pub fn scan(inbox: &Path, ready_file: &str, known: &[(String, String)]) -> Resul
             continue;
         }
         let dir = entry.path();
-        if !dir.is_dir() {
+        if !dir.is_dir() || dir.join(CONSUMED).exists() {
             continue;
         }
         let Ok(ready) = std::fs::metadata(dir.join(ready_file)) else {

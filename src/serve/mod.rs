@@ -22,6 +22,7 @@ pub mod config;
 pub mod handshake;
 pub mod http;
 pub mod inbox;
+pub mod origin;
 pub mod page;
 pub mod recover;
 pub mod rules;
@@ -97,6 +98,11 @@ pub struct Shared {
     wake: Notify,
     ctx: Context,
     shutdown: watch::Sender<bool>,
+    /// The hosts the API answers to ([`origin::Hosts`]).
+    hosts: origin::Hosts,
+    /// The page's CSRF token: random per process, put in the page's forms,
+    /// required of every form post (a page of another origin cannot read it).
+    csrf: String,
 }
 
 /// A running service: its API's address and a way to stop it.
@@ -157,6 +163,18 @@ impl Shared {
     #[must_use]
     pub fn config(&self) -> &CellConfig {
         &self.opts.config
+    }
+
+    /// The hosts the API answers to.
+    #[must_use]
+    pub fn hosts(&self) -> &origin::Hosts {
+        &self.hosts
+    }
+
+    /// The page's CSRF token.
+    #[must_use]
+    pub fn csrf(&self) -> &str {
+        &self.csrf
     }
 
     /// The API token, when one is required.
@@ -269,6 +287,7 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
     let local = listener
         .local_addr()
         .map_err(|e| ServeError::Listen { addr: addr.to_string(), message: e.to_string() })?;
+    let hosts = origin::Hosts::new(local, &cfg.http_hosts);
     let place = Place { task: cfg.task.clone(), module: cfg.handshake_module.clone() };
     let (latest, _) = watch::channel(last);
     let (shutdown, _) = watch::channel(false);
@@ -295,6 +314,11 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
         wake: Notify::new(),
         ctx,
         shutdown,
+        hosts,
+        csrf: {
+            let b: [u8; 24] = rand::random();
+            b.iter().map(|x| format!("{x:02x}")).collect()
+        },
     });
     let base_url = format!("http://{local}");
     let mut tasks = Vec::new();

@@ -130,8 +130,8 @@ pub struct PageView<'a> {
     pub sessions: &'a [SessionRow],
     /// The tool's history.
     pub history: &'a [HistoryPoint],
-    /// `?token=…` to append to links and forms (when the API needs one).
-    pub token_query: String,
+    /// The CSRF token the page's forms carry.
+    pub csrf: &'a str,
 }
 
 fn link_text(s: &Status) -> String {
@@ -143,11 +143,26 @@ fn link_text(s: &Status) -> String {
     }
 }
 
+/// The sign-in page of a service with a token: the token is typed once and
+/// kept as an `HttpOnly`, `SameSite=Strict` cookie, never in a URL.
+#[must_use]
+pub fn login(csrf: &str, problem: Option<&str>) -> String {
+    format!(
+        "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>toolcal · sign in</title></head>\
+         <body style=\"font-family:sans-serif;margin:2em\"><h1>toolcal</h1>{}<form method=\"post\" action=\"/login\">\
+         <input type=\"hidden\" name=\"csrf\" value=\"{}\"><label>API token \
+         <input type=\"password\" name=\"token\" autocomplete=\"current-password\"></label> \
+         <button type=\"submit\">Sign in</button></form></body></html>",
+        problem.map(|p| format!("<p style=\"color:#b00\">{}</p>", esc(p))).unwrap_or_default(),
+        esc(csrf)
+    )
+}
+
 /// The operator's page.
 #[must_use]
 pub fn render(v: &PageView<'_>) -> String {
     let s = v.status;
-    let q = &v.token_query;
+    let csrf = esc(v.csrf);
     let mut h = String::new();
     h.push_str(&format!(
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>toolcal · {}</title>\
@@ -205,13 +220,13 @@ pub fn render(v: &PageView<'_>) -> String {
             ));
         }
         h.push_str(&format!(
-            "<form method=\"post\" action=\"/api/sessions/{id}/approve{q}\" style=\"display:inline\"><button id=\"approve-{id}\" type=\"submit\">Approve and write</button></form>\
-             <form method=\"post\" action=\"/api/sessions/{id}/reject{q}\" style=\"display:inline\"><button id=\"reject-{id}\" type=\"submit\">Reject</button></form>",
+            "<form method=\"post\" action=\"/api/sessions/{id}/approve\" style=\"display:inline\"><input type=\"hidden\" name=\"csrf\" value=\"{csrf}\"><button id=\"approve-{id}\" type=\"submit\">Approve and write</button></form>\
+             <form method=\"post\" action=\"/api/sessions/{id}/reject\" style=\"display:inline\"><input type=\"hidden\" name=\"csrf\" value=\"{csrf}\"><button id=\"reject-{id}\" type=\"submit\">Reject</button></form>",
             id = r.id
         ));
         h.push_str(&format!(
-            "<p><a href=\"/sessions/{}/report{q}\">the session report (plots, fits, the six errors)</a></p>\
-             <iframe title=\"report\" src=\"/sessions/{}/report{q}\" style=\"width:100%;height:520px;border:1px solid #ccc\"></iframe></div>",
+            "<p><a href=\"/sessions/{}/report\">the session report (plots, fits, the six errors)</a></p>\
+             <iframe title=\"report\" src=\"/sessions/{}/report\" style=\"width:100%;height:520px;border:1px solid #ccc\"></iframe></div>",
             r.id, r.id
         ));
     }
@@ -236,7 +251,7 @@ pub fn render(v: &PageView<'_>) -> String {
             _ => String::new(),
         };
         let report = if r.report_file.is_some() {
-            format!("<a href=\"/sessions/{}/report{q}\">report</a>", r.id)
+            format!("<a href=\"/sessions/{}/report\">report</a>", r.id)
         } else {
             String::new()
         };
@@ -330,8 +345,7 @@ mod tests {
         let mut held = verified(9, 0.0, (7.0, 0.1));
         held.state = SessionState::Held;
         held.message = Some("<b>out</b>".into());
-        let p =
-            render(&PageView { status: &st, sessions: &[held], history: &[], token_query: String::new() });
+        let p = render(&PageView { status: &st, sessions: &[held], history: &[], csrf: "t0k" });
         assert!(!p.contains("<script>") && !p.contains("<b>out</b>"));
         assert!(p.contains("id=\"approve-9\"") && p.contains("the robot is waiting"));
     }

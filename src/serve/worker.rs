@@ -10,7 +10,9 @@ use super::{handshake, inbox};
 use super::{now, Decision, OutOfBounds, Shared};
 use crate::service::gate::Cause;
 use crate::service::session::{self, MeasurementSource, PushRequest, SessionRequest};
-use crate::service::writeback::{StageHook, StageRecord, WriteBackOutcome, WriteBackPolicy, WriteTarget};
+use crate::service::writeback::{
+    Stage, StageHook, StageRecord, WriteBackOutcome, WriteBackPolicy, WriteTarget,
+};
 use crate::service::{Report, SessionError};
 use std::sync::Arc;
 use std::time::Duration;
@@ -54,6 +56,24 @@ pub(super) async fn worker(sh: Arc<Shared>) {
         }
         sh.set_status(|s| s.last_answered = last);
         if let Some(n) = rules::owed(sh.latest(), last) {
+            // The controller is the truth: a request it shows answered
+            // (tcReply ≥ n) was answered — by an earlier run on another
+            // state directory, or before this journal was lost — and is
+            // never answered (nor its tool written) again.
+            if let Some((_, reply)) = controller_handshake(&sh).await {
+                if reply >= n {
+                    tracing::warn!(
+                        request = n,
+                        "the controller shows request {n} answered already (tcReply = {reply}); not serving it again"
+                    );
+                    let raised = sh.store().set_answered(reply);
+                    if let Err(e) = raised {
+                        tracing::error!("journaling the last answered request: {e}");
+                        tokio::time::sleep(Duration::from_secs(1)).await;
+                    }
+                    continue;
+                }
+            }
             handle_request(&sh, n).await;
             continue;
         }
@@ -107,12 +127,14 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
                     };
                     tracing::warn!(set = %name, "measurement set passed over: {note}");
                     let _ = sh.store().mark_set(name, &digest_of(name), None, &note, &now());
+                    consumed(sh, name, &format!("passed over by request {n}: {note}"));
                 }
                 if let Some(name) = pick.chosen {
                     // Taken before the session starts: a crash never lets two sessions use it.
                     if let Err(e) = sh.store().mark_set(&name, &digest_of(&name), Some(id), "taken", &now()) {
                         tracing::error!("journaling the set: {e}");
                     }
+                    consumed(sh, &name, &format!("taken by request {n}, session {id}, at {}", now()));
                     // The bytes the digest was computed from; an unreadable
                     // set is taken too, and refused with its reason.
                     let files = found.into_iter().find(|f| f.candidate.name == name).map_or_else(
@@ -136,18 +158,43 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
     }
 }
 
+/// Mark a set consumed in the inbox too (the journal is this state
+/// directory's; the marker is every service's).
+fn consumed(sh: &Shared, name: &str, note: &str) {
+    if let Err(e) = inbox::mark_consumed(&sh.inbox, name, note) {
+        tracing::warn!(set = %name, "the set could not be marked consumed in the inbox ({e}); this journal still knows it");
+    }
+}
+
+/// The controller's `(tcRequest, tcReply)`, read now (the truth of the
+/// handshake: the journal may be new, or another service's).
+async fn controller_handshake(sh: &Shared) -> Option<(i64, i64)> {
+    let client = sh.opts.controller.client().ok()?;
+    let r = handshake::read(&client, &sh.place).await;
+    let _ = crate::service::writeback::logout(&client).await;
+    match r {
+        Ok(v) => Some(v),
+        Err(e) => {
+            tracing::warn!("reading the handshake: {e}");
+            None
+        }
+    }
+}
+
 fn hook(sh: &Arc<Shared>, id: i64) -> StageHook {
     let sh = sh.clone();
     StageHook(Arc::new(move |r: &StageRecord| {
         let t = now();
         let mut s = sh.store();
-        let result = match (r.stage.as_str(), r.ok) {
-            ("read_before", true) => s.values(id, r.value.as_deref(), None, "read_before", &t),
-            ("writing", true) => s.values(id, None, r.value.as_deref(), "writing", &t),
-            (stage, ok) => s.stage(id, &if ok { stage.to_string() } else { format!("{stage}_failed") }, &t),
+        let result = match (r.stage, r.ok) {
+            (Stage::ReadBefore, true) => {
+                s.values(id, r.value.as_deref(), None, Stage::ReadBefore.as_str(), &t)
+            }
+            (Stage::Writing, true) => s.values(id, None, r.value.as_deref(), Stage::Writing.as_str(), &t),
+            (stage, ok) => s.stage(id, &stage.journal_name(ok), &t),
         };
         drop(s);
-        sh.set_status(|st| st.stage = Some(r.stage.clone()));
+        sh.set_status(|st| st.stage = Some(r.stage.as_str().to_string()));
         result.map_err(|e| e.to_string())
     }))
 }
@@ -352,6 +399,20 @@ pub(super) async fn end_with(
     if sh.latest() > n {
         let why = format!("{why} (not answered: superseded by request {})", sh.latest());
         return close_unanswered(sh, id, outcome, why, result);
+    }
+    // Before every answer, the controller's handshake: never answer a
+    // request it shows answered, nor into a numbering that was reset.
+    if let Some((req, reply)) = controller_handshake(sh).await {
+        if reply >= n {
+            let why = format!(
+                "{why} (not answered: the controller shows request {n} answered already, tcReply = {reply})"
+            );
+            return close_unanswered(sh, id, outcome, why, result);
+        }
+        if req < n {
+            let why = format!("{why} (not answered: the handshake was reset, tcRequest = {req}; an answer to {n} would fall into the new numbering)");
+            return close_unanswered(sh, id, outcome, why, result);
+        }
     }
     stage(sh, id, "answering");
     let _ = sh.store().pending_answer(id, &a, &now());

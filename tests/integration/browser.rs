@@ -29,6 +29,56 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
+/// Serve the attack page from 127.0.0.5 (another origin than the service's
+/// 127.0.0.1) and return its URL. Its script sends, without reading any
+/// answer: a `text/plain` upload and an approval as `no-cors` fetches
+/// (simple requests, no preflight), a JSON approval in `cors` mode, a
+/// `text/plain` reject, and a form POST of the approval into an iframe; then
+/// it sets its title.
+async fn attack_page(target: &str, held: i64) -> String {
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    let html = format!(
+        r#"<!doctype html><html><head><title>attack</title></head><body>
+<iframe name="sink" id="sink"></iframe>
+<form id="f" method="post" action="{target}/api/sessions/{held}/approve" target="sink"><input name="csrf" value="guess"></form>
+<script>
+const t = "{target}";
+const set = JSON.stringify({{name: "evil-set", files: {{"measurement.toml": "sigma_mm = 0.1"}}}});
+async function go() {{
+  const tries = [
+    fetch(t + "/api/measurements", {{method: "POST", mode: "no-cors", headers: {{"Content-Type": "text/plain"}}, body: set}}),
+    fetch(t + "/api/sessions/{held}/approve", {{method: "POST", mode: "no-cors"}}),
+    fetch(t + "/api/sessions/{held}/approve", {{method: "POST", headers: {{"Content-Type": "application/json"}}, body: "{{}}"}}),
+    fetch(t + "/api/sessions/{held}/reject", {{method: "POST", mode: "no-cors", headers: {{"Content-Type": "text/plain"}}, body: "x"}}),
+  ];
+  for (const p of tries) {{ try {{ await p; }} catch (e) {{}} }}
+  await new Promise(r => {{ document.getElementById("sink").onload = r; document.getElementById("f").submit(); setTimeout(r, 5000); }});
+  document.title = "attack done";
+}}
+go();
+</script></body></html>"#
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.5:0").await.unwrap();
+    let url = format!("http://{}/", listener.local_addr().unwrap());
+    tokio::spawn(async move {
+        loop {
+            let Ok((mut sock, _)) = listener.accept().await else { return };
+            let html = html.clone();
+            tokio::spawn(async move {
+                let mut buf = [0u8; 4096];
+                let _ = sock.read(&mut buf).await;
+                let head = format!(
+                    "HTTP/1.1 200 OK\r\ncontent-type: text/html\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+                    html.len()
+                );
+                let _ = sock.write_all(head.as_bytes()).await;
+                let _ = sock.write_all(html.as_bytes()).await;
+            });
+        }
+    });
+    url
+}
+
 fn shot(name: &str, png: &[u8]) {
     if let Ok(dir) = std::env::var("TOOLCAL_SCREENSHOT_DIR") {
         std::fs::create_dir_all(&dir).unwrap();
@@ -110,6 +160,38 @@ async fn an_operator_approves_a_held_session_in_chromium_and_the_robot_gets_the_
         }
     }
     let b = browser.expect("chromedriver did not start");
+
+    // A page of another origin (127.0.0.5 is another loopback host, so
+    // another origin to the browser) tries every state-changing route.
+    let writes_before = h.with_controller(|c| c.writes_of(TOOL));
+    let attack = attack_page(&s.url, held).await;
+    b.goto(&attack).await.unwrap();
+    let t = std::time::Instant::now();
+    while b.title().await.unwrap() != "attack done" {
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "the attack page did not finish: {}",
+            b.title().await.unwrap()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let v = crate::serve::get_json(&sessions_url).await;
+    let row = v.as_array().unwrap().iter().find(|x| x["id"] == held).cloned().unwrap();
+    assert_eq!(row["state"], "held", "the attack approved nothing: {row}");
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), writes_before, "the attack wrote nothing");
+    assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, TOOL)).unwrap(), &before));
+    let planted: Vec<String> = std::fs::read_dir(&inbox)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("evil"))
+        .collect();
+    assert!(planted.is_empty(), "no set planted: {planted:?}");
+    // The requests did arrive and were refused at the boundary (not merely
+    // failed in the browser): the fetches, the form and the JSON post.
+    let refused = s.stderr().matches("refused at the boundary").count();
+    assert!(refused >= 4, "{refused} refusals; service log:\n{}", s.stderr());
+
     b.goto(&format!("{}/", s.url)).await.unwrap();
     let button = b.find(Locator::Id(&format!("approve-{held}"))).await.unwrap();
     let text = b.find(Locator::Css(&format!("#held-{held}"))).await.unwrap().text().await.unwrap();

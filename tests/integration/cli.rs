@@ -794,3 +794,34 @@ fn a_controller_session_summary_names_the_controller() {
     drop(vc);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_closed_pipe_ends_the_command_quietly() {
+    use std::io::Read as _;
+    // `toolcal rapid check` of a module with many tools, read one byte.
+    let dir = temp_dir("pipe");
+    let mut m = String::from("MODULE Many\n");
+    for i in 0..20_000 {
+        m.push_str(&format!(
+            "  PERS tooldata t{i}:=[TRUE,[[0,0,{i}],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]];\n"
+        ));
+    }
+    m.push_str("ENDMODULE\n");
+    let f = dir.join("Many.mod");
+    std::fs::write(&f, m).unwrap();
+    let mut child = toolcal()
+        .args(["rapid", "check", f.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = child.stdout.take().unwrap();
+    let mut one = [0u8; 1];
+    out.read_exact(&mut one).unwrap();
+    drop(out);
+    let mut err = String::new();
+    child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+    let status = child.wait().unwrap();
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(status.code(), Some(0), "{err}");
+}

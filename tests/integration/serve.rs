@@ -577,13 +577,74 @@ async fn the_service_refuses_what_would_make_it_unsafe() {
         http.get(format!("{base}/api/status")).bearer_auth("wrong").send().await.unwrap().status(),
         401
     );
-    assert_eq!(http.get(format!("{base}/")).send().await.unwrap().status(), 401);
+    // A browser without the cookie is sent to the sign-in page; the token
+    // in a URL is no way in (it would sit in logs and histories).
+    let no_redirect = reqwest::Client::builder().redirect(reqwest::redirect::Policy::none()).build().unwrap();
+    let r = no_redirect.get(format!("{base}/")).send().await.unwrap();
+    assert_eq!((r.status().as_u16(), r.headers()["location"].to_str().unwrap()), (303, "/login"));
+    let r = no_redirect.get(format!("{base}/?token={token}")).send().await.unwrap();
+    assert_eq!(r.status(), 303, "the token in the URL does not sign in");
     assert_eq!(http.get(format!("{base}/api/status")).bearer_auth(token).send().await.unwrap().status(), 200);
-    assert_eq!(http.get(format!("{base}/?token={token}")).send().await.unwrap().status(), 200);
+    // Signing in: the form's CSRF token, then an HttpOnly SameSite=Strict cookie.
+    let login = no_redirect.get(format!("{base}/login")).send().await.unwrap().text().await.unwrap();
+    let csrf = login.split("name=\"csrf\" value=\"").nth(1).unwrap().split('"').next().unwrap().to_string();
+    let r = no_redirect
+        .post(format!("{base}/login"))
+        .form(&[("token", "wrong-token-000000"), ("csrf", csrf.as_str())])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 401);
+    let r = no_redirect
+        .post(format!("{base}/login"))
+        .form(&[("token", token), ("csrf", csrf.as_str())])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 303);
+    let cookie = r.headers()["set-cookie"].to_str().unwrap().to_string();
+    assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"), "{cookie}");
+    let jar = cookie.split(';').next().unwrap().to_string();
+    let page = no_redirect.get(format!("{base}/")).header("cookie", &jar).send().await.unwrap();
+    assert_eq!(page.status(), 200);
+    assert!(!page.text().await.unwrap().contains(token), "the page never carries the token");
     assert!(!s.stderr().contains(token));
+    // The browser boundary, without a browser: a foreign Host (DNS
+    // rebinding) on any route, even with the token; a foreign Origin on a
+    // state change; an upload that is not JSON.
+    let r = http
+        .get(format!("{base}/api/health"))
+        .bearer_auth(token)
+        .header("host", "rebind.evil.example")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 421);
+    let r = http
+        .post(format!("{base}/api/sessions/1/approve"))
+        .bearer_auth(token)
+        .header("origin", "http://127.0.0.5:8080")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 403);
+    let r = http
+        .post(format!("{base}/api/measurements"))
+        .bearer_auth(token)
+        .header("content-type", "text/plain")
+        .body(r#"{"name":"x","files":{"a.csv":"1"}}"#)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 415);
+    assert!(!inbox.join("x").exists(), "nothing planted");
     // Hostile API input: clear refusals, no crash.
     let post = |path: &str, body: &'static str| {
-        http.post(format!("{base}{path}")).bearer_auth(token).body(body).send()
+        http.post(format!("{base}{path}"))
+            .bearer_auth(token)
+            .header("content-type", "application/json")
+            .body(body)
+            .send()
     };
     assert_eq!(post("/api/measurements", "{not json").await.unwrap().status(), 400);
     assert_eq!(
@@ -619,6 +680,7 @@ async fn an_uploaded_set_is_taken_and_the_history_shows_a_jump() {
                 .collect();
         let r = http
             .post(format!("{}/api/measurements", s.url))
+            .header("content-type", "application/json")
             .body(serde_json::json!({"name": format!("up-{n}"), "files": files}).to_string())
             .send()
             .await
@@ -962,6 +1024,48 @@ async fn credentials_come_from_a_file_or_the_environment_and_are_never_shown() {
     })
     .await;
     assert!(!s.stderr().contains(secret));
+    drop(s);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_fresh_state_dir_never_re_serves_an_answered_request_nor_takes_a_consumed_set() {
+    let h = vc().await;
+    let inbox = temp("fresh-inbox");
+    let robot = client(&h.base_url);
+    let s = spawn(&h.base_url, &inbox, &temp("fresh-state-1"), &[], &[]).unwrap();
+    drop_set(&inbox, "set-1", &Scene::thesis_like(), 81);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
+    ended(&s, 1).await;
+    drop(s);
+    let (tool, prev, writes) =
+        (sym(&h, TOOL), sym(&h, "tRivetGunPrev"), h.with_controller(|c| c.writes_of(TOOL)));
+    assert_eq!(writes, 1);
+    assert!(inbox.join("set-1").join(".toolcal-consumed").is_file(), "the set is marked in the inbox");
+    // A new service on an empty state directory: the controller shows
+    // request 1 answered (tcReply = 1), so it is not served again.
+    let s = spawn(&h.base_url, &inbox, &temp("fresh-state-2"), &[], &[]).unwrap();
+    wait_for("the new service to see request 1 answered", 20, &s, async || {
+        s.stderr().contains("answered already")
+    })
+    .await;
+    assert_eq!(
+        (sym(&h, TOOL), sym(&h, "tRivetGunPrev")),
+        (tool.clone(), prev.clone()),
+        "neither the tool nor its backup rewritten"
+    );
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 1);
+    assert_eq!((num(&h, "tcReply"), num(&h, "tcStatus")), (1, 1));
+    // The next request takes the new set, never the consumed one (still in
+    // the request's window).
+    drop_set(&inbox, "set-2", &Scene::thesis_like(), 82);
+    raise(&robot, 2).await;
+    wait_reply(&h, 2, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
+    assert_eq!(ended(&s, 2).await["set_name"], "set-2");
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 2);
     drop(s);
     h.stop().await;
 }
