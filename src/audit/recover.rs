@@ -14,7 +14,7 @@ use std::io::{Seek, Write};
 /// # Errors
 /// Writing to `out` fails.
 pub fn rewrite<W: Write + Seek>(log: &SessionLog, out: W) -> Result<usize, mcap::McapError> {
-    let mut w = mcap::WriteOptions::new().compression_threads(1).create(out)?;
+    let mut w = mcap::WriteOptions::new().compression(Some(mcap::Compression::Lz4)).create(out)?;
     let mut schema_ids = BTreeMap::new();
     for (id, s) in &log.schemas {
         schema_ids.insert(*id, w.add_schema(&s.name, &s.encoding, &s.data)?);

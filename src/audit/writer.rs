@@ -2,7 +2,10 @@
 //! `mcap` crate's synchronous writer).
 //!
 //! Crash safety (mcap-foxglove.md §1.4): chunks are LZ4-compressed (zstd
-//! costs 10% more time per session for 14% fewer bytes); every
+//! costs 10% more time per session for 14% fewer bytes, and its C build
+//! was the third-largest compile of a fresh build: the `mcap` crate is
+//! built with LZ4 only, so `toolcal audit` reads LZ4 and uncompressed
+//! chunks, not another writer's zstd ones); every
 //! [`Recorder::step`] closes the open chunk and writes it out to the
 //! operating system (and, with [`Durability::Disk`], syncs it to the disk),
 //! so a process killed at any point — `kill -9` included — leaves a file
@@ -151,9 +154,9 @@ impl Recorder {
             }
         };
         let writer = WriteOptions::new()
+            // LZ4 compresses on the calling thread (the crate's worker
+            // threads are zstd's only).
             .compression(Some(mcap::Compression::Lz4))
-            // No worker threads: sessions are small; compress on the calling thread.
-            .compression_threads(0)
             .library(concat!("toolcal/", env!("CARGO_PKG_VERSION")))
             .create(SyncFile(BufWriter::new(file), durability == Durability::Disk))
             .map_err(|source| AuditError::Mcap { path: path.clone(), source })?;

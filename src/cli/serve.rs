@@ -141,6 +141,7 @@ pub(crate) fn run_serve(args: &ServeArgs, ctx: &toolcal::service::Context) -> Re
         let opts = toolcal::serve::ServeOptions { config, controller, token, context: ctx.clone() };
         let running = toolcal::serve::start(opts).await.map_err(|e| match e {
             toolcal::serve::ServeError::Usage(_) => Failure::Usage(anyhow!(e)),
+            toolcal::serve::ServeError::Credentials(_) => Failure::Input(anyhow!(e)),
             _ => Failure::Other(anyhow!(e)),
         })?;
         // The first line on stdout, once ready: the API's base URL.

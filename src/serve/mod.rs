@@ -51,6 +51,10 @@ pub enum ServeError {
     /// The state directory cannot be used (or another service holds it).
     #[error(transparent)]
     State(#[from] StateError),
+    /// The controller refused the credentials at start: a service that
+    /// cannot log in would only ever answer "refused", so it does not start.
+    #[error("{0}")]
+    Credentials(String),
     /// The API cannot listen.
     #[error("listening on {addr}: {message}")]
     Listen {
@@ -272,6 +276,18 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
     }
     if !inbox.is_dir() {
         return Err(ServeError::Usage(format!("the inbox {} is not a directory", inbox.display())));
+    }
+    // Can it log in at all? Wrong credentials stop the service here, named
+    // (the password never is); an unreachable controller does not (it may be
+    // restarting: the watcher reconnects).
+    if let Ok(c) = opts.controller.client() {
+        let probe = c.system().await;
+        let _ = c.logout().await;
+        if let Err(e @ crate::rws::client::RwsError::Auth { .. }) = probe {
+            return Err(ServeError::Credentials(format!(
+                "{e}; set TOOLCAL_RWS_USER / TOOLCAL_RWS_PASSWORD or [controller] credentials_file"
+            )));
+        }
     }
     let store = Store::open(&state_dir)?;
     // Is the state writable at all? (A full disk or a read-only mount is

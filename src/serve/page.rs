@@ -210,8 +210,17 @@ pub fn render(v: &PageView<'_>) -> String {
                 "<p>Change from the controller's current value: <b>{p:.3} mm, {a:.3}°</b></p>"
             ));
         }
+        // What the approval is of: the value the controller held when the
+        // change was measured, the proposal, and the change between them
+        // (an approval is void if the controller's value changes since).
+        if let Some(c) = &r.before {
+            h.push_str(&format!(
+                "<p>Current value (read from the controller): <code class=\"current\">{}</code></p>",
+                esc(c)
+            ));
+        }
         if let Some(p) = &r.result {
-            h.push_str(&format!("<p>Proposed value: <code>{}</code></p>", esc(p)));
+            h.push_str(&format!("<p>Proposed value: <code class=\"proposed\">{}</code></p>", esc(p)));
         }
         if let Some(until) = r.held_until_ms {
             h.push_str(&format!(
@@ -345,8 +354,17 @@ mod tests {
         let mut held = verified(9, 0.0, (7.0, 0.1));
         held.state = SessionState::Held;
         held.message = Some("<b>out</b>".into());
+        held.before = Some("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]".into());
         let p = render(&PageView { status: &st, sessions: &[held], history: &[], csrf: "t0k" });
         assert!(!p.contains("<script>") && !p.contains("<b>out</b>"));
         assert!(p.contains("id=\"approve-9\"") && p.contains("the robot is waiting"));
+        // The held panel shows what is approved: the current value, the
+        // proposal, the change; each form carries the CSRF token.
+        assert!(
+            p.contains("class=\"current\">[TRUE,[[0,0,370.5]") && p.contains("class=\"proposed\">[TRUE"),
+            "{p}"
+        );
+        assert!(p.contains("7.000 mm"));
+        assert_eq!(p.matches("name=\"csrf\" value=\"t0k\"").count(), 2);
     }
 }

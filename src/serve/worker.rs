@@ -113,7 +113,20 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
             return Waited::Superseded(sh.latest());
         }
         let used = sh.store().used_sets().unwrap_or_default();
-        match inbox::scan(&sh.inbox, &cfg.ready_file, &used) {
+        // Directory listing and reads are blocking file I/O: off the async
+        // threads, so the API and the watcher keep answering meanwhile.
+        let scanned = {
+            let (dir, ready) = (sh.inbox.clone(), cfg.ready_file.clone());
+            let known = used.clone();
+            tokio::task::spawn_blocking(move || inbox::scan(&dir, &ready, &known)).await
+        };
+        let scanned = scanned.unwrap_or_else(|e| {
+            Err(inbox::InboxError {
+                path: sh.inbox.display().to_string(),
+                message: format!("the scan failed: {e}"),
+            })
+        });
+        match scanned {
             Ok(found) => {
                 let cands: Vec<rules::Candidate> = found.iter().map(|f| f.candidate.clone()).collect();
                 let pick = rules::pick_set(&cands, &used, seen_ms, early_ms);

@@ -391,8 +391,21 @@ async fn run_inner(
                 }
             }
             if html {
-                let page = super::html::render(&report, Some(&set));
-                if let Err(e) = super::files::write_atomic(&html_path, page.as_bytes(), true) {
+                // Rendering the plots and writing the file: off the async threads.
+                let (r2, set2, path2) = (report.clone(), set.clone(), html_path.clone());
+                let written = tokio::task::spawn_blocking(move || {
+                    let page = super::html::render(&r2, Some(&set2));
+                    super::files::write_atomic(&path2, page.as_bytes(), true)
+                })
+                .await
+                .unwrap_or_else(|e| {
+                    Err(super::files::FileError::Io {
+                        what: "rendering",
+                        path: html_path.display().to_string(),
+                        source: std::io::Error::other(e.to_string()),
+                    })
+                });
+                if let Err(e) = written {
                     if !wrote {
                         return Err(SessionFailure { error: e.into(), audit_file: Some(audit_path.clone()) });
                     }

@@ -994,21 +994,16 @@ async fn credentials_come_from_a_file_or_the_environment_and_are_never_shown() {
     let h =
         Handle::start(c, ServerConfig { password: secret.into(), ..ServerConfig::default() }).await.unwrap();
     let (inbox, state) = (temp("cred-inbox"), temp("cred-state"));
-    // A wrong password: the link is down with a 401, the password is in no output.
+    // A wrong password: the service does not start, says why (the user, the
+    // 401), and the password is in no output.
     let wrong = "Zz9-wrong-password-0007";
-    let s = spawn(&h.base_url, &inbox, &state, &[], &[("TOOLCAL_RWS_PASSWORD", wrong)]).unwrap();
-    wait_for("the link down", 20, &s, async || {
-        get_json(&format!("{}/api/status", s.url)).await["controller"]["link"]["mode"] == "down"
-    })
-    .await;
-    let st = reqwest::get(format!("{}/api/status", s.url)).await.unwrap().text().await.unwrap();
-    assert!(st.contains("401"), "{st}");
-    let page = reqwest::get(format!("{}/", s.url)).await.unwrap().text().await.unwrap();
-    let log = s.stderr();
-    drop(s);
-    for text in [&st, &page, &log] {
-        assert!(!text.contains(wrong) && !text.contains(secret));
-    }
+    let err = spawn(&h.base_url, &inbox, &state, &[], &[("TOOLCAL_RWS_PASSWORD", wrong)])
+        .err()
+        .expect("refused at start");
+    assert!(err.contains("refused the credentials") && err.contains("401"), "{err}");
+    assert!(!err.contains("ready"), "{err}");
+    assert!(!err.contains(wrong) && !err.contains(secret));
+    assert_eq!(h.sessions(), 0, "the refused probe left no session");
     // The right one from a credentials file named in cell.toml.
     let dir = temp("cred-cfg");
     std::fs::write(
