@@ -128,6 +128,7 @@ fn resolve(args: &ServeArgs) -> Result<CellConfig, Failure> {
     if c.poll_ms == 0 {
         return Err(Failure::Usage(anyhow!("--poll-ms 0: must be at least 1")));
     }
+    c.check_timeouts().map_err(|e| Failure::Usage(anyhow!(e)))?;
     Ok(c)
 }
 

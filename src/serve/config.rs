@@ -49,6 +49,9 @@ pub struct CellConfig {
     pub envelope: crate::service::gate::Envelope,
     /// How long a held result waits for an operator before it is refused, s.
     pub approval_timeout_s: f64,
+    /// How long the robot waits for the answer (`TcExchange.mod`'s
+    /// `tcTimeout`, 300 s): every wait of the service must end before it.
+    pub robot_timeout_s: f64,
     /// How long a request waits for its measurement set, s.
     pub set_timeout_s: f64,
     /// A set that became ready at most this long before the request is taken for it, s.
@@ -96,6 +99,7 @@ impl Default for CellConfig {
             // The robot waits tcTimeout = 300 s (rapid/TcExchange.mod): a
             // set, the session and an operator's answer must fit in it.
             approval_timeout_s: 180.0,
+            robot_timeout_s: 300.0,
             set_timeout_s: 60.0,
             early_s: 60.0,
             inbox: None,
@@ -186,6 +190,7 @@ struct RawEnvelope {
 struct RawPolicy {
     out_of_bounds: Option<String>,
     approval_timeout_s: Option<f64>,
+    robot_timeout_s: Option<f64>,
     set_timeout_s: Option<f64>,
     early_s: Option<f64>,
 }
@@ -219,6 +224,27 @@ struct RawHttp {
 }
 
 impl CellConfig {
+    /// Rules between keys: the service's waits end before the robot's.
+    ///
+    /// # Errors
+    /// `policy.approval_timeout_s` or `policy.set_timeout_s` at or above
+    /// the robot's `tcTimeout` (an answer the robot would never read).
+    pub fn check_timeouts(&self) -> Result<(), String> {
+        for (key, v) in [
+            ("policy.approval_timeout_s", self.approval_timeout_s),
+            ("policy.set_timeout_s", self.set_timeout_s),
+        ] {
+            if v >= self.robot_timeout_s {
+                return Err(format!(
+                    "{key} = {v}: must be below the robot's tcTimeout ({} s, policy.robot_timeout_s; \
+                     TcExchange.mod's CONST tcTimeout), or the answer arrives after the robot stopped waiting",
+                    self.robot_timeout_s
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Parse `cell.toml`. Paths in it are relative to `base_dir` (the
     /// file's directory). Returns the settings and the keys that took
     /// their default.
@@ -286,6 +312,7 @@ impl CellConfig {
             format!("{}", d.approval_timeout_s),
         );
         take("policy.set_timeout_s", p.set_timeout_s.is_some(), format!("{}", d.set_timeout_s));
+        take("policy.robot_timeout_s", p.robot_timeout_s.is_some(), format!("{}", d.robot_timeout_s));
         take("policy.early_s", p.early_s.is_some(), format!("{}", d.early_s));
         take("inbox.dir", i.dir.is_some(), "none: --inbox DIR is then required".into());
         take("inbox.ready_file", i.ready_file.is_some(), format!("{:?}", d.ready_file));
@@ -353,6 +380,7 @@ impl CellConfig {
                 d.approval_timeout_s,
             )?,
             set_timeout_s: positive("policy.set_timeout_s", p.set_timeout_s, d.set_timeout_s)?,
+            robot_timeout_s: positive("policy.robot_timeout_s", p.robot_timeout_s, d.robot_timeout_s)?,
             early_s: match p.early_s {
                 Some(x) if !(x.is_finite() && x >= 0.0) => {
                     return Err(err(format!("policy.early_s = {x}: must be zero or more")))
@@ -382,6 +410,7 @@ impl CellConfig {
             },
         };
         cfg.listen_addr().map_err(err)?;
+        cfg.check_timeouts().map_err(err)?;
         Ok((cfg, defaulted))
     }
 
@@ -432,7 +461,7 @@ mod tests {
         let (c, d) = CellConfig::from_toml("", "cell.toml", Path::new("/etc/toolcal")).unwrap();
         assert_eq!(c, CellConfig::default());
         assert!(d.iter().any(|k| k.key == "policy.out_of_bounds" && k.value == "\"hold\""));
-        assert_eq!(d.len(), 27);
+        assert_eq!(d.len(), 28);
         assert!(d.iter().any(|k| k.key == "envelope.max_tcp_mm" && k.value == "2000"));
     }
 
@@ -476,6 +505,8 @@ token_file = "/etc/toolcal/token"
         let cases = [
             ("[tool]\nnmae = \"x\"\n", "nmae"),
             ("[bounds]\nposition_mm = -1\n", "bounds.position_mm = -1"),
+            ("[policy]\napproval_timeout_s = 300\n", "must be below the robot's tcTimeout (300 s"),
+            ("[policy]\nrobot_timeout_s = 100\n", "policy.approval_timeout_s = 180"),
             ("[policy]\nout_of_bounds = \"maybe\"\n", "policy.out_of_bounds = \"maybe\""),
             ("[controller]\nrws = \"3\"\n", "controller.rws = \"3\""),
             ("[http]\nlisten = \"localhost\"\n", "http.listen = \"localhost\""),

@@ -237,18 +237,47 @@ async fn decide(sh: Arc<Shared>, id: String, headers: HeaderMap, body: &[u8], d:
     // form must carry the page's CSRF token; any other body is refused.
     let content_type = header_str(&headers, header::CONTENT_TYPE);
     let from_form = super::origin::is_content_type(content_type, "application/x-www-form-urlencoded");
-    if from_form {
-        let csrf = form_urlencoded::parse(body).find(|(k, _)| k == "csrf").map(|(_, v)| v.into_owned());
-        if !csrf.is_some_and(|c| super::rules::same_token(c.as_bytes(), sh.csrf().as_bytes())) {
+    // Who decides, and why: the page's form fields, or a JSON body
+    // {"operator": "…", "reason": "…"} from an API client.
+    let (operator, reason) = if from_form {
+        let field =
+            |name: &str| form_urlencoded::parse(body).find(|(k, _)| k == name).map(|(_, v)| v.into_owned());
+        if !field("csrf").is_some_and(|c| super::rules::same_token(c.as_bytes(), sh.csrf().as_bytes())) {
             return error(StatusCode::FORBIDDEN, "the form's CSRF token is missing or not this page's");
         }
-    } else if !body.is_empty() && !super::origin::is_content_type(content_type, "application/json") {
+        if field("operator").is_none_or(|o| o.trim().is_empty()) {
+            return error(StatusCode::BAD_REQUEST, "the form needs the operator's name");
+        }
+        (field("operator"), field("reason"))
+    } else if body.is_empty() {
+        (None, None)
+    } else if super::origin::is_content_type(content_type, "application/json") {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Body {
+            operator: Option<String>,
+            reason: Option<String>,
+        }
+        match serde_json::from_slice::<Body>(body) {
+            Ok(b) => (b.operator, b.reason),
+            Err(e) => {
+                return error(
+                    StatusCode::BAD_REQUEST,
+                    format!("the body is not {{\"operator\": \"…\", \"reason\": \"…\"}}: {e}"),
+                )
+            }
+        }
+    } else {
         return error(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "approve and reject take no body, a JSON body or the page's form",
         );
-    }
-    match sh.decide(id, d) {
+    };
+    let verdict = match super::Verdict::new(d, operator.as_deref(), reason.as_deref()) {
+        Ok(v) => v,
+        Err(e) => return error(StatusCode::BAD_REQUEST, e),
+    };
+    match sh.decide(id, verdict) {
         Ok(()) if from_form => Redirect::to("/").into_response(),
         Ok(()) => (
             StatusCode::ACCEPTED,

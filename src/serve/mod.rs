@@ -87,6 +87,55 @@ pub enum Decision {
     Reject,
 }
 
+/// A decision with who made it and why: recorded in the journal, the
+/// session log and `history`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Verdict {
+    /// Approve or reject.
+    pub decision: Decision,
+    /// The operator's name as given (`unnamed API client` when an API
+    /// client gave none; the page's form requires one).
+    pub operator: String,
+    /// Why, if given.
+    pub reason: Option<String>,
+}
+
+impl Verdict {
+    /// A decision from untrusted text: the name and reason are trimmed and
+    /// checked (printable, at most 64 and 200 characters).
+    ///
+    /// # Errors
+    /// A name or reason with control characters or too long.
+    pub fn new(decision: Decision, operator: Option<&str>, reason: Option<&str>) -> Result<Self, String> {
+        let clean = |what: &str, s: &str, max: usize| -> Result<String, String> {
+            let t = s.trim();
+            if t.chars().count() > max || t.chars().any(char::is_control) {
+                return Err(format!("{what}: at most {max} printable characters"));
+            }
+            Ok(t.to_string())
+        };
+        let operator = match operator.map(|o| clean("operator", o, 64)).transpose()? {
+            Some(o) if !o.is_empty() => o,
+            _ => "unnamed API client".to_string(),
+        };
+        let reason = reason.map(|r| clean("reason", r, 200)).transpose()?.filter(|r| !r.is_empty());
+        Ok(Self { decision, operator, reason })
+    }
+
+    /// `approved by NAME (REASON)` / `rejected by NAME (REASON)`.
+    #[must_use]
+    pub fn describe(&self) -> String {
+        let verb = match self.decision {
+            Decision::Approve => "approved",
+            Decision::Reject => "rejected",
+        };
+        match &self.reason {
+            Some(r) => format!("{verb} by {}: {r}", self.operator),
+            None => format!("{verb} by {}", self.operator),
+        }
+    }
+}
+
 /// State shared by the watcher, the worker and the API.
 #[derive(Debug)]
 pub struct Shared {
@@ -98,7 +147,7 @@ pub struct Shared {
     store: Mutex<Store>,
     status: Mutex<Status>,
     latest: watch::Sender<i64>,
-    decisions: Mutex<Vec<(i64, Decision)>>,
+    decisions: Mutex<Vec<(i64, Verdict)>>,
     wake: Notify,
     ctx: Context,
     shutdown: watch::Sender<bool>,
@@ -191,7 +240,7 @@ impl Shared {
     ///
     /// # Errors
     /// The session does not exist or is not held (with its state, for the caller).
-    pub fn decide(&self, id: i64, d: Decision) -> Result<(), String> {
+    pub fn decide(&self, id: i64, d: Verdict) -> Result<(), String> {
         let row = self.store().session(id).map_err(|e| e.to_string())?;
         match row {
             None => Err(format!("no session {id}")),
@@ -203,9 +252,9 @@ impl Shared {
                 if ds.iter().any(|(i, _)| *i == id) {
                     return Err(format!("session {id} has a decision already"));
                 }
+                tracing::info!(session = id, "operator decision: {}", d.describe());
                 ds.push((id, d));
                 drop(ds);
-                tracing::info!(session = id, decision = ?d, "operator decision");
                 self.wake.notify_one();
                 Ok(())
             }

@@ -229,8 +229,11 @@ pub fn render(v: &PageView<'_>) -> String {
             ));
         }
         h.push_str(&format!(
-            "<form method=\"post\" action=\"/api/sessions/{id}/approve\" style=\"display:inline\"><input type=\"hidden\" name=\"csrf\" value=\"{csrf}\"><button id=\"approve-{id}\" type=\"submit\">Approve and write</button></form>\
-             <form method=\"post\" action=\"/api/sessions/{id}/reject\" style=\"display:inline\"><input type=\"hidden\" name=\"csrf\" value=\"{csrf}\"><button id=\"reject-{id}\" type=\"submit\">Reject</button></form>",
+            "<form method=\"post\" action=\"/api/sessions/{id}/approve\" id=\"decide-{id}\"><input type=\"hidden\" name=\"csrf\" value=\"{csrf}\">\
+             <label>Operator <input name=\"operator\" id=\"operator-{id}\" required maxlength=\"64\"></label> \
+             <label>Reason <input name=\"reason\" id=\"reason-{id}\" maxlength=\"200\" size=\"40\"></label><br>\
+             <button id=\"approve-{id}\" type=\"submit\">Approve and write</button>\
+             <button id=\"reject-{id}\" type=\"submit\" formaction=\"/api/sessions/{id}/reject\">Reject</button></form>",
             id = r.id
         ));
         h.push_str(&format!(
@@ -365,6 +368,7 @@ mod tests {
             "{p}"
         );
         assert!(p.contains("7.000 mm"));
-        assert_eq!(p.matches("name=\"csrf\" value=\"t0k\"").count(), 2);
+        assert_eq!(p.matches("name=\"csrf\" value=\"t0k\"").count(), 1, "one form, two buttons");
+        assert!(p.contains("name=\"operator\"") && p.contains("required"));
     }
 }

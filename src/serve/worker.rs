@@ -7,7 +7,7 @@
 use super::rules::{self, status, Answer};
 use super::state::{Ending, SessionRow, SessionState};
 use super::{handshake, inbox};
-use super::{now, Decision, OutOfBounds, Shared};
+use super::{now, Decision, OutOfBounds, Shared, Verdict};
 use crate::service::gate::Cause;
 use crate::service::session::{self, MeasurementSource, PushRequest, SessionRequest};
 use crate::service::writeback::{
@@ -518,11 +518,12 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
         }
     };
     match decision {
-        Waited::Got(Decision::Reject) => {
-            let why = "rejected by the operator (outside the bounds)";
-            end(sh, id, n, "rejected", Answer::refused(n, status::OUT_OF_BOUNDS, why), why).await;
+        Waited::Got(v) if v.decision == Decision::Reject => {
+            let why = format!("{} (outside the bounds)", v.describe());
+            record_decision(sh, id, n, &v);
+            end(sh, id, n, "rejected", Answer::refused(n, status::OUT_OF_BOUNDS, &why), &why).await;
         }
-        Waited::Got(Decision::Approve) => approve(sh, id, n).await,
+        Waited::Got(v) => approve(sh, id, n, &v).await,
         Waited::Superseded(m) => {
             // Held, never written: refuse it so that nobody approves it later.
             supersede(sh, id, m);
@@ -539,13 +540,42 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
     }
 }
 
-fn take_decision(sh: &Shared, id: i64) -> Option<Decision> {
+/// A rejection writes nothing, so no session log would hold it: it gets a
+/// log of its own, as an approval's write-back does.
+fn record_decision(sh: &Shared, id: i64, n: i64, v: &Verdict) {
+    let log = crate::service::record::SessionLog::start(
+        &sh.state_dir.join("sessions"),
+        &format!("reject_{}", sh.tool),
+        crate::audit::Durability::Disk,
+        &format!("serve reject request {n} session {id}"),
+        None,
+    );
+    let recorded = log.and_then(|mut l| {
+        l.rec.metadata("operator", {
+            let mut m = std::collections::BTreeMap::new();
+            m.insert("operator".to_string(), v.operator.clone());
+            m.insert("reason".to_string(), v.reason.clone().unwrap_or_default());
+            m.insert("session".to_string(), id.to_string());
+            m
+        })?;
+        l.step("rejected", &v.describe())?;
+        l.finish()
+    });
+    match recorded {
+        Ok(p) => {
+            let _ = sh.store().report_paths(id, &p, &now());
+        }
+        Err(e) => tracing::error!(session = id, "the rejection could not be logged: {e}"),
+    }
+}
+
+fn take_decision(sh: &Shared, id: i64) -> Option<Verdict> {
     let mut ds = sh.decisions.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     let i = ds.iter().position(|(s, _)| *s == id)?;
     Some(ds.remove(i).1)
 }
 
-async fn approve(sh: &Arc<Shared>, id: i64, n: i64) {
+async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
     stage(sh, id, "approved");
     let json = sh.store().report_json(id).ok().flatten().unwrap_or_default();
     let report = match Report::parse(&json, &format!("held session {id}")) {
@@ -576,7 +606,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64) {
             tool: sh.tool.clone(),
         },
         policy,
-        audit: sh.audit(format!("serve approve request {n} session {id}")),
+        audit: sh.audit(format!("serve approve request {n} session {id}: {}", verdict.describe())),
         stage_hook: Some(hook(sh, id)),
     };
     match session::push(req, &sh.ctx).await {
@@ -585,15 +615,15 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64) {
             let wb = r.write_back.clone();
             match wb.as_ref().map(|w| &w.outcome) {
                 Some(WriteBackOutcome::Verified) => {
-                    let v = wb.and_then(|w| w.new).unwrap_or_default();
+                    let new = wb.and_then(|w| w.new).unwrap_or_default();
                     end_with(
                         sh,
                         id,
                         n,
                         "verified",
-                        Answer::verified(n, v.clone()),
-                        "approved by the operator",
-                        Some(v),
+                        Answer::verified(n, new.clone()),
+                        &verdict.describe(),
+                        Some(new),
                     )
                     .await;
                 }

@@ -197,6 +197,14 @@ async fn an_operator_approves_a_held_session_in_chromium_and_the_robot_gets_the_
     let text = b.find(Locator::Css(&format!("#held-{held}"))).await.unwrap().text().await.unwrap();
     assert!(text.contains("Held for an operator") && text.contains("mm"), "{text}");
     b.find(Locator::Css("#history-chart svg")).await.unwrap();
+    // The operator says who they are and why; the form requires the name.
+    b.find(Locator::Id(&format!("operator-{held}"))).await.unwrap().send_keys("A. Lindqvist").await.unwrap();
+    b.find(Locator::Id(&format!("reason-{held}")))
+        .await
+        .unwrap()
+        .send_keys("new nozzle, 9 mm longer")
+        .await
+        .unwrap();
     shot("operator-held.png", &b.screenshot().await.unwrap());
     button.click().await.unwrap();
     wait_reply(&h, 3, 30, &s).await;
@@ -211,6 +219,10 @@ async fn an_operator_approves_a_held_session_in_chromium_and_the_robot_gets_the_
         v.as_array().is_some_and(|a| a.iter().any(|x| x["id"] == held && x["state"] == "done"))
     })
     .await;
+    // The journal holds who approved it and why.
+    let v = crate::serve::get_json(&sessions_url).await;
+    let row = v.as_array().unwrap().iter().find(|x| x["id"] == held).cloned().unwrap();
+    assert_eq!(row["message"], "approved by A. Lindqvist: new nozzle, 9 mm longer", "{row}");
     b.goto(&format!("{}/", s.url)).await.unwrap();
     let page = b.source().await.unwrap();
     assert!(!page.contains(&format!("approve-{held}")), "no longer held");

@@ -272,13 +272,37 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     assert_eq!(st["held"], serde_json::json!([held]));
     assert_eq!(st["handshake"]["robot_waiting"], true);
     let http = reqwest::Client::new();
-    let r = http.post(format!("{}/api/sessions/{held}/reject", s.url)).send().await.unwrap();
+    let r = http
+        .post(format!("{}/api/sessions/{held}/reject", s.url))
+        .header("content-type", "application/json")
+        .body(serde_json::json!({"operator": "B. Okafor", "reason": "gun not seated"}).to_string())
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 202);
     wait_reply(&h, 2, 10, &s).await;
     assert_eq!(num(&h, "tcStatus"), 3);
     assert!(sym(&h, "tcMessage").contains("rejected"), "{}", sym(&h, "tcMessage"));
     assert!(same_at_controller_precision(&tool_of(&h), &new));
     assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 1);
+    // Who rejected it and why: in the journal, and in a session log of its own.
+    let v = ended(&s, 2).await;
+    assert_eq!(v["message"], "rejected by B. Okafor: gun not seated (outside the bounds)", "{v}");
+    let logs: Vec<PathBuf> = std::fs::read_dir(state.join("sessions"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.to_string_lossy().contains("reject_") && p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    assert_eq!(logs.len(), 1, "{logs:?}");
+    let log = toolcal::audit::read_log(&std::fs::read(&logs[0]).unwrap(), true);
+    let said: Vec<String> =
+        log.json_on("/events").iter().map(|e| format!("{} {}", e["state"], e["detail"])).collect();
+    assert!(
+        said.iter()
+            .any(|e| e.contains("rejected") && e.contains("B. Okafor") && e.contains("gun not seated")),
+        "{said:?}"
+    );
     // A decision on a session that is no longer held is refused.
     let again = http.post(format!("{}/api/sessions/{held}/approve", s.url)).send().await.unwrap();
     assert_eq!(again.status(), 409);
