@@ -14,11 +14,7 @@
 //! * [`kinematics`] — IRB 4400/60 forward and inverse kinematics, confdata.
 //! * [`pointset`] — digitizer export parsing (`&str` in, points out).
 //! * [`rapid`] — RAPID literals and records (`tooldata`, `robtarget`, …) with
-//!   precision-aware output.
-//! * [`rws`] — Robot Web Services: wire formats and Digest (pure), the async
-//!   client (shell).
-//! * [`virtual_controller`] — an RWS 1.0 IRC5 simulator: pure state machine
-//!   and an axum shell.
+//!   precision-aware output, modules.
 //! * [`calibration`] — the tool-calibration engine: frames from features,
 //!   `Δg` identification (LM, the thesis' linear and GA formulations),
 //!   observability, uncertainty; multi-pose TCP, registration, self-calibration rank.
@@ -26,15 +22,26 @@
 //!   depending only on [`math`] so it cannot share a bug with the fits.
 //! * [`study`] — the thesis' chapter 5 simulations rerun against the
 //!   Cramér-Rao bounds (`toolcal study`; CPU only, seeded, parallel).
+//! * Pure parts of the layers below: `rws::{wire, digest}`,
+//!   `virtual_controller::controller` (the simulator's state machine),
+//!   `audit::{schema, validate, reader, check}`, `service::{gate,
+//!   measurement, report, apply, html}`, `serve::{config, rules, origin,
+//!   page, status}`.
 //!
-//! * [`service`] — the cell service: one session (calibrate, write back with
-//!   verification, export, record) that every command uses; the guard of a
-//!   cancelled session; the fault soak of whole sessions (`toolcal soak`).
-//! * [`audit`] — MCAP session logs: schemas and builders, a validator and a
-//!   reader (pure), and the crash-safe recorder (an I/O shell).
+//! I/O shells over them (async or file I/O):
+//! * [`rws`] — the async Robot Web Services client (reqwest), subscriptions.
+//! * [`virtual_controller`] — the RWS 1.0 / 2.0 IRC5 simulator's axum server.
+//! * [`audit`] — the crash-safe MCAP recorder.
+//! * [`service`] — the cell service: one session (calibrate, the write gate
+//!   and the write-back with verification, export, record) that every
+//!   command uses; the guard of a cancelled session; the fault soak of whole
+//!   sessions (`toolcal soak`).
+//! * [`serve`] — `toolcal serve`: the tool-exchange loop of one cell (the
+//!   handshake watcher and worker, the SQLite journal, the HTTP API behind
+//!   its browser boundary, crash recovery).
 //!
-//! Shell: the `toolcal` binary (`src/main.rs`, `src/cli/`) — file I/O,
-//! printing and exit codes; the only place that uses `anyhow`.
+//! The `toolcal` binary (`src/main.rs`, `src/cli/`) — arguments, printing and
+//! exit codes; the only place that uses `anyhow`.
 //!
 //! See `docs/ARCHITECTURE.md` for the data flow.
 
