@@ -82,10 +82,10 @@ pub(crate) struct PolicyArgs {
     /// Seconds to wait for the operator to answer RMMP at the FlexPendant.
     #[arg(long, default_value_t = 10.0)]
     pub(crate) rmmp_timeout: f64,
-    /// The cell's settings: the write gate's bounds ([bounds]) and hard
-    /// envelope ([envelope]) come from here (default: the documented
+    /// The cell's settings (or $TOOLCAL_CELL): the write gate's bounds
+    /// ([bounds]) and hard envelope ([envelope]) come from here (default: the documented
     /// defaults, 5 mm, 2°, |tframe.trans| ≤ 2000 mm, mass in (0, 1000] kg).
-    #[arg(long, value_name = "cell.toml")]
+    #[arg(long, value_name = "cell.toml", env = "TOOLCAL_CELL")]
     pub(crate) cell: Option<PathBuf>,
     /// The largest TCP change from the controller's current value written
     /// without --allow-out-of-bounds, mm (over the cell's [bounds]).

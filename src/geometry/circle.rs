@@ -514,6 +514,21 @@ impl CircleFit {
 
 /// Fit a circle to 3-D points (flange rim, thesis §5.2 / §6.1).
 ///
+/// ```
+/// use toolcal::geometry::circle::{fit_circle_3d, CircleOptions};
+/// use toolcal::math::Point3;
+/// // 12 points on a tilted circle of radius 63 mm around (100, 20, 1500).
+/// let pts: Vec<Point3> = (0..12)
+///     .map(|k| {
+///         let a = f64::from(k) * std::f64::consts::TAU / 12.0;
+///         Point3::new(100.0 + 63.0 * a.cos(), 20.0 + 63.0 * a.sin() * 0.8, 1500.0 + 63.0 * a.sin() * 0.6)
+///     })
+///     .collect();
+/// let fit = fit_circle_3d(&pts, &CircleOptions::default()).unwrap();
+/// assert!((fit.radius - 63.0).abs() < 1e-9);
+/// assert!((fit.center - Point3::new(100.0, 20.0, 1500.0)).norm() < 1e-9);
+/// ```
+///
 /// # Errors
 /// Too few points (3), non-finite input, collinear points, an arc so short
 /// that the radius 1σ exceeds 10% of the radius ([`FitError::ArcTooShort`]).

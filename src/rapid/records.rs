@@ -125,6 +125,19 @@ pub struct LoadData {
 }
 
 /// `tooldata`: `[robhold, tframe, tload]`.
+///
+/// Parsed from a RAPID literal and printed back as the controller saves it
+/// (6 significant digits of the f32; a quaternion kept normalised):
+///
+/// ```
+/// use toolcal::rapid::{Record as _, ToolData};
+/// let t = ToolData::parse("[TRUE,[[1.5,-2,370.5],[1,0,0,0]],[5.2,[0,0,120],[1,0,0,0],0,0,0]]").unwrap();
+/// assert_eq!(t.tframe.trans.0, [1.5, -2.0, 370.5]);
+/// assert_eq!(t.tload.mass, 5.2);
+/// assert_eq!(t.to_string(), "[TRUE,[[1.5,-2,370.5],[1,0,0,0]],[5.2,[0,0,120],[1,0,0,0],0,0,0]]");
+/// // A literal that is not a tooldata names what is wrong.
+/// assert!(ToolData::parse("[TRUE,[[0,0],[1,0,0,0]]]").is_err());
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ToolData {
     /// TRUE when the robot holds the tool.

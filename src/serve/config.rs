@@ -230,9 +230,14 @@ impl CellConfig {
     /// `policy.approval_timeout_s` or `policy.set_timeout_s` at or above
     /// the robot's `tcTimeout` (an answer the robot would never read).
     pub fn check_timeouts(&self) -> Result<(), String> {
+        // The robot's wait covers the set's, the session's and the operator's.
         for (key, v) in [
             ("policy.approval_timeout_s", self.approval_timeout_s),
             ("policy.set_timeout_s", self.set_timeout_s),
+            (
+                "policy.set_timeout_s + policy.approval_timeout_s",
+                self.set_timeout_s + self.approval_timeout_s,
+            ),
         ] {
             if v >= self.robot_timeout_s {
                 return Err(format!(

@@ -29,6 +29,22 @@ pub fn mark_consumed(inbox: &Path, name: &str, note: &str) -> Result<(), InboxEr
     std::fs::write(&path, format!("{note}\n")).map_err(|e| err(&path, e))
 }
 
+/// Claim a set for this service: create its [`CONSUMED`] marker only if no
+/// service has (`O_CREAT | O_EXCL`). `Ok(false)`: another took it first.
+///
+/// # Errors
+/// The marker cannot be created (a read-only inbox).
+pub fn claim(inbox: &Path, name: &str, note: &str) -> Result<bool, InboxError> {
+    use std::io::Write as _;
+    check_name("set", name).map_err(|m| err(inbox, m))?;
+    let path = inbox.join(name).join(CONSUMED);
+    match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+        Ok(mut f) => f.write_all(format!("{note}\n").as_bytes()).map(|()| true).map_err(|e| err(&path, e)),
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(false),
+        Err(e) => Err(err(&path, e)),
+    }
+}
+
 /// Most files in one set.
 pub const MAX_FILES: usize = 64;
 /// Largest file of a set, bytes.

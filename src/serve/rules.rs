@@ -145,6 +145,15 @@ pub fn owed(tc_request: i64, last_answered: i64) -> Option<i64> {
     (tc_request > last_answered).then_some(tc_request)
 }
 
+/// Whether the controller shows request `n` answered: `tcReply` at or
+/// above `n` in the numbering `tcRequest` is in now. A `tcReply` above the
+/// current `tcRequest` is left from before a reset (the robot waits for
+/// `tcReply = n` exactly), so it answers nothing.
+#[must_use]
+pub fn answered_on_controller(n: i64, tc_request: i64, tc_reply: i64) -> bool {
+    tc_reply >= n && tc_request >= tc_reply
+}
+
 /// Whether the robot's numbering restarted: `tcRequest` below the last
 /// answered request. Request numbers only grow while the module stays
 /// loaded, but reloading `TcExchange` (or a program reset that reinitialises
@@ -186,6 +195,15 @@ pub fn same_token(given: &[u8], expected: &[u8]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_request_is_answered_only_in_its_own_numbering() {
+        assert!(answered_on_controller(5, 5, 5));
+        assert!(answered_on_controller(5, 7, 6), "a newer request came: 5 is behind");
+        assert!(!answered_on_controller(5, 5, 4));
+        // tcRequest reset on the pendant, tcReply left at 57: request 3 is owed.
+        assert!(!answered_on_controller(3, 3, 57));
+    }
 
     fn c(name: &str, ready_ms: i64, digest: &str) -> Candidate {
         Candidate { name: name.into(), ready_ms, digest: digest.into() }

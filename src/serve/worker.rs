@@ -60,8 +60,23 @@ pub(super) async fn worker(sh: Arc<Shared>) {
             // (tcReply ≥ n) was answered — by an earlier run on another
             // state directory, or before this journal was lost — and is
             // never answered (nor its tool written) again.
-            if let Some((_, reply)) = controller_handshake(&sh).await {
-                if reply >= n {
+            if let Some((req, reply)) = controller_handshake(&sh).await {
+                if req < n {
+                    // The handshake was reset (the watcher will tell us
+                    // too): count from the controller's request again, and
+                    // never serve n into the new numbering.
+                    tracing::warn!(
+                        request = n,
+                        "tcRequest is {req} on the controller, below {n}: the handshake was reset"
+                    );
+                    let restarted = sh.store().restart_numbering(req);
+                    if let Err(e) = restarted {
+                        tracing::error!("journaling the renumbering: {e}");
+                    }
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                    continue;
+                }
+                if rules::answered_on_controller(n, req, reply) {
                     tracing::warn!(
                         request = n,
                         "the controller shows request {n} answered already (tcReply = {reply}); not serving it again"
@@ -143,11 +158,34 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
                     consumed(sh, name, &format!("passed over by request {n}: {note}"));
                 }
                 if let Some(name) = pick.chosen {
-                    // Taken before the session starts: a crash never lets two sessions use it.
+                    // Claimed in the inbox first (created only if absent: of two
+                    // services scanning one inbox, one takes it), then taken in
+                    // the journal before the session starts: a crash never lets
+                    // two sessions use it.
+                    match inbox::claim(
+                        &sh.inbox,
+                        &name,
+                        &format!("taken by request {n}, session {id}, at {}", now()),
+                    ) {
+                        Ok(true) => {}
+                        Ok(false) => {
+                            tracing::warn!(set = %name, "the set was taken by another service meanwhile; passed over");
+                            let _ = sh.store().mark_set(
+                                &name,
+                                &digest_of(&name),
+                                None,
+                                "taken by another service",
+                                &now(),
+                            );
+                            continue;
+                        }
+                        Err(e) => {
+                            tracing::warn!(set = %name, "the set could not be marked consumed in the inbox ({e}); this journal still knows it")
+                        }
+                    }
                     if let Err(e) = sh.store().mark_set(&name, &digest_of(&name), Some(id), "taken", &now()) {
                         tracing::error!("journaling the set: {e}");
                     }
-                    consumed(sh, &name, &format!("taken by request {n}, session {id}, at {}", now()));
                     // The bytes the digest was computed from; an unreadable
                     // set is taken too, and refused with its reason.
                     let files = found.into_iter().find(|f| f.candidate.name == name).map_or_else(
@@ -416,7 +454,7 @@ pub(super) async fn end_with(
     // Before every answer, the controller's handshake: never answer a
     // request it shows answered, nor into a numbering that was reset.
     if let Some((req, reply)) = controller_handshake(sh).await {
-        if reply >= n {
+        if rules::answered_on_controller(n, req, reply) {
             let why = format!(
                 "{why} (not answered: the controller shows request {n} answered already, tcReply = {reply})"
             );
@@ -577,6 +615,17 @@ fn take_decision(sh: &Shared, id: i64) -> Option<Verdict> {
 
 async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
     stage(sh, id, "approved");
+    // Does the robot still wait for this request? An approval that comes
+    // after the robot gave up (or after a reset) must not write its tool.
+    if let Some((req, reply)) = controller_handshake(sh).await {
+        if req != n || rules::answered_on_controller(n, req, reply) {
+            let why = format!(
+                "{}, but the robot no longer waits for request {n} (tcRequest {req}, tcReply {reply}); nothing written",
+                verdict.describe()
+            );
+            return close_unanswered(sh, id, "expired", why, None);
+        }
+    }
     let json = sh.store().report_json(id).ok().flatten().unwrap_or_default();
     let report = match Report::parse(&json, &format!("held session {id}")) {
         Ok(r) => r,

@@ -480,6 +480,21 @@ pub struct Decision {
 /// [`super::apply::apply`]'s change from the current value; the literals
 /// are as read and as they will be sent.
 ///
+/// ```
+/// use toolcal::rapid::{Record as _, ToolData};
+/// use toolcal::service::apply::Change;
+/// use toolcal::service::gate::{decide, Cause, GatePolicy};
+/// let current = "[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
+/// let proposed = "[TRUE,[[0.4,0,371],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
+/// let p = ToolData::parse(proposed).unwrap();
+/// let small = Change { position_mm: 0.64, angle_deg: 0.0 };
+/// assert!(decide((current, proposed), &p, small, &GatePolicy::default()).is_ok());
+/// // 20 mm: beyond the default 5 mm bounds, whatever a result file says.
+/// let big = Change { position_mm: 20.0, angle_deg: 0.0 };
+/// let refused = decide((current, proposed), &p, big, &GatePolicy::default()).unwrap_err();
+/// assert_eq!(refused.cause(), Cause::OutOfBounds);
+/// ```
+///
 /// # Errors
 /// The first [`Refusal`]: envelope, then bounds (unless allowed or
 /// approved), then a void approval.

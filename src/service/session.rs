@@ -302,6 +302,22 @@ fn nominal_from_module(path: &str, text: &str, tool: &str) -> Result<ToolData, S
 
 /// Run one calibration session.
 ///
+/// An offline calibration of the virtual cell's recorded set (no
+/// controller, no log):
+///
+/// ```
+/// use toolcal::service::session::{self, MeasurementSource, SessionRequest};
+/// use toolcal::service::Context;
+/// let dir = format!("{}/fixtures/virtual-cell", env!("CARGO_MANIFEST_DIR"));
+/// let req = SessionRequest::offline(MeasurementSource::Dir(dir.into()));
+/// let rt = tokio::runtime::Runtime::new().unwrap();
+/// let report = rt.block_on(session::run(req, &Context::default())).unwrap();
+/// assert_eq!(report.tool_name.as_deref(), Some("tRivetGun"));
+/// assert!(report.within_bounds && report.write_back.is_none());
+/// // Each observable error has its 1σ (Δx here, mm).
+/// assert!(report.stddev.dx_mm.is_some_and(|s| s > 0.0 && s < 0.5));
+/// ```
+///
 /// # Errors
 /// [`SessionFailure`]: input refused, calibration refused, controller
 /// unreachable, the log cannot be written — with the log's path when one
@@ -376,7 +392,8 @@ async fn run_inner(
             // Once a controller was written, the report must say what it
             // holds whatever happens to the record: a log that cannot be
             // finished is named, never turned into "nothing was written".
-            let wrote = report.write_back.as_ref().is_some_and(|w| w.written);
+            let wrote =
+                report.write_back.as_ref().is_some_and(super::writeback::WriteBackReport::may_have_written);
             let fin = log.attach_report(&report).and_then(|()| log.finish());
             match fin {
                 Ok(_) => {}
@@ -666,7 +683,12 @@ async fn session_body(
         match exported {
             Ok(()) => {}
             // After a write, the report says what the controller holds.
-            Err(err) if report.write_back.as_ref().is_some_and(|w| w.written) => {
+            Err(err)
+                if report
+                    .write_back
+                    .as_ref()
+                    .is_some_and(super::writeback::WriteBackReport::may_have_written) =>
+            {
                 tracing::error!("the module {} could not be exported: {err}", e.path.display());
                 report.log_error =
                     Some(format!("the module {} could not be exported: {err}", e.path.display()));
@@ -804,7 +826,7 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
         // Past the write-back, what the controller holds is the report's
         // first fact: a record that fails is named beside it, never in
         // its place.
-        let wrote = wb.written;
+        let wrote = wb.may_have_written();
         let summary = wb.summary();
         report.controller = Some(cr.clone());
         report.write_back = Some(wb);

@@ -310,6 +310,19 @@ pub struct WriteBackReport {
 }
 
 impl WriteBackReport {
+    /// Whether the controller may hold something this write-back sent:
+    /// every outcome but a refusal, a dry run or a write verified not to
+    /// have happened. Past this point the report is what must reach the
+    /// user, whatever happens to the session log (an `Unknown` outcome
+    /// whose write's answer was lost has `written` false and still counts).
+    #[must_use]
+    pub fn may_have_written(&self) -> bool {
+        !matches!(
+            self.outcome,
+            WriteBackOutcome::Refused { .. } | WriteBackOutcome::DryRun | WriteBackOutcome::NotWritten { .. }
+        )
+    }
+
     /// One line for people.
     #[must_use]
     pub fn summary(&self) -> String {
@@ -525,6 +538,15 @@ pub struct TcpCheck {
     pub active_tool: Option<String>,
 }
 
+/// The mechanical unit of a task: `T_ROB2` → `ROB_2` (ABB's default
+/// naming), else the policy's (`ROB_1`).
+fn mechunit_of(task: &str, default: &str) -> String {
+    match task.strip_prefix("T_ROB") {
+        Some(n) if !n.is_empty() && n.chars().all(|c| c.is_ascii_digit()) => format!("ROB_{n}"),
+        _ => default.to_string(),
+    }
+}
+
 /// Read the flange pose and the robtarget with `tool`, and compare the
 /// latter with the former composed with `sent`'s `tframe` (thesis Eq. 3.12:
 /// base_from_tool = base_from_flange · flange_from_tool).
@@ -663,7 +685,7 @@ pub async fn write_back(
     ) {
         Ok(identity) => {
             if identity == Identity::Adopted {
-                tracing::info!(
+                tracing::warn!(
                     tool,
                     "the result names no tool; it is written into {tool}, the tool asked for"
                 );
@@ -766,7 +788,10 @@ pub async fn write_back(
     run.report.change_digest = Some(gate::change_digest(&before_text, &new_text));
     // The gate, on the value as it will be sent and the change from the
     // value as read: the envelope, the bounds, an approval's change.
-    match gate::decide((&before_text, &new_text), &sent, change, &policy.gate()) {
+    // The value as applied, before printing: the printer keeps a
+    // quaternion normalised, so a non-unit `tload.aom` read from the
+    // controller is refused here rather than normalised in silence.
+    match gate::decide((&before_text, &new_text), &applied.after, change, &policy.gate()) {
         Ok(d) if d.beyond_bounds => {
             tracing::warn!(tool, "writing a change beyond the bounds ({dp:.3} mm, {da:.3}°): allowed by the policy or an approval");
         }
@@ -996,8 +1021,19 @@ pub async fn write_back(
                         "equal at the controller's precision".into(),
                         Some(v.to_string()),
                     );
-                    // 6. The controller's own reading of the new TCP.
-                    match controller_tcp(client, &policy.mechunit, tool, &sent).await {
+                    // 6. The controller's own reading of the new TCP. A
+                    // stationary tool (robhold FALSE) has no flange TCP
+                    // to compare: its tframe is in world coordinates.
+                    let mechunit = mechunit_of(task, &policy.mechunit);
+                    let checked = if sent.robhold {
+                        controller_tcp(client, &mechunit, tool, &sent).await
+                    } else {
+                        Err("skipped: a stationary tool (robhold FALSE)".to_string())
+                    };
+                    match checked {
+                        Err(e) if e.starts_with("skipped") => {
+                            let _ = run.stage(Stage::TcpCheck, true, e, None);
+                        }
                         Ok(c) => {
                             let ok = c.position_mm <= TCP_CHECK_MM && c.angle_deg <= TCP_CHECK_DEG;
                             let detail = format!(
