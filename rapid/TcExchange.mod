@@ -21,8 +21,12 @@ MODULE TcExchange
   PERS tooldata tcNewTool:=[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]];
   ! How long to wait for toolcal, s.
   CONST num tcTimeout:=300;
-  ! Measurement pose of the flange (tool0, wobj0): Appendix D of the thesis.
-  CONST robtarget pTcMeasure:=[[1150.8,28.7,1324.9],[0.707107,0,0.707107,0],[0,0,0,0],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]];
+  ! Measurement pose of the flange (tool0, wobj0): Appendix D of the thesis,
+  ! with the axis configuration an IRB 4400/60 reports there ([0,0,-1,1]):
+  ! a MoveJ with another confdata stops with a configuration error or swings
+  ! the arm into another configuration. Teach the cell's own pose instead
+  ! (docs/HANDSHAKE.md).
+  CONST robtarget pTcMeasure:=[[1150.8,28.7,1324.9],[0.707107,0,0.707107,0],[0,0,-1,1],[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]];
 
   PROC TcAfterToolChange(PERS tooldata tool)
     VAR num nSeq;

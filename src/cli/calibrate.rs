@@ -408,7 +408,17 @@ pub(crate) fn run_identify(args: &IdentifyArgs) -> Result<Outcome, Failure> {
             ),
             Method::Ga(gs) => println!(
                 "  GA: fitness {} (of the mean of {} run(s): {}), {}, seed {}, population {}, {} generations",
-                n("fitness"),
+                // One best fitness per run (Eq. 4.30).
+                report["fitness"]
+                    .as_array()
+                    .map(|a| a
+                        .iter()
+                        .filter_map(serde_json::Value::as_f64)
+                        .map(|v| format!("{v:.6e}"))
+                        .collect::<Vec<_>>()
+                        .join(", "))
+                    .filter(|t| !t.is_empty())
+                    .unwrap_or_else(|| "?".into()),
                 gs.runs,
                 n("fitness_of_mean"),
                 report["norm"].as_str().unwrap_or("?"),

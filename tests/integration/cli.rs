@@ -227,6 +227,25 @@ fn identify_pivot_and_selfcal_commands() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["report"]["norm"].as_str().unwrap().contains("spectral"));
     assert_eq!(v["tool_error"]["dx_mm"], 0.0, "orientation-only GA leaves the position nominal");
+    // The human text prints the GA's fitness, not a placeholder.
+    let text = toolcal()
+        .args([
+            "identify",
+            &fixture("thesis/table_6_4.json"),
+            "--method",
+            "ga",
+            "--weights",
+            "0,1",
+            "--population",
+            "60",
+            "--generations",
+            "100",
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&text.stdout);
+    let line = text.lines().find(|l| l.contains("GA: fitness")).unwrap_or_else(|| panic!("{text}"));
+    assert!(!line.contains("fitness ?") && line.contains("e-"), "{line}");
     let bad = toolcal()
         .args(["identify", &fixture("thesis/table_6_4.json"), "--method", "ga", "--weights", "0,0"])
         .output()

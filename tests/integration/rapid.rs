@@ -170,3 +170,37 @@ fn controller_resave_worst_case() {
     assert!(ours_vs_exact_big <= 5e-3 + 1e-9);
     assert!(naive_worst > 1e-3, "a naive writer loses more than 1 µm above 1 m");
 }
+
+/// `TcExchange.mod`'s `pTcMeasure` is a pose the robot reaches as written:
+/// its position, orientation and axis configuration are what the virtual
+/// IRB 4400 reports at the thesis' measurement pose (its start pose).
+#[tokio::test]
+async fn the_measurement_pose_carries_the_configuration_the_controller_reports() {
+    use toolcal::rapid::{Record as _, RobTarget};
+    use toolcal::rws::client::{ClientOptions, Credentials, Format, RwsClient};
+    use toolcal::rws::wire::Coordinate;
+    use toolcal::virtual_controller::{Controller, Handle, ServerConfig, DEFAULT_MODULES};
+    let ex = parse_module(&read("rapid/TcExchange.mod")).unwrap();
+    let p =
+        RobTarget::from_value(ex.find("pTcMeasure").unwrap().value.as_ref().unwrap(), "pTcMeasure").unwrap();
+    let h =
+        Handle::start(Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).unwrap(), ServerConfig::default())
+            .await
+            .unwrap();
+    let c = RwsClient::with_options(
+        &h.base_url,
+        Credentials::default(),
+        ClientOptions::rws1(Format::Xhtml, std::time::Duration::from_secs(3)),
+    )
+    .unwrap();
+    let r = c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await.unwrap();
+    let _ = c.logout().await;
+    assert_eq!(p.robconf.0, r.conf, "pTcMeasure's confdata is the controller's at that pose");
+    for k in 0..3 {
+        assert!((p.trans.0[k] - r.position_mm[k]).abs() < 0.05, "{:?} vs {:?}", p.trans.0, r.position_mm);
+    }
+    for k in 0..4 {
+        assert!((p.rot.0[k] - r.quaternion[k]).abs() < 1e-4, "{:?} vs {:?}", p.rot.0, r.quaternion);
+    }
+    h.stop().await;
+}
