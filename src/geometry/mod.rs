@@ -126,7 +126,16 @@ impl std::fmt::Display for FitWarning {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             FitWarning::DuplicatePoints { indices } => {
-                write!(f, "{} duplicate point(s) at index {:?}", indices.len(), indices)
+                // A whole file duplicated lists hundreds: the first ten say
+                // where to look, the count says how many (JSON has them all).
+                const SHOWN: usize = 10;
+                let shown: Vec<String> = indices.iter().take(SHOWN).map(ToString::to_string).collect();
+                let more = indices.len().saturating_sub(SHOWN);
+                write!(f, "{} duplicate point(s) at index {}", indices.len(), shown.join(", "))?;
+                if more > 0 {
+                    write!(f, " and {more} more")?;
+                }
+                Ok(())
             }
             FitWarning::SuspiciousUnits { radius, hint } => write!(f, "radius {radius:.6}: {hint}"),
             FitWarning::ShortArc { arc_deg, radius_sd_mm } => {
@@ -345,4 +354,20 @@ pub(crate) fn rejections(
         .filter(|(_, (r, w))| r.abs() > threshold_mm || **w == 0.0)
         .map(|(index, (r, _))| Rejection { index, residual_mm: *r, threshold_mm })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_long_duplicate_list_is_summarised() {
+        let w = FitWarning::DuplicatePoints { indices: (0..549).collect() };
+        assert_eq!(
+            w.to_string(),
+            "549 duplicate point(s) at index 0, 1, 2, 3, 4, 5, 6, 7, 8, 9 and 539 more"
+        );
+        let two = FitWarning::DuplicatePoints { indices: vec![3, 7] };
+        assert_eq!(two.to_string(), "2 duplicate point(s) at index 3, 7");
+    }
 }
