@@ -166,7 +166,6 @@ pub fn render(v: &PageView<'_>) -> String {
     let mut h = String::new();
     h.push_str(&format!(
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>toolcal · {}</title>\
-         <meta http-equiv=\"refresh\" content=\"5\">\
          <style>body{{font-family:sans-serif;margin:1.5em;max-width:1100px}}table{{border-collapse:collapse}}\
          td,th{{border:1px solid #ccc;padding:3px 8px;text-align:left;font-size:90%}}\
          .held{{background:#fff4d6;border:2px solid #e0a000;padding:1em;margin:1em 0}}\
@@ -286,7 +285,18 @@ pub fn render(v: &PageView<'_>) -> String {
     }
     h.push_str("</table><p><small>toolcal ");
     h.push_str(env!("CARGO_PKG_VERSION"));
-    h.push_str(" · <a href=\"/api/status\">/api/status</a> · <a href=\"/api/sessions\">/api/sessions</a></small></p></body></html>");
+    h.push_str(" · <a href=\"/api/status\">/api/status</a> · <a href=\"/api/sessions\">/api/sessions</a></small></p>");
+    // The page follows the cell without reloading itself on a timer (which
+    // reloaded the embedded report and wiped an operator's half-typed
+    // name): it asks /api/status every 5 s and reloads only when the
+    // handshake or the session changed and nobody is typing in the form.
+    h.push_str(
+        "<script>(function(){let last=null;function key(s){return JSON.stringify([s.handshake,s.current,s.held,s.controller&&s.controller.link&&s.controller.link.mode]);}\
+         async function poll(){try{const r=await fetch('/api/status',{cache:'no-store'});if(r.ok){const k=key(await r.json());\
+         const typing=[...document.querySelectorAll('input[name=operator],input[name=reason]')].some(i=>i.value!=='');\
+         if(last!==null&&k!==last&&!typing){location.reload();return;}last=k;}}catch(e){}setTimeout(poll,5000);}poll();})();</script>",
+    );
+    h.push_str("</body></html>");
     h
 }
 
@@ -359,7 +369,9 @@ mod tests {
         held.message = Some("<b>out</b>".into());
         held.before = Some("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]".into());
         let p = render(&PageView { status: &st, sessions: &[held], history: &[], csrf: "t0k" });
-        assert!(!p.contains("<script>") && !p.contains("<b>out</b>"));
+        assert!(!p.contains("<b>out</b>"), "the message is escaped");
+        assert_eq!(p.matches("<script>").count(), 1, "only the page's own status poll");
+        assert!(!p.contains("http-equiv=\"refresh\""), "no timed reload");
         assert!(p.contains("id=\"approve-9\"") && p.contains("the robot is waiting"));
         // The held panel shows what is approved: the current value, the
         // proposal, the change; each form carries the CSRF token.
