@@ -7,9 +7,10 @@
 //! everything else keep the *target's current* value — the module's or the
 //! controller's, not the nominal the calibration started from.
 //!
-//! A result is applied only to the tool it was calibrated for. Writing it
-//! into another tool needs a [`Retarget`] that names both, so that a typo
-//! in `--tool` can never move another tool's TCP.
+//! A result is applied only to the tool it was calibrated for (the rule is
+//! the write gate's, `super::gate::check_identity`). Writing it into
+//! another tool needs a [`Retarget`] that names both, so that a typo in
+//! `--tool` can never move another tool's TCP.
 
 use crate::rapid::number::controller_resave;
 use crate::rapid::ToolData;
@@ -51,36 +52,6 @@ impl Retarget {
 /// Why a result cannot be applied.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ApplyError {
-    /// The result is another tool's.
-    #[error(
-        "the result was calibrated for {calibrated_for:?}, not {target:?}; to apply it to {target:?} anyway pass \
-         --retarget {calibrated_for}:{target}"
-    )]
-    OtherTool {
-        /// The result's tool.
-        calibrated_for: String,
-        /// The tool asked for.
-        target: String,
-    },
-    /// The result names no tool.
-    #[error(
-        "the result names no tool (calibrate with --tool NAME or set [tool] name in measurement.toml); to apply it \
-         to {target:?} pass --retarget ?:{target}"
-    )]
-    Unnamed {
-        /// The tool asked for.
-        target: String,
-    },
-    /// A retarget that does not match the result or the target.
-    #[error("--retarget {given}: the result is {calibrated_for:?} and the target {target:?}")]
-    RetargetMismatch {
-        /// As given.
-        given: String,
-        /// The result's tool.
-        calibrated_for: String,
-        /// The tool asked for.
-        target: String,
-    },
     /// A retarget that is not `FROM:TO`.
     #[error(
         "--retarget {0:?}: expected FROM:TO, the tool the result was calibrated for and the tool to write"
@@ -111,39 +82,6 @@ pub struct Applied {
     /// TCP position change (mm) and orientation change (degrees) from
     /// `before`: what bounds are measured against.
     pub change_from_current: (f64, f64),
-}
-
-/// Check that a result calibrated for `calibrated_for` may be applied to
-/// `target` (RAPID names are case-insensitive).
-///
-/// # Errors
-/// [`ApplyError`] naming both tools and the option that would allow it.
-pub fn check_target(
-    calibrated_for: Option<&str>,
-    target: &str,
-    retarget: Option<&Retarget>,
-) -> Result<(), ApplyError> {
-    let same = |a: &str, b: &str| a.eq_ignore_ascii_case(b);
-    match (calibrated_for, retarget) {
-        (Some(c), None) if same(c, target) => Ok(()),
-        (Some(c), None) => Err(ApplyError::OtherTool { calibrated_for: c.into(), target: target.into() }),
-        (None, None) => Err(ApplyError::Unnamed { target: target.into() }),
-        (c, Some(r)) => {
-            let from_ok = match c {
-                Some(c) => same(&r.from, c),
-                None => r.from == "?",
-            };
-            if from_ok && same(&r.to, target) {
-                Ok(())
-            } else {
-                Err(ApplyError::RetargetMismatch {
-                    given: format!("{}:{}", r.from, r.to),
-                    calibrated_for: c.unwrap_or("?").into(),
-                    target: target.into(),
-                })
-            }
-        }
-    }
 }
 
 /// Apply `calibrated`'s `tframe` to `current`, keeping every other field.
@@ -240,15 +178,10 @@ mod tests {
     }
 
     #[test]
-    fn a_result_goes_only_to_its_own_tool() {
-        assert!(check_target(Some("tRivetGun"), "TRIVETGUN", None).is_ok());
-        let e = check_target(Some("tRivetGun"), "tWeldGun1", None).unwrap_err();
-        assert!(e.to_string().contains("--retarget tRivetGun:tWeldGun1"), "{e}");
-        let r = Retarget::parse("tRivetGun:tWeldGun1").unwrap();
-        assert!(check_target(Some("tRivetGun"), "tWeldGun1", Some(&r)).is_ok());
-        assert!(check_target(Some("tOther"), "tWeldGun1", Some(&r)).is_err());
-        assert!(check_target(None, "tWeldGun1", None).is_err());
-        assert!(check_target(None, "tWeldGun1", Some(&Retarget::parse("?:tWeldGun1").unwrap())).is_ok());
+    fn a_retarget_names_both_tools() {
+        // Which result goes into which tool is the write gate's
+        // (`gate::check_identity`, tested there).
+        assert_eq!(Retarget::parse("tRivetGun:tWeldGun1").unwrap().to, "tWeldGun1");
         assert!(Retarget::parse("tRivetGun").is_err() && Retarget::parse(":x").is_err());
     }
 

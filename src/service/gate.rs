@@ -403,17 +403,17 @@ fn norm(v: &[f64; 3]) -> f64 {
     v.iter().map(|x| x * x).sum::<f64>().sqrt()
 }
 
-fn check_tcp(value: &ToolData, envelope: &Envelope) -> Result<(), Refusal> {
-    let tcp = norm(&value.tframe.trans.0);
-    if tcp > envelope.max_tcp_mm {
-        return Err(Refusal::Envelope {
-            field: "|tframe.trans|",
-            value: tcp,
-            unit: "mm",
-            limit: format!("≤ {} mm", envelope.max_tcp_mm),
-        });
+/// A vector's length against an envelope limit, mm.
+fn within_mm(field: &'static str, v: &[f64; 3], max_mm: f64) -> Result<(), Refusal> {
+    let value = norm(v);
+    if value > max_mm {
+        return Err(Refusal::Envelope { field, value, unit: "mm", limit: format!("≤ {max_mm} mm") });
     }
     Ok(())
+}
+
+fn check_tcp(value: &ToolData, envelope: &Envelope) -> Result<(), Refusal> {
+    within_mm("|tframe.trans|", &value.tframe.trans.0, envelope.max_tcp_mm)
 }
 
 /// A whole tooldata against the envelope (the value to be written, with the
@@ -438,16 +438,7 @@ pub fn check_envelope(value: &ToolData, envelope: &Envelope) -> Result<(), Refus
             limit: format!("in (0, {}] kg", envelope.max_mass_kg),
         });
     }
-    let cog = norm(&l.cog.0);
-    if cog > envelope.max_cog_mm {
-        return Err(Refusal::Envelope {
-            field: "|tload.cog|",
-            value: cog,
-            unit: "mm",
-            limit: format!("≤ {} mm", envelope.max_cog_mm),
-        });
-    }
-    Ok(())
+    within_mm("|tload.cog|", &l.cog.0, envelope.max_cog_mm)
 }
 
 /// `sha256:` of a change: the controller's current literal and the proposed

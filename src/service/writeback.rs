@@ -5,7 +5,7 @@
 //!
 //! The order, and why (rws.md §4-6, §18):
 //! 1. **Check before touching anything**: the result is for this tool
-//!    ([`super::apply::check_target`]); the symbol exists, is a `PERS`
+//!    ([`super::gate::check_request`]); the symbol exists, is a `PERS`
 //!    `tooldata`, not read-only, in the expected module; the controller
 //!    state is one the policy allows (AUTO, or MANUAL with RMMP granted;
 //!    RAPID stopped unless allowed; motors).
