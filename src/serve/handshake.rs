@@ -56,31 +56,28 @@ pub async fn read(client: &RwsClient, place: &Place) -> Result<(i64, i64), Strin
     Ok((get("tcRequest").await?, get("tcReply").await?))
 }
 
-/// Write `answer` under mastership and confirm `tcReply` by reading it.
+/// Write `answer` under mastership once and confirm `tcReply` by reading
+/// it: whatever the write said, the controller's `tcReply` settles it. The
+/// one retry of an answer is the worker's (`worker::end_with`: until it is
+/// confirmed, a newer request arrives or the service stops); writing the
+/// same answer again is harmless, since `tcReply` goes last.
 ///
 /// # Errors
-/// The answer could not be written or confirmed after three attempts.
+/// The answer could not be written or `tcReply` does not confirm it.
 pub async fn answer(client: &RwsClient, place: &Place, answer: &Answer) -> Result<(), String> {
-    let mut last = String::new();
-    for attempt in 0..3u32 {
-        if attempt > 0 {
-            tokio::time::sleep(std::time::Duration::from_millis(200 << attempt)).await;
-        }
-        match write_once(client, place, answer).await {
-            Ok(()) => {}
-            Err(e) => {
-                last = e.to_string();
-                tracing::warn!(request = answer.request, "writing the answer failed: {e}");
-            }
-        }
-        // Whatever the write said, the controller's tcReply settles it.
-        match read(client, place).await {
-            Ok((_, reply)) if reply == answer.request => return Ok(()),
-            Ok((_, reply)) => last = format!("tcReply is {reply} after writing {}; {last}", answer.request),
-            Err(e) => last = format!("tcReply cannot be read back: {e}"),
-        }
+    let wrote = write_once(client, place, answer).await.map_err(|e| e.to_string());
+    if let Err(e) = &wrote {
+        tracing::warn!(request = answer.request, "writing the answer failed: {e}");
     }
-    Err(last)
+    match read(client, place).await {
+        Ok((_, reply)) if reply == answer.request => Ok(()),
+        Ok((_, reply)) => Err(format!(
+            "tcReply is {reply} after writing {}{}",
+            answer.request,
+            wrote.err().map(|e| format!("; {e}")).unwrap_or_default()
+        )),
+        Err(e) => Err(format!("tcReply cannot be read back: {e}")),
+    }
 }
 
 async fn write_once(client: &RwsClient, place: &Place, answer: &Answer) -> Result<(), RwsError> {

@@ -123,9 +123,11 @@ async fn settle_write(
         (sh.opts.config.task.as_str(), sh.opts.config.module.as_deref(), sh.tool.as_str());
     let backup = before.to_string();
     // A controller restarting with the service gets 30 s to come back.
+    let stage = Stage::parse_journal(&row.stage).map_or(Stage::Writing, |(s, _)| s);
     let settled = settle_interrupted(
         &client,
         (task, module, tool),
+        stage,
         &before,
         &backup,
         new.as_ref(),

@@ -172,9 +172,12 @@ async fn settle(client: &RwsClient, task: &str, module: Option<&str>, f: Flight)
         match ToolData::parse(backup_text) {
             Ok(backup) => {
                 let new = ToolData::parse(new_text).ok();
+                // `new` is journaled at `writing`: from there on the
+                // write may have reached the controller.
                 let s = writeback::settle_interrupted(
                     client,
                     (task, module, tool),
+                    writeback::Stage::Writing,
                     &backup,
                     backup_text,
                     new.as_ref(),

@@ -215,12 +215,6 @@ struct CellReading {
     tooldata: String,
 }
 
-/// Reads are idempotent: a lost, garbled or 5xx answer is asked again
-/// (the client's one rule, [`crate::rws::client::read_retried`]); a
-/// refusal (4xx, credentials) is final. A session that reads through one
-/// glitch is a tool exchange the robot does not have to repeat.
-use crate::rws::client::read_retried as read_again;
-
 async fn read_cell(
     client: &RwsClient,
     t: &ControllerTarget,
@@ -236,7 +230,7 @@ async fn read_cell(
             error: Box::new(source),
         }
     };
-    let system = read_again(|| client.system()).await.map_err(|e| {
+    let system = client.system().await.map_err(|e| {
         if crate::rws::error::not_rws(&e) {
             SessionError::Controller {
                 context: format!("{} does not answer as an ABB Robot Web Services controller", t.url),
@@ -246,13 +240,12 @@ async fn read_cell(
             ctx("the system identity")(e)
         }
     })?;
-    let opmode = read_again(|| client.opmode()).await.map_err(ctx("the operating mode"))?;
-    let pose = read_again(|| client.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base))
+    let opmode = client.opmode().await.map_err(ctx("the operating mode"))?;
+    let pose = client
+        .robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base)
         .await
         .map_err(ctx("the flange pose"))?;
-    let tooldata = read_again(|| client.symbol_value(task, module, tool))
-        .await
-        .map_err(ctx(&format!("{task}/{tool}")))?;
+    let tooldata = client.symbol_value(task, module, tool).await.map_err(ctx(&format!("{task}/{tool}")))?;
     let mut identity = BTreeMap::new();
     for k in ["name", "rwversion", "rwversionname", "sysid"] {
         if let Some(v) = system.field(k) {

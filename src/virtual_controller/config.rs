@@ -17,6 +17,10 @@ struct VcToml {
     joints_deg: Option<[f64; 6]>,
     base_frame: Option<Vec<f64>>,
     max_sessions: Option<usize>,
+    /// Requests per kept-alive connection before the controller closes it.
+    keep_alive_requests: Option<usize>,
+    /// RW6: mastership is lost when the connection that requested it closes.
+    mastership_follows_connection: Option<bool>,
     seed: Option<u64>,
     #[serde(default)]
     modules: Vec<String>,
@@ -136,8 +140,15 @@ pub fn from_toml(text: &str, modules: &[String]) -> Result<(Controller, ServerCo
             remaining: f.count,
         });
     }
-    let config =
-        ServerConfig { max_sessions: c.max_sessions.unwrap_or(70).max(1), ..ServerConfig::default() };
+    let d = ServerConfig::default();
+    let config = ServerConfig {
+        max_sessions: c.max_sessions.unwrap_or(d.max_sessions).max(1),
+        keep_alive_requests: c.keep_alive_requests.unwrap_or(d.keep_alive_requests).max(1),
+        mastership_follows_connection: c
+            .mastership_follows_connection
+            .unwrap_or(d.mastership_follows_connection),
+        ..d
+    };
     Ok((vc, config))
 }
 
@@ -148,11 +159,12 @@ mod tests {
     #[test]
     fn faults_and_modes_are_read_and_bad_values_named() {
         let (vc, cfg) = from_toml(
-            "opmode = \"MANR\"\nrmmp_policy = \"deny\"\nmax_sessions = 3\n[[faults]]\npath = \"tRivetGun\"\nfault = \"store_altered\"\ncount = 1\n",
+            "opmode = \"MANR\"\nrmmp_policy = \"deny\"\nmax_sessions = 3\nkeep_alive_requests = 7\n[[faults]]\npath = \"tRivetGun\"\nfault = \"store_altered\"\ncount = 1\n",
             &[],
         )
         .unwrap();
         assert_eq!((vc.opmode, vc.rmmp_policy, cfg.max_sessions), (OpMode::Manr, RmmpPolicy::Deny, 3));
+        assert_eq!((cfg.keep_alive_requests, cfg.mastership_follows_connection), (7, true));
         assert_eq!(vc.faults[0].fault, Fault::StoreAltered);
         let e = from_toml("opmode = \"TEACH\"\n", &[]).unwrap_err();
         assert!(e.0.contains("TEACH"), "{e}");

@@ -41,6 +41,15 @@ pub struct ServerConfig {
     pub rws2: bool,
     /// Serve HTTPS with a self-signed certificate.
     pub tls: bool,
+    /// Requests one kept-alive connection carries before the controller
+    /// closes it (`Connection: close` on the last answer). Clients see it
+    /// after about 400 calls (rws.md §19.1).
+    pub keep_alive_requests: usize,
+    /// RW6's stricter rule (rws.md §2.3): mastership follows the TCP
+    /// connection that requested it and is gone the moment that connection
+    /// closes, though the session lives on. Off: it is freed a second
+    /// after the session's *last* connection went away (a killed client).
+    pub mastership_follows_connection: bool,
 }
 
 impl std::fmt::Debug for ServerConfig {
@@ -52,6 +61,8 @@ impl std::fmt::Debug for ServerConfig {
             .field("max_sessions", &self.max_sessions)
             .field("rws2", &self.rws2)
             .field("tls", &self.tls)
+            .field("keep_alive_requests", &self.keep_alive_requests)
+            .field("mastership_follows_connection", &self.mastership_follows_connection)
             .finish()
     }
 }
@@ -66,6 +77,8 @@ impl Default for ServerConfig {
             max_sessions: 70,
             rws2: false,
             tls: false,
+            keep_alive_requests: 400,
+            mastership_follows_connection: true,
         }
     }
 }
@@ -87,12 +100,15 @@ struct Shared {
     nonces: HashSet<String>,
     next: u64,
     /// The session last seen on each open connection. RW6 frees mastership
-    /// when the connection it was requested on goes away (rws.md §5.2);
-    /// this simulator frees it one second after the session's *last* open
-    /// connection went away — what happens to a killed client — and so does
-    /// not model the stricter rule, under which a client whose connection
-    /// pool replaces a connection mid-mastership loses it.
+    /// when the connection it was requested on goes away (rws.md §5.2):
+    /// with [`ServerConfig::mastership_follows_connection`] at once, else
+    /// one second after the session's *last* open connection went away —
+    /// what happens to a killed client.
     conn_session: HashMap<u64, SessionId>,
+    /// Requests served on each open connection (the keep-alive limit).
+    conn_requests: HashMap<u64, usize>,
+    /// The connection each session's `rapid` mastership was requested on.
+    mastership_conn: HashMap<SessionId, u64>,
     /// Sessions whose cookie no request has presented since the one that
     /// opened them: a client that lost that answer never learned the
     /// cookie and cannot log the session out (only the controller's own
@@ -120,6 +136,8 @@ impl Shared {
             nonces: HashSet::new(),
             next: 0,
             conn_session: HashMap::new(),
+            conn_requests: HashMap::new(),
+            mastership_conn: HashMap::new(),
             unseen: HashSet::new(),
         }))
     }
@@ -248,7 +266,7 @@ async fn handle(
     let path_and_query =
         uri.path_and_query().map(|p| p.as_str().to_string()).unwrap_or_else(|| uri.path().to_string());
     // The lock is taken and released inside this block: never held across an .await.
-    let (mut response, location, new_cookies, fault, raw) = {
+    let (mut response, location, new_cookies, fault, raw, close) = {
         let mut s = lock(&state);
         let vc_method = match method {
             HttpMethod::GET => Some(Method::Get),
@@ -378,6 +396,8 @@ async fn handle(
             }
         }
         let group = uri.path().strip_prefix("/subscription/").and_then(|n| n.parse::<u64>().ok());
+        let holds = |s: &Shared| s.controller.mastership.get("rapid") == Some(&Holder::Session(session));
+        let held_before = holds(&s);
         let (response, location) = if let Some((status, code, msg)) = refusal {
             (s.controller.error(&req, status, code, &msg), None)
         } else if let Some(Fault::Status(code)) = fault {
@@ -418,6 +438,18 @@ async fn handle(
             (s.controller.handle(&req), None)
         };
         s.conn_session.insert(conn.0, session);
+        match (held_before, holds(&s)) {
+            (false, true) => {
+                s.mastership_conn.insert(session, conn.0);
+            }
+            (_, false) => {
+                s.mastership_conn.remove(&session);
+            }
+            (true, true) => {}
+        }
+        let served = s.conn_requests.entry(conn.0).or_insert(0);
+        *served += 1;
+        let close = *served >= s.config.keep_alive_requests.max(1);
         // A downloaded file goes out byte for byte, not through the text body.
         let raw = (method == Method::Get && response.content_type == "application/octet-stream")
             .then(|| s.controller.file_content(&req.path).map(<[u8]>::to_vec))
@@ -426,7 +458,7 @@ async fn handle(
             // No subscriber is not an error.
             let _ = s.events.send(e);
         }
-        (response, location, new_cookies, fault, raw)
+        (response, location, new_cookies, fault, raw, close)
     };
     if response.status == 204 {
         response.body.clear();
@@ -476,6 +508,10 @@ async fn handle(
                 r.headers_mut().append(header::SET_COOKIE, v);
             }
         }
+    }
+    if close {
+        // hyper closes the connection after this answer.
+        r.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
     }
     r
 }
@@ -666,7 +702,20 @@ async fn serve(
     // A session whose last connection closed loses its mastership.
     tokio::spawn(async move {
         while let Some(id) = closed.recv().await {
-            let sess = lock(&state).conn_session.remove(&id);
+            let sess = {
+                let mut s = lock(&state);
+                s.conn_requests.remove(&id);
+                // RW6: the mastership requested on this connection goes with it.
+                let bound: Vec<SessionId> =
+                    s.mastership_conn.iter().filter(|(_, c)| **c == id).map(|(sess, _)| *sess).collect();
+                for sess in bound {
+                    s.mastership_conn.remove(&sess);
+                    if s.config.mastership_follows_connection {
+                        s.controller.release_mastership_of(sess);
+                    }
+                }
+                s.conn_session.remove(&id)
+            };
             let Some(sess) = sess else { continue };
             // A client's connection pool replaces a connection within
             // milliseconds; a killed client never comes back.

@@ -477,6 +477,7 @@ async fn recovery_keeps_a_value_that_is_neither_the_backup_nor_ours() {
     let s = writeback::settle_interrupted(
         &client,
         ("T_ROB1", None, TOOL),
+        writeback::Stage::Writing,
         &backup,
         NOMINAL,
         Some(&ours),

@@ -4,6 +4,7 @@
 
 use std::time::Duration;
 use toolcal::rws::client::{Credentials, Format, RwsClient, RwsError};
+use toolcal::rws::error::READ_TRIES;
 use toolcal::rws::wire::Coordinate;
 use toolcal::virtual_controller::controller::{Holder, OpMode};
 use toolcal::virtual_controller::{Controller, Handle, ServerConfig, DEFAULT_MODULES};
@@ -383,18 +384,29 @@ async fn injected_faults() {
     h.with_controller(|vc| vc.faults.push(rule("tcRequest", Some(Method::Post), Fault::DropBefore, Some(1))));
     assert!(c.set_symbol("T_ROB1", None, "tcRequest", "42").await.is_err());
     assert_eq!(c.symbol_value("T_ROB1", None, "tcRequest").await.unwrap(), "41");
-    // Truncated, malformed, 5xx: typed errors.
-    h.with_controller(|vc| vc.faults.push(rule("robtarget", None, Fault::Truncated, Some(1))));
+    // One truncated, malformed or 5xx answer to a read is asked again
+    // (the client's one rule); one that persists through every try is a
+    // typed error.
+    for fault in [Fault::Truncated, Fault::Malformed, Fault::Status(500)] {
+        h.with_controller(|vc| vc.faults.push(rule("robtarget", None, fault, Some(1))));
+        c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await.unwrap();
+        assert!(h
+            .with_controller(|vc| std::mem::take(&mut vc.faults))
+            .iter()
+            .all(|r| r.remaining == Some(0)));
+    }
+    let tries = Some(READ_TRIES as _);
+    h.with_controller(|vc| vc.faults.push(rule("robtarget", None, Fault::Truncated, tries)));
     assert!(matches!(
         c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await.unwrap_err(),
         RwsError::Wire { .. }
     ));
-    h.with_controller(|vc| vc.faults.push(rule("robtarget", None, Fault::Malformed, Some(1))));
+    h.with_controller(|vc| vc.faults.push(rule("robtarget", None, Fault::Malformed, tries)));
     assert!(matches!(
         c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await.unwrap_err(),
         RwsError::Wire { .. }
     ));
-    h.with_controller(|vc| vc.faults.push(rule("robtarget", None, Fault::Status(500), Some(1))));
+    h.with_controller(|vc| vc.faults.push(rule("robtarget", None, Fault::Status(500), tries)));
     let e = c.robtarget("ROB_1", "tool0", "wobj0", Coordinate::Base).await.unwrap_err();
     assert!(matches!(e, RwsError::Controller { http_status: 500, .. }), "{e}");
     // A controller restart invalidates the session: the client logs in again.
@@ -436,7 +448,9 @@ async fn faults_are_deterministic_under_a_seed() {
                 path_contains: "opmode".into(),
                 method: None,
                 fault: Fault::Status(503),
-                probability: 0.5,
+                // Each read is tried three times: a call fails about half
+                // the time.
+                probability: 0.8,
                 remaining: None,
             });
         });
@@ -999,7 +1013,10 @@ async fn every_call_under_every_fault() {
         for (path, method, f) in &calls {
             f(&c).await.unwrap_or_else(|e| panic!("{path} without a fault: {e}"));
             for fault in &faults {
-                h.with_controller(|vc| vc.faults.push(rule(path, *method, *fault, Some(1))));
+                // A 5xx stays for every try of the client's one read rule
+                // (a single one is asked again and recovered).
+                let times = if matches!(fault, Fault::Status(_)) { READ_TRIES } else { 1 };
+                h.with_controller(|vc| vc.faults.push(rule(path, *method, *fault, Some(times as _))));
                 let r = f(&c).await;
                 // A write applied before its answer was lost (start included)
                 // must not leak into the next call.

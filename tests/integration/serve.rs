@@ -122,7 +122,10 @@ pub(crate) fn client(url: &str) -> RwsClient {
 /// The robot raises `tcRequest := n` (as `TcAfterToolChange` does). The
 /// program writes it from RAPID; the test writes it over RWS, which needs
 /// mastership — held for a moment by the service while it answers, so a
-/// refusal with "held by another client" is retried.
+/// refusal with "held by another client" is retried. The controller
+/// closes a kept-alive connection every 400 requests and the mastership
+/// requested on it goes with it (the release then answers "not held"):
+/// what was written is settled by reading `tcRequest`, as the service does.
 pub(crate) async fn raise(c: &RwsClient, n: i64) {
     for attempt in 0.. {
         let r = c
@@ -135,6 +138,12 @@ pub(crate) async fn raise(c: &RwsClient, n: i64) {
             Ok(()) => return,
             Err(toolcal::rws::client::RwsError::Controller { code: -1073445862, .. }) if attempt < 100 => {
                 tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            Err(toolcal::rws::client::RwsError::Controller { code: -1073445880, .. })
+                if c.symbol_value("T_ROB1", Some("TcExchange"), "tcRequest").await.ok()
+                    == Some(n.to_string()) =>
+            {
+                return
             }
             Err(e) => panic!("raising tcRequest {n}: {e}"),
         }

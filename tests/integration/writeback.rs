@@ -452,3 +452,60 @@ async fn a_session_writes_back_and_the_demo_matches_the_truth() {
         ToolData::from_value(module.find("tRivetGun").unwrap().value.as_ref().unwrap(), "t").unwrap();
     assert!(same_at_controller_precision(&exported, &ToolData::parse(wb.new.as_ref().unwrap()).unwrap()));
 }
+
+/// The controller closes a kept-alive connection after N requests, and on
+/// RW6 the mastership requested on it goes with it (rws.md §2.3, §19.1).
+/// Wherever that boundary falls in the session — before the mastership
+/// request, between it and the write, between the write and the persist,
+/// during the read-back — the write is verified, the new value is applied
+/// once, and nobody is left holding mastership or a session. Only a
+/// controller that closes every connection after one or two requests
+/// keeps mastership from ever surviving to the write: that is refused by
+/// name, with nothing written.
+#[tokio::test]
+async fn a_write_back_spanning_the_keep_alive_limit_stays_correct() {
+    let r = fixture_report().await;
+    let span = {
+        let h = vc(ServerConfig::default(), |_| {}).await;
+        push(&h, &r, "tRivetGun", fast_policy(), "keepalive-span").await;
+        let n = h.with_controller(|c| c.requests());
+        h.stop().await;
+        n as usize
+    };
+    let mut lost_and_regained = 0;
+    for n in 1..=span + 1 {
+        let config = ServerConfig {
+            keep_alive_requests: n,
+            mastership_follows_connection: true,
+            ..ServerConfig::default()
+        };
+        let h = vc(config, |_| {}).await;
+        let e = push(&h, &r, "tRivetGun", fast_policy(), &format!("keepalive{n}")).await;
+        let wb = e.report.write_back.as_ref().unwrap();
+        assert_settled(&h, &e, 0);
+        if n <= 2 {
+            assert!(
+                matches!(&wb.outcome, WriteBackOutcome::Refused { cause: Cause::ControllerState, message } if message.contains("lost")),
+                "N = {n}: {}",
+                wb.summary()
+            );
+            assert_eq!(h.with_controller(|c| c.writes_of("tRivetGun")), 0, "N = {n}");
+        } else {
+            assert_eq!(wb.outcome, WriteBackOutcome::Verified, "N = {n}: {}", wb.summary());
+            assert_eq!(h.with_controller(|c| c.writes_of("tRivetGun")), 1, "N = {n}: applied once");
+        }
+        let bytes = std::fs::read(e.report.audit_file.as_ref().unwrap()).unwrap();
+        let requests = read_log(&bytes, true)
+            .json_on("/rws/exchange")
+            .iter()
+            .filter(|x| x["path"].as_str().is_some_and(|p| p.contains("mastership/rapid?action=request")))
+            .count();
+        if n > 2 && requests > 1 {
+            lost_and_regained += 1;
+        }
+        h.stop().await;
+    }
+    // The boundary did fall between a grant and the write, and the loss
+    // was seen and mended there.
+    assert!(lost_and_regained > 0, "no N put the connection's end inside the mastership span");
+}

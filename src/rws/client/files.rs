@@ -43,11 +43,14 @@ impl RwsClient {
     /// As [`RwsClient::robtarget`]; 404 for a missing file.
     pub async fn download(&self, controller_path: &str) -> Result<Vec<u8>, RwsError> {
         let path = fileservice_path(controller_path);
-        let a = self.send("GET", &path, None).await?;
-        if a.status >= 400 {
-            self.check(&path, &a)?;
-        }
-        Ok(a.bytes)
+        self.read(|| async {
+            let a = self.send("GET", &path, None).await?;
+            if a.status >= 400 {
+                self.check(&path, &a)?;
+            }
+            Ok(a.bytes)
+        })
+        .await
     }
 
     /// `PUT /fileservice/{path}` with raw bytes (a backup, a binary
@@ -77,8 +80,12 @@ impl RwsClient {
     /// As [`RwsClient::robtarget`]; 404 `SYS_CTRL_E_DIR_NOT_EXIST` for a missing directory.
     pub async fn list_dir(&self, controller_dir: &str) -> Result<Vec<DirEntry>, RwsError> {
         let path = fileservice_path(controller_dir.trim_end_matches('/'));
-        let a = self.send("GET", &path, None).await?;
-        let items = self.check(&path, &a)?.unwrap_or_default();
+        let items = self
+            .read(|| async {
+                let a = self.send("GET", &path, None).await?;
+                Ok(self.check(&path, &a)?.unwrap_or_default())
+            })
+            .await?;
         Ok(items
             .into_iter()
             .filter(|i| i.class == "fs-dir" || i.class == "fs-file")

@@ -9,8 +9,11 @@
 //! every request, versioned media types (`application/hal+json;v=2.0`,
 //! `application/x-www-form-urlencoded;v=2.0`), moved paths
 //! ([`wire::Dialect`]); a self-signed controller certificate is trusted
-//! only when configured ([`super::tls`]). Idempotent GETs retry transport
-//! failures twice with backoff; writes are never retried blindly.
+//! only when configured ([`super::tls`]). One retry rule, in one place
+//! ([`RwsClient::read`]): an idempotent GET whose answer was lost, garbled
+//! or a 5xx is asked again, [`super::error::READ_TRIES`] tries in all;
+//! nothing above the client retries a read again, and a POST or PUT is
+//! never resent (the write-back learns a write's fate by reading back).
 //! Credentials never appear in errors, logs or `Debug` output.
 
 mod files;
@@ -23,29 +26,6 @@ mod subscription;
 use super::digest;
 pub use super::error::RwsError;
 
-/// Run an idempotent read under the client's one retry rule
-/// ([`super::error::READ_TRIES`] tries in all; only a lost, garbled or
-/// 5xx answer is asked again).
-///
-/// # Errors
-/// The last error, or the first that is not transient.
-pub async fn read_retried<T, F, Fut>(mut f: F) -> Result<T, RwsError>
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = Result<T, RwsError>>,
-{
-    let mut attempt = 0u32;
-    loop {
-        match f().await {
-            Ok(v) => return Ok(v),
-            Err(e) if attempt + 1 < super::error::READ_TRIES && super::error::transient(&e) => {
-                tokio::time::sleep(std::time::Duration::from_millis(100 << attempt)).await;
-                attempt += 1;
-            }
-            Err(e) => return Err(e),
-        }
-    }
-}
 use super::error::{chain, check_url, with_hint};
 use super::wire::{self, Body, Coordinate, Dialect, Item, JointTarget, Mastership, RobTarget, WireError};
 pub use files::DirEntry;
@@ -425,9 +405,7 @@ impl RwsClient {
         let offers = |a: &Answer, scheme: &str| {
             a.www.as_deref().is_some_and(|w| w.trim_start().to_ascii_lowercase().starts_with(scheme))
         };
-        let retries = if method == "GET" { 2 } else { 0 };
-        let mut attempt = 0;
-        loop {
+        {
             let logins_before = self.logins.load(std::sync::atomic::Ordering::Acquire);
             let first = self.send_once(method, &uri, form, self.preemptive()).await;
             let answer = match first {
@@ -497,15 +475,30 @@ impl RwsClient {
                 }
                 other => other,
             };
-            match answer {
-                Ok(a) => return Ok(a),
-                Err(e) if attempt < retries => {
-                    attempt += 1;
+            answer.map_err(transport)
+        }
+    }
+
+    /// The client's one retry rule for idempotent reads (GETs): a
+    /// [`super::error::transient`] failure (a lost, garbled or 5xx answer)
+    /// is asked again, [`super::error::READ_TRIES`] tries in all, 100 and
+    /// 200 ms apart; a refusal (4xx, credentials, a URL) is final at once.
+    async fn read<T, F, Fut>(&self, mut f: F) -> Result<T, RwsError>
+    where
+        F: FnMut() -> Fut,
+        Fut: std::future::Future<Output = Result<T, RwsError>>,
+    {
+        let mut attempt = 0u32;
+        loop {
+            match f().await {
+                Ok(v) => return Ok(v),
+                Err(e) if attempt + 1 < super::error::READ_TRIES && super::error::transient(&e) => {
                     // Not a warning: the final error says what failed.
-                    tracing::debug!(path, attempt, "RWS GET failed ({}); retrying", e.without_url());
-                    tokio::time::sleep(Duration::from_millis(50 << attempt)).await;
+                    tracing::debug!(attempt, "RWS read failed ({e}); asking again");
+                    tokio::time::sleep(Duration::from_millis(100 << attempt)).await;
+                    attempt += 1;
                 }
-                Err(e) => return Err(transport(e)),
+                Err(e) => return Err(e),
             }
         }
     }
@@ -547,9 +540,13 @@ impl RwsClient {
         })
     }
 
+    /// A GET under the one retry rule ([`RwsClient::read`]).
     async fn get_items(&self, path: &str) -> Result<Vec<Item>, RwsError> {
-        let a = self.send("GET", path, None).await?;
-        self.check(path, &a)?.ok_or(RwsError::Wire { path: path.into(), source: WireError::Empty })
+        self.read(|| async {
+            let a = self.send("GET", path, None).await?;
+            self.check(path, &a)?.ok_or(RwsError::Wire { path: path.into(), source: WireError::Empty })
+        })
+        .await
     }
 
     async fn post(&self, path: &str, form: &str) -> Result<(), RwsError> {
@@ -567,13 +564,19 @@ impl RwsClient {
         // lost answer of an earlier logout) — done. Authenticating again
         // would open a session only to close it, and a lost answer to
         // that would leak one (found by the soak).
-        let t = Instant::now();
-        let sent = self.send_once("GET", "/logout", None, self.preemptive()).await;
-        self.record("GET", "/logout".into(), sent.as_ref().map_or(0, |a| a.status), String::new(), t);
-        let a = sent.map_err(|e| self.transport_error("GET", "/logout", e))?;
-        if a.status >= 400 && a.status != 401 {
-            return Err(RwsError::Http { path: "/logout".into(), status: a.status });
-        }
+        // A lost answer is asked again under the one read rule: logging
+        // out twice is harmless, a session left open is not.
+        self.read(|| async {
+            let t = Instant::now();
+            let sent = self.send_once("GET", "/logout", None, self.preemptive()).await;
+            self.record("GET", "/logout".into(), sent.as_ref().map_or(0, |a| a.status), String::new(), t);
+            let a = sent.map_err(|e| self.transport_error("GET", "/logout", e))?;
+            if a.status >= 400 && a.status != 401 {
+                return Err(RwsError::Http { path: "/logout".into(), status: a.status });
+            }
+            Ok(())
+        })
+        .await?;
         *self.challenge.lock().await = None;
         Ok(())
     }

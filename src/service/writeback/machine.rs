@@ -1,0 +1,1543 @@
+//! The write-back as a sans-IO state machine, in the manner of the mcap
+//! crate's reader and [`crate::rws::wire`]: it takes the controller's
+//! answers as [`Event`]s and says what to do next as an [`Action`]. It
+//! performs no I/O, keeps no clock and sleeps nowhere; the async shell
+//! ([`super::write_back`]) carries each action out on an [`RwsClient`] and
+//! a [`super::StageSink`] and hands the answer back.
+//!
+//! ```text
+//!   Probe → Properties → State → ReadBefore ─record─→ gate::decide ─→ [RMMP] → KeepBackup
+//!     → PrevProperties ─record writing─→ Mastership → MastershipHeld → [WritePrev] → Write
+//!     → CheckWritten → Persist → Release → ReadBack → ReadPersisted → TcpCheck → Verified
+//!   a write refused          → Release → SettleNotWritten (read) → NotWritten | Unknown
+//!   a write's answer lost    → Release → read: old → SettleNotWritten; other → Rollback
+//!   any failure after writing → Release → Rollback ×3 (mastership, write backup, persist,
+//!                                          release, read, read persisted) → RolledBack | Unknown
+//! ```
+//!
+//! Every refusal happens before the `writing` record; from that record on
+//! the outcome is settled by reading the controller, never by assuming,
+//! and a write is never sent twice with the same value (the rule of
+//! rws.md §18, "a POST is never resent blindly").
+//!
+//! [`RwsClient`]: crate::rws::client::RwsClient
+
+use super::{
+    Stage, StageRecord, TcpCheck, WriteBackOutcome, WriteBackPolicy, WriteBackReport, WriteTarget,
+    TCP_CHECK_DEG, TCP_CHECK_MM,
+};
+use crate::rapid::module::parse_module;
+use crate::rapid::{Record as _, ToolData};
+use crate::rws::error::RwsError;
+use crate::rws::wire::{Dialect, Item, Mastership, RobTarget};
+use crate::service::apply::{apply, same_at_controller_precision, Change};
+use crate::service::gate::{self, Cause, Identity};
+use std::time::Duration;
+
+/// The controller's return code for "mastership held by another client"
+/// (`SYS_CTRL_E_MASTERSHIP_HELD`, rws.md §8).
+const MASTERSHIP_HELD: i64 = -1073445862;
+/// `SYS_CTRL_E_UNKNOWN_SYMBOL`-style "no such symbol" (rws.md §8).
+const UNKNOWN_SYMBOL: i64 = -1073442816;
+/// Rollback attempts, each settled by reading: a rollback meets the same
+/// transient faults as the write (a 503, a lost answer, mastership busy
+/// for a moment).
+pub const ROLLBACK_ATTEMPTS: u32 = 3;
+/// Release attempts: the answer to a release can be lost, and a lost
+/// request leaves mastership held; each failure is checked by reading.
+pub const RELEASE_ATTEMPTS: u32 = 3;
+
+/// What the shell must do next. Each action but [`Action::Finish`] is
+/// answered by exactly one [`Event`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    /// `GET /rw/system`: does this server answer as RWS at all.
+    /// Answer: [`Event::Probed`].
+    Probe,
+    /// The properties of `symbol`. Answer: [`Event::Properties`].
+    ReadProperties {
+        /// Task.
+        task: String,
+        /// Module, if known.
+        module: Option<String>,
+        /// Symbol.
+        symbol: String,
+    },
+    /// Operating mode, RAPID execution and controller state.
+    /// Answer: [`Event::State`].
+    ReadState,
+    /// The tool's value as a literal. Answer: [`Event::Value`].
+    ReadValue {
+        /// Task.
+        task: String,
+        /// Module.
+        module: String,
+        /// Symbol.
+        symbol: String,
+    },
+    /// Record a stage durably (the shell stamps `at_ms`).
+    /// Answer: [`Event::Recorded`].
+    Record(StageRecord),
+    /// Keep the backup: a module file and the log. Answer: [`Event::BackedUp`].
+    KeepBackup {
+        /// The module declaring the tool.
+        module: String,
+        /// The value read before.
+        value: ToolData,
+    },
+    /// Request RMMP (MANUAL) and poll it. Answer: [`Event::Rmmp`].
+    RequestRmmp {
+        /// Polls before giving up.
+        polls: usize,
+        /// Interval between polls.
+        interval: Duration,
+    },
+    /// Request `rapid` mastership. Answer: [`Event::Answered`].
+    RequestMastership,
+    /// Who holds `rapid` mastership. Answer: [`Event::Mastership`].
+    ReadMastership,
+    /// Write `literal` into `symbol`. Answer: [`Event::Answered`].
+    Write {
+        /// Task.
+        task: String,
+        /// Module.
+        module: String,
+        /// Symbol.
+        symbol: String,
+        /// The RAPID literal.
+        literal: String,
+    },
+    /// Persist the module. Answer: [`Event::Answered`].
+    Persist {
+        /// Task.
+        task: String,
+        /// Module.
+        module: String,
+        /// How.
+        how: Persist,
+    },
+    /// The persisted copy of the module, as text. Answer: [`Event::PersistedCopy`].
+    ReadPersisted {
+        /// Task.
+        task: String,
+        /// Module.
+        module: String,
+        /// Which copy.
+        how: Persist,
+    },
+    /// Release `rapid` mastership. Answer: [`Event::Answered`].
+    Release,
+    /// The flange pose and the robtarget with `tool`. Answer: [`Event::Tcp`].
+    ReadTcp {
+        /// Mechanical unit.
+        mechunit: String,
+        /// The tool.
+        tool: String,
+    },
+    /// Wait before the next rollback attempt. Answer: [`Event::Paused`].
+    Pause(Duration),
+    /// Done: [`Machine::into_report`] has the report.
+    Finish,
+}
+
+/// The controller's state as the write-back needs it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ControllerState {
+    /// `AUTO`, `MANR`, `MANF`.
+    pub opmode: String,
+    /// `running` or `stopped`.
+    pub execution: String,
+    /// `motoron`, `motoroff`, …
+    pub ctrlstate: String,
+}
+
+/// What [`Action::ReadTcp`] reads.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TcpReading {
+    /// The robtarget with `tool0` (the flange), base frame.
+    pub flange: RobTarget,
+    /// The robtarget with the new tool, base frame.
+    pub with_tool: RobTarget,
+    /// The mechanical unit's active tool, if it could be read.
+    pub active_tool: Option<String>,
+}
+
+/// An answer to an [`Action`].
+#[derive(Debug)]
+pub enum Event {
+    /// To [`Action::Probe`].
+    Probed(Result<(), RwsError>),
+    /// To [`Action::ReadProperties`].
+    Properties(Result<Item, RwsError>),
+    /// To [`Action::ReadState`].
+    State(Result<ControllerState, RwsError>),
+    /// To [`Action::ReadValue`]: the literal.
+    Value(Result<String, RwsError>),
+    /// To [`Action::Record`]: the record as stamped, and whether it was kept.
+    Recorded(StageRecord, Result<(), String>),
+    /// To [`Action::KeepBackup`]: where the file went.
+    BackedUp(Result<Option<String>, String>),
+    /// To [`Action::RequestRmmp`]: the last poll status.
+    Rmmp(Result<String, RwsError>),
+    /// To [`Action::RequestMastership`], [`Action::Write`],
+    /// [`Action::Persist`], [`Action::Release`].
+    Answered(Result<(), RwsError>),
+    /// To [`Action::ReadMastership`].
+    Mastership(Result<Mastership, RwsError>),
+    /// To [`Action::ReadPersisted`]: the module text.
+    PersistedCopy(Result<String, String>),
+    /// To [`Action::ReadTcp`].
+    Tcp(Result<TcpReading, RwsError>),
+    /// To [`Action::Pause`].
+    Paused,
+}
+
+/// How a value is persisted on this controller.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Persist {
+    /// RWS 1.0 `set-syncpers` on the module.
+    SyncPers,
+    /// RWS 2.0: save the module as `dir/name`.
+    Save {
+        /// File-service directory.
+        dir: String,
+        /// File name.
+        name: String,
+    },
+    /// Not persisted (RAPID running): the reason.
+    Skip(String),
+}
+
+impl Persist {
+    /// What was done, for the report.
+    fn describe(&self, task: &str, module: &str) -> String {
+        match self {
+            Persist::SyncPers => format!("set-syncpers on {task}/{module}"),
+            Persist::Save { dir, name } => format!("module {module} saved as {dir}/{name}"),
+            Persist::Skip(why) => why.clone(),
+        }
+    }
+}
+
+/// A message for the shell's log ([`Machine::take_notes`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Note {
+    /// Progress.
+    Info(String),
+    /// Something the operator should know.
+    Warn(String),
+    /// The controller's value is in doubt.
+    Error(String),
+}
+
+/// Whether a failed request certainly did nothing: the controller answered
+/// and refused. A lost or unreadable answer may hide an applied write.
+#[must_use]
+pub fn certainly_not_applied(e: &RwsError) -> bool {
+    match e {
+        RwsError::Controller { http_status, .. } | RwsError::Http { status: http_status, .. } => {
+            (400..500).contains(http_status)
+        }
+        RwsError::Auth { .. }
+        | RwsError::Unsupported { .. }
+        | RwsError::Url { .. }
+        | RwsError::Dialect { .. } => true,
+        RwsError::Transport { .. } | RwsError::Wire { .. } => false,
+    }
+}
+
+fn is_unknown_symbol(e: &RwsError) -> bool {
+    matches!(e, RwsError::Controller { http_status: 404, .. } | RwsError::Http { status: 404, .. })
+        || matches!(e, RwsError::Controller { code: UNKNOWN_SYMBOL, .. })
+}
+
+/// The mechanical unit of a task: `T_ROB2` → `ROB_2` (ABB's default
+/// naming), else the policy's (`ROB_1`).
+#[must_use]
+pub fn mechunit_of(task: &str, default: &str) -> String {
+    match task.strip_prefix("T_ROB") {
+        Some(n) if !n.is_empty() && n.chars().all(|c| c.is_ascii_digit()) => format!("ROB_{n}"),
+        _ => default.to_string(),
+    }
+}
+
+/// Compare the robtarget with the new tool against the flange pose composed
+/// with `sent`'s `tframe` (thesis Eq. 3.12: base_from_tool =
+/// base_from_flange · flange_from_tool).
+///
+/// # Errors
+/// `sent`'s `tframe` has no usable rotation.
+pub fn tcp_check(reading: &TcpReading, sent: &ToolData, tool: &str) -> Result<TcpCheck, String> {
+    let flange_from_tool =
+        sent.tframe.to_iso().ok_or_else(|| format!("the tframe of {tool} has no usable rotation"))?;
+    let expected = reading.flange.to_iso() * flange_from_tool;
+    let reported = reading.with_tool.to_iso();
+    let d = reported.translation.vector - expected.translation.vector;
+    let angle = reported.rotation.angle_to(&expected.rotation).to_degrees();
+    let v = |i: &crate::math::Iso3| [i.translation.x, i.translation.y, i.translation.z];
+    Ok(TcpCheck {
+        reported_mm: v(&reported),
+        expected_mm: v(&expected),
+        position_mm: d.norm(),
+        angle_deg: angle,
+        active_tool: reading.active_tool.clone(),
+    })
+}
+
+/// The tool's value in a persisted module's text.
+fn persisted_value(text: &str, tool: &str) -> Result<ToolData, String> {
+    let m = parse_module(text).map_err(|e| format!("the persisted module does not parse: {e}"))?;
+    let d = m.find(tool).ok_or_else(|| format!("the persisted module has no {tool}"))?;
+    let v = d.value.as_ref().ok_or_else(|| format!("the persisted {tool} has no value"))?;
+    ToolData::from_value(v, tool).map_err(|e| e.to_string())
+}
+
+/// Where a recorded stage leads, and whether its record must be kept.
+#[derive(Debug, Clone, PartialEq)]
+enum Then {
+    /// `read_before` (must be kept: a session that cannot be recorded
+    /// writes nothing) → the gate.
+    Decide,
+    /// `writing` (must be kept) → mastership.
+    Mastership,
+    /// `written` (must be kept, else rolled back) → check under mastership.
+    CheckWritten,
+    /// `persisted` (must be kept, else rolled back) → release.
+    Persisted,
+    /// A failed stage whose failure is already known → release, then `After`.
+    Release(After),
+    /// `read_back` → the controller's own TCP.
+    TcpCheck,
+    /// `tcp_check` → verified, unless it failed.
+    Verify,
+    /// A failed check → roll back.
+    Rollback,
+    /// The last record of an outcome already decided.
+    Finish,
+}
+
+/// What follows a release.
+#[derive(Debug, Clone, PartialEq)]
+enum After {
+    /// Mastership was refused: refuse with these words.
+    Refuse(Cause, String),
+    /// A write refused by the controller: read to confirm the old value.
+    SettleNotWritten(String),
+    /// A write whose answer was lost: read to learn its fate.
+    LostAnswer(String),
+    /// The write's mastership span is over: read back, or roll back.
+    WriteSpan,
+    /// A rollback attempt's span is over: read.
+    RollbackRead,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum Phase {
+    Start,
+    Probe,
+    Properties,
+    State,
+    ReadBefore,
+    Record(Then),
+    Rmmp,
+    Backup,
+    PrevProperties,
+    Mastership { again: bool },
+    MastershipHeld { again: bool },
+    WritePrev,
+    Write,
+    CheckWritten,
+    Persist,
+    Release { tries: u32, after: After },
+    ReleaseCheck { tries: u32, after: After, error: String },
+    ReadBack,
+    ReadPersisted(ToolData),
+    TcpCheck,
+    SettleNotWritten(String),
+    LostAnswer(String),
+    RbMastership,
+    RbWrite,
+    RbPersist,
+    RbRead,
+    RbReadPersisted,
+    RbPause,
+    Done,
+}
+
+/// One rollback's progress.
+#[derive(Debug, Clone, Default)]
+struct Rollback {
+    why: String,
+    attempt: u32,
+    problem: Option<String>,
+    value: Option<Result<ToolData, String>>,
+    persisted: Option<Result<ToolData, String>>,
+}
+
+/// The write-back of one tooldata. Build with [`Machine::new`], then feed
+/// [`Machine::start`]'s action's answer to [`Machine::step`] until it says
+/// [`Action::Finish`].
+#[derive(Debug, Clone)]
+pub struct Machine {
+    target: WriteTarget,
+    calibrated_for: Option<String>,
+    calibrated: ToolData,
+    policy: WriteBackPolicy,
+    dialect: Dialect,
+    phase: Phase,
+    report: WriteBackReport,
+    notes: Vec<Note>,
+    // Known as the machine goes.
+    module: String,
+    state: Option<ControllerState>,
+    before: Option<(ToolData, String)>,
+    sent: Option<ToolData>,
+    persist: Persist,
+    prev_ok: bool,
+    failure: Option<String>,
+    released: Result<(), String>,
+    rollback: Rollback,
+}
+
+impl Machine {
+    /// A write-back of `calibrated`'s `tframe` into `target` on the
+    /// controller at `url` (for the report), which speaks `dialect`.
+    /// `calibrated_for` is the tool the result names, if any.
+    #[must_use]
+    pub fn new(
+        url: &str,
+        dialect: Dialect,
+        target: &WriteTarget,
+        calibrated_for: Option<&str>,
+        calibrated: &ToolData,
+        policy: &WriteBackPolicy,
+    ) -> Self {
+        let report = WriteBackReport {
+            controller: url.into(),
+            rws: dialect.version().into(),
+            target: target.clone(),
+            module: None,
+            before: None,
+            new: None,
+            diff: Vec::new(),
+            change_from_current: None,
+            identity: None,
+            change_digest: None,
+            tcp_check: None,
+            allow_out_of_bounds: policy.allow_out_of_bounds,
+            prev_symbol: None,
+            persisted: None,
+            backup_file: None,
+            stages: Vec::new(),
+            written: false,
+            verified: false,
+            rolled_back: false,
+            holds: "old".into(),
+            outcome: WriteBackOutcome::Refused { cause: Cause::Internal, message: "not run".into() },
+        };
+        Self {
+            target: target.clone(),
+            calibrated_for: calibrated_for.map(str::to_string),
+            calibrated: *calibrated,
+            policy: policy.clone(),
+            dialect,
+            phase: Phase::Start,
+            report,
+            notes: Vec::new(),
+            module: String::new(),
+            state: None,
+            before: None,
+            sent: None,
+            persist: Persist::SyncPers,
+            prev_ok: false,
+            failure: None,
+            released: Ok(()),
+            rollback: Rollback::default(),
+        }
+    }
+
+    /// The report so far (complete once [`Action::Finish`] was returned).
+    #[must_use]
+    pub fn report(&self) -> &WriteBackReport {
+        &self.report
+    }
+
+    /// The report.
+    #[must_use]
+    pub fn into_report(self) -> WriteBackReport {
+        self.report
+    }
+
+    /// Whether the machine has finished.
+    #[must_use]
+    pub fn is_done(&self) -> bool {
+        self.phase == Phase::Done
+    }
+
+    /// The messages for the log since the last call.
+    pub fn take_notes(&mut self) -> Vec<Note> {
+        std::mem::take(&mut self.notes)
+    }
+
+    /// The first action. The checks that touch nothing come first: names
+    /// (they go into RWS paths and file names), whose result it is, and the
+    /// proposed `tframe` ([`gate::check_request`]).
+    pub fn start(&mut self) -> Action {
+        if self.phase != Phase::Start {
+            return self.protocol("start called twice");
+        }
+        let t = &self.target;
+        match gate::check_request(
+            (&t.task, t.module.as_deref(), &t.tool),
+            self.calibrated_for.as_deref(),
+            self.policy.retarget.as_ref(),
+            &self.calibrated,
+            &self.policy.envelope,
+        ) {
+            Ok(identity) => {
+                if identity == Identity::Adopted {
+                    self.notes.push(Note::Warn(format!(
+                        "the result names no tool; it is written into {}, the tool asked for",
+                        t.tool
+                    )));
+                }
+                self.report.identity = Some(identity);
+            }
+            Err(r) => return self.refuse(r.cause(), r.to_string()),
+        }
+        // Is this Robot Web Services at all? A server that is not (another
+        // service's port, a web page) is named as such before any tool is
+        // looked up.
+        self.phase = Phase::Probe;
+        Action::Probe
+    }
+
+    /// The next action, given the answer to the last.
+    pub fn step(&mut self, event: Event) -> Action {
+        let phase = std::mem::replace(&mut self.phase, Phase::Done);
+        match (phase, event) {
+            (Phase::Probe, Event::Probed(r)) => self.on_probed(r),
+            (Phase::Properties, Event::Properties(r)) => self.on_properties(r),
+            (Phase::State, Event::State(r)) => self.on_state(r),
+            (Phase::ReadBefore, Event::Value(r)) => self.on_read_before(r),
+            (Phase::Record(then), Event::Recorded(rec, r)) => {
+                self.report.stages.push(rec);
+                self.on_recorded(then, r)
+            }
+            (Phase::Rmmp, Event::Rmmp(r)) => self.on_rmmp(r),
+            (Phase::Backup, Event::BackedUp(r)) => self.on_backup(r),
+            (Phase::PrevProperties, Event::Properties(r)) => self.on_prev_properties(r),
+            (Phase::Mastership { again }, Event::Answered(r)) => self.on_mastership(again, r),
+            (Phase::MastershipHeld { again }, Event::Mastership(r)) => self.on_mastership_held(again, r),
+            (Phase::WritePrev, Event::Answered(r)) => self.on_write_prev(r),
+            (Phase::Write, Event::Answered(r)) => self.on_write(r),
+            (Phase::CheckWritten, Event::Value(r)) => self.on_check_written(r),
+            (Phase::Persist, Event::Answered(r)) => self.on_persist(r),
+            (Phase::Release { tries, after }, Event::Answered(r)) => self.on_release(tries, after, r),
+            (Phase::ReleaseCheck { tries, after, error }, Event::Mastership(r)) => {
+                self.on_release_check(tries, after, error, r)
+            }
+            (Phase::ReadBack, Event::Value(r)) => self.on_read_back(r),
+            (Phase::ReadPersisted(v), Event::PersistedCopy(r)) => self.on_read_persisted(v, r),
+            (Phase::TcpCheck, Event::Tcp(r)) => self.on_tcp(r),
+            (Phase::SettleNotWritten(why), Event::Value(r)) => self.on_settle_not_written(why, r),
+            (Phase::LostAnswer(e), Event::Value(r)) => self.on_lost_answer(e, r),
+            (Phase::RbMastership, Event::Answered(r)) => self.on_rb_mastership(r),
+            (Phase::RbWrite, Event::Answered(r)) => self.on_rb_write(r),
+            (Phase::RbPersist, Event::Answered(r)) => {
+                if let Err(e) = r {
+                    self.rollback.problem = Some(format!("persisting the rollback: {e}"));
+                }
+                self.release(After::RollbackRead)
+            }
+            (Phase::RbRead, Event::Value(r)) => self.on_rb_read(r),
+            (Phase::RbReadPersisted, Event::PersistedCopy(r)) => {
+                self.rollback.persisted = Some(r.and_then(|t| persisted_value(&t, &self.target.tool)));
+                self.rb_attempted()
+            }
+            (Phase::RbPause, Event::Paused) => self.rb_attempt(),
+            (phase, event) => {
+                self.phase = phase.clone();
+                self.protocol(&format!("{event:?} does not answer the action of {phase:?}"))
+            }
+        }
+    }
+
+    // ---- helpers -------------------------------------------------------
+
+    fn tool(&self) -> &str {
+        &self.target.tool
+    }
+
+    fn task(&self) -> &str {
+        &self.target.task
+    }
+
+    /// A shell that answers out of turn is a bug: nothing more is sent.
+    fn protocol(&mut self, what: &str) -> Action {
+        let message = format!("internal: the write-back shell broke the protocol ({what})");
+        if self.report.stages.iter().any(|s| s.stage.write_may_have_happened()) {
+            let backup = self.before.as_ref().map(|b| b.1.clone()).unwrap_or_default();
+            self.unknown(message, &backup, None)
+        } else {
+            self.refuse(Cause::Internal, message)
+        }
+    }
+
+    fn refuse(&mut self, cause: Cause, message: String) -> Action {
+        self.notes.push(Note::Warn(format!("write-back refused ({}): {message}", cause.as_str())));
+        self.report.holds = "old".into();
+        self.report.outcome = WriteBackOutcome::Refused { cause, message };
+        self.finish()
+    }
+
+    fn finish(&mut self) -> Action {
+        self.phase = Phase::Done;
+        Action::Finish
+    }
+
+    fn record(
+        &mut self,
+        stage: Stage,
+        ok: bool,
+        detail: String,
+        value: Option<String>,
+        then: Then,
+    ) -> Action {
+        self.phase = Phase::Record(then);
+        Action::Record(StageRecord { stage, ok, detail, value, at_ms: 0.0 })
+    }
+
+    fn read_value(&self) -> Action {
+        Action::ReadValue {
+            task: self.task().into(),
+            module: self.module.clone(),
+            symbol: self.tool().into(),
+        }
+    }
+
+    fn parse_value(&self, r: Result<String, RwsError>) -> Result<(ToolData, String), String> {
+        let text = r.map_err(|e| e.to_string())?;
+        ToolData::parse(&text)
+            .map(|t| (t, text.clone()))
+            .map_err(|e| format!("the controller's {} {text:?} is not a tooldata: {e}", self.tool()))
+    }
+
+    fn release(&mut self, after: After) -> Action {
+        self.phase = Phase::Release { tries: 1, after };
+        Action::Release
+    }
+
+    fn new_text(&self) -> String {
+        self.report.new.clone().unwrap_or_default()
+    }
+
+    fn backup_text(&self) -> String {
+        self.before.as_ref().map(|b| b.1.clone()).unwrap_or_default()
+    }
+
+    /// A read-back that is not the value sent: recorded, and the failure's words.
+    fn differs(&mut self, read: &ToolData, then: Then) -> Action {
+        self.failure =
+            Some(format!("read-back differs: wrote {}, the controller holds {read}", self.new_text()));
+        self.record(
+            Stage::ReadBack,
+            false,
+            "differs from the value written".into(),
+            Some(read.to_string()),
+            then,
+        )
+    }
+
+    fn warn_released(&mut self) {
+        if let Err(e) = std::mem::replace(&mut self.released, Ok(())) {
+            self.notes.push(Note::Warn(e));
+        }
+    }
+
+    // ---- before anything is written ------------------------------------
+
+    fn on_probed(&mut self, r: Result<(), RwsError>) -> Action {
+        if let Err(e) = r {
+            let (cause, what) = if crate::rws::error::not_rws(&e) {
+                (
+                    Cause::NotRws,
+                    format!(
+                        "{} does not answer as an ABB Robot Web Services controller ({e})",
+                        self.report.controller
+                    ),
+                )
+            } else {
+                (Cause::Controller, format!("reading the controller's identity: {e}"))
+            };
+            return self.refuse(cause, what);
+        }
+        self.phase = Phase::Properties;
+        Action::ReadProperties {
+            task: self.task().into(),
+            module: self.target.module.clone(),
+            symbol: self.tool().into(),
+        }
+    }
+
+    fn on_properties(&mut self, r: Result<Item, RwsError>) -> Action {
+        let tool = self.tool().to_string();
+        let props = match r {
+            Ok(p) => p,
+            Err(e) if is_unknown_symbol(&e) => {
+                let place = self
+                    .target
+                    .module
+                    .as_deref()
+                    .map_or(self.task().to_string(), |m| format!("{}/{m}", self.task()));
+                return self.refuse(
+                    Cause::UnknownTool,
+                    format!("no data {tool} in {place} on the controller ({e})"),
+                );
+            }
+            Err(e) => {
+                return self.refuse(Cause::Controller, format!("reading the properties of {tool}: {e}"))
+            }
+        };
+        let symtyp = props.field("symtyp").unwrap_or("");
+        let dattyp = props.field("dattyp").unwrap_or("");
+        if !dattyp.eq_ignore_ascii_case("tooldata") {
+            return self.refuse(Cause::NotTooldata, format!("{tool} is a {dattyp}, not a tooldata"));
+        }
+        if symtyp != "per" {
+            let kind = match symtyp {
+                "con" => "a CONST",
+                "var" => "a VAR (its value is lost at the next program reset)",
+                other => other,
+            };
+            return self
+                .refuse(Cause::NotPers, format!("{tool} is {kind}; toolcal writes only PERS tooldata"));
+        }
+        if props.field("ro") == Some("TRUE") {
+            return self.refuse(Cause::ReadOnly, format!("{tool} is read-only on the controller"));
+        }
+        // symburl: RAPID/T_ROB1/TcToolData/tRivetGun
+        let url_parts: Vec<&str> = props.field("symburl").unwrap_or("").split('/').collect();
+        let module = match (url_parts.as_slice(), &self.target.module) {
+            ([_, _, m, _], Some(want)) if !m.eq_ignore_ascii_case(want) => {
+                return self
+                    .refuse(Cause::WrongModule, format!("{tool} is declared in module {m}, not {want}"));
+            }
+            ([_, _, m, _], _) => (*m).to_string(),
+            (_, Some(want)) => want.clone(),
+            _ => return self.refuse(
+                Cause::Controller,
+                format!(
+                    "the controller did not say which module declares {tool} (symburl {:?}); pass --module",
+                    props.field("symburl")
+                ),
+            ),
+        };
+        // The module goes into RWS paths and file names too.
+        if let Err(r) = gate::check_name("module", &module) {
+            return self.refuse(r.cause(), r.to_string());
+        }
+        self.report.module = Some(module.clone());
+        self.module = module;
+        self.phase = Phase::State;
+        Action::ReadState
+    }
+
+    fn on_state(&mut self, r: Result<ControllerState, RwsError>) -> Action {
+        match r {
+            Ok(s) => self.state = Some(s),
+            Err(e) => return self.refuse(Cause::Controller, format!("reading the controller state: {e}")),
+        }
+        self.phase = Phase::ReadBefore;
+        self.read_value()
+    }
+
+    /// The backup, recorded before anything is written. It is the
+    /// controller's own literal, kept verbatim: writing it back restores
+    /// exactly what was there.
+    fn on_read_before(&mut self, r: Result<String, RwsError>) -> Action {
+        let (before, text) = match self.parse_value(r) {
+            Ok(v) => v,
+            Err(e) => return self.refuse(Cause::Controller, format!("reading {}: {e}", self.tool())),
+        };
+        self.report.before = Some(text.clone());
+        self.before = Some((before, text.clone()));
+        let place = format!("{}/{}/{}", self.task(), self.module, self.tool());
+        self.record(Stage::ReadBefore, true, place, Some(text), Then::Decide)
+    }
+
+    /// The new value is the current one with the calibrated `tframe`
+    /// ([`apply`]); the gate decides on the value as it will be sent and
+    /// the change from the value as read.
+    fn decide(&mut self) -> Action {
+        let Some((before, before_text)) = self.before.clone() else {
+            return self.protocol("no value read before");
+        };
+        let applied = apply(&self.calibrated, &before);
+        let new_text = applied.after.to_string();
+        // What the controller is sent: the read-back is compared with this,
+        // not with `applied.after` (the text re-picks the quaternion's last
+        // digit so that it stays normalised, rapid::number::format_orient).
+        let sent = match ToolData::parse(&new_text) {
+            Ok(t) => t,
+            Err(e) => {
+                return self
+                    .refuse(Cause::Internal, format!("the new value {new_text:?} does not parse: {e}"))
+            }
+        };
+        self.report.new = Some(new_text.clone());
+        self.report.diff = applied.diff.clone();
+        let (dp, da) = applied.change_from_current;
+        let change = Change { position_mm: dp, angle_deg: da };
+        self.report.change_from_current = Some(change);
+        self.report.change_digest = Some(gate::change_digest(&before_text, &new_text));
+        // The value as applied, before printing: the printer keeps a
+        // quaternion normalised, so a non-unit `tload.aom` read from the
+        // controller is refused here rather than normalised in silence.
+        match gate::decide((&before_text, &new_text), &applied.after, change, &self.policy.gate()) {
+            Ok(d) if d.beyond_bounds => self.notes.push(Note::Warn(format!(
+                "writing a change beyond the bounds ({dp:.3} mm, {da:.3}°): allowed by the policy or an approval"
+            ))),
+            Ok(_) => {}
+            Err(r) => return self.refuse(r.cause(), r.to_string()),
+        }
+        self.sent = Some(sent);
+        if self.policy.dry_run {
+            self.report.outcome = WriteBackOutcome::DryRun;
+            return self.finish();
+        }
+        // The controller state the policy allows.
+        let s = self.state.clone().unwrap_or(ControllerState {
+            opmode: String::new(),
+            execution: String::new(),
+            ctrlstate: String::new(),
+        });
+        let running = s.execution == "running";
+        if running && !self.policy.allow_running {
+            return self.refuse(
+                Cause::ControllerState,
+                "RAPID is running; stop it, or allow writing while running (the value is then not synced into the module)"
+                    .into(),
+            );
+        }
+        if s.ctrlstate == "motoron" && !self.policy.allow_motors_on {
+            return self
+                .refuse(Cause::ControllerState, "the motors are on and the policy requires them off".into());
+        }
+        self.persist = if running {
+            Persist::Skip(
+                "not persisted: RAPID is running (set-syncpers and module save wait for a stopped task)"
+                    .into(),
+            )
+        } else if self.dialect == Dialect::Rws2 {
+            Persist::Save {
+                dir: self.policy.save_dir.clone().unwrap_or_else(|| self.dialect.home().into()),
+                name: format!("{}.modx", self.module),
+            }
+        } else {
+            Persist::SyncPers
+        };
+        if s.opmode != "AUTO" {
+            if !self.policy.allow_manual {
+                return self.refuse(
+                    Cause::ControllerState,
+                    format!("the controller is in {}; the policy writes in AUTO only", s.opmode),
+                );
+            }
+            self.phase = Phase::Rmmp;
+            return Action::RequestRmmp {
+                polls: self.policy.rmmp_polls,
+                interval: self.policy.rmmp_interval,
+            };
+        }
+        self.keep_backup()
+    }
+
+    fn on_rmmp(&mut self, r: Result<String, RwsError>) -> Action {
+        let opmode = self.state.as_ref().map(|s| s.opmode.clone()).unwrap_or_default();
+        match r {
+            Ok(s) if s == "GRANTED" => self.keep_backup(),
+            Ok(s) if s == "DENIED" => self
+                .refuse(Cause::RmmpDenied, format!("{opmode}: the operator denied RMMP at the FlexPendant")),
+            Ok(s) => self.refuse(
+                Cause::RmmpUnanswered,
+                format!("{opmode}: RMMP was not answered at the FlexPendant (last status {s:?})"),
+            ),
+            // RobotWare 8 has no RMMP over RWS: a remote client writes in
+            // MANUAL only after the operator grants it write access on the
+            // FlexPendant (rws.md §19).
+            Err(RwsError::Unsupported { .. }) => self.refuse(
+                Cause::WriteAccess,
+                format!(
+                    "{opmode} on RobotWare 8 (RWS 2.0): on the FlexPendant grant this client write access \
+                     (Settings › Write access / the request prompt), or switch to AUTO, then run it again"
+                ),
+            ),
+            Err(e) => self.refuse(Cause::Controller, format!("requesting RMMP: {e}")),
+        }
+    }
+
+    fn keep_backup(&mut self) -> Action {
+        let Some((before, _)) = self.before.clone() else {
+            return self.protocol("no value read before");
+        };
+        self.phase = Phase::Backup;
+        Action::KeepBackup { module: self.module.clone(), value: before }
+    }
+
+    fn on_backup(&mut self, r: Result<Option<String>, String>) -> Action {
+        match r {
+            Ok(path) => self.report.backup_file = path,
+            Err(e) => {
+                return self.refuse(Cause::Audit, format!("the backup module could not be written: {e}"))
+            }
+        }
+        self.phase = Phase::PrevProperties;
+        Action::ReadProperties {
+            task: self.task().into(),
+            module: Some(self.module.clone()),
+            symbol: format!("{}Prev", self.tool()),
+        }
+    }
+
+    /// What is about to be sent is recorded before it is: a service that
+    /// dies between here and the read-back settles the write from this
+    /// record (the backup and the new value), never by guessing.
+    fn on_prev_properties(&mut self, r: Result<Item, RwsError>) -> Action {
+        self.prev_ok = match r {
+            Ok(p) => {
+                p.field("symtyp") == Some("per")
+                    && p.field("dattyp").is_some_and(|d| d.eq_ignore_ascii_case("tooldata"))
+            }
+            Err(_) => false,
+        };
+        let place = format!("{}/{}/{}", self.task(), self.module, self.tool());
+        let new = self.new_text();
+        self.record(Stage::Writing, true, place, Some(new), Then::Mastership)
+    }
+
+    fn on_mastership(&mut self, again: bool, r: Result<(), RwsError>) -> Action {
+        match r {
+            Err(e) => {
+                let cause = if matches!(e, RwsError::Controller { code: MASTERSHIP_HELD, .. }) {
+                    "mastership is held by another client or the FlexPendant"
+                } else {
+                    "mastership was refused"
+                };
+                self.release(After::Refuse(Cause::ControllerState, format!("{cause}: {e}")))
+            }
+            Ok(()) => {
+                self.phase = Phase::MastershipHeld { again };
+                Action::ReadMastership
+            }
+        }
+    }
+
+    /// Mastership granted is confirmed before any write: a controller that
+    /// ties it to the connection (RW6) drops it when a kept-alive
+    /// connection closes, and a re-authenticated session never held it
+    /// (rws.md §2.3, §19.1). Lost once, it is asked for once more.
+    fn on_mastership_held(&mut self, again: bool, r: Result<Mastership, RwsError>) -> Action {
+        match r {
+            Ok(m) if m.held_by_me => self.write_prev_or_tool(),
+            Ok(m) if !again => {
+                self.notes.push(Note::Warn(format!(
+                    "mastership was granted but is not held by this session (mastership {:?}); asking again",
+                    m.mastership
+                )));
+                self.phase = Phase::Mastership { again: true };
+                Action::RequestMastership
+            }
+            Ok(m) => self.release(After::Refuse(
+                Cause::ControllerState,
+                format!(
+                    "mastership was granted twice and lost both times before the write (mastership {:?}): another \
+                     client or the connection took it",
+                    m.mastership
+                ),
+            )),
+            Err(e) => {
+                self.release(After::Refuse(Cause::Controller, format!("confirming mastership before the write: {e}")))
+            }
+        }
+    }
+
+    fn write_prev_or_tool(&mut self) -> Action {
+        if self.prev_ok {
+            self.phase = Phase::WritePrev;
+            return Action::Write {
+                task: self.task().into(),
+                module: self.module.clone(),
+                symbol: format!("{}Prev", self.tool()),
+                literal: self.backup_text(),
+            };
+        }
+        self.write_tool()
+    }
+
+    fn on_write_prev(&mut self, r: Result<(), RwsError>) -> Action {
+        let prev = format!("{}Prev", self.tool());
+        match r {
+            Ok(()) => self.report.prev_symbol = Some(prev),
+            Err(e) => self.notes.push(Note::Warn(format!(
+                "the backup PERS {prev} could not be written ({e}); continuing with the backup file"
+            ))),
+        }
+        self.write_tool()
+    }
+
+    fn write_tool(&mut self) -> Action {
+        self.phase = Phase::Write;
+        Action::Write {
+            task: self.task().into(),
+            module: self.module.clone(),
+            symbol: self.tool().into(),
+            literal: self.new_text(),
+        }
+    }
+
+    // ---- the write and its fate -----------------------------------------
+
+    fn on_write(&mut self, r: Result<(), RwsError>) -> Action {
+        let place = format!("{}/{}/{}", self.task(), self.module, self.tool());
+        match r {
+            Ok(()) => {
+                self.report.written = true;
+                let new = self.new_text();
+                self.record(Stage::Written, true, place, Some(new), Then::CheckWritten)
+            }
+            Err(e) if certainly_not_applied(&e) => self.record(
+                Stage::Written,
+                false,
+                e.to_string(),
+                None,
+                Then::Release(After::SettleNotWritten(e.to_string())),
+            ),
+            // The answer was lost: read, never resend.
+            Err(e) => self.record(
+                Stage::Written,
+                false,
+                format!("answer lost: {e}"),
+                None,
+                Then::Release(After::LostAnswer(e.to_string())),
+            ),
+        }
+    }
+
+    fn on_recorded(&mut self, then: Then, r: Result<(), String>) -> Action {
+        match then {
+            Then::Decide => match r {
+                Ok(()) => self.decide(),
+                Err(e) => self.refuse(Cause::Audit, format!("the backup could not be recorded: {e}")),
+            },
+            Then::Mastership => match r {
+                Ok(()) => {
+                    self.phase = Phase::Mastership { again: false };
+                    Action::RequestMastership
+                }
+                Err(e) => self
+                    .refuse(Cause::Audit, format!("the write could not be recorded before it was sent: {e}")),
+            },
+            // The value is checked while this session still holds
+            // mastership and before it is persisted: a controller that
+            // stored something else is rolled back before the module file
+            // holds the wrong value and before another client can take
+            // mastership away (found by the soak: the pendant took
+            // mastership at `set-syncpers`, and the rollback of an altered
+            // value could not write). A read that fails here is settled by
+            // the read-back after persisting.
+            Then::CheckWritten => match r {
+                Ok(()) => {
+                    self.phase = Phase::CheckWritten;
+                    self.read_value()
+                }
+                Err(e) => {
+                    self.failure = Some(format!("the write could not be recorded: {e}"));
+                    self.release(After::WriteSpan)
+                }
+            },
+            Then::Persisted => {
+                if let Err(e) = r {
+                    self.failure.get_or_insert(format!("persistence could not be recorded: {e}"));
+                }
+                self.release(After::WriteSpan)
+            }
+            Then::Release(after) => self.release(after),
+            Then::TcpCheck => self.tcp_check_start(),
+            Then::Verify => self.verify_or_rollback(),
+            Then::Rollback => self.rollback_start(),
+            Then::Finish => self.finish(),
+        }
+    }
+
+    fn on_check_written(&mut self, r: Result<String, RwsError>) -> Action {
+        if let (Ok((v, _)), Some(sent)) = (self.parse_value(r), self.sent) {
+            if !same_at_controller_precision(&v, &sent) {
+                return self.differs(&v, Then::Release(After::WriteSpan));
+            }
+        }
+        self.phase = Phase::Persist;
+        match &self.persist {
+            Persist::Skip(why) => {
+                let why = why.clone();
+                self.report.persisted = Some(why.clone());
+                self.record(Stage::Persisted, false, why, None, Then::Persisted)
+            }
+            how => {
+                Action::Persist { task: self.task().into(), module: self.module.clone(), how: how.clone() }
+            }
+        }
+    }
+
+    fn on_persist(&mut self, r: Result<(), RwsError>) -> Action {
+        match r {
+            Ok(()) => {
+                let how = self.persist.describe(self.task(), &self.module);
+                self.report.persisted = Some(how.clone());
+                self.record(Stage::Persisted, true, how, None, Then::Persisted)
+            }
+            Err(e) => {
+                self.failure = Some(format!("persisting {} failed: {e}", self.module));
+                self.record(Stage::Persisted, false, e.to_string(), None, Then::Release(After::WriteSpan))
+            }
+        }
+    }
+
+    fn on_release(&mut self, tries: u32, after: After, r: Result<(), RwsError>) -> Action {
+        match r {
+            Ok(()) => self.released(Ok(()), after),
+            Err(e) => {
+                self.phase = Phase::ReleaseCheck { tries, after, error: e.to_string() };
+                Action::ReadMastership
+            }
+        }
+    }
+
+    /// A release that failed is checked by reading who holds mastership.
+    fn on_release_check(
+        &mut self,
+        tries: u32,
+        after: After,
+        error: String,
+        r: Result<Mastership, RwsError>,
+    ) -> Action {
+        if matches!(r, Ok(Mastership { held_by_me: false, .. })) {
+            return self.released(Ok(()), after);
+        }
+        if tries < RELEASE_ATTEMPTS {
+            self.phase = Phase::Release { tries: tries + 1, after };
+            return Action::Release;
+        }
+        self.released(
+            Err(format!("mastership may still be held by this session ({error}); logging out frees it")),
+            after,
+        )
+    }
+
+    fn released(&mut self, r: Result<(), String>, after: After) -> Action {
+        match after {
+            After::Refuse(cause, message) => {
+                if let Err(e) = r {
+                    self.notes.push(Note::Warn(e));
+                }
+                self.refuse(cause, message)
+            }
+            After::SettleNotWritten(why) => {
+                self.released = r;
+                self.phase = Phase::SettleNotWritten(why);
+                self.read_value()
+            }
+            After::LostAnswer(e) => {
+                self.phase = Phase::LostAnswer(e);
+                self.read_value()
+            }
+            After::WriteSpan => {
+                self.released = r;
+                if self.failure.is_some() {
+                    return self.rollback_start();
+                }
+                self.phase = Phase::ReadBack;
+                self.read_value()
+            }
+            After::RollbackRead => {
+                self.phase = Phase::RbRead;
+                self.read_value()
+            }
+        }
+    }
+
+    fn on_read_back(&mut self, r: Result<String, RwsError>) -> Action {
+        let Some(sent) = self.sent else { return self.protocol("nothing sent") };
+        match self.parse_value(r) {
+            Ok((v, _)) if same_at_controller_precision(&v, &sent) => match &self.persist {
+                Persist::Skip(_) => self.read_back_ok(&v),
+                how => {
+                    let how = how.clone();
+                    self.phase = Phase::ReadPersisted(v);
+                    Action::ReadPersisted { task: self.task().into(), module: self.module.clone(), how }
+                }
+            },
+            Ok((v, _)) => self.differs(&v, Then::Rollback),
+            Err(e) => {
+                self.failure = Some(format!("the read-back failed: {e}"));
+                self.record(Stage::ReadBack, false, e, None, Then::Rollback)
+            }
+        }
+    }
+
+    fn on_read_persisted(&mut self, v: ToolData, r: Result<String, String>) -> Action {
+        let Some(sent) = self.sent else { return self.protocol("nothing sent") };
+        let module = self.module.clone();
+        match r.and_then(|t| persisted_value(&t, self.tool())) {
+            Ok(p) if !same_at_controller_precision(&p, &sent) => {
+                self.failure = Some(format!("the persisted {module} holds {p}, not the value written"));
+                self.rollback_start()
+            }
+            Err(e) => {
+                self.failure = Some(format!("the persisted {module} cannot be checked: {e}"));
+                self.rollback_start()
+            }
+            Ok(_) => self.read_back_ok(&v),
+        }
+    }
+
+    fn read_back_ok(&mut self, v: &ToolData) -> Action {
+        self.record(
+            Stage::ReadBack,
+            true,
+            "equal at the controller's precision".into(),
+            Some(v.to_string()),
+            Then::TcpCheck,
+        )
+    }
+
+    /// The controller's own reading of the new TCP. A stationary tool
+    /// (robhold FALSE) has no flange TCP to compare: its tframe is in
+    /// world coordinates.
+    fn tcp_check_start(&mut self) -> Action {
+        let Some(sent) = self.sent else { return self.protocol("nothing sent") };
+        if !sent.robhold {
+            return self.record(
+                Stage::TcpCheck,
+                true,
+                "skipped: a stationary tool (robhold FALSE)".into(),
+                None,
+                Then::Verify,
+            );
+        }
+        self.phase = Phase::TcpCheck;
+        Action::ReadTcp {
+            mechunit: mechunit_of(self.task(), &self.policy.mechunit),
+            tool: self.tool().into(),
+        }
+    }
+
+    fn on_tcp(&mut self, r: Result<TcpReading, RwsError>) -> Action {
+        let Some(sent) = self.sent else { return self.protocol("nothing sent") };
+        let tool = self.tool().to_string();
+        match r.map_err(|e| e.to_string()).and_then(|reading| tcp_check(&reading, &sent, &tool)) {
+            Ok(c) => {
+                let ok = c.position_mm <= TCP_CHECK_MM && c.angle_deg <= TCP_CHECK_DEG;
+                let detail = format!(
+                    "robtarget with {tool}: {:.4} mm, {:.5}° from the flange pose composed with the new tframe \
+                     (active tool {})",
+                    c.position_mm,
+                    c.angle_deg,
+                    c.active_tool.as_deref().unwrap_or("?")
+                );
+                if !ok {
+                    self.failure = Some(format!(
+                        "the controller reads {tool} otherwise than toolcal (a frame or quaternion convention): \
+                         {detail}, above {TCP_CHECK_MM} mm / {TCP_CHECK_DEG}°"
+                    ));
+                }
+                self.report.tcp_check = Some(c);
+                self.record(Stage::TcpCheck, ok, detail, None, Then::Verify)
+            }
+            Err(e) => {
+                self.failure = Some(format!("the controller's TCP with {tool} could not be checked: {e}"));
+                self.record(Stage::TcpCheck, false, e, None, Then::Verify)
+            }
+        }
+    }
+
+    fn verify_or_rollback(&mut self) -> Action {
+        if self.failure.is_some() {
+            return self.rollback_start();
+        }
+        self.warn_released();
+        self.report.verified = true;
+        self.report.holds = "new".into();
+        self.report.outcome = WriteBackOutcome::Verified;
+        self.notes.push(Note::Info(format!("{} written and verified", self.tool())));
+        self.finish()
+    }
+
+    fn on_settle_not_written(&mut self, why: String, r: Result<String, RwsError>) -> Action {
+        let Some((before, backup)) = self.before.clone() else {
+            return self.protocol("no value read before");
+        };
+        let tool = self.tool().to_string();
+        match self.parse_value(r) {
+            Ok((v, _)) if same_at_controller_precision(&v, &before) => {
+                self.warn_released();
+                self.notes.push(Note::Warn(format!("write-back of {tool} did not happen: {why}")));
+                self.report.holds = "old".into();
+                self.report.outcome = WriteBackOutcome::NotWritten { message: why };
+                self.record(
+                    Stage::ReadBack,
+                    true,
+                    "the old value, unchanged".into(),
+                    Some(v.to_string()),
+                    Then::Finish,
+                )
+            }
+            Ok((v, _)) => {
+                self.unknown(format!("{why}, yet {tool} now holds {v}, not the old value"), &backup, Some(&v))
+            }
+            Err(e) => self.unknown(format!("{why}, and {tool} cannot be read back ({e})"), &backup, None),
+        }
+    }
+
+    fn on_lost_answer(&mut self, e: String, r: Result<String, RwsError>) -> Action {
+        let Some((before, backup)) = self.before.clone() else {
+            return self.protocol("no value read before");
+        };
+        let Some(sent) = self.sent else { return self.protocol("nothing sent") };
+        let tool = self.tool().to_string();
+        match self.parse_value(r) {
+            Ok((v, _)) if same_at_controller_precision(&v, &before) => {
+                let why = format!("the write's answer was lost ({e}) and it was not applied");
+                self.on_settle_not_written(why, Ok(v.to_string()))
+            }
+            Ok((v, _)) => {
+                self.report.written = true;
+                self.failure = Some(format!(
+                    "the write's answer was lost ({e}); the controller holds {}",
+                    if same_at_controller_precision(&v, &sent) {
+                        "the new value, unpersisted"
+                    } else {
+                        "another value"
+                    }
+                ));
+                self.rollback_start()
+            }
+            Err(r) => self.unknown(
+                format!("the write's answer was lost ({e}) and {tool} cannot be read ({r})"),
+                &backup,
+                None,
+            ),
+        }
+    }
+
+    // ---- rollback -------------------------------------------------------
+
+    fn rollback_start(&mut self) -> Action {
+        let why = self.failure.clone().unwrap_or_default();
+        self.notes.push(Note::Warn(format!("rolling back {}: {why}", self.tool())));
+        self.rollback = Rollback { why, ..Rollback::default() };
+        self.rb_attempt()
+    }
+
+    fn rb_attempt(&mut self) -> Action {
+        self.rollback.problem = None;
+        self.phase = Phase::RbMastership;
+        Action::RequestMastership
+    }
+
+    fn on_rb_mastership(&mut self, r: Result<(), RwsError>) -> Action {
+        match r {
+            Err(e) => {
+                self.rollback.problem = Some(format!("mastership for the rollback: {e}"));
+                self.release(After::RollbackRead)
+            }
+            Ok(()) => {
+                self.phase = Phase::RbWrite;
+                Action::Write {
+                    task: self.task().into(),
+                    module: self.module.clone(),
+                    symbol: self.tool().into(),
+                    literal: self.backup_text(),
+                }
+            }
+        }
+    }
+
+    fn on_rb_write(&mut self, r: Result<(), RwsError>) -> Action {
+        match r {
+            Ok(()) => match &self.persist {
+                Persist::Skip(_) => self.release(After::RollbackRead),
+                how => {
+                    let how = how.clone();
+                    self.phase = Phase::RbPersist;
+                    Action::Persist { task: self.task().into(), module: self.module.clone(), how }
+                }
+            },
+            // Settled by reading below, not by sending again.
+            Err(e) => {
+                self.rollback.problem = Some(format!("writing the backup: {e}"));
+                self.release(After::RollbackRead)
+            }
+        }
+    }
+
+    fn on_rb_read(&mut self, r: Result<String, RwsError>) -> Action {
+        self.rollback.value = Some(self.parse_value(r).map(|(v, _)| v));
+        self.rollback.persisted = None;
+        match &self.persist {
+            Persist::Skip(_) => self.rb_attempted(),
+            how => {
+                let how = how.clone();
+                self.phase = Phase::RbReadPersisted;
+                Action::ReadPersisted { task: self.task().into(), module: self.module.clone(), how }
+            }
+        }
+    }
+
+    fn rb_attempted(&mut self) -> Action {
+        let Some((before, _)) = self.before.clone() else { return self.protocol("no value read before") };
+        let rb = &self.rollback;
+        let value_ok = matches!(&rb.value, Some(Ok(v)) if same_at_controller_precision(v, &before));
+        let persisted_ok = match &rb.persisted {
+            None => true,
+            Some(Ok(p)) => same_at_controller_precision(p, &before),
+            Some(Err(_)) => false,
+        };
+        self.rollback.attempt += 1;
+        if (value_ok && persisted_ok) || self.rollback.attempt >= ROLLBACK_ATTEMPTS {
+            return self.rb_conclude(value_ok, persisted_ok);
+        }
+        self.phase = Phase::RbPause;
+        Action::Pause(Duration::from_millis(100 << self.rollback.attempt))
+    }
+
+    fn rb_conclude(&mut self, value_ok: bool, persisted_ok: bool) -> Action {
+        let backup = self.backup_text();
+        let tool = self.tool().to_string();
+        let module = self.module.clone();
+        let rb = std::mem::take(&mut self.rollback);
+        let why = rb.why.clone();
+        let raw_problem = rb.problem.clone().unwrap_or_default();
+        let problem = rb.problem.map(|p| format!(" ({p})")).unwrap_or_default();
+        match rb.value {
+            Some(Ok(v)) if value_ok && persisted_ok => {
+                self.report.rolled_back = true;
+                self.report.holds = "old".into();
+                self.report.outcome = WriteBackOutcome::RolledBack { message: why.clone() };
+                self.record(Stage::RolledBack, true, why, Some(v.to_string()), Then::Finish)
+            }
+            Some(Ok(v)) if value_ok => {
+                let m = format!(
+                    "{why}; {tool} was restored but the persisted module {module} may still hold the new value{problem}"
+                );
+                self.unknown(m, &backup, Some(&v));
+                self.record(
+                    Stage::RolledBack,
+                    false,
+                    "value restored, module copy not".into(),
+                    Some(v.to_string()),
+                    Then::Finish,
+                )
+            }
+            v => {
+                let (now, read) = match v {
+                    Some(Ok(v)) => (format!("holds {v}"), Some(v)),
+                    Some(Err(e)) => (format!("cannot be read ({e})"), None),
+                    None => ("was not read".to_string(), None),
+                };
+                self.unknown(
+                    format!("{why}; the rollback did not verify: {tool} {now}{problem}"),
+                    &backup,
+                    read.as_ref(),
+                );
+                self.record(Stage::RolledBack, false, raw_problem, read.map(|v| v.to_string()), Then::Finish)
+            }
+        }
+    }
+
+    /// The outcome is not what was wanted and the write-back cannot say
+    /// more than `message`. `read` is the tool's value as last read, if a
+    /// read answered: when it is the value sent (or the backup), `holds`
+    /// says so — that read verified it — and the operator is still asked
+    /// to check, because the persisted module copy or the rollback did not
+    /// verify.
+    fn unknown(&mut self, message: String, backup: &str, read: Option<&ToolData>) -> Action {
+        let tool = self.tool().to_string();
+        let is = |text: &Option<String>| {
+            let t = text.as_deref().and_then(|t| ToolData::parse(t).ok());
+            matches!((read, t), (Some(r), Some(t)) if same_at_controller_precision(r, &t))
+        };
+        let holds = if is(&self.report.new) {
+            "new"
+        } else if is(&self.report.before) {
+            "old"
+        } else {
+            "unknown"
+        };
+        let check = format!(
+            "Check {tool} on the FlexPendant (Program Data › tooldata) before running the robot; the value before \
+             this session was {backup}{}",
+            self.report.backup_file.as_ref().map(|f| format!(" (backup module {f})")).unwrap_or_default()
+        );
+        self.notes.push(Note::Error(format!("write-back state of {tool} unknown ({holds}): {message}")));
+        self.report.holds = holds.into();
+        self.report.outcome = WriteBackOutcome::Unknown { message, check };
+        self.finish()
+    }
+}
+
+/// How an interrupted write was settled by reading the controller back.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "holds", content = "detail", rename_all = "snake_case")]
+pub enum Settlement {
+    /// The controller holds the new value (read back: verified); the literal read.
+    New(String),
+    /// It holds the backup; nothing to restore.
+    Old,
+    /// It holds neither the backup nor the value this session wrote (the
+    /// literal it holds): someone else changed it since. Nothing is
+    /// written: that value is kept, and the operator told both.
+    Changed(String),
+    /// It could not be read, or the backup could not be restored: why.
+    Unknown(String),
+}
+
+/// Resume a write-back interrupted at `stage` (the process was killed, the
+/// session's task cancelled) from what the journal holds: the backup, the
+/// value it was about to write, and the tool's value as read now. Before
+/// `writing` nothing can have been sent; from `writing` on the value read
+/// decides: the new value is verified by that read, the backup needs
+/// nothing, and any other value was set by someone else since (a
+/// technician at the FlexPendant, another program). That value is kept,
+/// never overwritten with the backup ([`Settlement::Changed`]). Recovery
+/// reads; it never writes twice.
+#[must_use]
+pub fn settle(
+    stage: Stage,
+    tool: &str,
+    backup: &ToolData,
+    new: Option<&ToolData>,
+    read: Result<String, String>,
+) -> Settlement {
+    if !stage.write_may_have_happened() {
+        return Settlement::Old;
+    }
+    let text = match read {
+        Err(e) => return Settlement::Unknown(format!("{tool} cannot be read ({e})")),
+        Ok(t) => t,
+    };
+    let cur = match ToolData::parse(&text) {
+        Ok(c) => c,
+        Err(e) => return Settlement::Unknown(format!("{tool} cannot be read ({text:?}: {e})")),
+    };
+    if new.is_some_and(|nw| same_at_controller_precision(&cur, nw)) {
+        return Settlement::New(text);
+    }
+    if same_at_controller_precision(&cur, backup) {
+        return Settlement::Old;
+    }
+    Settlement::Changed(text)
+}
+
+#[cfg(test)]
+mod tests;

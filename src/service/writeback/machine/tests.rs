@@ -1,0 +1,677 @@
+//! The machine driven on literal answers: a simulated controller (a few
+//! fields, no I/O) answers each action, and faults are injected at every
+//! kind of action, at every occurrence, in every way a request can fail.
+//! Each run is checked against what the simulated controller holds.
+
+use super::*;
+use crate::rws::wire::Item;
+use std::collections::{BTreeMap, HashMap};
+
+const BEFORE: &str = "[TRUE,[[0,0,370.5],[1,0,0,0]],[2.5,[0,0,150],[1,0,0,0],0,0,0]]";
+const TOOL: &str = "tRivetGun";
+const MODULE: &str = "TcToolData";
+
+/// The kinds of action, for counting and for aiming faults.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+enum Kind {
+    Probe,
+    Properties,
+    State,
+    Read,
+    Record,
+    Backup,
+    Rmmp,
+    Master,
+    MasterRead,
+    Write,
+    Persist,
+    ReadPersisted,
+    Release,
+    Tcp,
+}
+
+const KINDS: [Kind; 14] = [
+    Kind::Probe,
+    Kind::Properties,
+    Kind::State,
+    Kind::Read,
+    Kind::Record,
+    Kind::Backup,
+    Kind::Rmmp,
+    Kind::Master,
+    Kind::MasterRead,
+    Kind::Write,
+    Kind::Persist,
+    Kind::ReadPersisted,
+    Kind::Release,
+    Kind::Tcp,
+];
+
+/// How a request fails.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Fault {
+    /// The controller answers 403 and does nothing.
+    Refused,
+    /// The controller does it, and the answer is lost.
+    Lost,
+    /// The request never arrives (a dropped connection).
+    Dropped,
+    /// 500, nothing done.
+    Server,
+}
+
+const FAULTS: [Fault; 4] = [Fault::Refused, Fault::Lost, Fault::Dropped, Fault::Server];
+
+fn kind(a: &Action) -> Kind {
+    match a {
+        Action::Probe => Kind::Probe,
+        Action::ReadProperties { .. } => Kind::Properties,
+        Action::ReadState => Kind::State,
+        Action::ReadValue { .. } => Kind::Read,
+        Action::Record(_) => Kind::Record,
+        Action::KeepBackup { .. } => Kind::Backup,
+        Action::RequestRmmp { .. } => Kind::Rmmp,
+        Action::RequestMastership => Kind::Master,
+        Action::ReadMastership => Kind::MasterRead,
+        Action::Write { .. } => Kind::Write,
+        Action::Persist { .. } => Kind::Persist,
+        Action::ReadPersisted { .. } => Kind::ReadPersisted,
+        Action::Release => Kind::Release,
+        Action::ReadTcp { .. } => Kind::Tcp,
+        Action::Pause(_) | Action::Finish => Kind::Probe,
+    }
+}
+
+/// A controller reduced to what the write-back touches.
+struct Sim {
+    value: String,
+    persisted: String,
+    prev: Option<String>,
+    held: bool,
+    opmode: &'static str,
+    execution: &'static str,
+    rmmp: &'static str,
+    /// The controller stores a different value than sent (a firmware that
+    /// rounds or a hand at the pendant at that moment).
+    alter_writes: bool,
+    /// The controller reads the tframe's quaternion conjugated.
+    conjugates: bool,
+    /// Mastership is dropped between the grant and the first check.
+    drops_mastership: usize,
+    fault: Option<(Kind, usize, Fault)>,
+    /// The fault recurs at every later occurrence too (a controller that
+    /// stays broken), not only at the `nth`.
+    persistent: bool,
+    counts: HashMap<Kind, usize>,
+    fired: bool,
+    actions: Vec<Action>,
+}
+
+impl Sim {
+    fn new() -> Self {
+        Self {
+            value: BEFORE.into(),
+            persisted: BEFORE.into(),
+            prev: Some(BEFORE.into()),
+            held: false,
+            opmode: "AUTO",
+            execution: "stopped",
+            rmmp: "GRANTED",
+            alter_writes: false,
+            conjugates: false,
+            drops_mastership: 0,
+            fault: None,
+            persistent: false,
+            counts: HashMap::new(),
+            fired: false,
+            actions: Vec::new(),
+        }
+    }
+
+    fn with_fault(kind: Kind, nth: usize, fault: Fault) -> Self {
+        Self { fault: Some((kind, nth, fault)), ..Self::new() }
+    }
+
+    fn module_text(&self) -> String {
+        let prev =
+            self.prev.as_ref().map(|p| format!("  PERS tooldata {TOOL}Prev := {p};\n")).unwrap_or_default();
+        format!("MODULE {MODULE}\n  PERS tooldata {TOOL} := {};\n{prev}ENDMODULE\n", self.persisted)
+    }
+
+    fn err(&self, f: Fault, path: &str) -> RwsError {
+        match f {
+            Fault::Refused => RwsError::Controller {
+                path: path.into(),
+                http_status: 403,
+                code: -1073445859,
+                name: None,
+                message: "refused".into(),
+            },
+            Fault::Lost | Fault::Dropped => {
+                RwsError::Transport { method: "POST", path: path.into(), message: "connection reset".into() }
+            }
+            Fault::Server => RwsError::Http { path: path.into(), status: 500 },
+        }
+    }
+
+    fn robtarget(iso: &crate::math::Iso3) -> RobTarget {
+        let q = crate::math::AbbQuaternion::from_unit_quat(&iso.rotation).0;
+        let t = iso.translation.vector;
+        RobTarget { position_mm: [t.x, t.y, t.z], quaternion: q, conf: [0.0; 4], external: [9e9; 6] }
+    }
+
+    /// Answer one action; `None` for a fault-free "do it".
+    fn answer(&mut self, action: &Action) -> Event {
+        self.actions.push(action.clone());
+        let k = kind(action);
+        let n = *self.counts.entry(k).and_modify(|c| *c += 1).or_insert(0);
+        let fault = match self.fault {
+            Some((fk, fnth, f)) if fk == k && (fnth == n || (self.persistent && n > fnth)) => {
+                self.fired = true;
+                Some(f)
+            }
+            _ => None,
+        };
+        // A fault that does nothing answers at once; `Lost` does the work
+        // and then loses the answer.
+        let apply = !matches!(fault, Some(Fault::Refused | Fault::Dropped | Fault::Server));
+        let outcome = |s: &Self| fault.map_or(Ok(()), |f| Err(s.err(f, "/rw")));
+        match action {
+            Action::Probe => Event::Probed(outcome(self)),
+            Action::ReadProperties { symbol, .. } => {
+                if let Some(f) = fault {
+                    return Event::Properties(Err(self.err(f, "/props")));
+                }
+                let exists = symbol == TOOL || (symbol == &format!("{TOOL}Prev") && self.prev.is_some());
+                if !exists {
+                    return Event::Properties(Err(RwsError::Http { path: "/props".into(), status: 404 }));
+                }
+                let mut fields = BTreeMap::new();
+                fields.insert("symtyp".into(), "per".into());
+                fields.insert("dattyp".into(), "tooldata".into());
+                fields.insert("symburl".into(), format!("RAPID/T_ROB1/{MODULE}/{symbol}"));
+                Event::Properties(Ok(Item { class: "rap-sympropvar".into(), title: None, fields }))
+            }
+            Action::ReadState => Event::State(match fault {
+                Some(f) => Err(self.err(f, "/state")),
+                None => Ok(ControllerState {
+                    opmode: self.opmode.into(),
+                    execution: self.execution.into(),
+                    ctrlstate: "motoron".into(),
+                }),
+            }),
+            Action::ReadValue { symbol, .. } => {
+                assert_eq!(symbol, TOOL);
+                Event::Value(match fault {
+                    Some(f) => Err(self.err(f, "/data")),
+                    None => Ok(self.value.clone()),
+                })
+            }
+            Action::Record(r) => Event::Recorded(
+                r.clone(),
+                if fault.is_some() { Err("No space left on device (os error 28)".into()) } else { Ok(()) },
+            ),
+            Action::KeepBackup { .. } => Event::BackedUp(if fault.is_some() {
+                Err("disk full".into())
+            } else {
+                Ok(Some("b.mod".into()))
+            }),
+            Action::RequestRmmp { .. } => Event::Rmmp(match fault {
+                Some(f) => Err(self.err(f, "/users/rmmp")),
+                None => Ok(self.rmmp.into()),
+            }),
+            Action::RequestMastership => {
+                if apply {
+                    self.held = true;
+                }
+                Event::Answered(outcome(self))
+            }
+            Action::ReadMastership => {
+                if self.drops_mastership > 0 && self.held {
+                    self.drops_mastership -= 1;
+                    self.held = false;
+                }
+                Event::Mastership(match fault {
+                    Some(f) => Err(self.err(f, "/rw/mastership")),
+                    None => Ok(Mastership {
+                        mastership: if self.held { "remote" } else { "nomaster" }.into(),
+                        held_by_me: self.held,
+                    }),
+                })
+            }
+            Action::Write { symbol, literal, .. } => {
+                if fault.is_none() && !self.held {
+                    return Event::Answered(Err(self.err(Fault::Refused, "/data")));
+                }
+                if apply {
+                    let stored = if self.alter_writes && literal != BEFORE {
+                        literal.replace(",371.2]", ",372.2]")
+                    } else {
+                        literal.clone()
+                    };
+                    if symbol == TOOL {
+                        self.value = stored;
+                    } else {
+                        self.prev = Some(stored);
+                    }
+                }
+                Event::Answered(outcome(self))
+            }
+            Action::Persist { .. } => {
+                if apply {
+                    self.persisted = self.value.clone();
+                }
+                Event::Answered(outcome(self))
+            }
+            Action::ReadPersisted { .. } => Event::PersistedCopy(match fault {
+                Some(f) => Err(self.err(f, "/module").to_string()),
+                None => Ok(self.module_text()),
+            }),
+            Action::Release => {
+                if apply {
+                    self.held = false;
+                }
+                Event::Answered(outcome(self))
+            }
+            Action::ReadTcp { .. } => {
+                if let Some(f) = fault {
+                    return Event::Tcp(Err(self.err(f, "/robtarget")));
+                }
+                let flange = crate::math::Iso3::from_parts(
+                    nalgebra::Translation3::new(1200.0, 50.0, 900.0),
+                    crate::math::UnitQuat::from_rotation_matrix(&crate::math::rotation_from_euler_zyx_deg(
+                        10.0, 80.0, -5.0,
+                    )),
+                );
+                let held = ToolData::parse(&self.value).unwrap();
+                let mut ft = held.tframe.to_iso().unwrap();
+                if self.conjugates {
+                    ft.rotation = ft.rotation.inverse();
+                }
+                Event::Tcp(Ok(TcpReading {
+                    flange: Self::robtarget(&flange),
+                    with_tool: Self::robtarget(&(flange * ft)),
+                    active_tool: Some("tool0".into()),
+                }))
+            }
+            Action::Pause(_) => Event::Paused,
+            Action::Finish => unreachable!("the driver stops at Finish"),
+        }
+    }
+}
+
+fn calibrated() -> ToolData {
+    ToolData::parse("[TRUE,[[0.8,-0.4,371.2],[0.99998,0.004,-0.003,0.0]],[2.5,[0,0,150],[1,0,0,0],0,0,0]]")
+        .unwrap()
+}
+
+fn target() -> WriteTarget {
+    WriteTarget { task: "T_ROB1".into(), module: None, tool: TOOL.into() }
+}
+
+fn policy() -> WriteBackPolicy {
+    WriteBackPolicy { rmmp_polls: 1, ..WriteBackPolicy::default() }
+}
+
+fn run_with(sim: &mut Sim, policy: &WriteBackPolicy) -> WriteBackReport {
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), Some(TOOL), &calibrated(), policy);
+    let mut a = m.start();
+    for _ in 0..200 {
+        if a == Action::Finish {
+            assert!(m.is_done());
+            return m.into_report();
+        }
+        let e = sim.answer(&a);
+        a = m.step(e);
+    }
+    panic!("the machine did not finish in 200 steps: {:?}", sim.actions);
+}
+
+fn run(sim: &mut Sim) -> WriteBackReport {
+    run_with(sim, &policy())
+}
+
+fn same(a: &str, b: &str) -> bool {
+    same_at_controller_precision(&ToolData::parse(a).unwrap(), &ToolData::parse(b).unwrap())
+}
+
+/// What must hold after any run, whatever failed.
+fn check_invariants(sim: &Sim, r: &WriteBackReport, what: &str) {
+    let new = r.new.clone().unwrap_or_default();
+    let writes_of_new = sim
+        .actions
+        .iter()
+        .filter(|a| matches!(a, Action::Write { symbol, literal, .. } if symbol == TOOL && *literal == new))
+        .count();
+    assert!(writes_of_new <= 1, "{what}: the new value was sent {writes_of_new} times");
+    // The `writing` record comes before any write of the tool.
+    let first_write =
+        sim.actions.iter().position(|a| matches!(a, Action::Write { symbol, .. } if symbol == TOOL));
+    let writing =
+        sim.actions.iter().position(|a| matches!(a, Action::Record(s) if s.stage == Stage::Writing));
+    if let Some(w) = first_write {
+        assert!(writing.is_some_and(|p| p < w), "{what}: a write before the `writing` record");
+    }
+    match &r.outcome {
+        WriteBackOutcome::Verified => {
+            assert!(same(&sim.value, &new), "{what}: verified but the controller holds {}", sim.value);
+            assert!(same(&sim.persisted, &new), "{what}: verified but the module holds {}", sim.persisted);
+            assert_eq!(r.holds, "new", "{what}");
+        }
+        WriteBackOutcome::Refused { .. } | WriteBackOutcome::DryRun => {
+            assert!(first_write.is_none(), "{what}: refused after a write");
+            assert_eq!(sim.value, BEFORE, "{what}");
+            assert_eq!(r.holds, "old", "{what}");
+        }
+        WriteBackOutcome::NotWritten { .. } => {
+            assert!(same(&sim.value, BEFORE), "{what}: 'not written' but the controller holds {}", sim.value);
+            assert_eq!(r.holds, "old", "{what}");
+        }
+        WriteBackOutcome::RolledBack { .. } => {
+            assert!(same(&sim.value, BEFORE), "{what}: rolled back but the controller holds {}", sim.value);
+            assert!(
+                same(&sim.persisted, BEFORE),
+                "{what}: rolled back but the module holds {}",
+                sim.persisted
+            );
+            assert_eq!(r.holds, "old", "{what}");
+        }
+        WriteBackOutcome::Unknown { check, .. } => {
+            assert!(check.contains(BEFORE), "{what}: the advice names the backup");
+        }
+    }
+    // `holds` never claims what the controller does not hold.
+    match r.holds.as_str() {
+        "new" => assert!(same(&sim.value, &new), "{what}: holds new, the controller has {}", sim.value),
+        "old" => assert!(same(&sim.value, BEFORE), "{what}: holds old, the controller has {}", sim.value),
+        _ => {}
+    }
+    // Mastership is released on every path a release answered.
+    let release_faulted = matches!(sim.fault, Some((Kind::Release | Kind::MasterRead, _, _))) && sim.fired;
+    if !release_faulted {
+        assert!(!sim.held, "{what}: mastership still held at the end ({:?})", r.outcome);
+    }
+    // Every stage the report lists was offered to the sink, in order.
+    let offered: Vec<Stage> = sim
+        .actions
+        .iter()
+        .filter_map(|a| if let Action::Record(s) = a { Some(s.stage) } else { None })
+        .collect();
+    let listed: Vec<Stage> = r.stages.iter().map(|s| s.stage).collect();
+    assert_eq!(offered, listed, "{what}");
+}
+
+#[test]
+fn a_clean_write_back_takes_the_documented_steps_and_is_verified() {
+    let mut sim = Sim::new();
+    let r = run(&mut sim);
+    assert_eq!(r.outcome, WriteBackOutcome::Verified, "{}", r.summary());
+    check_invariants(&sim, &r, "clean");
+    let kinds: Vec<Kind> = sim.actions.iter().map(kind).collect();
+    use Kind::*;
+    assert_eq!(
+        kinds,
+        [
+            Probe,
+            Properties,
+            State,
+            Read,
+            Record,
+            Backup,
+            Properties,
+            Record,
+            Master,
+            MasterRead,
+            Write,
+            Write,
+            Record,
+            Read,
+            Persist,
+            Record,
+            Release,
+            Read,
+            ReadPersisted,
+            Record,
+            Tcp,
+            Record
+        ],
+    );
+    let stages: Vec<&str> = r.stages.iter().map(|s| s.stage.as_str()).collect();
+    assert_eq!(stages, ["read_before", "writing", "written", "persisted", "read_back", "tcp_check"]);
+    assert_eq!(r.prev_symbol.as_deref(), Some("tRivetGunPrev"));
+    assert_eq!(sim.prev.as_deref(), Some(BEFORE), "the Prev PERS holds the backup");
+    assert_eq!(r.backup_file.as_deref(), Some("b.mod"));
+    let c = r.tcp_check.as_ref().expect("checked");
+    assert!(c.position_mm < 1e-6 && c.angle_deg < 1e-6, "{c:?}");
+}
+
+#[test]
+fn every_stage_against_every_fault_ends_in_what_the_controller_holds() {
+    let mut fired = BTreeMap::<Kind, usize>::new();
+    let mut runs = 0;
+    // Each fault on a clean run, and on runs that roll back by
+    // themselves (a controller that stores another value, one that reads
+    // the quaternion otherwise), so that the rollback meets faults too.
+    for (k, base) in KINDS.into_iter().flat_map(|k| [(k, 0), (k, 1), (k, 2)]) {
+        for (nth, persistent) in (0..4).flat_map(|n| [(n, false), (n, true)]) {
+            for f in FAULTS {
+                let mut sim = Sim {
+                    persistent,
+                    alter_writes: base == 1,
+                    conjugates: base == 2,
+                    ..Sim::with_fault(k, nth, f)
+                };
+                // RMMP is asked only in MANUAL.
+                if k == Kind::Rmmp {
+                    sim.opmode = "MANR";
+                }
+                let r = run(&mut sim);
+                let what = format!(
+                    "{f:?} at {k:?} #{nth}{} on run {base}",
+                    if persistent { " and after" } else { "" }
+                );
+                check_invariants(&sim, &r, &what);
+                runs += 1;
+                if sim.fired {
+                    *fired.entry(k).or_default() += 1;
+                }
+            }
+        }
+    }
+    // The matrix reached every kind of action (no fault aimed at nothing).
+    for k in KINDS {
+        assert!(fired.get(&k).copied().unwrap_or(0) > 0, "no fault ever fired at {k:?}");
+    }
+    assert_eq!(runs, KINDS.len() * 3 * 8 * FAULTS.len());
+}
+
+#[test]
+fn a_write_refused_by_the_controller_is_not_written_and_the_old_value_verified() {
+    let mut sim = Sim::with_fault(Kind::Write, 1, Fault::Refused);
+    let r = run(&mut sim);
+    assert!(matches!(r.outcome, WriteBackOutcome::NotWritten { .. }), "{:?}", r.outcome);
+    assert!(!r.written);
+    assert_eq!(sim.value, BEFORE);
+    let last = r.stages.last().unwrap();
+    assert_eq!((last.stage, last.ok), (Stage::ReadBack, true));
+}
+
+#[test]
+fn a_lost_answer_is_settled_by_reading_never_by_sending_again() {
+    // Applied, answer lost: the read shows the new value, unpersisted →
+    // rolled back.
+    let mut sim = Sim::with_fault(Kind::Write, 1, Fault::Lost);
+    let r = run(&mut sim);
+    assert!(
+        matches!(&r.outcome, WriteBackOutcome::RolledBack { message } if message.contains("answer was lost"))
+    );
+    assert_eq!(sim.value, BEFORE);
+    check_invariants(&sim, &r, "lost, applied");
+    // Not applied, answer lost: the read shows the old value → not written.
+    let mut sim = Sim::with_fault(Kind::Write, 1, Fault::Dropped);
+    let r = run(&mut sim);
+    assert!(
+        matches!(&r.outcome, WriteBackOutcome::NotWritten { message } if message.contains("not applied"))
+    );
+    check_invariants(&sim, &r, "lost, not applied");
+}
+
+#[test]
+fn a_controller_that_stores_another_value_is_rolled_back_under_mastership() {
+    let mut sim = Sim { alter_writes: true, ..Sim::new() };
+    let r = run(&mut sim);
+    assert!(
+        matches!(&r.outcome, WriteBackOutcome::RolledBack { message } if message.contains("read-back differs"))
+    );
+    // Rolled back before the module was persisted with the wrong value.
+    let persists_before_rollback = sim
+        .actions
+        .iter()
+        .take_while(|a| !matches!(a, Action::Write { literal, .. } if literal == BEFORE))
+        .filter(|a| matches!(a, Action::Persist { .. }))
+        .count();
+    assert_eq!(persists_before_rollback, 0);
+    check_invariants(&sim, &r, "altered");
+}
+
+#[test]
+fn a_controller_reading_the_quaternion_otherwise_is_rolled_back_naming_the_convention() {
+    let mut sim = Sim { conjugates: true, ..Sim::new() };
+    let r = run(&mut sim);
+    match &r.outcome {
+        WriteBackOutcome::RolledBack { message } => assert!(message.contains("convention"), "{message}"),
+        other => panic!("{other:?}"),
+    }
+    assert!(r
+        .tcp_check
+        .as_ref()
+        .is_some_and(|c| c.position_mm > TCP_CHECK_MM || c.angle_deg > TCP_CHECK_DEG));
+    check_invariants(&sim, &r, "conjugated");
+}
+
+#[test]
+fn mastership_lost_before_the_write_is_asked_for_again_then_refused() {
+    let mut sim = Sim { drops_mastership: 1, ..Sim::new() };
+    let r = run(&mut sim);
+    assert_eq!(r.outcome, WriteBackOutcome::Verified, "{}", r.summary());
+    assert_eq!(sim.actions.iter().filter(|a| **a == Action::RequestMastership).count(), 2);
+    check_invariants(&sim, &r, "lost once");
+    let mut sim = Sim { drops_mastership: 2, ..Sim::new() };
+    let r = run(&mut sim);
+    assert!(
+        matches!(&r.outcome, WriteBackOutcome::Refused { cause: Cause::ControllerState, message } if message.contains("lost")),
+        "{:?}",
+        r.outcome
+    );
+    check_invariants(&sim, &r, "lost twice");
+}
+
+#[test]
+fn a_record_that_cannot_be_kept_stops_the_write_before_it_is_sent() {
+    for nth in 0..2 {
+        let mut sim = Sim::with_fault(Kind::Record, nth, Fault::Refused);
+        let r = run(&mut sim);
+        assert!(
+            matches!(&r.outcome, WriteBackOutcome::Refused { cause: Cause::Audit, .. }),
+            "record #{nth}: {:?}",
+            r.outcome
+        );
+        assert!(!sim.actions.iter().any(|a| matches!(a, Action::Write { .. })));
+    }
+    // The `written` record lost: the write is undone.
+    let mut sim = Sim::with_fault(Kind::Record, 2, Fault::Refused);
+    let r = run(&mut sim);
+    assert!(matches!(r.outcome, WriteBackOutcome::RolledBack { .. }), "{:?}", r.outcome);
+    assert_eq!(sim.value, BEFORE);
+}
+
+#[test]
+fn a_dry_run_reads_and_decides_and_sends_nothing() {
+    let mut sim = Sim::new();
+    let r = run_with(&mut sim, &WriteBackPolicy { dry_run: true, ..policy() });
+    assert_eq!(r.outcome, WriteBackOutcome::DryRun);
+    assert!(r.new.is_some() && r.change_digest.is_some());
+    assert!(!sim.actions.iter().any(|a| matches!(a, Action::Write { .. } | Action::RequestMastership)));
+}
+
+#[test]
+fn manual_mode_needs_rmmp_and_robotware_8_is_told_what_to_do() {
+    let mut sim = Sim { opmode: "MANR", rmmp: "DENIED", ..Sim::new() };
+    let r = run(&mut sim);
+    assert!(matches!(r.outcome, WriteBackOutcome::Refused { cause: Cause::RmmpDenied, .. }));
+    let mut sim = Sim { opmode: "MANR", rmmp: "PENDING", ..Sim::new() };
+    let r = run(&mut sim);
+    assert!(matches!(r.outcome, WriteBackOutcome::Refused { cause: Cause::RmmpUnanswered, .. }));
+    let mut sim = Sim { opmode: "MANR", ..Sim::new() };
+    assert_eq!(run(&mut sim).outcome, WriteBackOutcome::Verified);
+    // RWS 2.0 answers RMMP as unsupported.
+    let mut m = Machine::new("https://vc", Dialect::Rws2, &target(), Some(TOOL), &calibrated(), &policy());
+    let mut sim = Sim { opmode: "MANR", ..Sim::new() };
+    let mut a = m.start();
+    while a != Action::Finish {
+        let e = match &a {
+            Action::RequestRmmp { .. } => Event::Rmmp(Err(RwsError::Unsupported { what: "RMMP".into() })),
+            other => sim.answer(other),
+        };
+        a = m.step(e);
+    }
+    match m.into_report().outcome {
+        WriteBackOutcome::Refused { cause: Cause::WriteAccess, message } => {
+            assert!(message.contains("FlexPendant"), "{message}");
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn running_rapid_writes_without_persisting_when_allowed() {
+    let mut sim = Sim { execution: "running", ..Sim::new() };
+    let r = run(&mut sim);
+    assert!(matches!(r.outcome, WriteBackOutcome::Refused { cause: Cause::ControllerState, .. }));
+    let mut sim = Sim { execution: "running", ..Sim::new() };
+    let r = run_with(&mut sim, &WriteBackPolicy { allow_running: true, ..policy() });
+    assert_eq!(r.outcome, WriteBackOutcome::Verified);
+    assert!(!sim.actions.iter().any(|a| matches!(a, Action::Persist { .. } | Action::ReadPersisted { .. })));
+    assert!(r.persisted.as_deref().is_some_and(|p| p.starts_with("not persisted")));
+}
+
+#[test]
+fn an_answer_out_of_turn_stops_the_machine() {
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), Some(TOOL), &calibrated(), &policy());
+    assert_eq!(m.start(), Action::Probe);
+    assert_eq!(m.step(Event::Paused), Action::Finish);
+    assert!(matches!(m.report().outcome, WriteBackOutcome::Refused { cause: Cause::Internal, .. }));
+}
+
+#[test]
+fn names_are_refused_before_any_request() {
+    let t = WriteTarget { tool: "tRivetGun;value".into(), ..target() };
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &t, None, &calibrated(), &policy());
+    assert_eq!(m.start(), Action::Finish);
+    assert!(matches!(m.report().outcome, WriteBackOutcome::Refused { cause: Cause::ToolName, .. }));
+}
+
+#[test]
+fn settling_an_interrupted_write_reads_and_never_writes() {
+    let backup = ToolData::parse(BEFORE).unwrap();
+    let new = ToolData::parse("[TRUE,[[1,2,371],[1,0,0,0]],[2.5,[0,0,150],[1,0,0,0],0,0,0]]").unwrap();
+    let other = "[TRUE,[[5,5,380],[1,0,0,0]],[2.5,[0,0,150],[1,0,0,0],0,0,0]]";
+    assert_eq!(settle(Stage::ReadBefore, TOOL, &backup, Some(&new), Err("unread".into())), Settlement::Old);
+    assert_eq!(settle(Stage::Writing, TOOL, &backup, Some(&new), Ok(BEFORE.into())), Settlement::Old);
+    assert!(matches!(
+        settle(Stage::Written, TOOL, &backup, Some(&new), Ok(new.to_string())),
+        Settlement::New(_)
+    ));
+    assert_eq!(
+        settle(Stage::Persisted, TOOL, &backup, Some(&new), Ok(other.into())),
+        Settlement::Changed(other.into())
+    );
+    assert!(matches!(
+        settle(Stage::Written, TOOL, &backup, None, Err("timeout".into())),
+        Settlement::Unknown(_)
+    ));
+    assert!(matches!(
+        settle(Stage::Written, TOOL, &backup, None, Ok("garbage".into())),
+        Settlement::Unknown(_)
+    ));
+}
