@@ -71,7 +71,7 @@ fn main() {
         let mut lat = Vec::new();
         for k in 0..120 {
             let req = PushRequest {
-                report: report.clone(),
+                result: toolcal::service::ToolResult::Calibration(Box::new(report.clone())),
                 report_bytes: serde_json::to_vec(&report).unwrap(),
                 source: "bench".into(),
                 controller: ControllerTarget {
@@ -92,7 +92,7 @@ fn main() {
             let t = Instant::now();
             let r = session::push(req, &ctx).await.unwrap();
             let ms = t.elapsed().as_secs_f64() * 1e3;
-            assert!(r.write_back.unwrap().verified);
+            assert!(r.write_back().unwrap().verified);
             if k >= 20 {
                 lat.push(ms);
             }

@@ -117,10 +117,18 @@ fn attached_set(log: &SessionLog, path: &str) -> Result<MeasurementSet, Failure>
 fn report(a: &ReportArgs) -> Result<Outcome, Failure> {
     let path = a.file.display().to_string();
     let log = load(&a.file, false)?;
+    let out = a.out.clone().unwrap_or_else(|| a.file.with_extension("html"));
+    // A push of a pivot TCP records pivot.json instead.
+    if let Some(p) = log.attachments.iter().find(|x| x.name == "pivot.json") {
+        let text = String::from_utf8_lossy(&p.data);
+        let r = toolcal::service::ToolResult::parse(&text, &format!("{path}: pivot.json"))?;
+        write_atomic(&out, toolcal::service::html::render_result(&r).as_bytes(), a.force)?;
+        println!("{}", out.display());
+        return Ok(Outcome::Success);
+    }
     let r = attached_report(&log, &path)?
         .ok_or_else(|| Failure::Input(anyhow!("{path}: no report.json recorded (a session of toolcal 0.1 before the service layer, or one that stopped early)")))?;
     let set = attached_set(&log, &path).ok();
-    let out = a.out.clone().unwrap_or_else(|| a.file.with_extension("html"));
     write_atomic(&out, toolcal::service::html::render(&r, set.as_ref()).as_bytes(), a.force)?;
     println!("{}", out.display());
     Ok(Outcome::Success)

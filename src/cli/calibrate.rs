@@ -11,6 +11,7 @@ use std::path::PathBuf;
 use toolcal::calibration::identify::{self, IdentifyProblem};
 use toolcal::calibration::{pivot, selfcal, Method, ToolError};
 use toolcal::math::{AbbQuaternion, Iso3, PoseXyzEulerDeg, Vector3};
+use toolcal::rapid::{Record as _, ToolData};
 use toolcal::rws::client::Format;
 use toolcal::service::method::MethodChoice;
 use toolcal::service::session::{self, MeasurementSource, NominalSource, SessionRequest};
@@ -102,22 +103,11 @@ impl PolicyArgs {
     /// bounds are data, not policy).
     pub(crate) fn policy(&self) -> Result<WriteBackPolicy, Failure> {
         let d = WriteBackPolicy::default();
-        let cell = super::serve::load_config(self.cell.as_deref())?;
         let polls = ((self.rmmp_timeout.max(0.0) * 1e3) / d.rmmp_interval.as_millis() as f64).ceil() as usize;
-        let positive = |flag: &str, v: Option<f64>, default: f64| match v {
-            Some(x) if !(x.is_finite() && x > 0.0) => {
-                Err(Failure::Usage(anyhow::anyhow!("{flag} {x}: must be a positive number")))
-            }
-            Some(x) => Ok(x),
-            None => Ok(default),
-        };
-        let bounds = toolcal::calibration::pipeline::Bounds {
-            position_mm: positive("--max-change-mm", self.max_change_mm, cell.bounds.position_mm)?,
-            angle_deg: positive("--max-change-deg", self.max_change_deg, cell.bounds.angle_deg)?,
-        };
+        let (bounds, envelope) = gate_limits(self.cell.as_deref(), self.max_change_mm, self.max_change_deg)?;
         Ok(WriteBackPolicy {
             bounds,
-            envelope: cell.envelope,
+            envelope,
             allow_out_of_bounds: self.allow_out_of_bounds,
             allow_running: self.allow_running,
             allow_manual: !self.auto_only,
@@ -281,13 +271,41 @@ pub(crate) fn print_report(r: &Report) {
 }
 
 /// The exit outcome of a report: a write-back's code, else the bounds.
+/// The write gate's bounds and envelope: the cell configuration's
+/// (`--cell`, `$TOOLCAL_CELL`, else the documented defaults) under the
+/// command line's `--max-change-mm/-deg`. Never a result file's.
+pub(crate) fn gate_limits(
+    cell: Option<&std::path::Path>,
+    max_change_mm: Option<f64>,
+    max_change_deg: Option<f64>,
+) -> Result<(toolcal::calibration::pipeline::Bounds, toolcal::service::gate::Envelope), Failure> {
+    let cell = super::serve::load_config(cell)?;
+    let positive = |flag: &str, v: Option<f64>, default: f64| match v {
+        Some(x) if !(x.is_finite() && x > 0.0) => {
+            Err(Failure::Usage(anyhow::anyhow!("{flag} {x}: must be a positive number")))
+        }
+        Some(x) => Ok(x),
+        None => Ok(default),
+    };
+    let bounds = toolcal::calibration::pipeline::Bounds {
+        position_mm: positive("--max-change-mm", max_change_mm, cell.bounds.position_mm)?,
+        angle_deg: positive("--max-change-deg", max_change_deg, cell.bounds.angle_deg)?,
+    };
+    Ok((bounds, cell.envelope))
+}
+
+/// The exit of a push: the write-back's.
+pub(crate) fn push_outcome(wb: &toolcal::service::writeback::WriteBackReport) -> Outcome {
+    match wb.exit_code() {
+        0 => Outcome::Success,
+        3 => Outcome::OutOfBounds,
+        c => Outcome::Code(c),
+    }
+}
+
 pub(crate) fn outcome_of(r: &Report) -> Outcome {
     match &r.write_back {
-        Some(wb) => match wb.exit_code() {
-            0 => Outcome::Success,
-            3 => Outcome::OutOfBounds,
-            c => Outcome::Code(c),
-        },
+        Some(wb) => push_outcome(wb),
         None if r.within_bounds => Outcome::Success,
         None => Outcome::OutOfBounds,
     }
@@ -435,34 +453,67 @@ pub(crate) fn run_identify(args: &IdentifyArgs) -> Result<Outcome, Failure> {
 pub(crate) struct PivotArgs {
     /// Pose file: X,Y,Z,EZ,EY,EX or x,y,z,q1,q2,q3,q4 per line, optional tag tcp|z|x.
     poses: PathBuf,
-    /// Print one JSON object.
+    /// The tooldata the TCP is taught for: the result is pushed or exported
+    /// only into it (`push`, `export`), like a calibration's.
+    #[arg(long)]
+    tool: Option<String>,
+    /// The tool's nominal tooldata (a RAPID literal): its load and robhold
+    /// go into an exported module, and the change is measured from it.
+    #[arg(long, value_name = "LITERAL")]
+    nominal: Option<String>,
+    /// Print one JSON object (a result `push` and `export` accept).
     #[arg(long)]
     json: bool,
 }
 
 pub(crate) fn run_pivot(args: &PivotArgs) -> Result<Outcome, Failure> {
+    use sha2::Digest as _;
     let path = args.poses.display().to_string();
     let text = read_text(&args.poses)?;
+    if let Some(t) = &args.tool {
+        toolcal::service::gate::check_name("tool", t)
+            .map_err(|r| Failure::Refused(r.cause(), anyhow::anyhow!(r)))?;
+    }
+    let nominal = match &args.nominal {
+        Some(n) => Some(ToolData::parse(n).input(|| format!("--nominal {n:?}"))?),
+        None => None,
+    };
     let poses = pivot::parse_poses(&text).input(|| format!("reading poses from {path}"))?;
     let r = pivot::solve_pivot(&poses).input(|| format!("solving the TCP from {path}"))?;
     let rot = r
         .tool_rotation
         .map(|q| AbbQuaternion::from_unit_quat(&toolcal::math::UnitQuat::from_rotation_matrix(&q)).0);
+    let mut report = toolcal::service::result::PivotReport {
+        format: toolcal::service::result::PIVOT_FORMAT.into(),
+        toolcal_version: env!("CARGO_PKG_VERSION").into(),
+        tool_name: args.tool.clone(),
+        file: path.clone(),
+        poses_digest: format!("sha256:{:x}", sha2::Sha256::digest(text.as_bytes())),
+        tcp_in_flange: xyz(&r.tcp_in_flange),
+        tcp_stddev_mm: r.tcp_stddev_mm,
+        point_in_base: [r.point_in_base.x, r.point_in_base.y, r.point_in_base.z],
+        max_error_mm: r.max_error_mm,
+        min_error_mm: r.min_error_mm,
+        mean_error_mm: r.mean_error_mm,
+        errors_mm: r.errors_mm.clone(),
+        orientation_spread_deg: r.orientation_spread_deg,
+        tool_rotation: rot,
+        nominal_tooldata: nominal.map(|n| n.to_string()),
+        tooldata: None,
+        warnings: r.warnings.clone(),
+        controller: None,
+        write_back: None,
+        timings_ms: Vec::new(),
+        audit_file: None,
+        report_file: None,
+        log_error: None,
+    };
+    if nominal.is_some() {
+        let result = toolcal::service::ToolResult::Pivot(Box::new(report.clone()));
+        report.tooldata = Some(result.module_tooldata(&path)?.0.to_string());
+    }
     if args.json {
-        let v = json!({
-            "file": path,
-            "tcp_in_flange": xyz(&r.tcp_in_flange),
-            "tcp_stddev_mm": r.tcp_stddev_mm,
-            "point_in_base": [r.point_in_base.x, r.point_in_base.y, r.point_in_base.z],
-            "max_error_mm": r.max_error_mm,
-            "min_error_mm": r.min_error_mm,
-            "mean_error_mm": r.mean_error_mm,
-            "errors_mm": r.errors_mm,
-            "orientation_spread_deg": r.orientation_spread_deg,
-            "tool_rotation": rot,
-            "warnings": r.warnings,
-        });
-        println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
+        println!("{}", serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?);
     } else {
         let t = r.tcp_in_flange;
         println!("TCP from {} poses in {path}", r.errors_mm.len());
@@ -470,13 +521,17 @@ pub(crate) fn run_pivot(args: &PivotArgs) -> Result<Outcome, Failure> {
             "  tframe.trans {:.4} {:.4} {:.4} mm (1σ {:.4} {:.4} {:.4})",
             t.x, t.y, t.z, r.tcp_stddev_mm[0], r.tcp_stddev_mm[1], r.tcp_stddev_mm[2]
         );
-        if let Some(q) = rot {
-            println!("  tframe.rot   [{:.6},{:.6},{:.6},{:.6}]", q[0], q[1], q[2], q[3]);
+        match rot {
+            Some(q) => println!("  tframe.rot   [{:.6},{:.6},{:.6},{:.6}]", q[0], q[1], q[2], q[3]),
+            None => println!("  tframe.rot   not taught (no z/x poses): a push keeps the tool's own"),
         }
         println!(
             "  max error {:.4} mm, min {:.4} mm, mean {:.4} mm; orientation spread {:.1}°",
             r.max_error_mm, r.min_error_mm, r.mean_error_mm, r.orientation_spread_deg
         );
+        if let Some(t) = &report.tooldata {
+            println!("  tooldata     {t}");
+        }
         for w in &r.warnings {
             println!("  warning: {w}");
         }

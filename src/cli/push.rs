@@ -2,7 +2,7 @@
 //! session against the embedded virtual controller). Thin callers of
 //! `toolcal::service`.
 
-use super::calibrate::{outcome_of, PolicyArgs};
+use super::calibrate::{outcome_of, push_outcome, PolicyArgs};
 use super::{Failure, Outcome};
 use anyhow::anyhow;
 use clap::Args;
@@ -16,7 +16,8 @@ use toolcal::service::Context;
 
 #[derive(Debug, Args)]
 pub(crate) struct PushArgs {
-    /// `toolcal calibrate --json` output (`-` reads standard input).
+    /// `toolcal calibrate --json` or `toolcal pivot --tool NAME --json`
+    /// output (`-` reads standard input).
     result: PathBuf,
     /// Controller base URL (credentials from TOOLCAL_RWS_USER /
     /// TOOLCAL_RWS_PASSWORD, never the command line).
@@ -50,7 +51,7 @@ pub(crate) struct PushArgs {
 }
 
 pub(crate) fn run_push(args: &PushArgs, ctx: &Context) -> Result<Outcome, Failure> {
-    let (text, report) = super::rapid::read_result(&args.result)?;
+    let (text, result) = super::rapid::read_result(&args.result)?;
     // The bounds are the cell's and the command line's: the result's own
     // `bounds` and `within_bounds` are data, never policy.
     let mut policy = args.policy.policy()?;
@@ -61,7 +62,7 @@ pub(crate) fn run_push(args: &PushArgs, ctx: &Context) -> Result<Outcome, Failur
     };
     let policy_bounds = policy.bounds;
     let req = PushRequest {
-        report,
+        result,
         report_bytes: text.into_bytes(),
         source: args.result.display().to_string(),
         controller: super::controller::target(&args.controller, Format::Xhtml, &args.connect)?,
@@ -71,10 +72,7 @@ pub(crate) fn run_push(args: &PushArgs, ctx: &Context) -> Result<Outcome, Failur
         stage_hook: None,
     };
     let r = super::runtime()?.block_on(session::push(req, ctx))?;
-    let wb = r
-        .write_back
-        .as_ref()
-        .ok_or_else(|| Failure::Other(anyhow!("internal: push without a write-back")))?;
+    let wb = r.write_back().ok_or_else(|| Failure::Other(anyhow!("internal: push without a write-back")))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&r).map_err(anyhow::Error::from)?);
     } else {
@@ -107,14 +105,14 @@ pub(crate) fn run_push(args: &PushArgs, ctx: &Context) -> Result<Outcome, Failur
         if let Some(b) = &wb.backup_file {
             println!("  backup module: {b}");
         }
-        if let Some(a) = &r.audit_file {
+        if let Some(a) = r.audit_file() {
             println!("  audit log: {a}");
         }
     }
     if !wb.verified && !matches!(wb.outcome, toolcal::service::writeback::WriteBackOutcome::DryRun) {
         eprintln!("error: {}", wb.summary());
     }
-    Ok(outcome_of(&r))
+    Ok(push_outcome(wb))
 }
 
 #[derive(Debug, Args)]

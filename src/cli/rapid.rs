@@ -9,14 +9,16 @@ use std::path::{Path, PathBuf};
 use toolcal::rapid::export::header_lines;
 use toolcal::rapid::module::{check_tools, parse_module, replace_tooldata, write_tool_module, ToolModule};
 use toolcal::rapid::{Record, ToolData};
-use toolcal::service::apply::{apply, Retarget};
+use toolcal::service::apply::Retarget;
 use toolcal::service::gate::{self, Identity};
 use toolcal::service::record::SessionLog;
-use toolcal::service::{Context, Report};
+use toolcal::service::result::change_between;
+use toolcal::service::{Context, ToolResult};
 
 #[derive(Debug, Args)]
 pub(crate) struct ExportArgs {
-    /// `toolcal calibrate --json` output (`-` reads standard input).
+    /// `toolcal calibrate --json` or `toolcal pivot --tool NAME --json`
+    /// output (`-` reads standard input).
     result: PathBuf,
     /// Name of the tooldata to write.
     #[arg(long)]
@@ -37,9 +39,20 @@ pub(crate) struct ExportArgs {
     /// Overwrite an existing output (or backup) file.
     #[arg(long)]
     force: bool,
-    /// Export even though the calibration is outside the validation bounds.
+    /// Export a change beyond the bounds (from the module's value with
+    /// --in-place, else from the result's nominal). The envelope still holds.
     #[arg(long)]
     allow_out_of_bounds: bool,
+    /// The cell's settings (or $TOOLCAL_CELL): the bounds ([bounds]) and the
+    /// hard envelope ([envelope]); a result file's own bounds are data.
+    #[arg(long, value_name = "cell.toml", env = "TOOLCAL_CELL")]
+    cell: Option<PathBuf>,
+    /// The largest TCP change exported without --allow-out-of-bounds, mm.
+    #[arg(long, value_name = "MM")]
+    max_change_mm: Option<f64>,
+    /// The largest orientation change, degrees.
+    #[arg(long, value_name = "DEG")]
+    max_change_deg: Option<f64>,
     /// Apply a result calibrated for one tool to another: FROM:TO, naming
     /// both (e.g. tRivetGun:tRivetGun2). --force does not do this.
     #[arg(long, value_name = "FROM:TO")]
@@ -63,7 +76,7 @@ pub(crate) fn write_atomic(path: &Path, content: &[u8], force: bool) -> Result<(
 }
 
 /// Read a `result.json` (`-` is standard input): its text and the report.
-pub(crate) fn read_result(path: &Path) -> Result<(String, Report), Failure> {
+pub(crate) fn read_result(path: &Path) -> Result<(String, ToolResult), Failure> {
     let src = path.display().to_string();
     let text = if src == "-" {
         let mut s = String::new();
@@ -72,8 +85,8 @@ pub(crate) fn read_result(path: &Path) -> Result<(String, Report), Failure> {
     } else {
         read_text(path)?
     };
-    let report = Report::parse(&text, &src)?;
-    Ok((text, report))
+    let result = ToolResult::parse(&text, &src)?;
+    Ok((text, result))
 }
 
 pub(crate) fn run_export(args: &ExportArgs, ctx: &Context) -> Result<Outcome, Failure> {
@@ -124,57 +137,69 @@ struct Written {
 }
 
 fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<(Outcome, Written), Failure> {
+    use toolcal::audit::schema::LogLevel;
     let audit = |r: Result<(), toolcal::audit::AuditError>| r.map_err(|e| Failure::Other(anyhow!(e)));
     let src = args.result.display().to_string();
-    let (text, report) = read_result(&args.result)?;
+    let (text, result) = read_result(&args.result)?;
     audit(log.rec.attach("result.json", "application/json", text.as_bytes()))?;
     let retarget = match &args.retarget {
         Some(r) => Some(Retarget::parse(r).map_err(|e| Failure::Usage(anyhow!(e)))?),
         None => None,
     };
+    // The limits are the cell's and the command line's, as for a push.
+    let (bounds, envelope) =
+        super::calibrate::gate_limits(args.cell.as_deref(), args.max_change_mm, args.max_change_deg)?;
     // The gate's checks that need no controller: the name, whose result it
     // is (a result that names no tool takes --tool's name, and the log
     // says so; another tool's needs --retarget, whatever --force says),
     // the proposed tframe (finite, unit quaternion: never normalised in
     // silence) and the envelope.
     let refused = |r: gate::Refusal| Failure::Refused(r.cause(), anyhow!("{src}: {r}"));
-    gate::check_name("tool", &args.tool).map_err(refused)?;
-    let identity =
-        gate::check_identity(report.tool_name.as_deref(), &args.tool, retarget.as_ref()).map_err(refused)?;
-    let proposed = report.calibrated().input(|| format!("{src}: tooldata"))?;
-    gate::check_envelope(&proposed, &gate::Envelope::default()).map_err(refused)?;
+    let proposal = result.proposal().input(|| format!("{src}: tooldata"))?;
+    // A module file names no task: the task's own check has nothing to see.
+    let identity = gate::check_request(
+        ("T_ROB1", None, &args.tool),
+        proposal.calibrated_for,
+        retarget.as_ref(),
+        &proposal.tooldata,
+        &envelope,
+    )
+    .map_err(refused)?;
     match &identity {
         Identity::Own => {}
         Identity::Adopted => {
             let m = format!("the result names no tool; exported as {}", args.tool);
             eprintln!("note: {m}");
-            audit(log.rec.log(toolcal::audit::schema::LogLevel::Info, &m))?;
+            audit(log.rec.log(LogLevel::Info, &m))?;
         }
         Identity::Retargeted(from) => {
             let m = format!("a result calibrated for {from} exported as {} (--retarget)", args.tool);
-            audit(log.rec.log(toolcal::audit::schema::LogLevel::Warning, &m))?;
+            audit(log.rec.log(LogLevel::Warning, &m))?;
         }
     }
     let when = match &args.timestamp {
         Some(t) => t.clone(),
         None => toolcal::service::session::now_utc(),
     };
-    if !report.within_bounds {
-        if !args.allow_out_of_bounds {
-            return Err(Failure::Input(anyhow!(
-                "{src}: the calibration is outside the validation bounds (TCP {:.3} mm, {:.3}°; bounds {} mm, {}°); pass --allow-out-of-bounds to export it anyway",
-                report.change.position_mm,
-                report.change.angle_deg,
-                report.bounds.position_mm,
-                report.bounds.angle_deg
-            )));
+    // The change, from the module's value (--in-place) or the result's
+    // nominal, against the policy's bounds.
+    let within = |change: (f64, f64)| -> Result<bool, Failure> {
+        let ok = change.0 <= bounds.position_mm && change.1 <= bounds.angle_deg;
+        if !ok && !args.allow_out_of_bounds {
+            return Err(Failure::Refused(
+                gate::Cause::OutOfBounds,
+                anyhow!(
+                    "{src}: the change is beyond the bounds (TCP {:.3} mm, {:.3}°; bounds {} mm, {}°); pass \
+                     --allow-out-of-bounds to export it anyway",
+                    change.0,
+                    change.1,
+                    bounds.position_mm,
+                    bounds.angle_deg
+                ),
+            ));
         }
-        audit(log.rec.log(
-            toolcal::audit::schema::LogLevel::Warning,
-            "exported outside the bounds (--allow-out-of-bounds)",
-        ))?;
-    }
-    let calibrated = report.calibrated().input(|| format!("{src}: tooldata"))?;
+        Ok(ok)
+    };
     if let Some(existing) = &args.in_place {
         let old = read_text(existing)?;
         let m = parse_module(&old).input(|| format!("parsing {}", existing.display()))?;
@@ -193,8 +218,11 @@ fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<(Outcome, 
                     m.name
                 ))
             })?;
-        let applied = apply(&calibrated, &current);
-        gate::check_envelope(&applied.after, &gate::Envelope::default()).map_err(refused)?;
+        let applied = proposal.apply_to(&current);
+        gate::check_envelope(&applied.after, &envelope).map_err(refused)?;
+        if !within(applied.change_from_current)? {
+            audit(log.rec.log(LogLevel::Warning, "exported beyond the bounds (--allow-out-of-bounds)"))?;
+        }
         let new = replace_tooldata(&old, &args.tool, &applied.after)
             .input(|| format!("updating {} in {}", args.tool, existing.display()))?;
         let out = args.out.clone().unwrap_or_else(|| existing.clone());
@@ -211,12 +239,20 @@ fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<(Outcome, 
             Written { file: out.display().to_string(), value: applied.after.to_string(), diff: applied.diff };
         return Ok((Outcome::Success, written));
     }
+    let (calibrated, nominal) = result.module_tooldata(&src)?;
+    gate::check_envelope(&calibrated, &envelope).map_err(refused)?;
+    let change = change_between(&nominal, &calibrated);
+    let within_bounds = within(change)?;
+    if !within_bounds {
+        audit(log.rec.log(LogLevel::Warning, "exported beyond the bounds (--allow-out-of-bounds)"))?;
+    }
     let module_name = args.module_name.clone().unwrap_or_else(|| {
         let mut n = format!("TC_{}", args.tool);
         n.truncate(32);
         n
     });
-    let prov = report.provenance(&args.tool, when).input(|| format!("{src}: nominal_tooldata"))?;
+    gate::check_name("module", &module_name).map_err(refused)?;
+    let prov = result.provenance(&args.tool, when, change, within_bounds)?;
     let header = header_lines(&prov);
     let text = write_tool_module(&ToolModule {
         module_name: &module_name,

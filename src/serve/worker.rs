@@ -646,7 +646,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
     policy.approved = Some(digest);
     let req = PushRequest {
         report_bytes: json.clone().into_bytes(),
-        report,
+        result: crate::service::ToolResult::Calibration(Box::new(report)),
         source: format!("held session {id}"),
         controller: sh.opts.controller.clone(),
         target: WriteTarget {
@@ -660,8 +660,10 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
     };
     match session::push(req, &sh.ctx).await {
         Ok(r) => {
-            let _ = sh.store().report(id, &r, &now());
-            let wb = r.write_back.clone();
+            let wb = r.write_back().cloned();
+            if let Some(r) = r.into_calibration() {
+                let _ = sh.store().report(id, &r, &now());
+            }
             match wb.as_ref().map(|w| &w.outcome) {
                 Some(WriteBackOutcome::Verified) => {
                     let new = wb.and_then(|w| w.new).unwrap_or_default();

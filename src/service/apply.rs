@@ -84,6 +84,33 @@ pub struct Applied {
     pub change_from_current: (f64, f64),
 }
 
+/// What a result proposes for a tool: the one input every route to a
+/// controller or a module hands the write gate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Proposal<'a> {
+    /// The tool the result was made for (`None`: it names none).
+    pub calibrated_for: Option<&'a str>,
+    /// The tooldata carrying the new `tframe` (its load is never applied:
+    /// the target keeps its own).
+    pub tooldata: ToolData,
+    /// Only `tframe.trans` was determined (a pivot TCP without orientation
+    /// poses, the FlexPendant's "TCP (default orient.)"): the target keeps
+    /// its own `tframe.rot`.
+    pub position_only: bool,
+}
+
+impl Proposal<'_> {
+    /// The proposal applied to a target's `current` value.
+    #[must_use]
+    pub fn apply_to(&self, current: &ToolData) -> Applied {
+        let mut t = self.tooldata;
+        if self.position_only {
+            t.tframe.rot = current.tframe.rot;
+        }
+        apply(&t, current)
+    }
+}
+
 /// Apply `calibrated`'s `tframe` to `current`, keeping every other field.
 #[must_use]
 pub fn apply(calibrated: &ToolData, current: &ToolData) -> Applied {

@@ -7,6 +7,7 @@
 
 use super::measurement::MeasurementSet;
 use super::report::Report;
+use super::writeback::WriteBackReport;
 use crate::math::{perpendicular_basis, Dir3, Point3, Vector3};
 use plotters::prelude::*;
 
@@ -240,6 +241,141 @@ fn row(cells: &[String]) -> String {
     format!("<tr>{}</tr>", cells.iter().map(|c| format!("<td>{c}</td>")).collect::<String>())
 }
 
+fn page_head(tool: &str) -> String {
+    format!(
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>toolcal session: {t}</title>\
+         <style>body{{font-family:sans-serif;margin:1.5em;max-width:1000px}}table{{border-collapse:collapse;margin:.5em 0}}\
+         td,th{{border:1px solid #ccc;padding:3px 8px;text-align:left;font-size:.92em}}code{{font-size:.9em}}\
+         .ok{{color:#060}}.bad{{color:#a00;font-weight:bold}}.plots svg{{display:inline-block;margin:4px}}</style></head><body>\n",
+        t = esc(tool)
+    )
+}
+
+fn write_back_summary(wb: &WriteBackReport) -> String {
+    let class = if wb.verified || matches!(wb.outcome, super::writeback::WriteBackOutcome::DryRun) {
+        "ok"
+    } else {
+        "bad"
+    };
+    format!("<p class=\"{class}\" id=\"write-back\">write-back: {}</p>\n", esc(&wb.summary()))
+}
+
+fn write_back_tables(wb: &WriteBackReport) -> String {
+    let mut h = String::new();
+    h.push_str("<h3>Diff</h3>\n<table><tr><th>field</th><th>before</th><th>after</th></tr>\n");
+    for d in &wb.diff {
+        h.push_str(&row(&[
+            esc(&d.field),
+            format!("<code>{}</code>", esc(&d.before)),
+            format!("<code>{}</code>", esc(&d.after)),
+        ]));
+    }
+    h.push_str("</table>\n<h3>Write-back stages</h3>\n<table><tr><th>stage</th><th>ok</th><th>at (ms)</th><th>detail</th></tr>\n");
+    for s in &wb.stages {
+        h.push_str(&row(&[
+            esc(s.stage.as_str()),
+            if s.ok { "yes".into() } else { "<b>no</b>".into() },
+            format!("{:.1}", s.at_ms),
+            esc(&s.detail),
+        ]));
+    }
+    h.push_str("</table>\n");
+    if let Some(f) = &wb.backup_file {
+        h.push_str(&format!("<p>backup module: <code>{}</code></p>\n", esc(f)));
+    }
+    h
+}
+
+fn controller_section(c: &super::report::ControllerReport) -> String {
+    let mut h = String::new();
+    h.push_str(&format!(
+        "<h2>Controller</h2>\n<p><code>{}</code>, RWS {}</p>\n<table>",
+        esc(&c.url),
+        esc(&c.rws)
+    ));
+    for (k, v) in &c.identity {
+        h.push_str(&row(&[esc(k), esc(v)]));
+    }
+    h.push_str("</table>\n<p>read: ");
+    h.push_str(&esc(&c.read.join("; ")));
+    h.push_str("</p>\n");
+    h
+}
+
+/// The page of a push's result, either kind.
+#[must_use]
+pub fn render_result(r: &super::ToolResult) -> String {
+    match r {
+        super::ToolResult::Calibration(r) => render(r, None),
+        super::ToolResult::Pivot(p) => render_pivot(p),
+    }
+}
+
+/// The page of a pivot TCP and its push.
+#[must_use]
+pub fn render_pivot(p: &super::result::PivotReport) -> String {
+    let tool = p.tool_name.as_deref().unwrap_or("tool");
+    let mut h = page_head(tool);
+    h.push_str(&format!("<h1>toolcal pivot TCP: {}</h1>\n", esc(tool)));
+    h.push_str(&format!(
+        "<p>toolcal {} · pivot from {} poses · <code>{}</code> (<code>{}</code>)</p>\n",
+        esc(&p.toolcal_version),
+        p.errors_mm.len(),
+        esc(&p.file),
+        esc(&p.poses_digest)
+    ));
+    if let Some(wb) = &p.write_back {
+        h.push_str(&write_back_summary(wb));
+    }
+    h.push_str(
+        "<h2>TCP in the flange frame</h2>\n<table><tr><th></th><th>value (mm)</th><th>1σ (mm)</th></tr>\n",
+    );
+    for (k, axis) in ["x", "y", "z"].iter().enumerate() {
+        h.push_str(&row(&[
+            (*axis).to_string(),
+            format!("{:.4}", p.tcp_in_flange[k]),
+            format!("{:.4}", p.tcp_stddev_mm[k]),
+        ]));
+    }
+    h.push_str(&format!(
+        "</table>\n<p>tip error max {:.4} mm, min {:.4} mm, mean {:.4} mm; orientation spread {:.1}°; orientation {}</p>\n",
+        p.max_error_mm,
+        p.min_error_mm,
+        p.mean_error_mm,
+        p.orientation_spread_deg,
+        match p.tool_rotation {
+            Some(q) => format!("taught <code>[{:.6},{:.6},{:.6},{:.6}]</code>", q[0], q[1], q[2], q[3]),
+            None => "not taught: the target keeps its own".into(),
+        }
+    ));
+    if let Some(wb) = &p.write_back {
+        h.push_str("<h2>Tooldata</h2>\n<table>\n");
+        if let Some(b) = &wb.before {
+            h.push_str(&row(&["on the controller before".into(), format!("<code>{}</code>", esc(b))]));
+        }
+        if let Some(n) = &wb.new {
+            h.push_str(&row(&["written".into(), format!("<code>{}</code>", esc(n))]));
+        }
+        h.push_str("</table>\n");
+        h.push_str(&write_back_tables(wb));
+    }
+    if let Some(c) = &p.controller {
+        h.push_str(&controller_section(c));
+    }
+    if !p.warnings.is_empty() {
+        h.push_str("<h2>Warnings</h2>\n<ul>");
+        for w in &p.warnings {
+            h.push_str(&format!("<li>{}</li>", esc(w)));
+        }
+        h.push_str("</ul>\n");
+    }
+    if let Some(a) = &p.audit_file {
+        h.push_str(&format!("<p>session log: <code>{}</code></p>\n", esc(a)));
+    }
+    h.push_str("</body></html>\n");
+    h
+}
+
 /// The page. `set` gives the points for the plots (without it the page has
 /// the numbers and the error plot only).
 #[must_use]
@@ -247,13 +383,7 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     let sigma = set.and_then(|s| s.config.sigma_mm).unwrap_or(0.1);
     let tool = r.tool_name.as_deref().unwrap_or("tool");
     let mut h = String::new();
-    h.push_str(&format!(
-        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>toolcal session: {t}</title>\
-         <style>body{{font-family:sans-serif;margin:1.5em;max-width:1000px}}table{{border-collapse:collapse;margin:.5em 0}}\
-         td,th{{border:1px solid #ccc;padding:3px 8px;text-align:left;font-size:.92em}}code{{font-size:.9em}}\
-         .ok{{color:#060}}.bad{{color:#a00;font-weight:bold}}.plots svg{{display:inline-block;margin:4px}}</style></head><body>\n",
-        t = esc(tool)
-    ));
+    h.push_str(&page_head(tool));
     h.push_str(&format!("<h1>toolcal session: {}</h1>\n", esc(tool)));
     h.push_str(&format!(
         "<p>toolcal {} · method <b>{}</b> · measurement <code>{}</code> (<code>{}</code>)</p>\n",
@@ -263,15 +393,7 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
         esc(&r.measurement_digest)
     ));
     if let Some(wb) = &r.write_back {
-        let class = if wb.verified || matches!(wb.outcome, super::writeback::WriteBackOutcome::DryRun) {
-            "ok"
-        } else {
-            "bad"
-        };
-        h.push_str(&format!(
-            "<p class=\"{class}\" id=\"write-back\">write-back: {}</p>\n",
-            esc(&wb.summary())
-        ));
+        h.push_str(&write_back_summary(wb));
     }
     let bounds = format!("{} mm, {}°", r.bounds.position_mm, r.bounds.angle_deg);
     h.push_str(&format!(
@@ -326,40 +448,10 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     }
     h.push_str("</table>\n");
     if let Some(wb) = &r.write_back {
-        h.push_str("<h3>Diff</h3>\n<table><tr><th>field</th><th>before</th><th>after</th></tr>\n");
-        for d in &wb.diff {
-            h.push_str(&row(&[
-                esc(&d.field),
-                format!("<code>{}</code>", esc(&d.before)),
-                format!("<code>{}</code>", esc(&d.after)),
-            ]));
-        }
-        h.push_str("</table>\n<h3>Write-back stages</h3>\n<table><tr><th>stage</th><th>ok</th><th>at (ms)</th><th>detail</th></tr>\n");
-        for s in &wb.stages {
-            h.push_str(&row(&[
-                esc(s.stage.as_str()),
-                if s.ok { "yes".into() } else { "<b>no</b>".into() },
-                format!("{:.1}", s.at_ms),
-                esc(&s.detail),
-            ]));
-        }
-        h.push_str("</table>\n");
-        if let Some(f) = &wb.backup_file {
-            h.push_str(&format!("<p>backup module: <code>{}</code></p>\n", esc(f)));
-        }
+        h.push_str(&write_back_tables(wb));
     }
     if let Some(c) = &r.controller {
-        h.push_str(&format!(
-            "<h2>Controller</h2>\n<p><code>{}</code>, RWS {}</p>\n<table>",
-            esc(&c.url),
-            esc(&c.rws)
-        ));
-        for (k, v) in &c.identity {
-            h.push_str(&row(&[esc(k), esc(v)]));
-        }
-        h.push_str("</table>\n<p>read: ");
-        h.push_str(&esc(&c.read.join("; ")));
-        h.push_str("</p>\n");
+        h.push_str(&controller_section(c));
     }
     if !r.warnings.is_empty() {
         h.push_str("<h2>Warnings</h2>\n<ul>");

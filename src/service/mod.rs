@@ -26,11 +26,13 @@ pub mod measurement;
 pub mod method;
 pub mod record;
 pub mod report;
+pub mod result;
 pub mod session;
 pub mod soak;
 pub mod writeback;
 
 pub use report::Report;
+pub use result::ToolResult;
 pub use session::{Context, SessionFailure, SessionRequest};
 
 /// Why a session stopped. Each variant maps to one exit code of the CLI

@@ -325,6 +325,21 @@ impl SessionLog {
         self.rec.attach("report.json", "application/json", text.as_bytes())
     }
 
+    /// Attach a push's result with its write-back: `report.json` for a
+    /// calibration (as a session's), `pivot.json` for a pivot TCP.
+    ///
+    /// # Errors
+    /// The attachment cannot be written.
+    pub fn attach_result(&mut self, result: &super::ToolResult) -> Result<(), AuditError> {
+        match result {
+            super::ToolResult::Calibration(r) => self.attach_report(r),
+            super::ToolResult::Pivot(p) => {
+                let text = serde_json::to_string_pretty(p).unwrap_or_default();
+                self.rec.attach("pivot.json", "application/json", text.as_bytes())
+            }
+        }
+    }
+
     /// Finish the file.
     ///
     /// # Errors

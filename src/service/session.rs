@@ -11,6 +11,7 @@ use super::measurement::MeasurementSet;
 use super::method::MethodChoice;
 use super::record::{LogSink, SessionLog};
 use super::report::{ControllerReport, Report};
+use super::result::ToolResult;
 use super::writeback::{self, WriteBackPolicy, WriteTarget};
 use super::SessionError;
 use crate::audit::Durability;
@@ -633,16 +634,12 @@ async fn session_body(
             None => &mut no_log,
         };
         let mut observed = super::guard::Observed { inner: sink, flight };
-        let wb = writeback::write_back(
-            cl,
-            &target.url,
-            &wt,
-            report.tool_name.as_deref(),
-            &c.tooldata,
-            &policy,
-            &mut observed,
-        )
-        .await;
+        let proposal = super::apply::Proposal {
+            calibrated_for: report.tool_name.as_deref(),
+            tooldata: c.tooldata,
+            position_only: false,
+        };
+        let wb = writeback::write_back(cl, &target.url, &wt, &proposal, &policy, &mut observed).await;
         super::guard::ended(flight, &wb);
         if let Some(l) = log.as_deref_mut() {
             // Past the write, a record that fails is named in the report
@@ -730,8 +727,8 @@ pub fn module_text(report: &Report, tool: &str, value: &str, when: String) -> Re
 /// A write-back of a finished result (`toolcal push`).
 #[derive(Debug, Clone)]
 pub struct PushRequest {
-    /// The result.
-    pub report: Report,
+    /// The result: a calibration or a pivot TCP.
+    pub result: ToolResult,
     /// Its bytes as read (attached to the log).
     pub report_bytes: Vec<u8>,
     /// Where it came from, for messages.
@@ -753,7 +750,7 @@ pub struct PushRequest {
 /// # Errors
 /// The log cannot be written or the client built; a write-back that did
 /// not verify is reported in the returned report, not as an error.
-pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFailure> {
+pub async fn push(req: PushRequest, ctx: &Context) -> Result<ToolResult, SessionFailure> {
     let capture = ctx.captures.open();
     let span = capture.span();
     async move {
@@ -778,9 +775,10 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
             flight.clone(),
             ctx.aborts.clone(),
         );
-        let mut report = req.report.clone();
-        let calibrated = report
-            .calibrated()
+        let mut report = req.result.clone();
+        let proposal = req
+            .result
+            .proposal()
             .map_err(|e| fail(SessionError::Input(format!("{}: tooldata: {e}", req.source))))?;
         let wb = {
             let mut sink = LogSink {
@@ -794,8 +792,7 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
                 &client,
                 &req.controller.url,
                 &req.target,
-                report.tool_name.as_deref(),
-                &calibrated,
+                &proposal,
                 &req.policy,
                 &mut observed,
             )
@@ -821,14 +818,14 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
         // its place.
         let wrote = wb.may_have_written();
         let summary = wb.summary();
-        report.controller = Some(cr.clone());
-        report.write_back = Some(wb);
-        report.timings_ms = vec![("push".into(), ms(t0))];
-        report.audit_file = Some(audit_path.display().to_string());
         let html_path = audit_path.with_extension("html");
-        if req.audit.html {
-            report.report_file = Some(html_path.display().to_string());
-        }
+        report.set_push(
+            cr.clone(),
+            wb,
+            vec![("push".into(), ms(t0))],
+            Some(audit_path.display().to_string()),
+            req.audit.html.then(|| html_path.display().to_string()),
+        );
         let recorded = log
             .rec
             .metadata("controller", {
@@ -839,27 +836,25 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<Report, SessionFail
             })
             .and_then(|()| log.exchanges(&client.take_exchanges()))
             .and_then(|()| log.step("write_back", &summary))
-            .and_then(|()| log.attach_report(&report))
+            .and_then(|()| log.attach_result(&report))
             .and_then(|()| log.finish().map(|_| ()));
         match recorded {
             Ok(()) => {}
             Err(e) if wrote => {
                 let why = format!("the session log {} could not be finished: {e}", audit_path.display());
                 tracing::error!("{why}; the controller was written (see the write-back)");
-                report.log_error = Some(why);
+                report.set_log_error(why, false);
                 return Ok(report);
             }
             Err(e) => return Err(fail(e.into())),
         }
         if req.audit.html {
-            if let Err(e) =
-                super::files::write_atomic(&html_path, super::html::render(&report, None).as_bytes(), true)
-            {
+            let page = super::html::render_result(&report);
+            if let Err(e) = super::files::write_atomic(&html_path, page.as_bytes(), true) {
                 if !wrote {
                     return Err(fail(e.into()));
                 }
-                report.report_file = None;
-                report.log_error = Some(format!("the HTML report could not be written: {e}"));
+                report.set_log_error(format!("the HTML report could not be written: {e}"), true);
             }
         }
         Ok(report)

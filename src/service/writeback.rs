@@ -34,7 +34,7 @@
 
 pub mod machine;
 
-use super::apply::{Change, FieldChange, Retarget};
+use super::apply::{Change, FieldChange, Proposal, Retarget};
 use super::gate::{Cause, Envelope, GatePolicy, Identity};
 use crate::calibration::pipeline::Bounds;
 use crate::rapid::ToolData;
@@ -530,7 +530,7 @@ fn log_notes(machine: &mut Machine, tool: &str) {
     }
 }
 
-/// Write `calibrated`'s `tframe` into `target` on the controller behind
+/// Write `proposal`'s `tframe` into `target` on the controller behind
 /// `client`: the [`machine::Machine`] decides, this shell carries its
 /// actions out. The client must be logged in or able to; logging out is
 /// the caller's (a session logs out on every path).
@@ -538,12 +538,11 @@ pub async fn write_back(
     client: &RwsClient,
     url: &str,
     target: &WriteTarget,
-    calibrated_for: Option<&str>,
-    calibrated: &ToolData,
+    proposal: &Proposal<'_>,
     policy: &WriteBackPolicy,
     sink: &mut dyn StageSink,
 ) -> WriteBackReport {
-    let mut machine = Machine::new(url, client.dialect(), target, calibrated_for, calibrated, policy);
+    let mut machine = Machine::new(url, client.dialect(), target, proposal, policy);
     let started = Instant::now();
     let mut action = machine.start();
     loop {

@@ -396,7 +396,10 @@ fn export_refuses_out_of_bounds_without_override() {
         .args(["export", result.to_str().unwrap(), "--tool", "tRivetGun", "--out", out.to_str().unwrap()])
         .output()
         .unwrap();
-    assert_eq!(refused.status.code(), Some(4));
+    // The bounds are the cell's (here the documented 5 mm, 2°), measured
+    // from the result's nominal: refused as beyond them, exit 3.
+    assert_eq!(refused.status.code(), Some(3), "{}", String::from_utf8_lossy(&refused.stderr));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("bounds 5 mm"));
     assert!(!out.exists());
     let forced = toolcal()
         .args([
@@ -460,7 +463,11 @@ fn results_go_to_their_own_tool_and_in_place_keeps_the_load() {
     assert_ne!(t.tframe.trans.0, [0.0, 0.0, 370.5], "tframe changed");
     let weld_before = m.find("tWeldGun1").unwrap().value_span;
     assert!(weld_before.is_some());
+    // Named both ways, the retarget passes the identity check; the change
+    // from tWeldGun1's own 300 mm is then measured against the bounds.
     let retargeted = export("tWeldGun1", &["--retarget", "tRivetGun:tWeldGun1"]);
+    assert_eq!(retargeted.status.code(), Some(3), "{}", String::from_utf8_lossy(&retargeted.stderr));
+    let retargeted = export("tWeldGun1", &["--retarget", "tRivetGun:tWeldGun1", "--allow-out-of-bounds"]);
     assert!(retargeted.status.success(), "{}", String::from_utf8_lossy(&retargeted.stderr));
     // push onto another tool's name: refused before anything is sent.
     let (vc, url) = spawn_vc(&[], &[]);

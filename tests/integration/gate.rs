@@ -403,7 +403,7 @@ fn target(h: &Handle) -> ControllerTarget {
 
 async fn push_lib(h: &Handle, r: &Report, policy: WriteBackPolicy, dir: &Path) -> Report {
     let req = PushRequest {
-        report: r.clone(),
+        result: toolcal::service::ToolResult::Calibration(Box::new(r.clone())),
         report_bytes: serde_json::to_vec(r).unwrap(),
         source: "result.json".into(),
         controller: target(h),
@@ -417,7 +417,7 @@ async fn push_lib(h: &Handle, r: &Report, policy: WriteBackPolicy, dir: &Path) -
         },
         stage_hook: None,
     };
-    session::push(req, &Context::default()).await.unwrap()
+    session::push(req, &Context::default()).await.unwrap().into_calibration().unwrap()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -623,4 +623,106 @@ async fn the_controllers_own_tcp_must_agree_or_the_write_is_rolled_back() {
         "{steps:?}"
     );
     h.stop().await;
+}
+
+/// A pivot TCP (the FlexPendant's multi-pose method) is a result like a
+/// calibration: `pivot --tool` names its tool, `push` writes only its
+/// `tframe.trans` (no orientation was taught, so the tool keeps its own;
+/// its load is the controller's) through the same gate, and `export`
+/// writes a module only with the load of a `--nominal`.
+#[tokio::test]
+async fn a_pivot_result_is_pushed_and_exported_through_the_same_gate() {
+    let dir = temp_dir("pivot");
+    let poses = format!("{}/fixtures/pivot/poses.txt", env!("CARGO_MANIFEST_DIR"));
+    let result = dir.join("pivot.json");
+    let out = run(&dir, args(&["pivot", &poses, "--tool", TOOL, "--json"])).await;
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    std::fs::write(&result, &out.stdout).unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((v["format"].as_str(), v["tool_name"].as_str()), (Some("toolcal.pivot/1"), Some(TOOL)));
+    let tcp: Vec<f64> = v["tcp_in_flange"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+
+    // Another tool: refused before any request, nothing touched.
+    let h = vc(|_| {}).await;
+    let before = sym(&h, TOOL);
+    let out = run(
+        &dir,
+        args(&["push", result.to_str().unwrap(), "--controller", &h.base_url, "--tool", "tWeldGun1"]),
+    )
+    .await;
+    assert_eq!(out.status.code(), Some(5), "{}{}", text(&out.stdout), text(&out.stderr));
+    assert!(text(&out.stdout).contains("other_tool"), "{}", text(&out.stdout));
+    assert_eq!(state(&h, TOOL), untouched(&before));
+    assert_eq!(h.with_controller(|c| c.writes_of("tWeldGun1")), 0);
+
+    // Its own tool: written and verified; only the TCP changed.
+    let out = run(
+        &dir,
+        args(&["push", result.to_str().unwrap(), "--controller", &h.base_url, "--tool", TOOL, "--json"]),
+    )
+    .await;
+    assert!(out.status.success(), "{}{}", text(&out.stdout), text(&out.stderr));
+    let pushed: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(pushed["write_back"]["outcome"]["kind"], "verified", "{pushed}");
+    let now = ToolData::parse(&sym(&h, TOOL)).unwrap();
+    let was = ToolData::parse(&before).unwrap();
+    for k in 0..3 {
+        assert!((now.tframe.trans.0[k] - tcp[k]).abs() < 1e-3, "{now} vs {tcp:?}");
+    }
+    assert_eq!(now.tframe.rot, was.tframe.rot, "no orientation taught: kept");
+    assert_eq!(now.tload, was.tload, "the load is the controller's");
+    let s = state(&h, TOOL);
+    assert_eq!((s.writes, s.mastership_by_a_session, s.sessions), (1, false, 0));
+    // The log holds the pivot result with its write-back, and the page rebuilds from it.
+    let audit = pushed["audit_file"].as_str().unwrap();
+    let log = read_log(&std::fs::read(audit).unwrap(), true);
+    let att = log.attachments.iter().find(|a| a.name == "pivot.json").expect("pivot.json recorded");
+    let rec: serde_json::Value = serde_json::from_slice(&att.data).unwrap();
+    assert_eq!(rec["write_back"]["outcome"]["kind"], "verified");
+    let page = dir.join("rebuilt.html");
+    let out = run(&dir, args(&["audit", "report", audit, "--out", page.to_str().unwrap()])).await;
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(std::fs::read_to_string(&page).unwrap().contains("pivot TCP"));
+    h.stop().await;
+
+    // Export: no load without --nominal, so only --in-place.
+    let module = dir.join("TC.mod");
+    let out = run(
+        &dir,
+        args(&["export", result.to_str().unwrap(), "--tool", TOOL, "--out", module.to_str().unwrap()]),
+    )
+    .await;
+    assert_eq!(out.status.code(), Some(4), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("--nominal"), "{}", text(&out.stderr));
+    assert!(!module.exists());
+    let out = run(&dir, args(&["pivot", &poses, "--tool", TOOL, "--nominal", NOMINAL, "--json"])).await;
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    std::fs::write(&result, &out.stdout).unwrap();
+    let out = run(
+        &dir,
+        args(&["export", result.to_str().unwrap(), "--tool", TOOL, "--out", module.to_str().unwrap()]),
+    )
+    .await;
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let m = toolcal::rapid::module::parse_module(&std::fs::read_to_string(&module).unwrap()).unwrap();
+    let t = ToolData::from_value(m.find(TOOL).unwrap().value.as_ref().unwrap(), TOOL).unwrap();
+    assert!((t.tframe.trans.0[2] - tcp[2]).abs() < 1e-3 && (t.tload.mass - 5.0).abs() < 1e-9, "{t}");
+    // Beyond the cell's bounds, refused naming them: the TCP moved about 1.4 mm.
+    let out = run(
+        &dir,
+        args(&[
+            "export",
+            result.to_str().unwrap(),
+            "--tool",
+            TOOL,
+            "--out",
+            dir.join("tight.mod").to_str().unwrap(),
+            "--max-change-mm",
+            "0.5",
+        ]),
+    )
+    .await;
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("bounds 0.5 mm"), "{}", text(&out.stderr));
+    assert!(!dir.join("tight.mod").exists());
 }

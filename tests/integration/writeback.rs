@@ -89,7 +89,7 @@ async fn push_with(
 ) -> Ended {
     let dir = temp_dir(tag);
     let req = PushRequest {
-        report: report.clone(),
+        result: toolcal::service::ToolResult::Calibration(Box::new(report.clone())),
         report_bytes: serde_json::to_vec(report).unwrap(),
         source: "result.json".into(),
         controller: target_of(h, dialect),
@@ -103,7 +103,7 @@ async fn push_with(
         },
         stage_hook: None,
     };
-    let r = session::push(req, &Context::default()).await.unwrap();
+    let r = session::push(req, &Context::default()).await.unwrap().into_calibration().unwrap();
     let bytes = std::fs::read(r.audit_file.as_ref().unwrap()).unwrap();
     let log = read_log(&bytes, true);
     assert!(log.complete, "{tag}: the session log is complete");
@@ -374,7 +374,7 @@ async fn a_full_session_pool_and_an_unwritable_log_write_nothing() {
     let file = temp_dir("unwritable").join("not-a-dir");
     std::fs::write(&file, "x").unwrap();
     let req = PushRequest {
-        report: r.clone(),
+        result: toolcal::service::ToolResult::Calibration(Box::new(r.clone())),
         report_bytes: vec![],
         source: "result.json".into(),
         controller: target_of(&h, Dialect::Rws1),

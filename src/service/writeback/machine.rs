@@ -30,7 +30,7 @@ use crate::rapid::module::parse_module;
 use crate::rapid::{Record as _, ToolData};
 use crate::rws::error::RwsError;
 use crate::rws::wire::{Dialect, Item, Mastership, RobTarget};
-use crate::service::apply::{apply, same_at_controller_precision, Change};
+use crate::service::apply::{same_at_controller_precision, Change, Proposal};
 use crate::service::gate::{self, Cause, Identity};
 use std::time::Duration;
 
@@ -382,6 +382,7 @@ pub struct Machine {
     target: WriteTarget,
     calibrated_for: Option<String>,
     calibrated: ToolData,
+    position_only: bool,
     policy: WriteBackPolicy,
     dialect: Dialect,
     phase: Phase,
@@ -400,16 +401,14 @@ pub struct Machine {
 }
 
 impl Machine {
-    /// A write-back of `calibrated`'s `tframe` into `target` on the
+    /// A write-back of `proposal`'s `tframe` into `target` on the
     /// controller at `url` (for the report), which speaks `dialect`.
-    /// `calibrated_for` is the tool the result names, if any.
     #[must_use]
     pub fn new(
         url: &str,
         dialect: Dialect,
         target: &WriteTarget,
-        calibrated_for: Option<&str>,
-        calibrated: &ToolData,
+        proposal: &Proposal<'_>,
         policy: &WriteBackPolicy,
     ) -> Self {
         let report = WriteBackReport {
@@ -437,8 +436,9 @@ impl Machine {
         };
         Self {
             target: target.clone(),
-            calibrated_for: calibrated_for.map(str::to_string),
-            calibrated: *calibrated,
+            calibrated_for: proposal.calibrated_for.map(str::to_string),
+            calibrated: proposal.tooldata,
+            position_only: proposal.position_only,
             policy: policy.clone(),
             dialect,
             phase: Phase::Start,
@@ -725,13 +725,15 @@ impl Machine {
             }
             ([_, _, m, _], _) => (*m).to_string(),
             (_, Some(want)) => want.clone(),
-            _ => return self.refuse(
-                Cause::Controller,
-                format!(
+            _ => {
+                return self.refuse(
+                    Cause::Controller,
+                    format!(
                     "the controller did not say which module declares {tool} (symburl {:?}); pass --module",
                     props.field("symburl")
                 ),
-            ),
+                )
+            }
         };
         // The module goes into RWS paths and file names too.
         if let Err(r) = gate::check_name("module", &module) {
@@ -766,14 +768,19 @@ impl Machine {
         self.record(Stage::ReadBefore, true, place, Some(text), Then::Decide)
     }
 
-    /// The new value is the current one with the calibrated `tframe`
-    /// ([`apply`]); the gate decides on the value as it will be sent and
+    /// The new value is the current one with the proposed `tframe`
+    /// ([`Proposal::apply_to`]); the gate decides on the value as it will be sent and
     /// the change from the value as read.
     fn decide(&mut self) -> Action {
         let Some((before, before_text)) = self.before.clone() else {
             return self.protocol("no value read before");
         };
-        let applied = apply(&self.calibrated, &before);
+        let proposal = Proposal {
+            calibrated_for: self.calibrated_for.as_deref(),
+            tooldata: self.calibrated,
+            position_only: self.position_only,
+        };
+        let applied = proposal.apply_to(&before);
         let new_text = applied.after.to_string();
         // What the controller is sent: the read-back is compared with this,
         // not with `applied.after` (the text re-picks the quaternion's last

@@ -305,6 +305,10 @@ fn calibrated() -> ToolData {
         .unwrap()
 }
 
+fn proposal(calibrated_for: Option<&str>) -> Proposal<'_> {
+    Proposal { calibrated_for, tooldata: calibrated(), position_only: false }
+}
+
 fn target() -> WriteTarget {
     WriteTarget { task: "T_ROB1".into(), module: None, tool: TOOL.into() }
 }
@@ -314,7 +318,7 @@ fn policy() -> WriteBackPolicy {
 }
 
 fn run_with(sim: &mut Sim, policy: &WriteBackPolicy) -> WriteBackReport {
-    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), Some(TOOL), &calibrated(), policy);
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), &proposal(Some(TOOL)), policy);
     let mut a = m.start();
     for _ in 0..200 {
         if a == Action::Finish {
@@ -605,7 +609,7 @@ fn manual_mode_needs_rmmp_and_robotware_8_is_told_what_to_do() {
     let mut sim = Sim { opmode: "MANR", ..Sim::new() };
     assert_eq!(run(&mut sim).outcome, WriteBackOutcome::Verified);
     // RWS 2.0 answers RMMP as unsupported.
-    let mut m = Machine::new("https://vc", Dialect::Rws2, &target(), Some(TOOL), &calibrated(), &policy());
+    let mut m = Machine::new("https://vc", Dialect::Rws2, &target(), &proposal(Some(TOOL)), &policy());
     let mut sim = Sim { opmode: "MANR", ..Sim::new() };
     let mut a = m.start();
     while a != Action::Finish {
@@ -637,7 +641,7 @@ fn running_rapid_writes_without_persisting_when_allowed() {
 
 #[test]
 fn an_answer_out_of_turn_stops_the_machine() {
-    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), Some(TOOL), &calibrated(), &policy());
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), &proposal(Some(TOOL)), &policy());
     assert_eq!(m.start(), Action::Probe);
     assert_eq!(m.step(Event::Paused), Action::Finish);
     assert!(matches!(m.report().outcome, WriteBackOutcome::Refused { cause: Cause::Internal, .. }));
@@ -646,7 +650,7 @@ fn an_answer_out_of_turn_stops_the_machine() {
 #[test]
 fn names_are_refused_before_any_request() {
     let t = WriteTarget { tool: "tRivetGun;value".into(), ..target() };
-    let mut m = Machine::new("http://vc", Dialect::Rws1, &t, None, &calibrated(), &policy());
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &t, &proposal(None), &policy());
     assert_eq!(m.start(), Action::Finish);
     assert!(matches!(m.report().outcome, WriteBackOutcome::Refused { cause: Cause::ToolName, .. }));
 }
