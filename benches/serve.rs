@@ -23,7 +23,7 @@ fn pct(v: &mut [f64], q: f64) -> f64 {
 fn drop_set(inbox: &std::path::Path, name: &str, seed: u64) {
     let d = inbox.join(name);
     std::fs::create_dir_all(&d).unwrap();
-    for (f, b) in toolcal::service::demo::virtual_cell_files(&Scene::thesis_like(), seed) {
+    for (f, b) in toolcal::sim::demo::virtual_cell_files(&Scene::thesis_like(), seed) {
         std::fs::write(d.join(f), b).unwrap();
     }
     std::fs::write(d.join("ready"), b"").unwrap();

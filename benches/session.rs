@@ -33,8 +33,8 @@ fn main() {
         let mut totals = Vec::new();
         let mut steps: Vec<(String, Vec<f64>)> = Vec::new();
         for k in 0..20 {
-            let d = toolcal::service::demo::run(
-                &toolcal::service::demo::DemoOptions { seed: k, out_dir: dir.clone() },
+            let d = toolcal::sim::demo::run(
+                &toolcal::sim::demo::DemoOptions { seed: k, out_dir: dir.clone() },
                 &ctx,
             )
             .await

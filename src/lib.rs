@@ -25,7 +25,7 @@
 //! * Pure parts of the layers below: `rws::{wire, digest}`,
 //!   `virtual_controller::controller` (the simulator's state machine),
 //!   `audit::{schema, validate, reader, check}`, `service::{gate,
-//!   measurement, report, apply, html}`, `serve::{config, rules, origin,
+//!   writeback::machine, measurement, report, result, apply, html}`, `serve::{config, rules, origin,
 //!   page, status}`.
 //!
 //! I/O shells over them (async or file I/O):
@@ -33,9 +33,11 @@
 //! * [`virtual_controller`] — the RWS 1.0 / 2.0 IRC5 simulator's axum server.
 //! * [`audit`] — the crash-safe MCAP recorder.
 //! * [`service`] — the cell service: one session (calibrate, the write gate
-//!   and the write-back with verification, export, record) that every
-//!   command uses; the guard of a cancelled session; the fault soak of whole
-//!   sessions (`toolcal soak`).
+//!   and the write-back — a pure state machine and its shell — with
+//!   verification, export, record) that every command uses; the guard of a
+//!   cancelled session. It does not depend on the virtual controller.
+//! * [`sim`] — `toolcal demo` and the fault soak of whole sessions
+//!   (`toolcal soak`) against the embedded virtual controller.
 //! * [`serve`] — `toolcal serve`: the tool-exchange loop of one cell (the
 //!   handshake watcher and worker, the SQLite journal, the HTTP API behind
 //!   its browser boundary, crash recovery).
@@ -57,5 +59,6 @@ pub mod rapid;
 pub mod rws;
 pub mod serve;
 pub mod service;
+pub mod sim;
 pub mod study;
 pub mod virtual_controller;

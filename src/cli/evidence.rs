@@ -5,7 +5,7 @@ use super::{Failure, Outcome};
 use clap::Args;
 use serde_json::json;
 use std::path::PathBuf;
-use toolcal::service::soak::{self, plan::Tally, SoakOptions};
+use toolcal::sim::soak::{self, plan::Tally, SoakOptions};
 
 #[derive(Debug, Args)]
 pub(crate) struct SoakArgs {

@@ -135,8 +135,8 @@ pub(crate) fn run_demo(args: &DemoArgs, ctx: &Context) -> Result<Outcome, Failur
         .clone()
         .or_else(|| std::env::var_os("TOOLCAL_AUDIT_DIR").map(PathBuf::from))
         .unwrap_or_else(|| PathBuf::from("sessions"));
-    let opts = toolcal::service::demo::DemoOptions { seed: args.seed, out_dir };
-    let d = super::runtime()?.block_on(toolcal::service::demo::run(&opts, ctx))?;
+    let opts = toolcal::sim::demo::DemoOptions { seed: args.seed, out_dir };
+    let d = super::runtime()?.block_on(toolcal::sim::demo::run(&opts, ctx))?;
     let r = &d.report;
     let wb = r.write_back.as_ref();
     let (written, verified, rolled_back) =

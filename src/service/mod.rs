@@ -6,17 +6,18 @@
 //! returns a typed [`report::Report`]. `toolcal calibrate`, `push`, `demo`,
 //! `register`, `audit replay` and `serve` are thin callers.
 //!
-//! Pure: [`measurement`] (a set from named bytes), [`report`], [`apply`]
-//! (calibration → tooldata, the one rule), [`html`] (the session report
-//! page). Shells: [`session`] (async, over `rws::client` and the
-//! recorder), [`writeback`] (safe write-back), [`record`] (what goes into
-//! the MCAP log), [`files`], [`demo`] (a whole session against the
-//! embedded virtual controller), [`guard`] (what a cancelled session
-//! leaves on a controller). [`logcapture`] routes `tracing` events to
-//! the session they belong to.
+//! Pure: [`measurement`] (a set from named bytes), [`report`], [`result`]
+//! (the results `push` and `export` accept: a calibration or a pivot TCP),
+//! [`apply`] (a proposal → tooldata, the one rule), [`gate`] (the write
+//! policy), [`writeback::machine`] (the write-back's state machine),
+//! [`html`] (the session report page). Shells: [`session`] (async, over
+//! `rws::client` and the recorder), [`writeback`] (the machine's shell),
+//! [`record`] (what goes into the MCAP log), [`files`], [`guard`] (what a
+//! cancelled session leaves on a controller). [`logcapture`] routes
+//! `tracing` events to the session they belong to. `demo` and `soak` live
+//! in [`crate::sim`]: nothing here depends on the virtual controller.
 
 pub mod apply;
-pub mod demo;
 pub mod files;
 pub mod gate;
 pub mod guard;
@@ -28,7 +29,6 @@ pub mod record;
 pub mod report;
 pub mod result;
 pub mod session;
-pub mod soak;
 pub mod writeback;
 
 pub use report::Report;

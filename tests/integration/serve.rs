@@ -93,7 +93,7 @@ fn rand_tag() -> u64 {
 
 /// A measurement set of the virtual cell with `scene`, as the digitizer writes it: files, then `ready`.
 pub(crate) fn drop_set(inbox: &Path, name: &str, scene: &Scene, seed: u64) {
-    let files = toolcal::service::demo::virtual_cell_files(scene, seed);
+    let files = toolcal::sim::demo::virtual_cell_files(scene, seed);
     let tmp = inbox.join(format!(".{name}.partial"));
     std::fs::create_dir_all(&tmp).unwrap();
     for (f, b) in &files {
@@ -427,7 +427,7 @@ async fn a_newer_request_supersedes_a_waiting_one_and_each_request_is_answered_o
     assert_eq!((one["outcome"].as_str(), one["status"].as_i64()), (Some("superseded"), None));
     // The same files again under another name are a duplicate: request 3
     // passes over them and waits for a real set.
-    let files = toolcal::service::demo::virtual_cell_files(&Scene::thesis_like(), 9);
+    let files = toolcal::sim::demo::virtual_cell_files(&Scene::thesis_like(), 9);
     let copy = inbox.join("set-x-again");
     std::fs::create_dir_all(&copy).unwrap();
     for (f, b) in &files {
@@ -470,7 +470,7 @@ async fn bad_sets_are_refused_with_the_reason_and_the_tool_is_untouched() {
     let robot = client(&h.base_url);
     let before = sym(&h, TOOL);
     let s = spawn(&h.base_url, &inbox, &state, &["--set-timeout", "1.5"], &[]).unwrap();
-    let good = toolcal::service::demo::virtual_cell_files(&Scene::thesis_like(), 4);
+    let good = toolcal::sim::demo::virtual_cell_files(&Scene::thesis_like(), 4);
     let write = |name: &str, files: &[(String, Vec<u8>)], ready: bool| {
         let d = inbox.join(name);
         std::fs::create_dir_all(&d).unwrap();
@@ -707,7 +707,7 @@ async fn an_uploaded_set_is_taken_and_the_history_shows_a_jump() {
         [(Scene::thesis_like(), 21), (Scene::thesis_like(), 22), (shifted(3.0), 23)].into_iter().enumerate()
     {
         let files: serde_json::Map<String, serde_json::Value> =
-            toolcal::service::demo::virtual_cell_files(&scene, seed)
+            toolcal::sim::demo::virtual_cell_files(&scene, seed)
                 .into_iter()
                 .map(|(f, b)| (f, serde_json::Value::String(String::from_utf8(b).unwrap())))
                 .collect();

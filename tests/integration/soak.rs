@@ -13,10 +13,10 @@ use toolcal::audit::{check::verify, read_log};
 use toolcal::rapid::{Record as _, ToolData};
 use toolcal::rws::client::{ClientOptions, Credentials, Format};
 use toolcal::service::apply::same_at_controller_precision;
-use toolcal::service::demo::virtual_cell_files;
 use toolcal::service::session::{self, AuditOptions, ControllerTarget, MeasurementSource, SessionRequest};
 use toolcal::service::writeback::{Settlement, StageHook, WriteBackPolicy};
 use toolcal::service::Context;
+use toolcal::sim::demo::virtual_cell_files;
 use toolcal::virtual_controller::controller::Holder;
 use toolcal::virtual_controller::{Controller, Handle, ServerConfig, DEFAULT_MODULES};
 

@@ -422,8 +422,8 @@ async fn rws2_writes_under_edit_mastership_and_saves_the_module() {
 #[tokio::test]
 async fn a_session_writes_back_and_the_demo_matches_the_truth() {
     let dir = temp_dir("demo");
-    let d = toolcal::service::demo::run(
-        &toolcal::service::demo::DemoOptions { seed: 7, out_dir: dir.clone() },
+    let d = toolcal::sim::demo::run(
+        &toolcal::sim::demo::DemoOptions { seed: 7, out_dir: dir.clone() },
         &Context::default(),
     )
     .await

@@ -5,10 +5,10 @@
 //! Each session gets its own virtual IRC5 (the thesis cell's
 //! `TcToolData/tRivetGun`), the virtual cell's measurement set, and a
 //! [`plan::Scenario`] drawn from the run's seed and its number. It runs
-//! exactly what `toolcal calibrate --write-back` runs ([`super::session::run`]
+//! exactly what `toolcal calibrate --write-back` runs ([`crate::service::session::run`]
 //! with the session log on disk), in a task that the scenario may cancel.
 //! Afterwards, with the cancelled sessions' guards settled
-//! ([`super::guard`]), the checks read the controller's own state, not
+//! ([`crate::service::guard`]), the checks read the controller's own state, not
 //! the session's report:
 //!
 //! * the tooldata is the backup or the value a clean session writes, and
@@ -18,15 +18,15 @@
 
 pub mod plan;
 
-use super::apply::same_at_controller_precision;
-use super::guard::AbortSettlement;
-use super::session::{self, AuditOptions, ControllerTarget, MeasurementSource, SessionRequest};
-use super::writeback::{Settlement, StageHook, WriteBackOutcome, WriteBackPolicy};
-use super::{Context, Report, SessionError, SessionFailure};
 use crate::audit::{check::verify, read_log};
 use crate::cell::Scene;
 use crate::rapid::{Record as _, ToolData};
 use crate::rws::client::{ClientOptions, Credentials, Format};
+use crate::service::apply::same_at_controller_precision;
+use crate::service::guard::AbortSettlement;
+use crate::service::session::{self, AuditOptions, ControllerTarget, MeasurementSource, SessionRequest};
+use crate::service::writeback::{Settlement, StageHook, WriteBackOutcome, WriteBackPolicy};
+use crate::service::{Context, Report, SessionError, SessionFailure};
 use crate::virtual_controller::controller::{Holder, OpMode};
 use crate::virtual_controller::{Controller, Handle, ServerConfig, DEFAULT_MODULES};
 use plan::{Abort, Checked, Condition, Scenario, Tally};

@@ -11,17 +11,17 @@
 //! with verification, exports the RAPID module, and the demo then compares
 //! the result with the truth the virtual cell knows.
 
-use super::measurement::pose_from_six;
-use super::report::Report;
-use super::session::{
-    self, AuditOptions, ControllerTarget, ExportOptions, MeasurementSource, SessionFailure, SessionRequest,
-};
-use super::writeback::WriteBackPolicy;
-use super::{Context, SessionError};
 use crate::cell::Scene;
 use crate::math::{angle_between, Vector3};
 use crate::pointset::to_csv;
 use crate::rws::client::{ClientOptions, Credentials, Format};
+use crate::service::measurement::pose_from_six;
+use crate::service::report::Report;
+use crate::service::session::{
+    self, AuditOptions, ControllerTarget, ExportOptions, MeasurementSource, SessionFailure, SessionRequest,
+};
+use crate::service::writeback::WriteBackPolicy;
+use crate::service::{Context, SessionError};
 use crate::virtual_controller::{Controller, Handle, ServerConfig, DEFAULT_MODULES};
 use rand::SeedableRng as _;
 use serde::Serialize;
@@ -54,7 +54,7 @@ pub struct DemoOutcome {
     /// The session's report.
     pub report: Report,
     /// The true tool error the virtual cell mounted (mm, degrees).
-    pub truth: super::report::ErrorMmDeg,
+    pub truth: crate::service::report::ErrorMmDeg,
     /// The result against the truth.
     pub truth_error: TruthError,
     /// The RAPID module.
@@ -150,7 +150,7 @@ pub async fn run(opts: &DemoOptions, ctx: &Context) -> Result<DemoOutcome, Sessi
     let truth = crate::calibration::ToolError::between(&nominal_iso, &truth_iso);
     timings.push(("total".to_string(), t0.elapsed().as_secs_f64() * 1e3));
     Ok(DemoOutcome {
-        truth: super::report::ErrorMmDeg::from_error(&truth),
+        truth: crate::service::report::ErrorMmDeg::from_error(&truth),
         truth_error: TruthError { axis_deg, tcp_mm: d.norm(), tcp_sigmas: d.norm() / sigma },
         module_file: module_file.display().to_string(),
         controller: url,
