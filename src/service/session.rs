@@ -348,27 +348,15 @@ async fn run_inner(
         None => None,
     };
     let mut t = Instant::now();
-    let client = match &req.controller {
-        Some(c) => Some(std::sync::Arc::new(c.client()?)),
+    // Cancelled at any await from here, the guard settles the controller.
+    let mut side = match &req.controller {
+        Some(c) => Some(ControllerSide::open(c, &req.task, req.module.as_deref(), aborts)?),
         None => None,
     };
-    // Cancelled at any await from here, the guard settles the controller.
-    let flight = super::guard::SharedFlight::default();
-    let mut guard = client.as_ref().map(|c| {
-        super::guard::AbortGuard::new(c.clone(), req.task.clone(), req.module.clone(), flight.clone(), aborts)
-    });
-    let result = session_body(&req, log.as_mut(), client.as_deref(), &flight, &mut timings, &mut t).await;
+    let result = session_body(&req, log.as_mut(), side.as_ref(), &mut timings, &mut t).await;
     // Log out on every path.
-    if let (Some(c), Some(target)) = (&client, &req.controller) {
-        if let Err(e) = writeback::logout(c).await {
-            tracing::warn!(url = %target.url, "logout failed: {e}");
-        }
-        if let Some(l) = log.as_mut() {
-            let _ = l.exchanges(&c.take_exchanges());
-        }
-    }
-    if let Some(g) = guard.as_mut() {
-        g.disarm();
+    if let Some(side) = side.as_mut() {
+        side.close(log.as_mut()).await;
     }
     let Some(mut log) = log else {
         return result.map(|(r, _)| r).map_err(SessionFailure::from);
@@ -437,8 +425,7 @@ async fn run_inner(
 async fn session_body(
     req: &SessionRequest,
     mut log: Option<&mut SessionLog>,
-    client: Option<&RwsClient>,
-    flight: &std::sync::Mutex<super::guard::Flight>,
+    side: Option<&ControllerSide>,
     timings: &mut Vec<(String, f64)>,
     t: &mut Instant,
 ) -> Result<(Report, MeasurementSet), SessionError> {
@@ -491,6 +478,7 @@ async fn session_body(
             }
         }
     }
+    let client = side.map(|s| &*s.client);
     let cell = match (client, &req.controller) {
         (Some(c), Some(target)) => {
             let tool = tool_name
@@ -617,40 +605,22 @@ async fn session_body(
     }
     lap("record_result", t);
     if let Some(policy) = &req.write_back {
-        let (Some(cl), Some(target), Some(tool)) = (client, &req.controller, tool_name.as_deref()) else {
+        let (Some(side), Some(tool)) = (side, tool_name.as_deref()) else {
             return Err(SessionError::Usage("--write-back needs --controller URL and --tool NAME".into()));
         };
         // The write gate's bounds are the caller's policy (the cell's, the
         // command line's), not the measurement set's: a set is data.
-        let policy = policy.clone();
         let wt = WriteTarget { task: req.task.clone(), module: req.module.clone(), tool: tool.into() };
-        let mut no_log = writeback::NoSink;
-        let mut to_log;
-        let sink: &mut dyn writeback::StageSink = match log.as_deref_mut() {
-            Some(l) => {
-                to_log = LogSink { log: l, when: now_utc(), client: Some(cl), hook: req.stage_hook.clone() };
-                &mut to_log
-            }
-            None => &mut no_log,
-        };
-        let mut observed = super::guard::Observed { inner: sink, flight };
         let proposal = super::apply::Proposal {
             calibrated_for: report.tool_name.as_deref(),
             tooldata: c.tooldata,
             position_only: false,
         };
-        let wb = writeback::write_back(cl, &target.url, &wt, &proposal, &policy, &mut observed).await;
-        super::guard::ended(flight, &wb);
-        if let Some(l) = log.as_deref_mut() {
-            // Past the write, a record that fails is named in the report
-            // (and by the log's own finish), never a reason to lose `wb`.
-            let recorded =
-                l.exchanges(&cl.take_exchanges()).and_then(|()| l.step("write_back", &wb.summary()));
-            if let Err(e) = recorded {
-                tracing::error!("the write-back could not be recorded: {e}");
-                report.log_error =
-                    Some(format!("the write-back could not be recorded in the session log: {e}"));
-            }
+        let (wb, unrecorded) =
+            recorded_write_back(side, log.as_deref_mut(), req.stage_hook.clone(), &wt, &proposal, policy)
+                .await;
+        if unrecorded.is_some() {
+            report.log_error = unrecorded;
         }
         report.write_back = Some(wb);
         lap("write_back", t);
@@ -724,6 +694,102 @@ pub fn module_text(report: &Report, tool: &str, value: &str, when: String) -> Re
     Ok(text)
 }
 
+/// The controller side of a session, opened and closed the same way by
+/// every session that talks to one (`run`, `push`; so `demo`, `soak` and
+/// `serve`, which call them): the client, the guard that settles the
+/// controller if the session is cancelled at an `.await`, and the
+/// write-back's flight the guard reads.
+struct ControllerSide {
+    client: std::sync::Arc<RwsClient>,
+    url: String,
+    flight: super::guard::SharedFlight,
+    guard: super::guard::AbortGuard,
+}
+
+impl ControllerSide {
+    fn open(
+        target: &ControllerTarget,
+        task: &str,
+        module: Option<&str>,
+        aborts: super::guard::Aborts,
+    ) -> Result<Self, SessionError> {
+        let client = std::sync::Arc::new(target.client()?);
+        let flight = super::guard::SharedFlight::default();
+        let guard = super::guard::AbortGuard::new(
+            client.clone(),
+            task.to_string(),
+            module.map(str::to_string),
+            flight.clone(),
+            aborts,
+        );
+        Ok(Self { client, url: target.url.clone(), flight, guard })
+    }
+
+    /// Log out on every path (the controller's session pool is small), then
+    /// disarm the guard: nothing is left in flight.
+    async fn close(&mut self, log: Option<&mut SessionLog>) {
+        if let Err(e) = writeback::logout(&self.client).await {
+            tracing::warn!(url = %self.url, "logout failed: {e}");
+        }
+        if let Some(l) = log {
+            let _ = l.exchanges(&self.client.take_exchanges());
+        }
+        self.guard.disarm();
+    }
+}
+
+/// The one write-back step of every session that writes a controller (a
+/// calibration's `--write-back`, a push, `serve`'s approvals): the stages
+/// go to the session log, when there is one, and to the guard's flight;
+/// the exchanges and the outcome are recorded after it. Returns the
+/// outcome, and what could not be recorded once the controller may have
+/// been written (named beside the outcome, never instead of it).
+async fn recorded_write_back(
+    side: &ControllerSide,
+    log: Option<&mut SessionLog>,
+    hook: Option<writeback::StageHook>,
+    target: &WriteTarget,
+    proposal: &super::apply::Proposal<'_>,
+    policy: &WriteBackPolicy,
+) -> (writeback::WriteBackReport, Option<String>) {
+    let client = &side.client;
+    let mut no_log = writeback::NoSink;
+    let wb = match log {
+        Some(l) => {
+            let wb = {
+                let mut sink = LogSink { log: &mut *l, when: now_utc(), client: Some(client), hook };
+                let mut observed = super::guard::Observed { inner: &mut sink, flight: &side.flight };
+                writeback::write_back(client, &side.url, target, proposal, policy, &mut observed).await
+            };
+            super::guard::ended(&side.flight, &wb);
+            let recorded =
+                l.exchanges(&client.take_exchanges()).and_then(|()| l.step("write_back", &wb.summary()));
+            if let Err(e) = recorded {
+                tracing::error!("the write-back could not be recorded: {e}");
+                let why = format!("the write-back could not be recorded in the session log: {e}");
+                return (wb, Some(why));
+            }
+            wb
+        }
+        None => {
+            let mut observed = super::guard::Observed { inner: &mut no_log, flight: &side.flight };
+            let wb = writeback::write_back(client, &side.url, target, proposal, policy, &mut observed).await;
+            super::guard::ended(&side.flight, &wb);
+            wb
+        }
+    };
+    (wb, None)
+}
+
+/// The label a session log's file is named with: a name the gate would
+/// refuse names no file.
+fn log_label(kind: &str, tool: &str) -> String {
+    match super::gate::check_name("tool", tool) {
+        Ok(()) => format!("{kind}_{tool}"),
+        Err(_) => kind.to_string(),
+    }
+}
+
 /// A write-back of a finished result (`toolcal push`).
 #[derive(Debug, Clone)]
 pub struct PushRequest {
@@ -755,55 +821,39 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<ToolResult, Session
     let span = capture.span();
     async move {
         let t0 = Instant::now();
-        // A name the gate will refuse names no file.
-        let label = match super::gate::check_name("tool", &req.target.tool) {
-            Ok(()) => format!("push_{}", req.target.tool),
-            Err(_) => "push".to_string(),
-        };
-        let mut log =
-            SessionLog::start(&req.audit.dir, &label, Durability::Disk, &req.audit.command, Some(capture))
-                .map_err(SessionError::from)?;
+        let mut log = SessionLog::start(
+            &req.audit.dir,
+            &log_label("push", &req.target.tool),
+            Durability::Disk,
+            &req.audit.command,
+            Some(capture),
+        )
+        .map_err(SessionError::from)?;
         let audit_path = log.rec.path().to_path_buf();
         let fail = |e: SessionError| SessionFailure { error: e, audit_file: Some(audit_path.clone()) };
         log.rec.attach("result.json", "application/json", &req.report_bytes).map_err(|e| fail(e.into()))?;
-        let client = std::sync::Arc::new(req.controller.client().map_err(&fail)?);
-        let flight = super::guard::SharedFlight::default();
-        let mut guard = super::guard::AbortGuard::new(
-            client.clone(),
-            req.target.task.clone(),
-            req.target.module.clone(),
-            flight.clone(),
+        let mut side = ControllerSide::open(
+            &req.controller,
+            &req.target.task,
+            req.target.module.as_deref(),
             ctx.aborts.clone(),
-        );
+        )
+        .map_err(&fail)?;
         let mut report = req.result.clone();
         let proposal = req
             .result
             .proposal()
             .map_err(|e| fail(SessionError::Input(format!("{}: tooldata: {e}", req.source))))?;
-        let wb = {
-            let mut sink = LogSink {
-                log: &mut log,
-                when: now_utc(),
-                client: Some(&client),
-                hook: req.stage_hook.clone(),
-            };
-            let mut observed = super::guard::Observed { inner: &mut sink, flight: &flight };
-            let wb = writeback::write_back(
-                &client,
-                &req.controller.url,
-                &req.target,
-                &proposal,
-                &req.policy,
-                &mut observed,
-            )
-            .await;
-            super::guard::ended(&flight, &wb);
-            wb
-        };
-        if let Err(e) = writeback::logout(&client).await {
-            tracing::warn!(url = %req.controller.url, "logout failed: {e}");
-        }
-        guard.disarm();
+        let (wb, unrecorded) = recorded_write_back(
+            &side,
+            Some(&mut log),
+            req.stage_hook.clone(),
+            &req.target,
+            &proposal,
+            &req.policy,
+        )
+        .await;
+        side.close(Some(&mut log)).await;
         let mut id = BTreeMap::new();
         id.insert("task".into(), req.target.task.clone());
         id.insert("tool".into(), req.target.tool.clone());
@@ -817,7 +867,6 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<ToolResult, Session
         // first fact: a record that fails is named beside it, never in
         // its place.
         let wrote = wb.may_have_written();
-        let summary = wb.summary();
         let html_path = audit_path.with_extension("html");
         report.set_push(
             cr.clone(),
@@ -826,6 +875,9 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<ToolResult, Session
             Some(audit_path.display().to_string()),
             req.audit.html.then(|| html_path.display().to_string()),
         );
+        if let Some(why) = unrecorded {
+            report.set_log_error(why, false);
+        }
         let recorded = log
             .rec
             .metadata("controller", {
@@ -834,8 +886,6 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<ToolResult, Session
                 m.insert("rws".into(), cr.rws.clone());
                 m
             })
-            .and_then(|()| log.exchanges(&client.take_exchanges()))
-            .and_then(|()| log.step("write_back", &summary))
             .and_then(|()| log.attach_result(&report))
             .and_then(|()| log.finish().map(|_| ()));
         match recorded {

@@ -726,3 +726,22 @@ async fn a_pivot_result_is_pushed_and_exported_through_the_same_gate() {
     assert!(text(&out.stderr).contains("bounds 0.5 mm"), "{}", text(&out.stderr));
     assert!(!dir.join("tight.mod").exists());
 }
+
+/// The operator's table of refusals names every cause the gate has, with
+/// its exit code — the one the CLI returns for it.
+#[test]
+fn the_operations_table_names_every_refusal_and_its_exit_code() {
+    let doc = std::fs::read_to_string(format!("{}/docs/OPERATIONS.md", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    for cause in Cause::ALL {
+        let row = doc
+            .lines()
+            .find(|l| {
+                l.starts_with('|')
+                    && l.split('|').nth(1).is_some_and(|c| c.contains(&format!("`{}`", cause.as_str())))
+            })
+            .unwrap_or_else(|| panic!("docs/OPERATIONS.md has no row for `{}`", cause.as_str()));
+        let exit = row.trim_end().trim_end_matches('|').rsplit('|').next().unwrap().trim();
+        let want = if cause == Cause::OutOfBounds { "3" } else { "5" };
+        assert!(exit.starts_with(want), "`{}`: exit {exit:?}, the CLI exits {want}", cause.as_str());
+    }
+}
