@@ -19,6 +19,10 @@ MODULE TcExchange
   PERS string tcMessage:="";
   ! The verified new tooldata, read back by toolcal before it answered.
   PERS tooldata tcNewTool:=[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]];
+  ! The toolcal service that serves this controller ("id:heartbeat"), written
+  ! by that service under mastership; a second service refuses to start while
+  ! the heartbeat advances (docs/HANDSHAKE.md). Empty: nobody serves it.
+  PERS string tcOwner:="";
   ! How long to wait for toolcal, s.
   CONST num tcTimeout:=300;
   ! Measurement pose of the flange (tool0, wobj0): Appendix D of the thesis,

@@ -68,6 +68,10 @@ pub(crate) struct ServeArgs {
     /// Polling interval when the subscription is refused or lost, ms [controller.poll_ms].
     #[arg(long)]
     poll_ms: Option<u64>,
+    /// Seconds between the heartbeats of this service's claim on the
+    /// controller (tcOwner) [controller.claim_heartbeat_s].
+    #[arg(long, value_name = "S")]
+    claim_heartbeat: Option<f64>,
     /// The tool changer's "tool locked" input, network/device/signal [tool.locked_signal].
     #[arg(long)]
     locked_signal: Option<String>,
@@ -102,6 +106,7 @@ fn resolve(args: &ServeArgs) -> Result<CellConfig, Failure> {
     set!(task, args.task.clone());
     set!(listen, args.listen.clone());
     set!(poll_ms, args.poll_ms);
+    set!(claim_heartbeat_s, args.claim_heartbeat);
     set!(approval_timeout_s, args.approval_timeout);
     set!(set_timeout_s, args.set_timeout);
     set!(bounds.position_mm, args.bounds_mm);
@@ -120,6 +125,7 @@ fn resolve(args: &ServeArgs) -> Result<CellConfig, Failure> {
         ("--set-timeout", c.set_timeout_s),
         ("--bounds-mm", c.bounds.position_mm),
         ("--bounds-deg", c.bounds.angle_deg),
+        ("--claim-heartbeat", c.claim_heartbeat_s),
     ] {
         if !(v.is_finite() && v > 0.0) {
             return Err(Failure::Usage(anyhow!("{k} {v}: must be a positive number")));
@@ -149,9 +155,17 @@ pub(crate) fn run_serve(args: &ServeArgs, ctx: &toolcal::service::Context) -> Re
         println!("{}", running.base_url);
         let _ = std::io::stdout().flush();
         eprintln!("toolcal serve: operator page at {}/ ; Ctrl-C or SIGTERM stops it", running.base_url);
-        wait_for_signal().await;
+        let yielded = tokio::select! {
+            () = wait_for_signal() => false,
+            () = running.stopped() => true,
+        };
         eprintln!("toolcal serve: stopping (finishing the current session)");
         running.stop().await;
+        if yielded {
+            return Err(Failure::Other(anyhow!(
+                "another toolcal service claimed the controller; this one stopped (see the log above)"
+            )));
+        }
         Ok::<_, Failure>(())
     })?;
     Ok(Outcome::Success)

@@ -75,6 +75,10 @@ pub struct CellConfig {
     pub token_file: Option<PathBuf>,
     /// Polling interval when the subscription is refused or lost, ms.
     pub poll_ms: u64,
+    /// Seconds between the heartbeats of this service's claim on the
+    /// controller (`tcOwner`, [`super::claim`]); a claim whose heartbeat
+    /// stands still for three of them is stale.
+    pub claim_heartbeat_s: f64,
     /// The tool changer's "tool locked" input
     /// (`network/device/signal`, e.g. `Local/IO_TC/diToolLocked`): watched,
     /// shown, and a request while it reads 0 is refused.
@@ -111,6 +115,7 @@ impl Default for CellConfig {
             http_hosts: Vec::new(),
             token_file: None,
             poll_ms: 200,
+            claim_heartbeat_s: 10.0,
             tool_locked_signal: None,
         }
     }
@@ -159,6 +164,7 @@ struct RawController {
     timeout_s: Option<f64>,
     poll_ms: Option<u64>,
     handshake_module: Option<String>,
+    claim_heartbeat_s: Option<f64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -297,6 +303,11 @@ impl CellConfig {
         take("controller.timeout_s", c.timeout_s.is_some(), format!("{}", d.timeout_s));
         take("controller.poll_ms", c.poll_ms.is_some(), format!("{}", d.poll_ms));
         take(
+            "controller.claim_heartbeat_s",
+            c.claim_heartbeat_s.is_some(),
+            format!("{}", d.claim_heartbeat_s),
+        );
+        take(
             "controller.handshake_module",
             c.handshake_module.is_some(),
             format!("{:?}", d.handshake_module),
@@ -366,6 +377,11 @@ impl CellConfig {
                 None => d.poll_ms,
             },
             handshake_module: c.handshake_module.unwrap_or(d.handshake_module),
+            claim_heartbeat_s: positive(
+                "controller.claim_heartbeat_s",
+                c.claim_heartbeat_s,
+                d.claim_heartbeat_s,
+            )?,
             tool: t.name,
             task: t.task.unwrap_or(d.task),
             module: t.module,
@@ -466,7 +482,7 @@ mod tests {
         let (c, d) = CellConfig::from_toml("", "cell.toml", Path::new("/etc/toolcal")).unwrap();
         assert_eq!(c, CellConfig::default());
         assert!(d.iter().any(|k| k.key == "policy.out_of_bounds" && k.value == "\"hold\""));
-        assert_eq!(d.len(), 28);
+        assert_eq!(d.len(), 29);
         assert!(d.iter().any(|k| k.key == "envelope.max_tcp_mm" && k.value == "2000"));
     }
 

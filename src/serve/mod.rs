@@ -18,6 +18,7 @@
 //! restored and the robot answered 2). The rules (which set, which
 //! request, jumps) are pure, in [`rules`].
 
+pub mod claim;
 pub mod config;
 pub mod handshake;
 pub mod http;
@@ -55,6 +56,9 @@ pub enum ServeError {
     /// cannot log in would only ever answer "refused", so it does not start.
     #[error("{0}")]
     Credentials(String),
+    /// Another service serves this controller ([`claim`]).
+    #[error(transparent)]
+    Claimed(#[from] claim::ClaimError),
     /// The API cannot listen.
     #[error("listening on {addr}: {message}")]
     Listen {
@@ -329,14 +333,17 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
     // Can it log in at all? Wrong credentials stop the service here, named
     // (the password never is); an unreachable controller does not (it may be
     // restarting: the watcher reconnects).
+    let place = Place { task: cfg.task.clone(), module: cfg.handshake_module.clone() };
+    let mut holder = claim::Holder::new(Duration::from_secs_f64(cfg.claim_heartbeat_s));
     if let Ok(c) = opts.controller.client() {
         let probe = c.system().await;
-        let _ = c.logout().await;
         if let Err(e @ crate::rws::client::RwsError::Auth { .. }) = probe {
+            let _ = c.logout().await;
             return Err(ServeError::Credentials(format!(
                 "{e}; set TOOLCAL_RWS_USER / TOOLCAL_RWS_PASSWORD or [controller] credentials_file"
             )));
         }
+        let _ = c.logout().await;
     }
     let store = Store::open(&state_dir)?;
     // Is the state writable at all? (A full disk or a read-only mount is
@@ -345,6 +352,13 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
     std::fs::create_dir_all(&probe)
         .and_then(|()| std::fs::write(probe.join(".write-probe"), b"ok"))
         .map_err(|e| StateError::Io { path: probe.display().to_string(), message: e.to_string() })?;
+    // One service per controller: a live claim of another stops us here
+    // (after the state directory's own lock, which is local and immediate).
+    if let Ok(c) = opts.controller.client() {
+        let taken = holder.take(&c, &place).await;
+        let _ = c.logout().await;
+        taken?;
+    }
     let last = store.last_answered()?;
     let listener = tokio::net::TcpListener::bind(addr)
         .await
@@ -353,7 +367,6 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
         .local_addr()
         .map_err(|e| ServeError::Listen { addr: addr.to_string(), message: e.to_string() })?;
     let hosts = origin::Hosts::new(local, &cfg.http_hosts);
-    let place = Place { task: cfg.task.clone(), module: cfg.handshake_module.clone() };
     let (latest, _) = watch::channel(last);
     let (shutdown, _) = watch::channel(false);
     let ctx = opts.context.clone();
@@ -398,6 +411,7 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
         }
     }));
     tasks.push(tokio::spawn(watcher(shared.clone())));
+    tasks.push(tokio::spawn(heartbeat(shared.clone(), holder)));
     let sh = shared.clone();
     tasks.push(tokio::spawn(async move {
         // What a previous run left open is settled before anything new.
@@ -411,6 +425,13 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
 }
 
 impl Running {
+    /// Resolves when the service stops by itself (it yielded its claim on
+    /// the controller to another service), not by [`Running::stop`].
+    pub async fn stopped(&self) {
+        let mut stop = self.shared.shutdown.subscribe();
+        let _ = stop.wait_for(|s| *s).await;
+    }
+
     /// The shared state (tests, benches).
     #[must_use]
     pub fn shared(&self) -> &Arc<Shared> {
@@ -426,6 +447,31 @@ impl Running {
             let _ = t.await;
         }
     }
+}
+
+// -------------------------------------------------------------- heartbeat
+
+/// Keep this service's claim on the controller ([`claim`]) and release it
+/// at the end. A live claim of another service that this one yields to
+/// stops the service: two services never both answer.
+async fn heartbeat(sh: Arc<Shared>, mut holder: claim::Holder) {
+    let mut stop = sh.shutdown.subscribe();
+    let Ok(client) = sh.opts.controller.client() else { return };
+    loop {
+        tokio::select! {
+            _ = stop.wait_for(|s| *s) => break,
+            () = tokio::time::sleep(holder.interval()) => {}
+        }
+        if let Err(e) = holder.beat(&client, &sh.place).await {
+            tracing::error!("{e}; this service stops");
+            let _ = sh.shutdown.send(true);
+            sh.wake.notify_waiters();
+            let _ = client.logout().await;
+            return;
+        }
+    }
+    holder.release(&client, &sh.place).await;
+    let _ = client.logout().await;
 }
 
 // ---------------------------------------------------------------- watcher

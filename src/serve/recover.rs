@@ -142,7 +142,7 @@ async fn settle_write(
             ("unknown".into(), a, why, None)
         }
         Settlement::New(text) => {
-            step("read_back", &format!("{tool} holds the new value: verified"));
+            step(Stage::ReadBack.as_str(), &format!("{tool} holds the new value: verified"));
             (
                 "verified".into(),
                 Answer::verified(n, text.clone()),
@@ -151,7 +151,7 @@ async fn settle_write(
             )
         }
         Settlement::Old => {
-            step("read_back", &format!("{tool} holds the old value; nothing to restore"));
+            step(Stage::ReadBack.as_str(), &format!("{tool} holds the old value; nothing to restore"));
             let (a, why) = refuse("interrupted during the write; the old tool is kept".into());
             ("not_written".into(), a, why, None)
         }
@@ -160,7 +160,7 @@ async fn settle_write(
             // since. Kept as it is, never overwritten; the operator is told
             // both values (the robot gets the short form).
             step(
-                "read_back",
+                Stage::ReadBack.as_str(),
                 &format!(
                     "{tool} holds {text}, neither the backup {backup} nor the value written: changed by someone \
                      else; kept, nothing written"

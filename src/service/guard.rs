@@ -32,7 +32,7 @@ pub(crate) struct Flight {
     new: Option<String>,
     /// The write-back returned: what its report said the controller holds
     /// (`new`, `old`, `unknown`).
-    ended: Option<String>,
+    ended: Option<writeback::Holds>,
 }
 
 /// Shared between a session and its guard.
@@ -44,7 +44,7 @@ fn lock(f: &Mutex<Flight>) -> std::sync::MutexGuard<'_, Flight> {
 
 /// Mark the write-back as returned (its report is the truth from here).
 pub(crate) fn ended(f: &Mutex<Flight>, report: &writeback::WriteBackReport) {
-    lock(f).ended = Some(report.holds.clone());
+    lock(f).ended = Some(report.holds);
 }
 
 /// A [`StageSink`] that tells the flight what each stage carried, then
@@ -86,8 +86,8 @@ pub struct AbortSettlement {
     /// the write-back had returned and its report stands).
     pub settlement: Option<Settlement>,
     /// The write-back had returned before the cancellation: what it said
-    /// the controller holds (`new`, `old`, `unknown`).
-    pub write_back_holds: Option<String>,
+    /// the controller holds.
+    pub write_back_holds: Option<writeback::Holds>,
     /// Whether the logout was answered.
     pub logged_out: bool,
 }
@@ -163,7 +163,7 @@ async fn settle(client: &RwsClient, task: &str, module: Option<&str>, f: Flight)
         backup: f.backup.clone(),
         new: f.new.clone(),
         settlement: None,
-        write_back_holds: f.ended.clone(),
+        write_back_holds: f.ended,
         logged_out: false,
     };
     // Only a write that started and whose write-back had not returned is

@@ -260,6 +260,38 @@ pub enum WriteBackOutcome {
     },
 }
 
+/// What the controller holds at the end of a write-back, as last read
+/// (serialised `new`, `old`, `unknown`: one name for the report, the
+/// journal, the page and recovery).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Holds {
+    /// The value this write-back sent, verified by reading it.
+    New,
+    /// The value before it (the backup).
+    Old,
+    /// Neither could be confirmed.
+    Unknown,
+}
+
+impl Holds {
+    /// The snake-case name.
+    #[must_use]
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Holds::New => "new",
+            Holds::Old => "old",
+            Holds::Unknown => "unknown",
+        }
+    }
+}
+
+impl std::fmt::Display for Holds {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// The write-back part of a session report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WriteBackReport {
@@ -307,8 +339,8 @@ pub struct WriteBackReport {
     pub verified: bool,
     /// The write was undone and the old value verified.
     pub rolled_back: bool,
-    /// `new`, `old` or `unknown`: what the controller holds now.
-    pub holds: String,
+    /// What the controller holds now, as last read.
+    pub holds: Holds,
     /// How it ended.
     pub outcome: WriteBackOutcome,
 }

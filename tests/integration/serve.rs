@@ -68,6 +68,9 @@ pub(crate) fn spawn(
         .arg("--state")
         .arg(state)
         .args(["--poll-ms", "50"])
+        // A service killed by a test leaves its claim; the next one takes
+        // it over after four heartbeats.
+        .args(["--claim-heartbeat", "0.1"])
         .args(extra)
         .env("RUST_LOG", "toolcal=info")
         .stdout(std::process::Stdio::piped())
@@ -1095,5 +1098,57 @@ async fn a_fresh_state_dir_never_re_serves_an_answered_request_nor_takes_a_consu
     assert_eq!(ended(&s, 2).await["set_name"], "set-2");
     assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 2);
     drop(s);
+    h.stop().await;
+}
+
+/// One service per controller (issue #19): a second `serve` process on the
+/// same controller, with its own state directory, refuses to start while
+/// the first one's claim (`tcOwner`) beats; the robot's request is served
+/// once, by the first. A service stopped with SIGTERM releases the claim,
+/// and a killed one's goes stale and is taken over.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_second_service_on_one_controller_refuses_to_start_and_a_stale_claim_is_taken_over() {
+    let h = vc().await;
+    let inbox = temp("claim-inbox");
+    let robot = client(&h.base_url);
+    let first = spawn(&h.base_url, &inbox, &temp("claim-state-1"), &[], &[]).unwrap();
+    let owner = sym(&h, "tcOwner");
+    assert!(
+        owner.starts_with("\"toolcal-"),
+        "the first service claims the controller: {owner}\n{}",
+        first.stderr()
+    );
+    // The second is refused by name, and changes nothing.
+    let second = spawn(&h.base_url, &inbox, &temp("claim-state-2"), &[], &[]);
+    let log = second.err().expect("the second service must not start");
+    assert!(log.contains("served by another toolcal service"), "{log}");
+    assert_eq!(
+        sym(&h, "tcOwner").split(':').next(),
+        owner.split(':').next(),
+        "the claim is still the first's"
+    );
+    // The first serves the robot, once.
+    drop_set(&inbox, "set-1", &Scene::thesis_like(), 91);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &first).await;
+    assert_eq!((num(&h, "tcReply"), num(&h, "tcStatus")), (1, 1), "{}", first.stderr());
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 1);
+    // SIGTERM: the claim is released.
+    let mut first = first;
+    let pid = first.child.id().to_string();
+    assert!(std::process::Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    assert!(first.child.wait().unwrap().success(), "{}", first.stderr());
+    assert_eq!(sym(&h, "tcOwner"), "\"\"", "released at stop");
+    // A new service starts at once; killed, its claim stands still and the
+    // next service takes it over after four heartbeats.
+    let third = spawn(&h.base_url, &inbox, &temp("claim-state-3"), &[], &[]).unwrap();
+    let third_id = sym(&h, "tcOwner").split(':').next().unwrap().to_string();
+    drop(third); // SIGKILL
+    let fourth = spawn(&h.base_url, &inbox, &temp("claim-state-4"), &[], &[]).unwrap();
+    assert!(fourth.stderr().contains("taking over a stale claim"), "{}", fourth.stderr());
+    let now = sym(&h, "tcOwner");
+    assert!(!now.starts_with(&third_id), "the fourth holds it now: {now}");
+    assert!(nobody_holds_mastership(&h).await);
+    drop(fourth);
     h.stop().await;
 }

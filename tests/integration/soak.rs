@@ -94,7 +94,7 @@ async fn a_session_cancelled_at_any_write_stage_leaves_the_controller_settled() 
             // verified before the cancellation took effect, and its report
             // stands; the guard only logged out.
             (None, "read_back") => {
-                assert_eq!(s.write_back_holds.as_deref(), Some("new"), "{stage}");
+                assert_eq!(s.write_back_holds, Some(toolcal::service::writeback::Holds::New), "{stage}");
                 assert!(!same_at_controller_precision(&now, &backup), "{stage}: a new value");
             }
             other => panic!("{stage}: {other:?}"),

@@ -23,7 +23,7 @@
 //! [`RwsClient`]: crate::rws::client::RwsClient
 
 use super::{
-    Stage, StageRecord, TcpCheck, WriteBackOutcome, WriteBackPolicy, WriteBackReport, WriteTarget,
+    Holds, Stage, StageRecord, TcpCheck, WriteBackOutcome, WriteBackPolicy, WriteBackReport, WriteTarget,
     TCP_CHECK_DEG, TCP_CHECK_MM,
 };
 use crate::rapid::module::parse_module;
@@ -431,7 +431,7 @@ impl Machine {
             written: false,
             verified: false,
             rolled_back: false,
-            holds: "old".into(),
+            holds: Holds::Old,
             outcome: WriteBackOutcome::Refused { cause: Cause::Internal, message: "not run".into() },
         };
         Self {
@@ -484,7 +484,12 @@ impl Machine {
     /// proposed `tframe` ([`gate::check_request`]).
     pub fn start(&mut self) -> Action {
         if self.phase != Phase::Start {
-            return self.protocol("start called twice");
+            // Started already: the outcome (or the run) is not overwritten.
+            return if self.phase == Phase::Done {
+                Action::Finish
+            } else {
+                self.protocol("start called twice")
+            };
         }
         let t = &self.target;
         match gate::check_request(
@@ -514,6 +519,10 @@ impl Machine {
 
     /// The next action, given the answer to the last.
     pub fn step(&mut self, event: Event) -> Action {
+        // A finished machine stays finished: its outcome is final.
+        if self.phase == Phase::Done {
+            return Action::Finish;
+        }
         let phase = std::mem::replace(&mut self.phase, Phase::Done);
         match (phase, event) {
             (Phase::Probe, Event::Probed(r)) => self.on_probed(r),
@@ -586,12 +595,13 @@ impl Machine {
 
     fn refuse(&mut self, cause: Cause, message: String) -> Action {
         self.notes.push(Note::Warn(format!("write-back refused ({}): {message}", cause.as_str())));
-        self.report.holds = "old".into();
+        self.report.holds = Holds::Old;
         self.report.outcome = WriteBackOutcome::Refused { cause, message };
         self.finish()
     }
 
     fn finish(&mut self) -> Action {
+        self.warn_released();
         self.phase = Phase::Done;
         Action::Finish
     }
@@ -634,6 +644,36 @@ impl Machine {
 
     fn backup_text(&self) -> String {
         self.before.as_ref().map(|b| b.1.clone()).unwrap_or_default()
+    }
+
+    fn is_backup(&self, v: &ToolData) -> bool {
+        self.before.as_ref().is_some_and(|(b, _)| same_at_controller_precision(v, b))
+    }
+
+    fn is_sent(&self, v: &ToolData) -> bool {
+        self.sent.is_some_and(|s| same_at_controller_precision(v, &s))
+    }
+
+    /// The tool holds a value that is neither the backup nor the value
+    /// sent, read when this session did not hold mastership: someone else
+    /// (a technician at the FlexPendant, another program) set it since. It
+    /// is kept — never overwritten with the backup — and the operator is
+    /// told all three values (the rule recovery follows too, [`settle`]).
+    fn changed_by_someone_else(&mut self, v: &ToolData, when: String) -> Action {
+        let (backup, new) = (self.backup_text(), self.new_text());
+        let tool = self.tool().to_string();
+        let message = format!(
+            "{when} {tool} holds {v}, neither the value written ({new}) nor the backup ({backup}): changed by \
+             someone else since the write; kept as it is, nothing written over it"
+        );
+        self.unknown(message, &backup, Some(v));
+        self.record(
+            Stage::ReadBack,
+            false,
+            "changed by someone else".into(),
+            Some(v.to_string()),
+            Then::Finish,
+        )
     }
 
     /// A read-back that is not the value sent: recorded, and the failure's words.
@@ -899,12 +939,14 @@ impl Machine {
                 return self.refuse(Cause::Audit, format!("the backup module could not be written: {e}"))
             }
         }
-        self.phase = Phase::PrevProperties;
-        Action::ReadProperties {
-            task: self.task().into(),
-            module: Some(self.module.clone()),
-            symbol: format!("{}Prev", self.tool()),
+        let prev = format!("{}Prev", self.tool());
+        if gate::check_name("tool", &prev).is_err() {
+            // No RAPID data can have that name (longer than 32): no Prev.
+            return self
+                .on_prev_properties(Err(RwsError::Unsupported { what: format!("a PERS named {prev}") }));
         }
+        self.phase = Phase::PrevProperties;
+        Action::ReadProperties { task: self.task().into(), module: Some(self.module.clone()), symbol: prev }
     }
 
     /// What is about to be sent is recorded before it is: a service that
@@ -1155,6 +1197,7 @@ impl Machine {
                 self.read_value()
             }
             After::LostAnswer(e) => {
+                self.released = r;
                 self.phase = Phase::LostAnswer(e);
                 self.read_value()
             }
@@ -1167,6 +1210,9 @@ impl Machine {
                 self.read_value()
             }
             After::RollbackRead => {
+                if let Err(e) = r {
+                    self.released = Err(e);
+                }
                 self.phase = Phase::RbRead;
                 self.read_value()
             }
@@ -1184,6 +1230,11 @@ impl Machine {
                     Action::ReadPersisted { task: self.task().into(), module: self.module.clone(), how }
                 }
             },
+            // After the release another client may have written: a value
+            // that is neither ours nor the backup is theirs, and kept.
+            Ok((v, _)) if !self.is_backup(&v) => {
+                self.changed_by_someone_else(&v, "the read-back after the write".into())
+            }
             Ok((v, _)) => self.differs(&v, Then::Rollback),
             Err(e) => {
                 self.failure = Some(format!("the read-back failed: {e}"));
@@ -1274,7 +1325,7 @@ impl Machine {
         }
         self.warn_released();
         self.report.verified = true;
-        self.report.holds = "new".into();
+        self.report.holds = Holds::New;
         self.report.outcome = WriteBackOutcome::Verified;
         self.notes.push(Note::Info(format!("{} written and verified", self.tool())));
         self.finish()
@@ -1289,7 +1340,7 @@ impl Machine {
             Ok((v, _)) if same_at_controller_precision(&v, &before) => {
                 self.warn_released();
                 self.notes.push(Note::Warn(format!("write-back of {tool} did not happen: {why}")));
-                self.report.holds = "old".into();
+                self.report.holds = Holds::Old;
                 self.report.outcome = WriteBackOutcome::NotWritten { message: why };
                 self.record(
                     Stage::ReadBack,
@@ -1317,17 +1368,15 @@ impl Machine {
                 let why = format!("the write's answer was lost ({e}) and it was not applied");
                 self.on_settle_not_written(why, Ok(v.to_string()))
             }
-            Ok((v, _)) => {
+            Ok((v, _)) if same_at_controller_precision(&v, &sent) => {
                 self.report.written = true;
                 self.failure = Some(format!(
-                    "the write's answer was lost ({e}); the controller holds {}",
-                    if same_at_controller_precision(&v, &sent) {
-                        "the new value, unpersisted"
-                    } else {
-                        "another value"
-                    }
+                    "the write's answer was lost ({e}); the controller holds the new value, unpersisted"
                 ));
                 self.rollback_start()
+            }
+            Ok((v, _)) => {
+                self.changed_by_someone_else(&v, format!("the write's answer was lost ({e}), and then"))
             }
             Err(r) => self.unknown(
                 format!("the write's answer was lost ({e}) and {tool} cannot be read ({r})"),
@@ -1414,6 +1463,13 @@ impl Machine {
         if (value_ok && persisted_ok) || self.rollback.attempt >= ROLLBACK_ATTEMPTS {
             return self.rb_conclude(value_ok, persisted_ok);
         }
+        // Another attempt writes the backup again: only over our own value.
+        if let Some(Ok(v)) = self.rollback.value.clone() {
+            if !self.is_backup(&v) && !self.is_sent(&v) {
+                let why = format!("{}; rolling back, the read between attempts", self.rollback.why);
+                return self.changed_by_someone_else(&v, why);
+            }
+        }
         self.phase = Phase::RbPause;
         Action::Pause(Duration::from_millis(100 << self.rollback.attempt))
     }
@@ -1429,7 +1485,7 @@ impl Machine {
         match rb.value {
             Some(Ok(v)) if value_ok && persisted_ok => {
                 self.report.rolled_back = true;
-                self.report.holds = "old".into();
+                self.report.holds = Holds::Old;
                 self.report.outcome = WriteBackOutcome::RolledBack { message: why.clone() };
                 self.record(Stage::RolledBack, true, why, Some(v.to_string()), Then::Finish)
             }
@@ -1475,11 +1531,11 @@ impl Machine {
             matches!((read, t), (Some(r), Some(t)) if same_at_controller_precision(r, &t))
         };
         let holds = if is(&self.report.new) {
-            "new"
+            Holds::New
         } else if is(&self.report.before) {
-            "old"
+            Holds::Old
         } else {
-            "unknown"
+            Holds::Unknown
         };
         let check = format!(
             "Check {tool} on the FlexPendant (Program Data › tooldata) before running the robot; the value before \
@@ -1487,7 +1543,7 @@ impl Machine {
             self.report.backup_file.as_ref().map(|f| format!(" (backup module {f})")).unwrap_or_default()
         );
         self.notes.push(Note::Error(format!("write-back state of {tool} unknown ({holds}): {message}")));
-        self.report.holds = holds.into();
+        self.report.holds = holds;
         self.report.outcome = WriteBackOutcome::Unknown { message, check };
         self.finish()
     }

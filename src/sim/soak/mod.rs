@@ -25,7 +25,7 @@ use crate::rws::client::{ClientOptions, Credentials, Format};
 use crate::service::apply::same_at_controller_precision;
 use crate::service::guard::AbortSettlement;
 use crate::service::session::{self, AuditOptions, ControllerTarget, MeasurementSource, SessionRequest};
-use crate::service::writeback::{Settlement, StageHook, WriteBackOutcome, WriteBackPolicy};
+use crate::service::writeback::{Holds, Settlement, StageHook, WriteBackOutcome, WriteBackPolicy};
 use crate::service::{Context, Report, SessionError, SessionFailure};
 use crate::virtual_controller::controller::{Holder, OpMode};
 use crate::virtual_controller::{Controller, Handle, ServerConfig, DEFAULT_MODULES};
@@ -253,10 +253,10 @@ fn outcome(e: &Ended) -> (String, &'static str) {
                     WriteBackOutcome::RolledBack { .. } => "rolled_back".into(),
                     WriteBackOutcome::Unknown { .. } => "unknown".into(),
                 };
-                let holds = match wb.holds.as_str() {
-                    "new" => "new",
-                    "old" => "old",
-                    _ => "new_or_old",
+                let holds = match wb.holds {
+                    Holds::New => "new",
+                    Holds::Old => "old",
+                    Holds::Unknown => "new_or_old",
                 };
                 (name, holds)
             }
@@ -264,14 +264,14 @@ fn outcome(e: &Ended) -> (String, &'static str) {
         Ok(Err(f)) => (format!("failed:{}", kind_of(&f.error)), "old"),
         Err(_) => {
             let a = e.aborts.first();
-            match (a.and_then(|a| a.settlement.as_ref()), a.and_then(|a| a.write_back_holds.as_deref())) {
+            match (a.and_then(|a| a.settlement.as_ref()), a.and_then(|a| a.write_back_holds)) {
                 (Some(Settlement::New(_)), _) => ("aborted:settled_new".into(), "new"),
                 (Some(Settlement::Old), _) => ("aborted:settled_old".into(), "old"),
                 (Some(Settlement::Changed(_)), _) => ("aborted:changed".into(), "changed"),
                 (Some(Settlement::Unknown(_)), _) => ("aborted:unknown".into(), "new_or_old"),
-                (None, Some("new")) => ("aborted:after_write_back".into(), "new"),
-                (None, Some("old")) => ("aborted:after_write_back".into(), "old"),
-                (None, Some(_)) => ("aborted:after_write_back".into(), "new_or_old"),
+                (None, Some(Holds::New)) => ("aborted:after_write_back".into(), "new"),
+                (None, Some(Holds::Old)) => ("aborted:after_write_back".into(), "old"),
+                (None, Some(Holds::Unknown)) => ("aborted:after_write_back".into(), "new_or_old"),
                 (None, None) if a.is_some() => ("aborted:before_write".into(), "old"),
                 // No controller client yet: nothing was sent.
                 (None, None) => ("aborted:before_connect".into(), "old"),

@@ -98,6 +98,8 @@ struct Sim {
     conjugates: bool,
     /// Mastership is dropped between the grant and the first check.
     drops_mastership: usize,
+    /// Someone at the FlexPendant sets this value at the first release.
+    pendant_at_release: Option<&'static str>,
     fault: Option<(Kind, usize, Fault)>,
     /// The fault recurs at every later occurrence too (a controller that
     /// stays broken), not only at the `nth`.
@@ -120,6 +122,7 @@ impl Sim {
             alter_writes: false,
             conjugates: false,
             drops_mastership: 0,
+            pendant_at_release: None,
             fault: None,
             persistent: false,
             counts: HashMap::new(),
@@ -271,6 +274,9 @@ impl Sim {
                 if apply {
                     self.held = false;
                 }
+                if let Some(v) = self.pendant_at_release.take() {
+                    self.value = v.into();
+                }
                 Event::Answered(outcome(self))
             }
             Action::ReadTcp { .. } => {
@@ -360,16 +366,16 @@ fn check_invariants(sim: &Sim, r: &WriteBackReport, what: &str) {
         WriteBackOutcome::Verified => {
             assert!(same(&sim.value, &new), "{what}: verified but the controller holds {}", sim.value);
             assert!(same(&sim.persisted, &new), "{what}: verified but the module holds {}", sim.persisted);
-            assert_eq!(r.holds, "new", "{what}");
+            assert_eq!(r.holds, Holds::New, "{what}");
         }
         WriteBackOutcome::Refused { .. } | WriteBackOutcome::DryRun => {
             assert!(first_write.is_none(), "{what}: refused after a write");
             assert_eq!(sim.value, BEFORE, "{what}");
-            assert_eq!(r.holds, "old", "{what}");
+            assert_eq!(r.holds, Holds::Old, "{what}");
         }
         WriteBackOutcome::NotWritten { .. } => {
             assert!(same(&sim.value, BEFORE), "{what}: 'not written' but the controller holds {}", sim.value);
-            assert_eq!(r.holds, "old", "{what}");
+            assert_eq!(r.holds, Holds::Old, "{what}");
         }
         WriteBackOutcome::RolledBack { .. } => {
             assert!(same(&sim.value, BEFORE), "{what}: rolled back but the controller holds {}", sim.value);
@@ -378,7 +384,7 @@ fn check_invariants(sim: &Sim, r: &WriteBackReport, what: &str) {
                 "{what}: rolled back but the module holds {}",
                 sim.persisted
             );
-            assert_eq!(r.holds, "old", "{what}");
+            assert_eq!(r.holds, Holds::Old, "{what}");
         }
         WriteBackOutcome::Unknown { check, .. } => {
             assert!(check.contains(BEFORE), "{what}: the advice names the backup");
@@ -678,4 +684,61 @@ fn settling_an_interrupted_write_reads_and_never_writes() {
         settle(Stage::Written, TOOL, &backup, None, Ok("garbage".into())),
         Settlement::Unknown(_)
     ));
+}
+
+const PENDANT: &str = "[TRUE,[[3,3,380],[1,0,0,0]],[2.5,[0,0,150],[1,0,0,0],0,0,0]]";
+
+#[test]
+fn a_value_someone_else_set_after_the_write_is_kept_never_rolled_back() {
+    let mut sim = Sim { pendant_at_release: Some(PENDANT), ..Sim::new() };
+    let r = run(&mut sim);
+    assert_eq!(sim.value, PENDANT, "the technician's value stays");
+    match &r.outcome {
+        WriteBackOutcome::Unknown { message, .. } => {
+            assert!(message.contains("changed by someone else") && message.contains(BEFORE), "{message}")
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(r.holds, Holds::Unknown);
+    // No write of the backup after the release.
+    let release = sim.actions.iter().position(|a| *a == Action::Release).unwrap();
+    assert!(!sim.actions[release..].iter().any(|a| matches!(a, Action::Write { .. })));
+    check_invariants(&sim, &r, "pendant");
+    // Between two rollback attempts, too: the first attempt's write is
+    // refused, the pendant sets a value, the second attempt does not write.
+    let mut sim = Sim { conjugates: true, ..Sim::with_fault(Kind::Write, 2, Fault::Refused) };
+    sim.pendant_at_release = None;
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), &proposal(Some(TOOL)), &policy());
+    let mut a = m.start();
+    let mut releases = 0;
+    while a != Action::Finish {
+        if a == Action::Release {
+            releases += 1;
+            // The write-back's release, then the first rollback attempt's.
+            if releases == 2 {
+                sim.pendant_at_release = Some(PENDANT);
+            }
+        }
+        let e = sim.answer(&a);
+        a = m.step(e);
+    }
+    let r = m.into_report();
+    assert_eq!(sim.value, PENDANT, "{:?}", r.outcome);
+    assert!(
+        matches!(&r.outcome, WriteBackOutcome::Unknown { message, .. } if message.contains("someone else"))
+    );
+}
+
+#[test]
+fn a_finished_machine_stays_finished() {
+    let mut sim = Sim::new();
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), &proposal(Some(TOOL)), &policy());
+    let mut a = m.start();
+    while a != Action::Finish {
+        let e = sim.answer(&a);
+        a = m.step(e);
+    }
+    assert_eq!(m.step(Event::Paused), Action::Finish);
+    assert_eq!(m.start(), Action::Finish);
+    assert_eq!(m.report().outcome, WriteBackOutcome::Verified);
 }
