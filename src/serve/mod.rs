@@ -180,6 +180,15 @@ impl Shared {
         self.store.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
+    /// Run `f` on the journal without holding up the runtime's other
+    /// tasks (SQLite with `synchronous = FULL` syncs on every commit): on
+    /// the service's multi-thread runtime the worker thread hands its
+    /// queue over while `f` runs, so the page and the API never wait on a
+    /// session's sync.
+    fn db<T>(&self, f: impl FnOnce(&mut Store) -> T) -> T {
+        crate::service::blocking(|| f(&mut self.store()))
+    }
+
     fn set_status(&self, f: impl FnOnce(&mut Status)) {
         f(&mut self.status.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
     }
@@ -195,7 +204,7 @@ impl Shared {
     /// # Errors
     /// The database cannot be read.
     pub fn sessions(&self, tool: Option<&str>, limit: usize) -> Result<Vec<SessionRow>, StateError> {
-        self.store().sessions(tool, limit)
+        self.db(|st| st.sessions(tool, limit))
     }
 
     /// One session and its report JSON.
@@ -203,10 +212,11 @@ impl Shared {
     /// # Errors
     /// The database cannot be read.
     pub fn session(&self, id: i64) -> Result<Option<(SessionRow, Option<String>)>, StateError> {
-        let s = self.store();
-        Ok(match s.session(id)? {
-            Some(r) => Some((r, s.report_json(id)?)),
-            None => None,
+        self.db(|s| {
+            Ok(match s.session(id)? {
+                Some(r) => Some((r, s.report_json(id)?)),
+                None => None,
+            })
         })
     }
 
@@ -245,7 +255,7 @@ impl Shared {
     /// # Errors
     /// The session does not exist or is not held (with its state, for the caller).
     pub fn decide(&self, id: i64, d: Verdict) -> Result<(), String> {
-        let row = self.store().session(id).map_err(|e| e.to_string())?;
+        let row = self.db(|st| st.session(id)).map_err(|e| e.to_string())?;
         match row {
             None => Err(format!("no session {id}")),
             Some(r) if r.state != SessionState::Held => {
@@ -278,7 +288,7 @@ impl Shared {
     /// The HTML report of session `id`, from its file.
     #[must_use]
     pub fn report_html(&self, id: i64) -> Option<String> {
-        let row = self.store().session(id).ok().flatten()?;
+        let row = self.db(|st| st.session(id)).ok().flatten()?;
         let path = row.report_file?;
         std::fs::read_to_string(path).ok()
     }

@@ -25,7 +25,7 @@ use std::time::Duration;
 /// # Errors
 /// The journal cannot be read.
 pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
-    let open = sh.store().open_sessions()?;
+    let open = sh.db(|st| st.open_sessions())?;
     if open.is_empty() {
         return Ok(());
     }
@@ -65,7 +65,7 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
         // From `writing` on, the write may have reached the controller.
         let wrote = Stage::parse_journal(&row.stage).is_some_and(|(s, _)| s.write_may_have_happened());
         let (outcome, answer, why, result) = if row.stage == "answering" {
-            let p = sh.store().pending_answer_of(id).ok().flatten();
+            let p = sh.db(|st| st.pending_answer_of(id)).ok().flatten();
             match p {
                 Some(a) => (
                     row.outcome.clone().unwrap_or_else(|| "answered".into()),
@@ -87,7 +87,7 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
         step("settled", &format!("{outcome}: {why}"));
         if let Some(l) = log.take() {
             if let Ok(p) = l.finish() {
-                let _ = sh.store().report_paths(id, &p, &now());
+                let _ = sh.db(|st| st.report_paths(id, &p, &now()));
             }
         }
         if latest > n {

@@ -34,8 +34,7 @@ pub(super) async fn worker(sh: Arc<Shared>) {
         }
         // Held sessions first (at most one: one session at a time per tool).
         let held = sh
-            .store()
-            .open_sessions()
+            .db(|st| st.open_sessions())
             .unwrap_or_default()
             .into_iter()
             .find(|r| r.state == SessionState::Held);
@@ -43,14 +42,14 @@ pub(super) async fn worker(sh: Arc<Shared>) {
             handle_held(&sh, h).await;
             continue;
         }
-        let mut last = sh.store().last_answered().unwrap_or(i64::MAX);
+        let mut last = sh.db(|st| st.last_answered()).unwrap_or(i64::MAX);
         // The watch starts at `last`; a lower value came from the controller.
         let now_seen = sh.latest();
         if last != i64::MAX && rules::renumbered(now_seen, last) {
             tracing::warn!(
                 "tcRequest went back from {last} to {now_seen}: TcExchange was reloaded or reset; counting from {now_seen}"
             );
-            if sh.store().restart_numbering(now_seen).is_ok() {
+            if sh.db(|st| st.restart_numbering(now_seen)).is_ok() {
                 last = now_seen;
             }
         }
@@ -69,7 +68,7 @@ pub(super) async fn worker(sh: Arc<Shared>) {
                         request = n,
                         "tcRequest is {req} on the controller, below {n}: the handshake was reset"
                     );
-                    let restarted = sh.store().restart_numbering(req);
+                    let restarted = sh.db(|st| st.restart_numbering(req));
                     if let Err(e) = restarted {
                         tracing::error!("journaling the renumbering: {e}");
                     }
@@ -81,7 +80,7 @@ pub(super) async fn worker(sh: Arc<Shared>) {
                         request = n,
                         "the controller shows request {n} answered already (tcReply = {reply}); not serving it again"
                     );
-                    let raised = sh.store().set_answered(reply);
+                    let raised = sh.db(|st| st.set_answered(reply));
                     if let Err(e) = raised {
                         tracing::error!("journaling the last answered request: {e}");
                         tokio::time::sleep(Duration::from_secs(1)).await;
@@ -101,7 +100,7 @@ pub(super) async fn worker(sh: Arc<Shared>) {
 }
 
 fn stage(sh: &Shared, id: i64, stage: &str) {
-    if let Err(e) = sh.store().stage(id, stage, &now()) {
+    if let Err(e) = sh.db(|st| st.stage(id, stage, &now())) {
         tracing::error!(session = id, "journaling stage {stage}: {e}");
     }
     sh.set_status(|s| {
@@ -127,7 +126,7 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
         if sh.latest() > n {
             return Waited::Superseded(sh.latest());
         }
-        let used = sh.store().used_sets().unwrap_or_default();
+        let used = sh.db(|st| st.used_sets()).unwrap_or_default();
         // Directory listing and reads are blocking file I/O: off the async
         // threads, so the API and the watcher keep answering meanwhile.
         let scanned = {
@@ -154,7 +153,7 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
                         rules::Skip::Duplicate { of } => format!("duplicate of {of}"),
                     };
                     tracing::warn!(set = %name, "measurement set passed over: {note}");
-                    let _ = sh.store().mark_set(name, &digest_of(name), None, &note, &now());
+                    let _ = sh.db(|st| st.mark_set(name, &digest_of(name), None, &note, &now()));
                     consumed(sh, name, &format!("passed over by request {n}: {note}"));
                 }
                 if let Some(name) = pick.chosen {
@@ -170,20 +169,24 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
                         Ok(true) => {}
                         Ok(false) => {
                             tracing::warn!(set = %name, "the set was taken by another service meanwhile; passed over");
-                            let _ = sh.store().mark_set(
-                                &name,
-                                &digest_of(&name),
-                                None,
-                                "taken by another service",
-                                &now(),
-                            );
+                            let _ = sh.db(|st| {
+                                st.mark_set(
+                                    &name,
+                                    &digest_of(&name),
+                                    None,
+                                    "taken by another service",
+                                    &now(),
+                                )
+                            });
                             continue;
                         }
                         Err(e) => {
                             tracing::warn!(set = %name, "the set could not be marked consumed in the inbox ({e}); this journal still knows it")
                         }
                     }
-                    if let Err(e) = sh.store().mark_set(&name, &digest_of(&name), Some(id), "taken", &now()) {
+                    if let Err(e) =
+                        sh.db(|st| st.mark_set(&name, &digest_of(&name), Some(id), "taken", &now()))
+                    {
                         tracing::error!("journaling the set: {e}");
                     }
                     // The bytes the digest was computed from; an unreadable
@@ -262,7 +265,7 @@ fn policy(sh: &Shared) -> WriteBackPolicy {
 
 async fn handle_request(sh: &Arc<Shared>, n: i64) {
     let seen_ms = inbox::now_ms();
-    let begun = sh.store().begin(&sh.tool, n, &now());
+    let begun = sh.db(|st| st.begin(&sh.tool, n, &now()));
     let id = match begun {
         Ok(id) => id,
         Err(e) => {
@@ -270,7 +273,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
             tracing::error!(request = n, "journaling the request: {e}");
             let a = Answer::refused(n, status::REFUSED, &format!("toolcal state not writable: {e}"));
             let _ = send_answer(sh, None, &a).await;
-            let _ = sh.store().set_answered(n);
+            let _ = sh.db(|st| st.set_answered(n));
             // Do not spin on a broken disk.
             tokio::time::sleep(Duration::from_secs(1)).await;
             return;
@@ -346,7 +349,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
             let why = f.error.to_string();
             tracing::warn!(request = n, "session refused: {why}");
             if let Some(a) = &f.audit_file {
-                let _ = sh.store().report_paths(id, a, &now());
+                let _ = sh.db(|st| st.report_paths(id, a, &now()));
             }
             // tcMessage has 80 characters: a log that cannot be written is said
             // without its path (the index and the service's log have it).
@@ -359,7 +362,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
             return end(sh, id, n, outcome, Answer::refused(n, st, &robot), &why).await;
         }
     };
-    let _ = sh.store().report(id, &report, &now());
+    let _ = sh.db(|st| st.report(id, &report, &now()));
     let Some(wb) = report.write_back.clone() else {
         let why = "internal: the session did not write back".to_string();
         return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
@@ -395,7 +398,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
                     let until = inbox::now_ms() + (sh.opts.config.approval_timeout_s * 1e3) as i64;
                     let change = wb.change_from_current.as_ref().map(|c| (c.position_mm, c.angle_deg));
                     let proposal = wb.new.clone().unwrap_or_else(|| report.tooldata.clone());
-                    let held = sh.store().hold(id, &proposal, change, message, until, &report, &now());
+                    let held = sh.db(|st| st.hold(id, &proposal, change, message, until, &report, &now()));
                     if let Err(e) = held {
                         let why = format!("could not hold for an operator: {e}");
                         return end(
@@ -466,7 +469,7 @@ pub(super) async fn end_with(
         }
     }
     stage(sh, id, "answering");
-    let _ = sh.store().pending_answer(id, &a, &now());
+    let _ = sh.db(|st| st.pending_answer(id, &a, &now()));
     // The answer is owed until the controller confirms it: retry while the
     // link is down (a restart), unless a newer request arrives or we stop.
     let mut tries = 0u32;
@@ -490,7 +493,7 @@ pub(super) async fn end_with(
         }
     }
     let e = Ending { outcome: outcome.into(), status: Some(a.status), message: why.into(), result };
-    if let Err(err) = sh.store().finish(id, &e, Some(n), &now()) {
+    if let Err(err) = sh.db(|st| st.finish(id, &e, Some(n), &now())) {
         tracing::error!("journaling the answer: {err}");
     }
     tracing::info!(request = n, status = a.status, outcome, "answered");
@@ -506,7 +509,7 @@ pub(super) async fn end_with(
 /// or will time out.
 pub(super) fn close_unanswered(sh: &Shared, id: i64, outcome: &str, message: String, result: Option<String>) {
     let e = Ending { outcome: outcome.into(), status: None, message, result };
-    if let Err(err) = sh.store().finish(id, &e, None, &now()) {
+    if let Err(err) = sh.db(|st| st.finish(id, &e, None, &now())) {
         tracing::error!("journaling: {err}");
     }
     sh.set_status(|s| {
@@ -601,7 +604,7 @@ fn record_decision(sh: &Shared, id: i64, n: i64, v: &Verdict) {
     });
     match recorded {
         Ok(p) => {
-            let _ = sh.store().report_paths(id, &p, &now());
+            let _ = sh.db(|st| st.report_paths(id, &p, &now()));
         }
         Err(e) => tracing::error!(session = id, "the rejection could not be logged: {e}"),
     }
@@ -626,7 +629,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
             return close_unanswered(sh, id, "expired", why, None);
         }
     }
-    let json = sh.store().report_json(id).ok().flatten().unwrap_or_default();
+    let json = sh.db(|st| st.report_json(id)).ok().flatten().unwrap_or_default();
     let report = match Report::parse(&json, &format!("held session {id}")) {
         Ok(r) => r,
         Err(e) => {
@@ -662,7 +665,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
         Ok(r) => {
             let wb = r.write_back().cloned();
             if let Some(r) = r.into_calibration() {
-                let _ = sh.store().report(id, &r, &now());
+                let _ = sh.db(|st| st.report(id, &r, &now()));
             }
             match wb.as_ref().map(|w| &w.outcome) {
                 Some(WriteBackOutcome::Verified) => {

@@ -32,6 +32,18 @@ pub mod session;
 pub mod writeback;
 
 pub use report::Report;
+
+/// Run `f` (a sync of a session log, a journal commit, a file write)
+/// without holding up the runtime's other tasks: on a multi-thread runtime
+/// the worker hands its queue to another thread while `f` blocks (`serve`'s
+/// page never waits on a session's fsync); on a current-thread runtime (a
+/// one-shot command, which runs nothing else) it just runs.
+pub(crate) fn blocking<T>(f: impl FnOnce() -> T) -> T {
+    match tokio::runtime::Handle::try_current().map(|h| h.runtime_flavor()) {
+        Ok(tokio::runtime::RuntimeFlavor::MultiThread) => tokio::task::block_in_place(f),
+        _ => f(),
+    }
+}
 pub use result::ToolResult;
 pub use session::{Context, SessionFailure, SessionRequest};
 

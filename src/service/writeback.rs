@@ -470,18 +470,6 @@ pub struct TcpCheck {
     pub active_tool: Option<String>,
 }
 
-/// Run `f` (a sync of the session log, a file write) without holding up
-/// the runtime's other tasks: on a multi-thread runtime the worker hands
-/// its queue to another thread while `f` blocks (`serve`'s page never waits
-/// on a session's fsync); on a current-thread runtime (the one-shot
-/// commands, which run nothing else) it just runs.
-fn blocking<T>(f: impl FnOnce() -> T) -> T {
-    match tokio::runtime::Handle::try_current().map(|h| h.runtime_flavor()) {
-        Ok(tokio::runtime::RuntimeFlavor::MultiThread) => tokio::task::block_in_place(f),
-        _ => f(),
-    }
-}
-
 /// The flange pose, the robtarget with `tool` and the active tool.
 async fn read_tcp(client: &RwsClient, mechunit: &str, tool: &str) -> Result<TcpReading, RwsError> {
     use crate::rws::wire::Coordinate;
@@ -515,11 +503,11 @@ async fn perform(
         }
         Action::Record(mut record) => {
             record.at_ms = started.elapsed().as_secs_f64() * 1e3;
-            let kept = blocking(|| sink.stage(tool, &record));
+            let kept = super::blocking(|| sink.stage(tool, &record));
             Event::Recorded(record, kept)
         }
         Action::KeepBackup { module, value } => {
-            Event::BackedUp(blocking(|| sink.backup(tool, &module, &value)))
+            Event::BackedUp(super::blocking(|| sink.backup(tool, &module, &value)))
         }
         Action::RequestRmmp { polls, interval } => Event::Rmmp(client.request_rmmp(polls, interval).await),
         Action::RequestMastership => Event::Answered(client.request_mastership("rapid").await),

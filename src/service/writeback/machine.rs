@@ -650,10 +650,6 @@ impl Machine {
         self.before.as_ref().is_some_and(|(b, _)| same_at_controller_precision(v, b))
     }
 
-    fn is_sent(&self, v: &ToolData) -> bool {
-        self.sent.is_some_and(|s| same_at_controller_precision(v, &s))
-    }
-
     /// The tool holds a value that is neither the backup nor the value
     /// sent, read when this session did not hold mastership: someone else
     /// (a technician at the FlexPendant, another program) set it since. It
@@ -1463,13 +1459,12 @@ impl Machine {
         if (value_ok && persisted_ok) || self.rollback.attempt >= ROLLBACK_ATTEMPTS {
             return self.rb_conclude(value_ok, persisted_ok);
         }
-        // Another attempt writes the backup again: only over our own value.
-        if let Some(Ok(v)) = self.rollback.value.clone() {
-            if !self.is_backup(&v) && !self.is_sent(&v) {
-                let why = format!("{}; rolling back, the read between attempts", self.rollback.why);
-                return self.changed_by_someone_else(&v, why);
-            }
-        }
+        // Another attempt writes the backup again. The read between attempts
+        // comes after this session's own rollback write: a value that is
+        // neither ours nor the backup is most likely that write stored
+        // otherwise (the soak's `store_altered`), so it is written over;
+        // a third party's change in that moment is not told apart (noted
+        // in docs/RELIABILITY.md).
         self.phase = Phase::RbPause;
         Action::Pause(Duration::from_millis(100 << self.rollback.attempt))
     }

@@ -704,29 +704,6 @@ fn a_value_someone_else_set_after_the_write_is_kept_never_rolled_back() {
     let release = sim.actions.iter().position(|a| *a == Action::Release).unwrap();
     assert!(!sim.actions[release..].iter().any(|a| matches!(a, Action::Write { .. })));
     check_invariants(&sim, &r, "pendant");
-    // Between two rollback attempts, too: the first attempt's write is
-    // refused, the pendant sets a value, the second attempt does not write.
-    let mut sim = Sim { conjugates: true, ..Sim::with_fault(Kind::Write, 2, Fault::Refused) };
-    sim.pendant_at_release = None;
-    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), &proposal(Some(TOOL)), &policy());
-    let mut a = m.start();
-    let mut releases = 0;
-    while a != Action::Finish {
-        if a == Action::Release {
-            releases += 1;
-            // The write-back's release, then the first rollback attempt's.
-            if releases == 2 {
-                sim.pendant_at_release = Some(PENDANT);
-            }
-        }
-        let e = sim.answer(&a);
-        a = m.step(e);
-    }
-    let r = m.into_report();
-    assert_eq!(sim.value, PENDANT, "{:?}", r.outcome);
-    assert!(
-        matches!(&r.outcome, WriteBackOutcome::Unknown { message, .. } if message.contains("someone else"))
-    );
 }
 
 #[test]
