@@ -94,12 +94,7 @@ pub(crate) fn run_export(args: &ExportArgs, ctx: &Context) -> Result<Outcome, Fa
     let _entered = capture.span().entered();
     let mut log = SessionLog::start(
         &args.audit.dir(),
-        // A name the gate will refuse names no file.
-        &if gate::check_name("tool", &args.tool).is_ok() {
-            format!("export_{}", args.tool)
-        } else {
-            "export".into()
-        },
+        &toolcal::service::session::log_label("export", &args.tool),
         args.audit.durability(),
         "export",
         Some(capture),

@@ -216,7 +216,7 @@ impl Holder {
                             "the controller is claimed by {}:{}; watching its heartbeat for {} s",
                             c.id,
                             c.beat,
-                            self.interval.as_secs_f64() * f64::from(STALE_BEATS + 1)
+                            self.interval.as_secs_f64() * f64::from(STALE_BEATS)
                         );
                     }
                     seen = Some((c, n));

@@ -50,7 +50,7 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
         tracing::warn!(session = id, request = n, stage = %row.stage, "settling a session a previous run left open");
         let mut log = SessionLog::start(
             &sh.state_dir.join("sessions"),
-            &format!("recover_{}", sh.tool),
+            &crate::service::session::log_label("recover", &sh.tool),
             crate::audit::Durability::Disk,
             &format!("serve recover request {n} session {id}"),
             None,

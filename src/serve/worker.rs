@@ -586,7 +586,7 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
 fn record_decision(sh: &Shared, id: i64, n: i64, v: &Verdict) {
     let log = crate::service::record::SessionLog::start(
         &sh.state_dir.join("sessions"),
-        &format!("reject_{}", sh.tool),
+        &crate::service::session::log_label("reject", &sh.tool),
         crate::audit::Durability::Disk,
         &format!("serve reject request {n} session {id}"),
         None,

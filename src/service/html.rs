@@ -286,6 +286,26 @@ fn write_back_tables(wb: &WriteBackReport) -> String {
     h
 }
 
+/// The tooldata rows of a write-back: the value before and the value written.
+fn write_back_rows(wb: &WriteBackReport) -> String {
+    let mut h = String::new();
+    if let Some(b) = &wb.before {
+        h.push_str(&row(&["on the controller before".into(), format!("<code>{}</code>", esc(b))]));
+    }
+    if let Some(n) = &wb.new {
+        h.push_str(&row(&["written".into(), format!("<code>{}</code>", esc(n))]));
+    }
+    h
+}
+
+fn warnings_section(warnings: &[String]) -> String {
+    if warnings.is_empty() {
+        return String::new();
+    }
+    let items: String = warnings.iter().map(|w| format!("<li>{}</li>", esc(w))).collect();
+    format!("<h2>Warnings</h2>\n<ul>{items}</ul>\n")
+}
+
 fn controller_section(c: &super::report::ControllerReport) -> String {
     let mut h = String::new();
     h.push_str(&format!(
@@ -350,25 +370,14 @@ pub fn render_pivot(p: &super::result::PivotReport) -> String {
     ));
     if let Some(wb) = &p.write_back {
         h.push_str("<h2>Tooldata</h2>\n<table>\n");
-        if let Some(b) = &wb.before {
-            h.push_str(&row(&["on the controller before".into(), format!("<code>{}</code>", esc(b))]));
-        }
-        if let Some(n) = &wb.new {
-            h.push_str(&row(&["written".into(), format!("<code>{}</code>", esc(n))]));
-        }
+        h.push_str(&write_back_rows(wb));
         h.push_str("</table>\n");
         h.push_str(&write_back_tables(wb));
     }
     if let Some(c) = &p.controller {
         h.push_str(&controller_section(c));
     }
-    if !p.warnings.is_empty() {
-        h.push_str("<h2>Warnings</h2>\n<ul>");
-        for w in &p.warnings {
-            h.push_str(&format!("<li>{}</li>", esc(w)));
-        }
-        h.push_str("</ul>\n");
-    }
+    h.push_str(&warnings_section(&p.warnings));
     if let Some(a) = &p.audit_file {
         h.push_str(&format!("<p>session log: <code>{}</code></p>\n", esc(a)));
     }
@@ -439,12 +448,7 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     h.push_str(&row(&["nominal".into(), format!("<code>{}</code>", esc(&r.nominal_tooldata))]));
     h.push_str(&row(&["calibrated".into(), format!("<code>{}</code>", esc(&r.tooldata))]));
     if let Some(wb) = &r.write_back {
-        if let Some(b) = &wb.before {
-            h.push_str(&row(&["on the controller before".into(), format!("<code>{}</code>", esc(b))]));
-        }
-        if let Some(n) = &wb.new {
-            h.push_str(&row(&["written".into(), format!("<code>{}</code>", esc(n))]));
-        }
+        h.push_str(&write_back_rows(wb));
     }
     h.push_str("</table>\n");
     if let Some(wb) = &r.write_back {
@@ -453,13 +457,7 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     if let Some(c) = &r.controller {
         h.push_str(&controller_section(c));
     }
-    if !r.warnings.is_empty() {
-        h.push_str("<h2>Warnings</h2>\n<ul>");
-        for w in &r.warnings {
-            h.push_str(&format!("<li>{}</li>", esc(w)));
-        }
-        h.push_str("</ul>\n");
-    }
+    h.push_str(&warnings_section(&r.warnings));
     if !r.timings_ms.is_empty() {
         h.push_str("<h2>Timings</h2>\n<table>");
         for (k, v) in &r.timings_ms {

@@ -783,7 +783,8 @@ async fn recorded_write_back(
 
 /// The label a session log's file is named with: a name the gate would
 /// refuse names no file.
-fn log_label(kind: &str, tool: &str) -> String {
+#[must_use]
+pub fn log_label(kind: &str, tool: &str) -> String {
     match super::gate::check_name("tool", tool) {
         Ok(()) => format!("{kind}_{tool}"),
         Err(_) => kind.to_string(),

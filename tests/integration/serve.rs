@@ -69,7 +69,7 @@ pub(crate) fn spawn(
         .arg(state)
         .args(["--poll-ms", "50"])
         // A service killed by a test leaves its claim; the next one takes
-        // it over after four heartbeats.
+        // it over after three still heartbeats.
         .args(["--claim-heartbeat", "0.1"])
         .args(extra)
         .env("RUST_LOG", "toolcal=info")
@@ -1140,7 +1140,7 @@ async fn a_second_service_on_one_controller_refuses_to_start_and_a_stale_claim_i
     assert!(first.child.wait().unwrap().success(), "{}", first.stderr());
     assert_eq!(sym(&h, "tcOwner"), "\"\"", "released at stop");
     // A new service starts at once; killed, its claim stands still and the
-    // next service takes it over after four heartbeats.
+    // next service takes it over after three still heartbeats.
     let third = spawn(&h.base_url, &inbox, &temp("claim-state-3"), &[], &[]).unwrap();
     let third_id = sym(&h, "tcOwner").split(':').next().unwrap().to_string();
     drop(third); // SIGKILL

@@ -618,6 +618,18 @@ impl Machine {
         Action::Record(StageRecord { stage, ok, detail, value, at_ms: 0.0 })
     }
 
+    fn write_action(&self, symbol: String, literal: String) -> Action {
+        Action::Write { task: self.task().into(), module: self.module.clone(), symbol, literal }
+    }
+
+    fn persist_action(&self, how: Persist) -> Action {
+        Action::Persist { task: self.task().into(), module: self.module.clone(), how }
+    }
+
+    fn read_persisted_action(&self, how: Persist) -> Action {
+        Action::ReadPersisted { task: self.task().into(), module: self.module.clone(), how }
+    }
+
     fn read_value(&self) -> Action {
         Action::ReadValue {
             task: self.task().into(),
@@ -1010,12 +1022,7 @@ impl Machine {
     fn write_prev_or_tool(&mut self) -> Action {
         if self.prev_ok {
             self.phase = Phase::WritePrev;
-            return Action::Write {
-                task: self.task().into(),
-                module: self.module.clone(),
-                symbol: format!("{}Prev", self.tool()),
-                literal: self.backup_text(),
-            };
+            return self.write_action(format!("{}Prev", self.tool()), self.backup_text());
         }
         self.write_tool()
     }
@@ -1033,12 +1040,7 @@ impl Machine {
 
     fn write_tool(&mut self) -> Action {
         self.phase = Phase::Write;
-        Action::Write {
-            task: self.task().into(),
-            module: self.module.clone(),
-            symbol: self.tool().into(),
-            literal: self.new_text(),
-        }
+        self.write_action(self.tool().into(), self.new_text())
     }
 
     // ---- the write and its fate -----------------------------------------
@@ -1128,9 +1130,7 @@ impl Machine {
                 self.report.persisted = Some(why.clone());
                 self.record(Stage::Persisted, false, why, None, Then::Persisted)
             }
-            how => {
-                Action::Persist { task: self.task().into(), module: self.module.clone(), how: how.clone() }
-            }
+            how => self.persist_action(how.clone()),
         }
     }
 
@@ -1223,7 +1223,7 @@ impl Machine {
                 how => {
                     let how = how.clone();
                     self.phase = Phase::ReadPersisted(v);
-                    Action::ReadPersisted { task: self.task().into(), module: self.module.clone(), how }
+                    self.read_persisted_action(how)
                 }
             },
             // After the release another client may have written: a value
@@ -1405,12 +1405,7 @@ impl Machine {
             }
             Ok(()) => {
                 self.phase = Phase::RbWrite;
-                Action::Write {
-                    task: self.task().into(),
-                    module: self.module.clone(),
-                    symbol: self.tool().into(),
-                    literal: self.backup_text(),
-                }
+                self.write_action(self.tool().into(), self.backup_text())
             }
         }
     }
@@ -1422,7 +1417,7 @@ impl Machine {
                 how => {
                     let how = how.clone();
                     self.phase = Phase::RbPersist;
-                    Action::Persist { task: self.task().into(), module: self.module.clone(), how }
+                    self.persist_action(how)
                 }
             },
             // Settled by reading below, not by sending again.
@@ -1441,7 +1436,7 @@ impl Machine {
             how => {
                 let how = how.clone();
                 self.phase = Phase::RbReadPersisted;
-                Action::ReadPersisted { task: self.task().into(), module: self.module.clone(), how }
+                self.read_persisted_action(how)
             }
         }
     }
