@@ -122,19 +122,28 @@ pub(crate) fn client(url: &str) -> RwsClient {
     .unwrap()
 }
 
-/// The robot raises `tcRequest := n` (as `TcAfterToolChange` does). The
-/// program writes it from RAPID; the test writes it over RWS, which needs
-/// mastership — held for a moment by the service while it answers, so a
-/// refusal with "held by another client" is retried. The controller
-/// closes a kept-alive connection every 400 requests and the mastership
-/// requested on it goes with it (the release then answers "not held"):
-/// what was written is settled by reading `tcRequest`, as the service does.
+/// The robot raises `tcRequest := n` (as `TcAfterToolChange` does).
 pub(crate) async fn raise(c: &RwsClient, n: i64) {
+    robot_sets(c, &[("tcStatus", "0"), ("tcRequest", &n.to_string())]).await;
+}
+
+/// The robot program sets handshake data, in order. The program writes it
+/// from RAPID; the test writes it over RWS, which needs mastership — held
+/// for a moment by the service while it answers, so a refusal with "held
+/// by another client" is retried. The controller closes a kept-alive
+/// connection every 400 requests and the mastership requested on it goes
+/// with it (the release then answers "not held"): what was written is
+/// settled by reading the last value back, as the service does.
+pub(crate) async fn robot_sets(c: &RwsClient, values: &[(&str, &str)]) {
+    let module = Some("TcExchange");
+    let (last, last_value) = *values.last().expect("something to set");
     for attempt in 0.. {
         let r = c
             .with_mastership("rapid", || async {
-                c.set_symbol("T_ROB1", Some("TcExchange"), "tcStatus", "0").await?;
-                c.set_symbol("T_ROB1", Some("TcExchange"), "tcRequest", &n.to_string()).await
+                for (symbol, value) in values {
+                    c.set_symbol("T_ROB1", module, symbol, value).await?;
+                }
+                Ok(())
             })
             .await;
         match r {
@@ -143,12 +152,11 @@ pub(crate) async fn raise(c: &RwsClient, n: i64) {
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
             Err(toolcal::rws::client::RwsError::Controller { code: -1073445880, .. })
-                if c.symbol_value("T_ROB1", Some("TcExchange"), "tcRequest").await.ok()
-                    == Some(n.to_string()) =>
+                if c.symbol_value("T_ROB1", module, last).await.ok().as_deref() == Some(last_value) =>
             {
                 return
             }
-            Err(e) => panic!("raising tcRequest {n}: {e}"),
+            Err(e) => panic!("setting {values:?}: {e}"),
         }
     }
 }
@@ -446,13 +454,7 @@ async fn a_newer_request_supersedes_a_waiting_one_and_each_request_is_answered_o
     assert_eq!(ended(&s, 3).await["set_name"], "set-y");
     // The robot's module is reloaded: tcRequest and tcReply are 0 again, and
     // the next request (1) is served, not ignored as an old one.
-    robot
-        .with_mastership("rapid", || async {
-            robot.set_symbol("T_ROB1", Some("TcExchange"), "tcReply", "0").await?;
-            robot.set_symbol("T_ROB1", Some("TcExchange"), "tcRequest", "0").await
-        })
-        .await
-        .unwrap();
+    robot_sets(&robot, &[("tcReply", "0"), ("tcRequest", "0")]).await;
     wait_for("the numbering restarted", 20, &s, async || {
         get_json(&format!("{}/api/status", s.url)).await["handshake"]["last_answered"] == 0
     })
