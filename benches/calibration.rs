@@ -42,6 +42,7 @@ fn offline(c: &mut Criterion) {
                 barrel_cylinder: &sets[2],
                 tool_tip: Some(&sets[3]),
                 tool_roll: None,
+                sigma: Default::default(),
             };
             calibrate(&m, &nominal, &settings).unwrap()
         })
@@ -93,6 +94,7 @@ fn audit_overhead(c: &mut Criterion) {
         barrel_cylinder: &sets[2],
         tool_tip: Some(&sets[3]),
         tool_roll: None,
+        sigma: Default::default(),
     };
     let cal = calibrate(&m, &nominal, &CalibrationSettings::default()).unwrap();
     let result = serde_json::to_value(&cal).unwrap();

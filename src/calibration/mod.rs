@@ -24,4 +24,5 @@ pub mod selfcal;
 pub use error_model::{Frame, ToolError, DOF_NAMES};
 pub use pipeline::{
     calibrate, Bounds, Calibration, CalibrationError, CalibrationSettings, MeasurementSet, Method,
+    PointSigmas,
 };

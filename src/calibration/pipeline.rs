@@ -28,8 +28,8 @@
 use super::error_model::{Frame, ToolError, DOF_NAMES};
 use super::identify::{self, GaIdentifySettings, IdentifyProblem, LinearSettings};
 use super::quality;
-use crate::geometry::circle::{fit_circle_3d, CircleFit, CircleOptions};
-use crate::geometry::cylinder::{fit_cylinder, CylinderFit, CylinderOptions};
+use crate::geometry::circle::{fit_circle_3d_weighted, CircleFit, CircleOptions};
+use crate::geometry::cylinder::{fit_cylinder_weighted, CylinderFit, CylinderOptions};
 use crate::geometry::{FitError, FitOptions, FitWarning, RobustLossOption};
 use crate::math::{
     centroid, iso_from_parts, rot_x, rot_y, rotation_from_axes, Dir3, Iso3, Point3, Rot3, Vector3,
@@ -92,6 +92,26 @@ pub struct MeasurementSet<'a> {
     pub tool_tip: Option<&'a [Point3]>,
     /// Optional repeated digitizations of a roll feature (`tool_roll_point.csv`).
     pub tool_roll: Option<&'a [Point3]>,
+    /// Each set's per-point σ, where its file gives one.
+    pub sigma: PointSigmas<'a>,
+}
+
+/// Per-point σ (mm, per coordinate) of each set, one per point, where the
+/// file gives them (`pointset`); `None`: every point has
+/// [`CalibrationSettings::sigma_mm`]. The fits then weigh each residual by
+/// `1/σᵢ` and the χ² gate tests `Σ rᵢ²/σᵢ²`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PointSigmas<'a> {
+    /// Flange rim.
+    pub flange_circle: Option<&'a [f64]>,
+    /// Flange x mark.
+    pub flange_x_points: Option<&'a [f64]>,
+    /// Barrel.
+    pub barrel_cylinder: Option<&'a [f64]>,
+    /// Tip.
+    pub tool_tip: Option<&'a [f64]>,
+    /// Roll feature.
+    pub tool_roll: Option<&'a [f64]>,
 }
 
 /// Identification method.
@@ -190,15 +210,33 @@ pub struct PointGroup {
     pub sigma_of_mean_mm: f64,
 }
 
-fn group(set: &str, pts: &[Point3], settings: &CalibrationSettings) -> Result<PointGroup, CalibrationError> {
+fn group(
+    set: &str,
+    pts: &[Point3],
+    sigma: Option<&[f64]>,
+    settings: &CalibrationSettings,
+) -> Result<PointGroup, CalibrationError> {
     if pts.is_empty() {
         return Err(CalibrationError::PointSet { set: set.into(), reason: "no points".into() });
     }
-    let mean = centroid(pts);
+    check_sigma(set, sigma, pts.len())?;
     let n = pts.len();
+    // With per-point σ the mean is the weighted one (weights 1/σᵢ²), whose
+    // σ is (Σ 1/σᵢ²)^(-1/2); the digitizer's σ for the spread check is
+    // their RMS.
+    let (mean, sigma_of_mean, sigma_pt) = match sigma {
+        Some(s) => {
+            let w: Vec<f64> = s.iter().map(|x| 1.0 / (x * x)).collect();
+            let total: f64 = w.iter().sum();
+            let m = pts.iter().zip(&w).fold(Vector3::zeros(), |a, (p, w)| a + p.coords * *w) / total;
+            let rms = (s.iter().map(|x| x * x).sum::<f64>() / n as f64).sqrt();
+            (Point3::from(m), total.sqrt().recip(), rms)
+        }
+        None => (centroid(pts), settings.sigma_mm / (n as f64).sqrt(), settings.sigma_mm),
+    };
     let spread = (pts.iter().map(|p| (p - mean).norm_squared()).sum::<f64>() / n as f64).sqrt();
     // A 3-D spread of repeated digitizations is about √3 σ.
-    let limit = settings.max_spread_sigmas * settings.sigma_mm * 3f64.sqrt();
+    let limit = settings.max_spread_sigmas * sigma_pt * 3f64.sqrt();
     if n > 1 && spread > limit {
         return Err(CalibrationError::PointSet {
             set: set.into(),
@@ -210,8 +248,21 @@ fn group(set: &str, pts: &[Point3], settings: &CalibrationSettings) -> Result<Po
         });
     }
     let per_coord = if n > 1 { spread / 3f64.sqrt() * (n as f64 / (n as f64 - 1.0)).sqrt() } else { 0.0 };
-    let sigma = settings.sigma_mm.max(per_coord);
-    Ok(PointGroup { mean, spread_rms_mm: spread, n, sigma_of_mean_mm: sigma / (n as f64).sqrt() })
+    let sigma_of_mean_mm = sigma_of_mean.max(per_coord / (n as f64).sqrt());
+    Ok(PointGroup { mean, spread_rms_mm: spread, n, sigma_of_mean_mm })
+}
+
+/// A set's σ: one per point, each a positive number.
+fn check_sigma(set: &str, sigma: Option<&[f64]>, n: usize) -> Result<(), CalibrationError> {
+    let Some(s) = sigma else { return Ok(()) };
+    let bad = |reason: String| Err(CalibrationError::PointSet { set: set.into(), reason });
+    if s.len() != n {
+        return bad(format!("{} per-point σ for {n} points", s.len()));
+    }
+    if let Some((i, v)) = s.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v > 0.0)) {
+        return bad(format!("point {i}: σ {v} is not a positive number of mm"));
+    }
+    Ok(())
 }
 
 /// The geometric features the frames are built from (perturbable for the
@@ -357,6 +408,11 @@ pub struct FitSummary {
     /// The χ² test of the residuals against the declared σ (`quality`).
     #[serde(default)]
     pub residual_test: Option<super::quality::ResidualTest>,
+    /// The smallest and largest of the points' own σ, mm, when the file
+    /// gave them and the fit weighed each residual by `1/σᵢ`; `None`: one σ
+    /// for every point.
+    #[serde(default)]
+    pub point_sigma_mm: Option<[f64; 2]>,
     /// Warnings.
     pub warnings: Vec<FitWarning>,
     /// Circle centre or the cylinder's axis point closest to the data centroid, mm.
@@ -382,6 +438,7 @@ impl FitSummary {
             rejected: f.rejected.iter().map(|r| r.index).collect(),
             rejected_residuals_mm: f.rejected.iter().map(|r| r.residual_mm).collect(),
             residual_test: None,
+            point_sigma_mm: None,
             warnings: f.warnings.clone(),
             point: [f.center.x, f.center.y, f.center.z],
             direction: [f.normal.x, f.normal.y, f.normal.z],
@@ -401,6 +458,7 @@ impl FitSummary {
             rejected: f.rejected.iter().map(|r| r.index).collect(),
             rejected_residuals_mm: f.rejected.iter().map(|r| r.residual_mm).collect(),
             residual_test: None,
+            point_sigma_mm: None,
             warnings: f.warnings.clone(),
             point: [f.axis_point.x, f.axis_point.y, f.axis_point.z],
             direction: [f.axis_direction.x, f.axis_direction.y, f.axis_direction.z],
@@ -465,6 +523,8 @@ struct Gated<F> {
     rejected: Vec<(usize, f64)>,
     /// The rejection threshold used, mm.
     threshold_mm: f64,
+    /// The range of the points' own σ, mm, when the fit weighed them.
+    point_sigma_mm: Option<[f64; 2]>,
 }
 
 impl<F> Gated<F> {
@@ -474,6 +534,7 @@ impl<F> Gated<F> {
             n_points: s.n_points + self.rejected.len(),
             rejected: self.rejected.iter().map(|(i, _)| *i).collect(),
             rejected_residuals_mm: self.rejected.iter().map(|(_, r)| *r).collect(),
+            point_sigma_mm: self.point_sigma_mm,
             ..s
         }
     }
@@ -487,19 +548,22 @@ fn stray(
     gross: &[(usize, f64)],
     rest: &[usize],
     rejected: &[crate::geometry::Rejection],
-    n: usize,
+    sigma: Option<&[f64]>,
     settings: &CalibrationSettings,
 ) -> Result<(Vec<(usize, f64)>, f64), CalibrationError> {
+    let n = gross.len() + rest.len();
     let Some(c) = settings.robust.rejection_threshold() else { return Ok((Vec::new(), 0.0)) };
     let floor = c * settings.sigma_mm;
+    // A point with its own σ is stray beyond c·σᵢ, not c·sigma_mm.
+    let floor_of = |i: usize| sigma.map_or(floor, |s| c * s[rest[i]]);
     let mut out: Vec<(usize, f64)> = rejected
         .iter()
-        .filter(|r| r.residual_mm.abs() > floor.max(r.threshold_mm))
+        .filter(|r| r.residual_mm.abs() > floor_of(r.index).max(r.threshold_mm))
         .map(|r| (rest[r.index], r.residual_mm))
         .collect();
     out.extend_from_slice(gross);
     out.sort_by_key(|(i, _)| *i);
-    let threshold = rejected.first().map_or(floor, |r| floor.max(r.threshold_mm));
+    let threshold = rejected.first().map_or(floor, |r| floor_of(r.index).max(r.threshold_mm));
     if out.len() as f64 > quality::MAX_REJECTED_FRACTION * n as f64 {
         return Err(CalibrationError::Quality {
             set: set.into(),
@@ -576,14 +640,26 @@ fn check_units(set: &str, warnings: &[FitWarning]) -> Result<(), CalibrationErro
     Ok(())
 }
 
-fn gate(set: &str, t: quality::ResidualTest, rms: f64, sigma: f64) -> Result<(), CalibrationError> {
+fn gate(
+    set: &str,
+    t: quality::ResidualTest,
+    rms: f64,
+    sigma: f64,
+    point_sigma: Option<[f64; 2]>,
+) -> Result<(), CalibrationError> {
     if t.passed {
         return Ok(());
     }
+    let declared = match point_sigma {
+        Some([lo, hi]) => {
+            format!("the points' own σ ({lo}–{hi} mm; weighted rms {rms:.4} mm at σ {sigma} mm)")
+        }
+        None => format!("the declared σ {sigma} mm"),
+    };
     Err(CalibrationError::Quality {
         set: set.into(),
         reason: format!(
-            "residual rms {rms:.4} mm is {:.2}× the declared σ {sigma} mm (χ² {:.0} on {} degrees of freedom, limit \
+            "residual rms {rms:.4} mm is {:.2}× {declared} (χ² {:.0} on {} degrees of freedom, limit \
              {:.0} at p = {}): stray points the robust stage kept, a σ declared too small, a moved part, or the wrong \
              feature digitized",
             t.ratio,
@@ -606,7 +682,7 @@ trait RoundFit: Sized {
     const ROWS: usize;
     /// Fitted parameters.
     const PARAMS: usize;
-    fn fit(points: &[Point3], fit: FitOptions) -> Result<Self, FitError>;
+    fn fit(points: &[Point3], sigma: Option<&[f64]>, fit: FitOptions) -> Result<Self, FitError>;
     fn rejected(&self) -> &[crate::geometry::Rejection];
     fn rms(&self) -> f64;
     fn warnings_mut(&mut self) -> &mut Vec<FitWarning>;
@@ -618,14 +694,14 @@ impl RoundFit for CircleFit {
     const SET: &'static str = "flange_circle";
     const ROWS: usize = 2;
     const PARAMS: usize = 6;
-    fn fit(points: &[Point3], fit: FitOptions) -> Result<Self, FitError> {
-        fit_circle_3d(points, &CircleOptions { fit, ..Default::default() })
+    fn fit(points: &[Point3], sigma: Option<&[f64]>, fit: FitOptions) -> Result<Self, FitError> {
+        fit_circle_3d_weighted(points, sigma, &CircleOptions { fit, ..Default::default() })
     }
     fn rejected(&self) -> &[crate::geometry::Rejection] {
         &self.rejected
     }
     fn rms(&self) -> f64 {
-        self.residuals.rms
+        self.residuals.test_rms()
     }
     fn warnings_mut(&mut self) -> &mut Vec<FitWarning> {
         &mut self.warnings
@@ -643,14 +719,14 @@ impl RoundFit for CylinderFit {
     const SET: &'static str = "barrel_cylinder";
     const ROWS: usize = 1;
     const PARAMS: usize = 5;
-    fn fit(points: &[Point3], fit: FitOptions) -> Result<Self, FitError> {
-        fit_cylinder(points, &CylinderOptions { fit, ..Default::default() })
+    fn fit(points: &[Point3], sigma: Option<&[f64]>, fit: FitOptions) -> Result<Self, FitError> {
+        fit_cylinder_weighted(points, sigma, &CylinderOptions { fit, ..Default::default() })
     }
     fn rejected(&self) -> &[crate::geometry::Rejection] {
         &self.rejected
     }
     fn rms(&self) -> f64 {
-        self.residuals.rms
+        self.residuals.test_rms()
     }
     fn warnings_mut(&mut self) -> &mut Vec<FitWarning> {
         &mut self.warnings
@@ -670,10 +746,14 @@ impl RoundFit for CylinderFit {
 /// covariance scale.
 fn gated<F: RoundFit>(
     points: &[Point3],
+    sigma_i: Option<&[f64]>,
     settings: &CalibrationSettings,
 ) -> Result<(Gated<F>, quality::ResidualTest), CalibrationError> {
     let set = F::SET;
     check_extent(set, points)?;
+    check_sigma(set, sigma_i, points.len())?;
+    let pick =
+        |idx: &mut dyn Iterator<Item = usize>| sigma_i.map(|s| idx.map(|i| s[i]).collect::<Vec<f64>>());
     let fit_err = |source| CalibrationError::Fit { set: set.into(), source };
     let sigma = settings.sigma_mm;
     let noise = crate::geometry::NoiseModel::Sensor { sigma_mm: sigma };
@@ -682,25 +762,34 @@ fn gated<F: RoundFit>(
     } else {
         let (gross, rest) = gross_outliers(points);
         let sub: Vec<Point3> = rest.iter().map(|i| points[*i]).collect();
-        let det =
-            F::fit(&sub, FitOptions { robust: RobustLossOption(settings.robust), noise }).map_err(fit_err)?;
-        stray(set, &gross, &rest, det.rejected(), points.len(), settings)?
+        let sub_sigma = pick(&mut rest.iter().copied());
+        let det = F::fit(
+            &sub,
+            sub_sigma.as_deref(),
+            FitOptions { robust: RobustLossOption(settings.robust), noise },
+        )
+        .map_err(fit_err)?;
+        stray(set, &gross, &rest, det.rejected(), sigma_i, settings)?
     };
-    let kept: Vec<Point3> = points
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| !rejected.iter().any(|(r, _)| r == i))
-        .map(|(_, p)| *p)
-        .collect();
-    let mut fit =
-        F::fit(&kept, FitOptions { robust: RobustLossOption(RobustLoss::None), noise }).map_err(fit_err)?;
+    let kept_idx: Vec<usize> = (0..points.len()).filter(|i| !rejected.iter().any(|(r, _)| r == i)).collect();
+    let kept: Vec<Point3> = kept_idx.iter().map(|i| points[*i]).collect();
+    let kept_sigma = pick(&mut kept_idx.iter().copied());
+    let mut fit = F::fit(
+        &kept,
+        kept_sigma.as_deref(),
+        FitOptions { robust: RobustLossOption(RobustLoss::None), noise },
+    )
+    .map_err(fit_err)?;
     check_units(set, fit.warnings_mut())?;
+    let point_sigma_mm = kept_sigma
+        .as_ref()
+        .map(|s| [s.iter().copied().fold(f64::INFINITY, f64::min), s.iter().copied().fold(0.0, f64::max)]);
     let t = quality::residual_test(fit.rms(), kept.len(), F::ROWS, F::PARAMS, sigma);
-    gate(set, t, fit.rms(), sigma)?;
+    gate(set, t, fit.rms(), sigma, point_sigma_mm)?;
     fit.scale_covariance(t.covariance_scale);
     // The χ² gate replaces the fits' own "rms above the sensor σ" remark.
     fit.warnings_mut().retain(|w| !matches!(w, FitWarning::ResidualAboveSensor { .. }));
-    Ok((Gated { fit, rejected, threshold_mm }, t))
+    Ok((Gated { fit, rejected, threshold_mm, point_sigma_mm }, t))
 }
 
 fn features_of(
@@ -783,12 +872,12 @@ pub fn calibrate(
             ));
         }
     }
-    let (circle_g, circle_test) = gated::<CircleFit>(m.flange_circle, settings)?;
-    let (cyl_g, cyl_test) = gated::<CylinderFit>(m.barrel_cylinder, settings)?;
+    let (circle_g, circle_test) = gated::<CircleFit>(m.flange_circle, m.sigma.flange_circle, settings)?;
+    let (cyl_g, cyl_test) = gated::<CylinderFit>(m.barrel_cylinder, m.sigma.barrel_cylinder, settings)?;
     let (circle, cyl) = (circle_g.fit.clone(), cyl_g.fit.clone());
-    let align = group("flange_x_point", m.flange_x_points, settings)?;
-    let tip = m.tool_tip.map(|t| group("tool_tip", t, settings)).transpose()?;
-    let roll = m.tool_roll.map(|r| group("tool_roll_point", r, settings)).transpose()?;
+    let align = group("flange_x_point", m.flange_x_points, m.sigma.flange_x_points, settings)?;
+    let tip = m.tool_tip.map(|t| group("tool_tip", t, m.sigma.tool_tip, settings)).transpose()?;
+    let roll = m.tool_roll.map(|r| group("tool_roll_point", r, m.sigma.tool_roll, settings)).transpose()?;
     let f = features_of(&circle, &align, &cyl, tip.as_ref(), roll.as_ref());
     let meas = measure(&f, &nominal_iso, settings)?;
 

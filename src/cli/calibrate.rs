@@ -227,6 +227,11 @@ pub(crate) fn print_report(r: &Report) {
         "  barrel         r {:.3} ± {:.3} mm (1σ), rms {:.4} mm, {} points",
         f.1.radius_mm, f.1.radius_sd_mm, f.1.rms_mm, f.1.n_points
     );
+    for (name, fit) in [("flange circle", f.0), ("barrel", f.1)] {
+        if let Some([lo, hi]) = fit.point_sigma_mm {
+            println!("  {name}: each point weighed by its own σ ({lo}–{hi} mm)");
+        }
+    }
     println!("  tool error (Δg, nominal tool frame; ± is 1σ):");
     let labels = ["Δx", "Δy", "Δz", "δx", "δy", "δz"];
     let (v, sd) = (r.tool_error.to_array(), r.stddev.to_array());

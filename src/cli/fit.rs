@@ -1,22 +1,24 @@
 //! `toolcal fit plane|circle|cylinder FILE`.
 
-use super::{read_text, xyz, Failure, InputContext, Outcome};
+use super::points::{read_point_file, PointFileArgs};
+use super::{xyz, Failure, InputContext, Outcome};
 use anyhow::anyhow;
 use clap::{Args, ValueEnum};
 use serde_json::json;
 use std::io::IsTerminal as _;
 use std::path::PathBuf;
-use toolcal::geometry::circle::{fit_circle_3d, CircleFit, CircleMethod, CircleOptions, SensorNoise};
+use toolcal::geometry::circle::{
+    fit_circle_3d_weighted, CircleFit, CircleMethod, CircleOptions, SensorNoise,
+};
 use toolcal::geometry::cylinder::{
-    fit_cylinder, fit_cylinder_thesis_ga, intermediate_frame, CylinderFit, CylinderInit, CylinderOptions,
-    ThesisGaOptions,
+    fit_cylinder_thesis_ga, fit_cylinder_weighted, intermediate_frame, CylinderFit, CylinderInit,
+    CylinderOptions, ThesisGaOptions,
 };
 use toolcal::geometry::plane::{fit_plane, PlaneFit};
 use toolcal::geometry::{FitOptions, FitWarning, NoiseModel, RobustLossOption};
 use toolcal::math::{rotation_from_axes, sorted_symmetric_eigen, Point3};
 use toolcal::optimize::ga::GaSettings;
 use toolcal::optimize::lm::RobustLoss;
-use toolcal::pointset::parse_points;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub(crate) enum Shape {
@@ -29,8 +31,11 @@ pub(crate) enum Shape {
 pub(crate) struct FitArgs {
     /// The shape to fit.
     shape: Shape,
-    /// Point file: CSV with an x,y,z header, or `x y z` lines (mm).
+    /// Point file: csv, text, named, pts, ply or e57 (`toolcal points`
+    /// says what it gives). Points with their own σ are weighed by 1/σ.
     file: PathBuf,
+    #[command(flatten)]
+    read: PointFileArgs,
     /// Circle: kasa|pratt|taubin|hyper|lm|lm3d (default hyper).
     /// Cylinder: lm|ga|ga-intermediate (default lm).
     #[arg(long)]
@@ -91,8 +96,8 @@ fn parse_robust(s: Option<&str>) -> Result<RobustLoss, Failure> {
 
 pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
     let path = args.file.display().to_string();
-    let text = read_text(&args.file)?;
-    let set = parse_points(&text).input(|| format!("reading points from {path}"))?;
+    let set = read_point_file(&args.file, &args.read)?;
+    let sig = set.sigma_mm.as_deref();
     for w in &set.warnings {
         eprintln!("warning: {path}: {w}");
     }
@@ -135,15 +140,16 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                 }
             };
             let opts = CircleOptions { method, fit: fit_options, sensor, ..Default::default() };
-            let f = fit_circle_3d(pts, &opts).input(context)?;
+            let f = fit_circle_3d_weighted(pts, sig, &opts).input(context)?;
             timed = args.repeat.map(|n| {
                 time_fit(n, || {
-                    let _ = std::hint::black_box(fit_circle_3d(std::hint::black_box(pts), &opts));
+                    let _ =
+                        std::hint::black_box(fit_circle_3d_weighted(std::hint::black_box(pts), sig, &opts));
                 })
             });
             if matches!(opts.sensor, SensorNoise::Isotropic) {
                 // The residual is the distance from the circle: two components.
-                gate(args, &path, "circle", f.residuals.rms, f.n_points - f.rejected.len(), 2, 6)?;
+                gate(args, &path, "circle", f.residuals.test_rms(), f.n_points - f.rejected.len(), 2, 6)?;
             }
             report_circle(&f, &path, args.json)
         }
@@ -161,10 +167,14 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                         }
                     };
                     let opts = CylinderOptions { fit: fit_options, init, direction_hint: None };
-                    let f = fit_cylinder(pts, &opts).input(context)?;
+                    let f = fit_cylinder_weighted(pts, sig, &opts).input(context)?;
                     timed = args.repeat.map(|n| {
                         time_fit(n, || {
-                            let _ = std::hint::black_box(fit_cylinder(std::hint::black_box(pts), &opts));
+                            let _ = std::hint::black_box(fit_cylinder_weighted(
+                                std::hint::black_box(pts),
+                                sig,
+                                &opts,
+                            ));
                         })
                     });
                     f
@@ -236,7 +246,7 @@ pub(crate) fn run(args: &FitArgs) -> Result<Outcome, Failure> {
                     )))
                 }
             };
-            gate(args, &path, "cylinder", f.residuals.rms, f.n_points - f.rejected.len(), 1, 5)?;
+            gate(args, &path, "cylinder", f.residuals.test_rms(), f.n_points - f.rejected.len(), 1, 5)?;
             report_cylinder(&f, &path, args.json)
         }
     };

@@ -7,6 +7,7 @@ mod calibrate;
 mod controller;
 mod evidence;
 mod fit;
+mod points;
 mod push;
 mod rapid;
 mod serve;
@@ -27,6 +28,9 @@ pub(crate) struct Cli {
 enum Command {
     /// Fit a plane, circle or cylinder to a digitized point set.
     Fit(fit::FitArgs),
+    /// What a point file gives: format, count, units, names, σ, bounding
+    /// box, duplicates (check an export before a session).
+    Points(points::PointsArgs),
     /// Calibrate a tool from a measurement-set directory.
     Calibrate(calibrate::CalibrateArgs),
     /// Identify the tool error from measured and nominal frames (Table 6-4 style).
@@ -171,6 +175,7 @@ pub(crate) fn main(ctx: toolcal::service::Context) -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Fit(args) => fit::run(&args),
+        Command::Points(args) => points::run(&args),
         Command::Calibrate(args) => calibrate::run_calibrate(&args, &ctx),
         Command::Identify(args) => calibrate::run_identify(&args),
         Command::Pivot(args) => calibrate::run_pivot(&args),

@@ -81,6 +81,32 @@ pub fn cylinder(n: usize, sigma: Real, length: Real, span: Real) -> CylinderBoun
     }
 }
 
+/// The effective σ of points with their own σᵢ, for the closed forms:
+/// weighted least squares has Fisher information `Σ gᵢgᵢᵀ/σᵢ²`, so where
+/// the σᵢ do not depend on where the points lie, `σ²/n` of the closed
+/// forms becomes `1/Σ(1/σᵢ²)`: `σ_eff = (mean of 1/σᵢ²)^(-1/2)` at the same
+/// `n`. `None` for an empty slice or a σ that is not positive.
+#[must_use]
+pub fn effective_sigma(sigmas: &[Real]) -> Option<Real> {
+    if sigmas.is_empty() || sigmas.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+        return None;
+    }
+    let info = sigmas.iter().map(|s| 1.0 / (s * s)).sum::<Real>() / sigmas.len() as Real;
+    Some(info.sqrt().recip())
+}
+
+/// [`circle`] for points with their own σᵢ ([`effective_sigma`]).
+#[must_use]
+pub fn circle_weighted(sigmas: &[Real], radius: Real, span: Real) -> Option<CircleBound> {
+    effective_sigma(sigmas).map(|s| circle(sigmas.len(), s, radius, span))
+}
+
+/// [`cylinder`] for points with their own σᵢ ([`effective_sigma`]).
+#[must_use]
+pub fn cylinder_weighted(sigmas: &[Real], length: Real, span: Real) -> Option<CylinderBound> {
+    effective_sigma(sigmas).map(|s| cylinder(sigmas.len(), s, length, span))
+}
+
 /// The bound on `params` of any model whose per-point residual (signed
 /// geometric distance) is `residual(params, p)`: `σ² (Σ g gᵀ)⁻¹` with
 /// `g = ∂residual/∂params` by central differences at the truth, the sum
@@ -143,6 +169,28 @@ mod tests {
             assert!(close(b.radius, sd_r) && close(b.position_mid, pos), "{deg}: {b:?}");
             assert!(close(b.angle.to_degrees(), angle_deg), "{deg}: {b:?}");
         }
+    }
+
+    #[test]
+    fn the_weighted_bound_is_the_closed_form_at_the_effective_sigma() {
+        // Equal σ: the unweighted bound.
+        let same = cylinder_weighted(&[0.1; 549], 150.0, 1.0).unwrap();
+        assert!((same.radius - cylinder(549, 0.1, 150.0, 1.0).radius).abs() < 1e-15);
+        // Half at 0.05, half at 0.2: 1/σ² averages (400 + 25)/2 = 212.5.
+        let s = effective_sigma(&[0.05, 0.2]).unwrap();
+        assert!((s - 212.5f64.sqrt().recip()).abs() < 1e-12);
+        // The numeric bound with per-point σ agrees.
+        let sample: Vec<Point3> = (0..3600)
+            .map(|i| {
+                let t = f64::from(i) * std::f64::consts::TAU / 3600.0;
+                Point3::new(5.0 * t.cos(), 5.0 * t.sin(), 0.0)
+            })
+            .collect();
+        let r = |g: &[f64], p: &Point3| ((p.x - g[0]).powi(2) + (p.y - g[1]).powi(2)).sqrt() - g[2];
+        let num = numeric(r, &[0.0, 0.0, 5.0], &sample, 16, s).unwrap();
+        let closed = circle_weighted(&[0.05, 0.2].repeat(8), 5.0, std::f64::consts::TAU).unwrap();
+        assert!((num[(2, 2)].sqrt() - closed.radius).abs() < 1e-9);
+        assert!(effective_sigma(&[0.1, 0.0]).is_none() && effective_sigma(&[]).is_none());
     }
 
     #[test]

@@ -363,6 +363,8 @@ struct Circle3State {
 struct Circle3Problem<'a> {
     points: &'a [Point3],
     whitening: Option<Vec<Matrix3>>,
+    /// `√wᵢ` of points with their own σ (weighted least squares).
+    sqrt_w: Option<Vec<Real>>,
 }
 
 impl Circle3Problem<'_> {
@@ -390,12 +392,13 @@ impl Problem<6> for Circle3Problem<'_> {
         let basis = perpendicular_basis(&s.normal);
         for (i, p) in self.points.iter().enumerate() {
             let (e_rho, h, j_rho, j_h, qh) = Self::rows(s, basis, p);
+            let k = self.sqrt_w.as_ref().map_or(1.0, |w| w[i]);
             match &self.whitening {
                 None => {
-                    r.push(e_rho);
-                    j.push(j_rho);
-                    r.push(h);
-                    j.push(j_h);
+                    r.push(k * e_rho);
+                    j.push(j_rho * k);
+                    r.push(k * h);
+                    j.push(j_h * k);
                 }
                 Some(w) => {
                     // Mahalanobis-closest point x(θ) = c + R(cos θ u + sin θ v):
@@ -406,7 +409,7 @@ impl Problem<6> for Circle3Problem<'_> {
                     // projection).
                     let (u, v) = basis;
                     let n = s.normal.into_inner();
-                    let w = w[i];
+                    let w = w[i] * k;
                     let mut theta = qh.dot(&v).atan2(qh.dot(&u));
                     for _ in 0..8 {
                         let (st, ct) = theta.sin_cos();
@@ -533,6 +536,25 @@ impl CircleFit {
 /// Too few points (3), non-finite input, collinear points, an arc so short
 /// that the radius 1σ exceeds 10% of the radius ([`FitError::ArcTooShort`]).
 pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<CircleFit, FitError> {
+    fit_circle_3d_weighted(points, None, options)
+}
+
+/// [`fit_circle_3d`] with each point's own σ (mm): the fit is the joint
+/// 3-D geometric one with residual `i` weighed by `1/σᵢ` (weighted least
+/// squares; the algebraic method only starts it).
+///
+/// # Errors
+/// As [`fit_circle_3d`]; a σ count that is not the points' or a σ that is
+/// not positive.
+pub fn fit_circle_3d_weighted(
+    points: &[Point3],
+    sigma_mm: Option<&[Real]>,
+    options: &CircleOptions,
+) -> Result<CircleFit, FitError> {
+    let relative = match sigma_mm {
+        Some(s) => Some(super::relative_weights("circle", s, points.len(), options.fit.noise)?),
+        None => None,
+    };
     let plane = fit_plane(points, NoiseModel::FromResiduals).map_err(|e| match e {
         FitError::NotEnoughPoints { got, need, .. } => {
             FitError::NotEnoughPoints { model: "circle", got, need }
@@ -561,7 +583,7 @@ pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<Circl
     let mut norms: Vec<Real> = Vec::new();
     let mut weights = vec![1.0; points.len()];
     let mut scale = 0.0;
-    if options.method == CircleMethod::Lm3d || robust {
+    if options.method == CircleMethod::Lm3d || robust || relative.is_some() {
         // Robust fits always refine jointly in 3-D, so that a point off the
         // flange plane is seen (the 2-D pipeline only sees radial errors).
         method = if options.method == CircleMethod::Lm3d {
@@ -574,11 +596,19 @@ pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<Circl
             s => Some(points.iter().map(|p| s.whitening(p).expect("anisotropic")).collect()),
         };
         let rows = if whitening.is_some() { 3 } else { 2 };
-        let problem = Circle3Problem { points, whitening };
+        let sqrt_w: Option<Vec<Real>> = relative.as_ref().map(|w| w.iter().map(|x| x.sqrt()).collect());
+        let problem = Circle3Problem { points, whitening, sqrt_w };
         let (sol, sc) = lm::solve_robust(&problem, state, loss, rows, &lm::Settings::default());
         state = sol.state;
         scale = sc;
         norms = lm::group_norms(&sol.residuals, rows);
+        // What the loss saw was √wᵢ·|e|; the rejections speak in mm.
+        if let Some(k) = &problem.sqrt_w {
+            norms.iter_mut().zip(k).for_each(|(n, k)| *n /= k);
+        }
+        if relative.is_some() {
+            method.push_str("+σᵢ");
+        }
         weights = sol.weights.iter().step_by(rows).copied().collect();
     } else if options.method == CircleMethod::Lm {
         method = "hyper+lm".into();
@@ -593,7 +623,7 @@ pub fn fit_circle_3d(points: &[Point3], options: &CircleOptions) -> Result<Circl
     if !(state.radius.is_finite() && state.center.coords.iter().all(|x| x.is_finite())) {
         return Err(FitError::NotConverged { model: "circle", iterations: 0, rms: Real::NAN });
     }
-    finish_circle(points, &norms, state, method, weights, loss, scale, options, warnings)
+    finish_circle(points, &norms, state, method, weights, loss, scale, options, warnings, relative.as_deref())
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -607,6 +637,7 @@ fn finish_circle(
     scale: Real,
     options: &CircleOptions,
     mut warnings: Vec<FitWarning>,
+    relative: Option<&[Real]>,
 ) -> Result<CircleFit, FitError> {
     let (u, v) = perpendicular_basis(&state.normal);
     let mut per_point = Vec::with_capacity(points.len());
@@ -614,8 +645,11 @@ fn finish_circle(
     let mut sum_sq = 0.0;
     let mut angles = Vec::with_capacity(points.len());
     let rows: Vec<_> = points.iter().map(|p| Circle3Problem::rows(&state, (u, v), p)).collect();
-    let rejected =
-        if norms.len() == points.len() { rejections(norms, &weights, loss, scale) } else { Vec::new() };
+    let rejected = if norms.len() == points.len() {
+        rejections(norms, &weights, loss, scale, relative)
+    } else {
+        Vec::new()
+    };
     let mut keep = vec![true; points.len()];
     for r in &rejected {
         keep[r.index] = false;
@@ -624,8 +658,9 @@ fn finish_circle(
         let dist = e_rho.hypot(h);
         per_point.push(if e_rho < 0.0 { -dist } else { dist });
         if keep[i] {
-            jtj += j_rho * j_rho.transpose() + j_h * j_h.transpose();
-            sum_sq += e_rho * e_rho + h * h;
+            let wi = relative.map_or(1.0, |w| w[i]);
+            jtj += (j_rho * j_rho.transpose() + j_h * j_h.transpose()) * wi;
+            sum_sq += wi * (e_rho * e_rho + h * h);
             angles.push(qh.dot(&v).atan2(qh.dot(&u)));
         }
     }
@@ -641,14 +676,17 @@ fn finish_circle(
     let n_cov = tilt * cov.fixed_view::<2, 2>(3, 3) * tilt.transpose();
     let arc_deg = angular_coverage_deg(&mut angles);
     let radius_sd = cov[(5, 5)].max(0.0).sqrt();
-    let residuals = Residuals::new(per_point, &keep);
+    let residuals = match relative {
+        Some(w) => Residuals::weighted(per_point, &keep, w),
+        None => Residuals::new(per_point, &keep),
+    };
     finish_checks(
         "circle",
         arc_deg,
         state.radius,
         radius_sd,
         rejected.len(),
-        residuals.rms,
+        residuals.test_rms(),
         options.fit.noise,
         &mut warnings,
     )?;

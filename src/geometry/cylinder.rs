@@ -25,8 +25,8 @@
 
 use super::circle::{fit_circle_2d, CircleMethod};
 use super::{
-    angular_coverage_deg, finish_checks, rejections, validate_points, FitError, FitOptions, FitWarning,
-    NoiseModel, Rejection, Residuals,
+    angular_coverage_deg, finish_checks, rejections, relative_weights, validate_points, FitError, FitOptions,
+    FitWarning, NoiseModel, Rejection, Residuals,
 };
 use crate::math::{
     centroid, matrix3_rows, perpendicular_basis, scatter, sorted_symmetric_eigen, Dir3, Iso3, Point2, Point3,
@@ -164,22 +164,25 @@ struct CylState {
     r: Real,
 }
 
-/// Geometric residuals on centred points (fitting.md §2.5 Jacobian).
+/// Geometric residuals on centred points (fitting.md §2.5 Jacobian),
+/// each scaled by `√wᵢ` when the points carry their own σ.
 struct CylProblem<'a> {
     centred: &'a [Vector3],
+    sqrt_w: Option<Vec<Real>>,
 }
 
 impl Problem<5> for CylProblem<'_> {
     type State = CylState;
     fn residuals(&self, s: &CylState, r: &mut Vec<Real>, j: &mut Vec<SVector<Real, 5>>) {
         let (u, v) = perpendicular_basis(&s.w);
-        for x in self.centred {
+        for (i, x) in self.centred.iter().enumerate() {
             let d = x - s.c;
             let (si, du, dv) = (d.dot(&s.w), d.dot(&u), d.dot(&v));
             let rho = du.hypot(dv).max(1e-300);
             let (a, b) = (du / rho, dv / rho);
-            r.push(rho - s.r);
-            j.push(SVector::<Real, 5>::from_column_slice(&[-si * a, -si * b, -a, -b, -1.0]));
+            let k = self.sqrt_w.as_ref().map_or(1.0, |w| w[i]);
+            r.push(k * (rho - s.r));
+            j.push(SVector::<Real, 5>::from_column_slice(&[-si * a, -si * b, -a, -b, -1.0]) * k);
         }
     }
     fn retract(&self, s: &CylState, d: &SVector<Real, 5>) -> CylState {
@@ -250,7 +253,24 @@ fn canonical_sign(w: Dir3, hint: Option<Vector3>) -> Dir3 {
 /// points, an arc so short that the radius 1σ exceeds 10% of the radius,
 /// or no convergence.
 pub fn fit_cylinder(points: &[Point3], options: &CylinderOptions) -> Result<CylinderFit, FitError> {
+    fit_cylinder_weighted(points, None, options)
+}
+
+/// [`fit_cylinder`] with each point's own σ (mm): residual `i` weighs
+/// `1/σᵢ` (weighted least squares; `sigma_mm` of the noise model is the
+/// reference, see [`super::Residuals::weighted_rms`]).
+///
+/// # Errors
+/// As [`fit_cylinder`]; a σ count that is not the points' or a σ that is
+/// not positive.
+pub fn fit_cylinder_weighted(
+    points: &[Point3],
+    sigma_mm: Option<&[Real]>,
+    options: &CylinderOptions,
+) -> Result<CylinderFit, FitError> {
     let dup = validate_points(points, "cylinder", 5)?;
+    let relative =
+        sigma_mm.map(|s| relative_weights("cylinder", s, points.len(), options.fit.noise)).transpose()?;
     let mu = centroid(points);
     let centred: Vec<Vector3> = points.iter().map(|p| p - mu).collect();
     let (vals, vecs) = sorted_symmetric_eigen(&scatter(points, &mu));
@@ -267,7 +287,10 @@ pub fn fit_cylinder(points: &[Point3], options: &CylinderOptions) -> Result<Cyli
             ),
         });
     }
-    let problem = CylProblem { centred: &centred };
+    let problem = CylProblem {
+        centred: &centred,
+        sqrt_w: relative.as_ref().map(|w| w.iter().map(|x| x.sqrt()).collect()),
+    };
     let settings = lm::Settings::default();
     let loss = options.fit.robust.0;
     let starts: Vec<Dir3> = match options.init {
@@ -313,7 +336,21 @@ pub fn fit_cylinder(points: &[Point3], options: &CylinderOptions) -> Result<Cyli
     if !matches!(loss, RobustLoss::None) {
         method = format!("lm({})", if matches!(loss, RobustLoss::Tukey { .. }) { "tukey" } else { "huber" });
     }
-    finish_cylinder(points, &cyl, method, &sol.weights, loss, scale, options.fit.noise, sol.iterations, dup)
+    if relative.is_some() {
+        method.push_str("+σᵢ");
+    }
+    finish_cylinder(
+        points,
+        &cyl,
+        method,
+        &sol.weights,
+        loss,
+        scale,
+        options.fit.noise,
+        sol.iterations,
+        dup,
+        relative.as_deref(),
+    )
 }
 
 /// Residuals, covariance, coverage and warnings of a cylinder on `points`
@@ -329,6 +366,7 @@ pub(crate) fn finish_cylinder(
     noise: NoiseModel,
     iterations: usize,
     dup: Option<FitWarning>,
+    relative: Option<&[Real]>,
 ) -> Result<CylinderFit, FitError> {
     let mu = centroid(points);
     let axis_point = cyl.closest_axis_point(&mu);
@@ -336,7 +374,7 @@ pub(crate) fn finish_cylinder(
     let (u, v) = perpendicular_basis(&w);
     let per_point: Vec<Real> = points.iter().map(|p| cyl.distance(p)).collect();
     let weights = if weights.len() == points.len() { weights.to_vec() } else { vec![1.0; points.len()] };
-    let rejected = rejections(&per_point, &weights, loss, scale);
+    let rejected = rejections(&per_point, &weights, loss, scale, relative);
     let mut keep = vec![true; points.len()];
     for r in &rejected {
         keep[r.index] = false;
@@ -353,8 +391,9 @@ pub(crate) fn finish_cylinder(
         let rho = du.hypot(dv).max(1e-300);
         let (a, b) = (du / rho, dv / rho);
         let row = SVector::<Real, 5>::from_column_slice(&[-si * a, -si * b, -a, -b, -1.0]);
-        jtj += row * row.transpose();
-        sum_sq += per_point[i] * per_point[i];
+        let wi = relative.map_or(1.0, |w| w[i]);
+        jtj += row * row.transpose() * wi;
+        sum_sq += wi * per_point[i] * per_point[i];
         t_min = t_min.min(si);
         t_max = t_max.max(si);
         angles.push(dv.atan2(du));
@@ -371,14 +410,17 @@ pub(crate) fn finish_cylinder(
     let arc_deg = angular_coverage_deg(&mut angles);
     let radius_sd = cov[(4, 4)].max(0.0).sqrt();
     let mut warnings: Vec<FitWarning> = dup.into_iter().collect();
-    let residuals = Residuals::new(per_point, &keep);
+    let residuals = match relative {
+        Some(w) => Residuals::weighted(per_point, &keep, w),
+        None => Residuals::new(per_point, &keep),
+    };
     finish_checks(
         "cylinder",
         arc_deg,
         cyl.radius,
         radius_sd,
         rejected.len(),
-        residuals.rms,
+        residuals.test_rms(),
         noise,
         &mut warnings,
     )?;
@@ -592,6 +634,7 @@ pub fn fit_cylinder_thesis_ga(
         NoiseModel::FromResiduals,
         result.generations,
         dup,
+        None,
     )?;
     Ok(ThesisGaFit { params, fitness: result.best_fitness, ga: result, fit })
 }

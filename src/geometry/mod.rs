@@ -173,6 +173,11 @@ pub struct Residuals {
     pub rms: Real,
     /// Largest absolute residual over the points kept, mm.
     pub max_abs: Real,
+    /// With per-point σ: `√(Σ wᵢ rᵢ² / N)` over the points kept, with
+    /// `wᵢ = (σ/σᵢ)²` and σ the noise model's (the RMS the residuals would
+    /// have at σ); what the χ² gate tests. `None` for an unweighted fit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weighted_rms: Option<Real>,
 }
 
 impl Residuals {
@@ -183,8 +188,62 @@ impl Residuals {
         let n = kept.len().max(1) as Real;
         let rms = (kept.iter().map(|r| r * r).sum::<Real>() / n).sqrt();
         let max_abs = kept.iter().fold(0.0, |m: Real, r| m.max(r.abs()));
-        Self { per_point, rms, max_abs }
+        Self { per_point, rms, max_abs, weighted_rms: None }
     }
+
+    /// As [`Residuals::new`], with the weighted RMS of relative weights `w`.
+    #[must_use]
+    pub fn weighted(per_point: Vec<Real>, keep: &[bool], w: &[Real]) -> Self {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for ((r, k), w) in per_point.iter().zip(keep).zip(w) {
+            if *k {
+                sum += w * r * r;
+                n += 1;
+            }
+        }
+        let weighted = (sum / n.max(1) as Real).sqrt();
+        Self { weighted_rms: Some(weighted), ..Self::new(per_point, keep) }
+    }
+
+    /// The RMS the noise model is tested against: weighted when the fit
+    /// was.
+    #[must_use]
+    pub fn test_rms(&self) -> Real {
+        self.weighted_rms.unwrap_or(self.rms)
+    }
+}
+
+/// Relative weights `wᵢ = (σ/σᵢ)²` of per-point σᵢ, σ the noise model's
+/// sensor σ (1 for noise from the residuals): a weighted fit minimises
+/// `Σ wᵢ rᵢ²`, so `σ² (Σ wᵢ gᵢ gᵢᵀ)⁻¹ = (Σ gᵢ gᵢᵀ/σᵢ²)⁻¹` is the
+/// covariance of weighted least squares and `Σ wᵢ rᵢ²/σ² = Σ rᵢ²/σᵢ²` its χ².
+///
+/// # Errors
+/// [`FitError::Degenerate`] for a count that is not the points' or a σᵢ
+/// that is not a positive number.
+pub(crate) fn relative_weights(
+    model: &'static str,
+    sigma: &[Real],
+    n: usize,
+    noise: NoiseModel,
+) -> Result<Vec<Real>, FitError> {
+    if sigma.len() != n {
+        return Err(FitError::Degenerate {
+            model,
+            reason: format!("{} per-point σ for {n} points", sigma.len()),
+        });
+    }
+    if let Some((i, s)) = sigma.iter().enumerate().find(|(_, s)| !(s.is_finite() && **s > 0.0)) {
+        return Err(FitError::Degenerate {
+            model,
+            reason: format!("point {i}: σ {s} is not a positive number"),
+        });
+    }
+    let reference = match noise {
+        NoiseModel::Sensor { sigma_mm } => sigma_mm,
+        NoiseModel::FromResiduals => 1.0,
+    };
+    Ok(sigma.iter().map(|s| (reference / s).powi(2)).collect())
 }
 
 /// Where the noise level for the covariance comes from.
@@ -336,23 +395,31 @@ pub(crate) fn finish_checks(
     Ok(())
 }
 
-/// Rejections from final residuals, weights and the robust scale.
+/// Rejections from final residuals (mm), robust weights and the robust
+/// scale. With per-point relative weights `relative` (the fit saw
+/// `√wᵢ·rᵢ`), a point's threshold in mm is `t·scale/√wᵢ`.
 pub(crate) fn rejections(
     residuals: &[Real],
     weights: &[Real],
     loss: RobustLoss,
     scale: Real,
+    relative: Option<&[Real]>,
 ) -> Vec<Rejection> {
     let Some(t) = loss.rejection_threshold() else {
         return Vec::new();
     };
-    let threshold_mm = t * scale;
     residuals
         .iter()
         .zip(weights)
         .enumerate()
-        .filter(|(_, (r, w))| r.abs() > threshold_mm || **w == 0.0)
-        .map(|(index, (r, _))| Rejection { index, residual_mm: *r, threshold_mm })
+        .filter_map(|(index, (r, w))| {
+            let threshold_mm = t * scale / relative.map_or(1.0, |rw| rw[index].sqrt());
+            (r.abs() > threshold_mm || *w == 0.0).then_some(Rejection {
+                index,
+                residual_mm: *r,
+                threshold_mm,
+            })
+        })
         .collect()
 }
 

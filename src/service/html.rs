@@ -425,7 +425,7 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     }
     h.push_str("</table>\n<div class=\"plots\">");
     h.push_str(&errors_plot(r));
-    h.push_str("</div>\n<h2>Fits</h2>\n<table><tr><th>set</th><th>points</th><th>radius (mm)</th><th>rms (mm)</th><th>max residual (mm)</th><th>rejected</th></tr>\n");
+    h.push_str("</div>\n<h2>Fits</h2>\n<table><tr><th>set</th><th>points</th><th>radius (mm)</th><th>rms (mm)</th><th>max residual (mm)</th><th>rejected</th><th>σ</th></tr>\n");
     for (name, f) in [("flange circle", &r.fits.flange_circle), ("barrel cylinder", &r.fits.barrel_cylinder)]
     {
         h.push_str(&row(&[
@@ -435,6 +435,7 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
             format!("{:.4}", f.rms_mm),
             format!("{:.4}", f.max_residual_mm),
             f.rejected.len().to_string(),
+            sigma_cell(f.point_sigma_mm),
         ]));
     }
     h.push_str("</table>\n");
@@ -470,4 +471,12 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     }
     h.push_str("</body></html>\n");
     h
+}
+
+/// How the fit weighed its points: each by its own σ, or one σ for all.
+pub(crate) fn sigma_cell(point_sigma_mm: Option<[f64; 2]>) -> String {
+    match point_sigma_mm {
+        Some([lo, hi]) => format!("the points' own, {lo}–{hi} mm (each residual weighed by 1/σᵢ)"),
+        None => "one for every point (sigma_mm)".into(),
+    }
 }

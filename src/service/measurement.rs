@@ -9,7 +9,7 @@
 use super::SessionError;
 use crate::calibration::CalibrationSettings;
 use crate::math::{Iso3, Point3, PoseXyzEulerDeg};
-use crate::pointset::parse_points;
+use crate::pointset::{read_points, ColumnMap, Format, ReadOptions, Units};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
@@ -35,20 +35,77 @@ pub struct MeasurementToml {
     pub bounds: BoundsToml,
 }
 
-/// `[files]`.
+/// `[files]`: each role's file, a name or a table (`FileEntry`).
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FilesToml {
     /// Flange rim points (default `flange_circle.csv`).
-    pub flange_circle: Option<String>,
+    #[serde(default, deserialize_with = "some_file_entry")]
+    pub flange_circle: Option<FileEntry>,
     /// Flange x-mark digitizations (default `flange_x_point.csv`).
-    pub flange_x_point: Option<String>,
+    #[serde(default, deserialize_with = "some_file_entry")]
+    pub flange_x_point: Option<FileEntry>,
     /// Barrel points (default `barrel_cylinder.csv`).
-    pub barrel_cylinder: Option<String>,
+    #[serde(default, deserialize_with = "some_file_entry")]
+    pub barrel_cylinder: Option<FileEntry>,
     /// Tip digitizations (default `tool_tip.csv`, optional).
-    pub tool_tip: Option<String>,
+    #[serde(default, deserialize_with = "some_file_entry")]
+    pub tool_tip: Option<FileEntry>,
     /// Roll-feature digitizations (default `tool_roll_point.csv`, optional).
-    pub tool_roll_point: Option<String>,
+    #[serde(default, deserialize_with = "some_file_entry")]
+    pub tool_roll_point: Option<FileEntry>,
+}
+
+/// One role's file: `"name.csv"`, or
+/// `{ path = "...", format = "...", units = "...", select = "GLOB", columns = { x = N, … } }`
+/// (every key but `path` optional; `docs/CALIBRATION.md`, "Point files").
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileEntry {
+    /// The file's name in the set.
+    pub path: String,
+    /// Its format; detected when absent.
+    pub format: Option<Format>,
+    /// Its units; the file's own statement, else millimetres, when absent.
+    pub units: Option<Units>,
+    /// Keep only the named points matching this glob.
+    pub select: Option<String>,
+    /// Column numbers of headerless text.
+    pub columns: Option<ColumnMap>,
+}
+
+impl FileEntry {
+    fn options(&self) -> ReadOptions {
+        ReadOptions {
+            format: self.format,
+            units: self.units,
+            select: self.select.clone(),
+            columns: self.columns,
+        }
+    }
+}
+
+fn some_file_entry<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<FileEntry>, D::Error> {
+    file_entry(d).map(Some)
+}
+
+/// A file entry from a string (the path) or a table; a table's unknown key
+/// is refused by name (an untagged enum would only say "no variant matched").
+fn file_entry<'de, D: serde::Deserializer<'de>>(d: D) -> Result<FileEntry, D::Error> {
+    struct V;
+    impl<'de> serde::de::Visitor<'de> for V {
+        type Value = FileEntry;
+        fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str("a file name, or a table { path = \"...\", format, units, select, columns }")
+        }
+        fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<FileEntry, E> {
+            Ok(FileEntry { path: v.to_string(), ..FileEntry::default() })
+        }
+        fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> Result<FileEntry, A::Error> {
+            FileEntry::deserialize(serde::de::value::MapAccessDeserializer::new(map))
+        }
+    }
+    d.deserialize_any(V)
 }
 
 /// `[tool]`.
@@ -111,6 +168,10 @@ pub struct MeasurementSet {
     pub tip: Option<Vec<Point3>>,
     /// Roll-feature digitizations, if any.
     pub roll: Option<Vec<Point3>>,
+    /// Each role's per-point σ, mm, where its file carries one.
+    pub sigma: RoleSigmas,
+    /// What was read for each role, in role order.
+    pub reads: Vec<RoleRead>,
     /// `sha256:` over the names and bytes of `files`.
     pub digest: String,
     /// The settings file (defaults when absent).
@@ -126,6 +187,63 @@ fn text_of(source: &str, name: &str, bytes: &[u8]) -> Result<String, SessionErro
             e.utf8_error().valid_up_to()
         ))
     })
+}
+
+/// Per-point σ of each role, mm (`None`: the file has none; `sigma_mm`
+/// applies).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RoleSigmas {
+    /// Flange rim.
+    pub flange_circle: Option<Vec<f64>>,
+    /// Flange x mark.
+    pub flange_x: Option<Vec<f64>>,
+    /// Barrel.
+    pub barrel: Option<Vec<f64>>,
+    /// Tip.
+    pub tip: Option<Vec<f64>>,
+    /// Roll feature.
+    pub roll: Option<Vec<f64>>,
+}
+
+/// What one role's file gave (for the report and `toolcal points`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RoleRead {
+    /// The role (`flange_circle`, …).
+    pub role: String,
+    /// The file.
+    pub file: String,
+    /// The format read.
+    pub format: Format,
+    /// The file's units (converted to mm).
+    pub units: Units,
+    /// Points kept.
+    pub points: usize,
+    /// Whether the points carry their own σ.
+    pub sigma: bool,
+    /// The glob that selected them, if any.
+    pub select: Option<String>,
+}
+
+/// One role's points and their σ, if the file gave them.
+type Role = (Vec<Point3>, Option<Vec<f64>>);
+
+/// A name in `[files]` must be a file of the set itself: no directory, no
+/// `..`, nothing absolute (the set is one directory, an upload, or a log's
+/// attachments).
+fn check_file_name(source: &str, role: &str, name: &str) -> Result<(), SessionError> {
+    let bad = name.is_empty()
+        || name == "."
+        || name == ".."
+        || name.contains(['/', '\\', '\0'])
+        || name.chars().any(char::is_control)
+        || name.starts_with('.');
+    if bad {
+        return Err(SessionError::Input(format!(
+            "{source}/measurement.toml: files.{role} = {name:?} is not a file name of the set (no directories, \
+             no leading '.')"
+        )));
+    }
+    Ok(())
 }
 
 impl MeasurementSet {
@@ -160,26 +278,31 @@ impl MeasurementSet {
             None => MeasurementToml::default(),
         };
         let f = &config.files;
-        let names = [
-            f.flange_circle.as_deref(),
-            f.flange_x_point.as_deref(),
-            f.barrel_cylinder.as_deref(),
-            f.tool_tip.as_deref(),
-            f.tool_roll_point.as_deref(),
+        let entries = [
+            f.flange_circle.as_ref(),
+            f.flange_x_point.as_ref(),
+            f.barrel_cylinder.as_ref(),
+            f.tool_tip.as_ref(),
+            f.tool_roll_point.as_ref(),
         ];
-        let mut sets: Vec<Option<Vec<Point3>>> = Vec::new();
+        let mut sets: Vec<Option<Role>> = Vec::new();
         let mut warnings = Vec::new();
-        for ((role, default, required), named) in ROLES.iter().zip(names) {
+        let mut reads = Vec::new();
+        for ((role, default, required), entry) in ROLES.iter().zip(entries) {
             if *role == "tool_tip" && no_tip {
                 sets.push(None);
                 continue;
             }
-            let name = named.unwrap_or(default);
-            let bytes = match get(name)? {
+            let name = entry.map_or(*default, |e| e.path.as_str());
+            check_file_name(source, role, name)?;
+            // One export may serve several roles (`select`): read it once
+            // for the log, parse it per role.
+            let known = files.iter().find(|(n, _)| n == name).map(|(_, b)| b.clone());
+            let bytes = match known.map_or_else(|| get(name), |b| Ok(Some(b)))? {
                 Some(b) => b,
                 // A file named in measurement.toml must exist, as must the
                 // three the calibration cannot do without.
-                None if *required || named.is_some() => {
+                None if *required || entry.is_some() => {
                     return Err(SessionError::Input(format!(
                         "{source}/{name}: missing ({role} points are {})",
                         if *required { "required" } else { "named in measurement.toml" }
@@ -190,12 +313,24 @@ impl MeasurementSet {
                     continue;
                 }
             };
-            let text = text_of(source, name, &bytes)?;
-            let parsed = parse_points(&text)
-                .map_err(|e| SessionError::Input(format!("reading points from {source}/{name}: {e}")))?;
+            let options = entry.map(FileEntry::options).unwrap_or_default();
+            let parsed = read_points(name, &bytes, &options).map_err(|e| {
+                SessionError::Input(format!("reading {role} points from {source}/{name}: {e}"))
+            })?;
             warnings.extend(parsed.warnings.iter().map(|w| format!("{source}/{name}: {w}")));
-            files.push((name.to_string(), bytes));
-            sets.push(Some(parsed.points));
+            reads.push(RoleRead {
+                role: (*role).to_string(),
+                file: name.to_string(),
+                format: parsed.format,
+                units: parsed.units,
+                points: parsed.points.len(),
+                sigma: parsed.sigma_mm.is_some(),
+                select: options.select.clone(),
+            });
+            if !files.iter().any(|(n, _)| n == name) {
+                files.push((name.to_string(), bytes));
+            }
+            sets.push(Some((parsed.points, parsed.sigma_mm)));
         }
         let mut h = Sha256::new();
         for (name, bytes) in &files {
@@ -207,9 +342,19 @@ impl MeasurementSet {
         let digest = format!("sha256:{:x}", h.finalize());
         let mut it = sets.into_iter();
         let mut next = || it.next().flatten();
+        let split = |s: Option<Role>| match s {
+            Some((p, s)) => (Some(p), s),
+            None => (None, None),
+        };
+        let (flange_circle, s_circle) = split(next());
+        let (flange_x, s_x) = split(next());
+        let (barrel, s_barrel) = split(next());
+        let (tip, s_tip) = split(next());
+        let (roll, s_roll) = split(next());
+        let sigma =
+            RoleSigmas { flange_circle: s_circle, flange_x: s_x, barrel: s_barrel, tip: s_tip, roll: s_roll };
         let (flange_circle, flange_x, barrel) =
-            (next().unwrap_or_default(), next().unwrap_or_default(), next().unwrap_or_default());
-        let (tip, roll) = (next(), next());
+            (flange_circle.unwrap_or_default(), flange_x.unwrap_or_default(), barrel.unwrap_or_default());
         Ok(Self {
             source: source.to_string(),
             files,
@@ -218,10 +363,31 @@ impl MeasurementSet {
             barrel,
             tip,
             roll,
+            sigma,
+            reads,
             digest,
             config,
             warnings,
         })
+    }
+
+    /// The points and their σ as the calibration takes them.
+    #[must_use]
+    pub fn calibration_input(&self) -> crate::calibration::MeasurementSet<'_> {
+        crate::calibration::MeasurementSet {
+            flange_circle: &self.flange_circle,
+            flange_x_points: &self.flange_x,
+            barrel_cylinder: &self.barrel,
+            tool_tip: self.tip.as_deref(),
+            tool_roll: self.roll.as_deref(),
+            sigma: crate::calibration::PointSigmas {
+                flange_circle: self.sigma.flange_circle.as_deref(),
+                flange_x_points: self.sigma.flange_x.as_deref(),
+                barrel_cylinder: self.sigma.barrel.as_deref(),
+                tool_tip: self.sigma.tip.as_deref(),
+                tool_roll: self.sigma.roll.as_deref(),
+            },
+        }
     }
 
     /// The settings of `measurement.toml` applied over `settings`.

@@ -438,6 +438,7 @@ mod tests {
             barrel_cylinder: &m.barrel_cylinder,
             tool_tip: Some(&m.tool_tip),
             tool_roll: None,
+            sigma: Default::default(),
         };
         let nominal =
             ToolData::parse("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap();

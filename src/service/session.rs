@@ -576,14 +576,7 @@ async fn session_body(
     let span = tracing::Span::current();
     let calibrated = tokio::task::spawn_blocking(move || {
         let _g = span.enter();
-        let m = crate::calibration::MeasurementSet {
-            flange_circle: &set2.flange_circle,
-            flange_x_points: &set2.flange_x,
-            barrel_cylinder: &set2.barrel,
-            tool_tip: set2.tip.as_deref(),
-            tool_roll: set2.roll.as_deref(),
-        };
-        calibrate(&m, &nominal2, &settings2)
+        calibrate(&set2.calibration_input(), &nominal2, &settings2)
     })
     .await
     .map_err(|e| SessionError::Input(format!("the calibration task failed: {e}")))?;

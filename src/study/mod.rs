@@ -822,6 +822,7 @@ fn planning(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
                         barrel_cylinder: &m.barrel_cylinder,
                         tool_tip: Some(&m.tool_tip),
                         tool_roll: None,
+                        sigma: Default::default(),
                     };
                     let c = match calibrate(&set, &nominal, &CalibrationSettings::default()) {
                         Ok(c) => c,

@@ -23,6 +23,7 @@ fn set(m: &Measurements, tip: bool, roll: bool) -> MeasurementSet<'_> {
         barrel_cylinder: &m.barrel_cylinder,
         tool_tip: tip.then_some(&m.tool_tip[..]),
         tool_roll: roll.then_some(&m.tool_roll[..]),
+        sigma: Default::default(),
     }
 }
 

@@ -197,3 +197,88 @@ fn reported_cylinder_sigma_matches_the_spread() {
     eprintln!("cylinder 120°: radius RMS / mean reported sd = {ratio:.3}");
     assert!((ratio - 1.0).abs() < 0.1, "{ratio}");
 }
+
+/// Issue #20: points with their own σ. Half the points (chosen at random,
+/// independent of where they lie) have σ = 0.05 mm, the rest 0.2 mm. The
+/// weighted bound is the closed form with `σ²/n` replaced by
+/// `1/Σ(1/σᵢ²)` (the Fisher information of weighted least squares is
+/// `Σ gᵢgᵢᵀ/σᵢ²`, and with σᵢ independent of position its expectation is
+/// the unweighted one's times the mean of `1/σᵢ²`). The weighted fits must
+/// reach it from both sides; the unweighted fit of the same points must not
+/// (the weighting is what reaches it).
+fn mixed_sigma(g: &mut impl rand::Rng, pts: &mut [Point3]) -> Vec<f64> {
+    use rand_distr::{Distribution, Normal};
+    pts.iter_mut()
+        .map(|p| {
+            let s = if g.gen_bool(0.5) { 0.05 } else { 0.2 };
+            let nd = Normal::new(0.0, s).unwrap();
+            *p += Vector3::new(nd.sample(g), nd.sample(g), nd.sample(g));
+            s
+        })
+        .collect()
+}
+
+#[test]
+fn weighted_fits_reach_the_weighted_crlb() {
+    use toolcal::geometry::circle::fit_circle_3d_weighted;
+    use toolcal::geometry::cylinder::fit_cylinder_weighted;
+    let info = |s: &[f64]| s.iter().map(|x| 1.0 / (x * x)).sum::<f64>();
+    // Cylinder: 549 points, 120° of a 150 mm barrel.
+    let (n, r, l, arc) = (549usize, 17.44, 150.0, 120.0f64);
+    let (_, c2, s2, d) = arc_moments(arc.to_radians());
+    let mid = Point3::new(420.0, -310.0, 1930.0);
+    let axis = cell::direction(30f64.to_radians(), 40f64.to_radians());
+    let mut g = rng(2020);
+    let (mut w_a, mut w_r, mut u_a, mut u_r, mut v_sum) = (vec![], vec![], vec![], vec![], 0.0);
+    let trials = 1000;
+    for _ in 0..trials {
+        let mut pts = cell::cylinder_points(&mut g, mid, axis, r, l, n, Arc::facing_origin(arc), Noise::None);
+        let s = mixed_sigma(&mut g, &mut pts);
+        v_sum += 1.0 / info(&s);
+        let f = fit_cylinder_weighted(&pts, Some(&s), &CylinderOptions::default()).expect("weighted fit");
+        w_a.push(line_angle(&f.axis_direction, &axis));
+        w_r.push(f.radius - r);
+        let u = fit_cylinder(&pts, &CylinderOptions::default()).expect("fit");
+        u_a.push(line_angle(&u.axis_direction, &axis));
+        u_r.push(u.radius - r);
+    }
+    let v = v_sum / trials as f64;
+    let sd_r = (v * c2 / d).sqrt();
+    let angle = (12.0 * v / (l * l) * (1.0 / c2 + 1.0 / s2)).sqrt();
+    Check {
+        name: "cylinder 120° mixed σ, weighted".into(),
+        ratios: vec![("angle°", rms(&w_a).to_degrees(), angle.to_degrees()), ("radius", rms(&w_r), sd_r)],
+        bias: mean(&w_r),
+        radius_bound: sd_r,
+    }
+    .assert();
+    let (ua, ur) = (rms(&u_a) / angle, rms(&u_r) / sd_r);
+    eprintln!("cylinder 120° mixed σ, unweighted: angle {ua:.3}, radius {ur:.3} × the weighted bound");
+    assert!(ua > 1.5 && ur > 1.5, "the unweighted fit should not reach the weighted bound: {ua}, {ur}");
+
+    // Circle: 58 points on the whole flange rim (R = 63 mm).
+    let (n, r) = (58usize, 63.0);
+    let (_, c2, _, d) = arc_moments(std::f64::consts::TAU);
+    let center = Point3::new(250.0, -150.0, 1776.0);
+    let nrm = Dir3::new_normalize(Vector3::new(0.25, -0.24, -0.94));
+    let (mut e_r, mut e_n, mut v_sum) = (vec![], vec![], 0.0);
+    for _ in 0..2000 {
+        let mut pts = cell::circle_points(&mut g, center, nrm, r, n, Arc::full(), Noise::None);
+        let s = mixed_sigma(&mut g, &mut pts);
+        v_sum += 1.0 / info(&s);
+        let f = fit_circle_3d_weighted(&pts, Some(&s), &CircleOptions::default()).expect("weighted fit");
+        e_r.push(f.radius - r);
+        e_n.push(line_angle(&f.normal, &nrm));
+    }
+    let v = v_sum / 2000.0;
+    let sd_r = (v * c2 / d).sqrt();
+    // Full circle: s2 = d = ½, so the tilt bound is √(4v)/R.
+    let normal = (4.0 * v / (r * r)).sqrt();
+    Check {
+        name: "circle 360° mixed σ, weighted".into(),
+        ratios: vec![("normal°", rms(&e_n).to_degrees(), normal.to_degrees()), ("radius", rms(&e_r), sd_r)],
+        bias: mean(&e_r),
+        radius_bound: sd_r,
+    }
+    .assert();
+}

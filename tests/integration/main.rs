@@ -19,6 +19,7 @@ mod crlb;
 mod errors;
 mod fits;
 mod fixtures;
+mod formats;
 mod fuzz_corpus;
 mod gate;
 mod quality;

@@ -23,6 +23,7 @@ fn set(m: &Measurements) -> MeasurementSet<'_> {
         barrel_cylinder: &m.barrel_cylinder,
         tool_tip: Some(&m.tool_tip),
         tool_roll: None,
+        sigma: Default::default(),
     }
 }
 

@@ -1,0 +1,493 @@
+//! The text formats: delimited and whitespace-separated tables (`csv`,
+//! `text`), named points (`named`) and Leica PTS (`pts`).
+
+use super::{truncate, ColumnMap, Format, PointSetError, Raw, Units};
+use crate::math::Point3;
+
+/// What separates the values of a row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Delim {
+    Comma,
+    Semicolon,
+    Tab,
+    Whitespace,
+}
+
+impl Delim {
+    fn split(self, line: &str) -> Vec<&str> {
+        match self {
+            Delim::Comma => line.split(',').map(str::trim).collect(),
+            Delim::Semicolon => line.split(';').map(str::trim).collect(),
+            Delim::Tab => line.split('\t').map(str::trim).collect(),
+            Delim::Whitespace => line.split_whitespace().collect(),
+        }
+    }
+
+    /// Decimal commas can be read only where the comma is not the delimiter.
+    fn decimal_comma(self) -> bool {
+        self != Delim::Comma
+    }
+}
+
+/// A number in a decimal-comma locale: digits, one comma, digits.
+fn decimal_comma_number(s: &str) -> bool {
+    let s = s.strip_prefix(['-', '+']).unwrap_or(s);
+    match s.split_once(',') {
+        Some((a, b)) => {
+            !a.is_empty()
+                && !b.is_empty()
+                && a.bytes().all(|c| c.is_ascii_digit())
+                && b.bytes().all(|c| c.is_ascii_digit())
+        }
+        None => false,
+    }
+}
+
+fn delimiter(line: &str) -> Delim {
+    if line.contains(';') {
+        Delim::Semicolon
+    } else if line.contains('\t') {
+        Delim::Tab
+    } else if line.contains(',') {
+        // `1,5 2,5 3,5`: whitespace between values, commas inside them.
+        let ws: Vec<&str> = line.split_whitespace().collect();
+        let numeric_after = |from: usize| {
+            ws.len() >= from + 3
+                && ws[from..].iter().all(|t| decimal_comma_number(t) || t.parse::<f64>().is_ok())
+                && ws[from..].iter().any(|t| t.contains(','))
+        };
+        if numeric_after(0) || numeric_after(1) {
+            Delim::Whitespace
+        } else {
+            Delim::Comma
+        }
+    } else {
+        Delim::Whitespace
+    }
+}
+
+/// A value: a plain number, or (where the delimiter allows) a decimal comma.
+fn number(field: &str, decimal_comma: bool) -> Option<f64> {
+    match field.parse::<f64>() {
+        Ok(v) => Some(v),
+        Err(_) if decimal_comma && decimal_comma_number(field) => field.replacen(',', ".", 1).parse().ok(),
+        Err(_) => None,
+    }
+}
+
+fn is_number(field: &str, decimal_comma: bool) -> bool {
+    number(field, decimal_comma).is_some()
+}
+
+/// A comment line: `#` or `//` first. Returns its text.
+fn comment(line: &str) -> Option<&str> {
+    let t = line.trim_start();
+    t.strip_prefix("//").or_else(|| t.strip_prefix('#'))
+}
+
+/// `units: mm`, `Units = Millimeters`, `UNITS m` in a comment.
+fn units_in_comment(text: &str) -> Option<Units> {
+    let lower = text.to_ascii_lowercase();
+    let at = lower.find("unit")?;
+    let rest = lower[at..].trim_start_matches(|c: char| c.is_ascii_alphabetic());
+    let rest = rest.trim_start_matches(|c: char| c == ':' || c == '=' || c.is_whitespace());
+    Units::parse(rest.split(|c: char| c.is_whitespace() || c == ',' || c == ';').next().unwrap_or(""))
+}
+
+/// The role of a header column.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    X,
+    Y,
+    Z,
+    Sigma,
+    Sx,
+    Sy,
+    Sz,
+    Name,
+    Other,
+}
+
+/// A header name without decorations (`X [mm]`, `x_mm`, `"x"`), and the
+/// unit the decoration states.
+fn column(field: &str) -> (Role, Option<Units>) {
+    let f = field.trim().trim_matches('"').trim();
+    let lower = f.to_lowercase();
+    let (base, unit) = match lower.find(['[', '(']) {
+        Some(i) => (lower[..i].trim().to_string(), Units::parse(&lower[i..])),
+        None => (lower.clone(), None),
+    };
+    let (base, unit) = match base.rsplit_once('_') {
+        Some((b, u)) if unit.is_none() && Units::parse(u).is_some() => (b.to_string(), Units::parse(u)),
+        _ => (base, unit),
+    };
+    let role = match base.as_str() {
+        "x" => Role::X,
+        "y" => Role::Y,
+        "z" => Role::Z,
+        "sigma" | "σ" | "sd" | "std" | "stddev" | "uncertainty" | "u" => Role::Sigma,
+        "sx" | "sigma_x" | "sd_x" | "ux" | "σx" => Role::Sx,
+        "sy" | "sigma_y" | "sd_y" | "uy" | "σy" => Role::Sy,
+        "sz" | "sigma_z" | "sd_z" | "uz" | "σz" => Role::Sz,
+        "name" | "id" | "point" | "label" | "point_name" | "pointname" => Role::Name,
+        _ => Role::Other,
+    };
+    (role, unit)
+}
+
+/// Where each value of a row is (0-based).
+#[derive(Debug, Clone, PartialEq)]
+struct Layout {
+    xyz: [usize; 3],
+    sigma: Option<usize>,
+    sxyz: Option<[usize; 3]>,
+    name: Option<usize>,
+    /// Values a row of this layout has (a header's width; 0 when not known).
+    width: usize,
+}
+
+impl Layout {
+    fn need(&self) -> usize {
+        let mut m = self.xyz.iter().copied().max().unwrap_or(0);
+        for c in self.sigma.iter().chain(self.name.iter()).chain(self.sxyz.iter().flatten()) {
+            m = m.max(*c);
+        }
+        m + 1
+    }
+
+    fn from_map(c: ColumnMap) -> Result<Self, PointSetError> {
+        let all = [Some(c.x), Some(c.y), Some(c.z), c.sigma, c.name];
+        if all.iter().flatten().any(|n| *n == 0) {
+            return Err(PointSetError::Usage("columns are numbered from 1".into()));
+        }
+        Ok(Layout {
+            xyz: [c.x - 1, c.y - 1, c.z - 1],
+            sigma: c.sigma.map(|s| s - 1),
+            sxyz: None,
+            name: c.name.map(|n| n - 1),
+            width: 0,
+        })
+    }
+}
+
+/// A header row: the columns by role, and a unit its names state.
+fn header_layout(
+    fields: &[&str],
+    line: usize,
+    text: &str,
+) -> Result<(Layout, Option<Units>, Vec<String>), PointSetError> {
+    let cols: Vec<(Role, Option<Units>)> = fields.iter().map(|f| column(f)).collect();
+    let find = |want: Role, name: &'static str| {
+        cols.iter().position(|(r, _)| *r == want).ok_or_else(|| PointSetError::MissingColumn {
+            line,
+            header: truncate(text),
+            missing: name,
+        })
+    };
+    let xyz = [find(Role::X, "x")?, find(Role::Y, "y")?, find(Role::Z, "z")?];
+    let pos = |want: Role| cols.iter().position(|(r, _)| *r == want);
+    let sxyz = match (pos(Role::Sx), pos(Role::Sy), pos(Role::Sz)) {
+        (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+        _ => None,
+    };
+    let unit = xyz.iter().find_map(|i| cols[*i].1);
+    let ignored: Vec<String> = fields
+        .iter()
+        .zip(&cols)
+        .filter(|(_, (r, _))| {
+            matches!(r, Role::Other) || (sxyz.is_none() && matches!(r, Role::Sx | Role::Sy | Role::Sz))
+        })
+        .map(|(f, _)| (*f).to_string())
+        .collect();
+    Ok((
+        Layout { xyz, sigma: pos(Role::Sigma), sxyz, name: pos(Role::Name), width: fields.len() },
+        unit,
+        ignored,
+    ))
+}
+
+/// A row that names x, y and z (a header), as opposed to a named point.
+fn is_header(fields: &[&str], decimal_comma: bool) -> bool {
+    let roles: Vec<Role> = fields.iter().map(|f| column(f).0).collect();
+    let named = |r: Role| roles.contains(&r);
+    (named(Role::X) && named(Role::Y) && named(Role::Z))
+        || fields.iter().all(|f| !is_number(f, decimal_comma))
+            && fields.iter().any(|f| f.chars().any(char::is_alphabetic))
+}
+
+/// The text's shape, for detection: `Pts` for a count line followed by
+/// coordinates, `Named` for a name before the numbers, `Csv` for a
+/// delimiter, `None` for whitespace-separated text.
+pub(super) fn shape(text: &str) -> Option<Format> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut content = text.lines().map(str::trim).filter(|l| !l.is_empty() && comment(l).is_none());
+    let first = content.next()?;
+    let second = content.next();
+    if first.parse::<u64>().is_ok() && second.is_some_and(|s| s.split_whitespace().count() >= 3) {
+        return Some(Format::Pts);
+    }
+    let d = delimiter(first);
+    let fields = d.split(first);
+    if !is_header(&fields, d.decimal_comma())
+        && fields.len() >= 4
+        && !is_number(fields[0], d.decimal_comma())
+        && fields[1..4].iter().all(|f| is_number(f, d.decimal_comma()))
+    {
+        return Some(Format::Named);
+    }
+    if is_header(&fields, d.decimal_comma()) {
+        if let Some(row) = second {
+            let rd = delimiter(row);
+            let rf = rd.split(row);
+            if rf.len() >= 4
+                && !is_number(rf[0], rd.decimal_comma())
+                && rf[1..4].iter().all(|f| is_number(f, rd.decimal_comma()))
+                && fields.iter().any(|f| column(f).0 == Role::Name)
+            {
+                return Some(Format::Named);
+            }
+        }
+    }
+    match d {
+        Delim::Whitespace => None,
+        _ => Some(Format::Csv),
+    }
+}
+
+/// Parse a text format.
+pub(super) fn parse(text: &str, format: Format, columns: Option<ColumnMap>) -> Result<Raw, PointSetError> {
+    if format == Format::Pts {
+        return parse_pts(text);
+    }
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut raw = Raw::default();
+    let mut delim: Option<Delim> = None;
+    let mut layout: Option<Layout> = columns.map(Layout::from_map).transpose()?;
+    let mapped = layout.is_some();
+    let mut header_seen = false;
+    let mut extra_warned = false;
+    let mut sigma: Vec<f64> = Vec::new();
+    let mut names: Vec<String> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line_no = i + 1;
+        if let Some(c) = comment(line) {
+            if raw.units.is_none() {
+                if let Some(u) = units_in_comment(c) {
+                    raw.units = Some((u, format!("line {line_no}: {}", truncate(line.trim()))));
+                }
+            }
+            continue;
+        }
+        // A trailing `#` comment; a named point's name may hold anything, so
+        // not there.
+        let content =
+            if format == Format::Named { line.trim() } else { line.split('#').next().unwrap_or("").trim() };
+        if content.is_empty() {
+            continue;
+        }
+        // Named exports are "comma or whitespace separated" line by line;
+        // tables keep their first line's delimiter.
+        let d = if format == Format::Named {
+            delimiter(content)
+        } else {
+            *delim.get_or_insert_with(|| delimiter(content))
+        };
+        let dc = d.decimal_comma();
+        let fields = d.split(content);
+        if raw.points.is_empty() && !header_seen && is_header(&fields, dc) {
+            header_seen = true;
+            let (l, unit, ignored) = header_layout(&fields, line_no, content)?;
+            if let Some(u) = unit {
+                raw.units = Some((u, format!("line {line_no}: header {}", truncate(content))));
+            }
+            if !mapped {
+                if !ignored.is_empty() {
+                    raw.warnings.push(format!("line {line_no}: ignoring column(s) {}", ignored.join(", ")));
+                }
+                layout = Some(l);
+            }
+            continue;
+        }
+        let layout = match &layout {
+            Some(l) => l.clone(),
+            None => {
+                let l = default_layout(&fields, format, dc);
+                layout = Some(l.clone());
+                l
+            }
+        };
+        // With `,` between values, a row wider than its layout whose values
+        // have no decimal point is a decimal-comma row, not extra columns.
+        let expected = if layout.width > 0 { layout.width } else { layout.need() };
+        if d == Delim::Comma && !mapped && fields.len() > expected {
+            let numeric: Vec<&&str> = fields.iter().filter(|f| f.parse::<f64>().is_ok()).collect();
+            if layout.width > 0 || numeric.iter().all(|f| !f.contains('.')) {
+                return Err(PointSetError::AmbiguousDecimalComma {
+                    line: line_no,
+                    text: truncate(content),
+                    fields: fields.len(),
+                    expected,
+                });
+            }
+        }
+        if fields.len() < layout.need() {
+            return Err(PointSetError::TooFewColumns {
+                line: line_no,
+                found: fields.len(),
+                need: layout.need(),
+            });
+        }
+        if !mapped && layout.width == 0 && fields.len() > layout.need() && !extra_warned {
+            raw.warnings.push(format!(
+                "line {line_no}: {} values; reading {} and ignoring the rest (give columns = {{ … }} to read a σ \
+                 column)",
+                fields.len(),
+                describe(&layout)
+            ));
+            extra_warned = true;
+        }
+        let value = |col: usize| -> Result<f64, PointSetError> {
+            let f = fields[col];
+            let v = number(f, dc).ok_or_else(|| PointSetError::NotANumber {
+                line: line_no,
+                column: col + 1,
+                value: truncate(f),
+            })?;
+            if !v.is_finite() {
+                return Err(PointSetError::NonFinite { line: line_no, column: col + 1, value: truncate(f) });
+            }
+            Ok(v)
+        };
+        let p = Point3::new(value(layout.xyz[0])?, value(layout.xyz[1])?, value(layout.xyz[2])?);
+        let s = match (layout.sigma, layout.sxyz) {
+            (Some(c), _) => Some(value(c)?),
+            (None, Some([a, b, c])) => {
+                let (a, b, c) = (value(a)?, value(b)?, value(c)?);
+                if a <= 0.0 || b <= 0.0 || c <= 0.0 {
+                    return Err(PointSetError::BadSigma { line: line_no, value: a.min(b).min(c) });
+                }
+                Some(((a * a + b * b + c * c) / 3.0).sqrt())
+            }
+            _ => None,
+        };
+        if let Some(s) = s {
+            if s <= 0.0 {
+                return Err(PointSetError::BadSigma { line: line_no, value: s });
+            }
+            sigma.push(s);
+        }
+        if let Some(c) = layout.name {
+            names.push(fields[c].trim_matches('"').to_string());
+        }
+        raw.points.push(p);
+        raw.lines.push(line_no);
+    }
+    if !sigma.is_empty() {
+        raw.sigma = Some(sigma);
+    }
+    if !names.is_empty() {
+        raw.names = Some(names);
+    }
+    Ok(raw)
+}
+
+fn describe(l: &Layout) -> String {
+    let mut parts = vec!["x y z"];
+    if l.name.is_some() {
+        parts.insert(0, "a name,");
+    }
+    if l.sigma.is_some() {
+        parts.push("σ");
+    }
+    if l.sxyz.is_some() {
+        parts.push("sx sy sz");
+    }
+    parts.join(" ")
+}
+
+/// The layout of a headerless row: a name first when the format is named
+/// (or the first value is not a number), then x y z; after them, one value
+/// is σ and three are sx sy sz. Plain tables read x y z only.
+fn default_layout(fields: &[&str], format: Format, dc: bool) -> Layout {
+    let named = format == Format::Named
+        || (fields.len() >= 4 && !is_number(fields[0], dc) && fields[1..4].iter().all(|f| is_number(f, dc)));
+    if !named {
+        return Layout { xyz: [0, 1, 2], sigma: None, sxyz: None, name: None, width: 0 };
+    }
+    let numbers = fields.len().saturating_sub(1);
+    let (sigma, sxyz) = match numbers {
+        4 => (Some(4), None),
+        6 => (None, Some([4, 5, 6])),
+        _ => (None, None),
+    };
+    Layout { xyz: [1, 2, 3], sigma, sxyz, name: Some(0), width: 0 }
+}
+
+/// Leica PTS: one or more blocks of a count line and that many rows of
+/// `x y z [intensity [r g b]]`.
+fn parse_pts(text: &str) -> Result<Raw, PointSetError> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut raw = Raw::default();
+    // (line of the count, count, rows still owed)
+    let mut block: Option<(usize, usize, usize)> = None;
+    for (i, line) in text.lines().enumerate() {
+        let line_no = i + 1;
+        if let Some(c) = comment(line) {
+            if raw.units.is_none() {
+                if let Some(u) = units_in_comment(c) {
+                    raw.units = Some((u, format!("line {line_no}: {}", truncate(line.trim()))));
+                }
+            }
+            continue;
+        }
+        let content = line.trim();
+        if content.is_empty() {
+            continue;
+        }
+        let owed = block.map_or(0, |b| b.2);
+        if owed == 0 {
+            let n: usize = content.parse().map_err(|_| PointSetError::Malformed {
+                format: Format::Pts,
+                reason: format!(
+                    "line {line_no}: {:?} is not a point count (a PTS block starts with one)",
+                    truncate(content)
+                ),
+            })?;
+            block = Some((line_no, n, n));
+            continue;
+        }
+        let fields: Vec<&str> = content.split_whitespace().collect();
+        if fields.len() < 3 {
+            return Err(PointSetError::TooFewColumns { line: line_no, found: fields.len(), need: 3 });
+        }
+        let mut xyz = [0.0; 3];
+        for (k, f) in fields[..3].iter().enumerate() {
+            let v = number(f, true).ok_or_else(|| PointSetError::NotANumber {
+                line: line_no,
+                column: k + 1,
+                value: truncate(f),
+            })?;
+            if !v.is_finite() {
+                return Err(PointSetError::NonFinite { line: line_no, column: k + 1, value: truncate(f) });
+            }
+            xyz[k] = v;
+        }
+        raw.points.push(Point3::new(xyz[0], xyz[1], xyz[2]));
+        raw.lines.push(line_no);
+        if let Some(b) = block.as_mut() {
+            b.2 -= 1;
+        }
+    }
+    if let Some((line, n, owed)) = block {
+        if owed > 0 {
+            return Err(PointSetError::Malformed {
+                format: Format::Pts,
+                reason: format!(
+                    "the count on line {line} says {n} points, the file ends after {} (truncated?)",
+                    n - owed
+                ),
+            });
+        }
+    }
+    Ok(raw)
+}
