@@ -161,25 +161,37 @@ pub fn pose_in_frame(ns: u64, frame: &str, iso: &Iso3) -> Value {
     json!({"timestamp": time(ns), "frame_id": frame, "pose": pose_m(iso)})
 }
 
-/// `foxglove.PointCloud` of points in `frame` (float64 x, y, z in metres,
-/// little-endian, stride 24).
+/// `foxglove.PointCloud` of points in `frame`: float32 x, y, z in metres,
+/// little-endian, stride 12, relative to the cloud's `pose` at the points'
+/// centroid (translation only).
+///
+/// Why float32 relative to the centroid: a 2-million-point scan as float64
+/// made a 64 MB message beside the scan's own file. A digitized feature is
+/// at most a few hundred mm across, where float32 resolves ≤ 0.03 µm
+/// (2⁻²⁴ × 0.5 m); even at 2 m from the centroid it resolves 0.12 µm, three
+/// orders below the digitizer's σ. The exact points are the attached file
+/// (replay reads that, never this channel); this channel is for viewing.
 #[must_use]
 pub fn point_cloud(ns: u64, frame: &str, points: &[Point3]) -> Value {
-    let mut bytes = Vec::with_capacity(points.len() * 24);
+    let origin = if points.is_empty() { Point3::origin() } else { crate::math::centroid(points) };
+    let mut bytes = Vec::with_capacity(points.len() * 12);
     for p in points {
-        for c in [p.x, p.y, p.z] {
-            bytes.extend_from_slice(&(c * MM).to_le_bytes());
+        let d = p - origin;
+        for c in [d.x, d.y, d.z] {
+            bytes.extend_from_slice(&((c * MM) as f32).to_le_bytes());
         }
     }
+    let pose =
+        Iso3::from_parts(nalgebra::Translation3::from(origin.coords), nalgebra::UnitQuaternion::identity());
     json!({
         "timestamp": time(ns),
         "frame_id": frame,
-        "pose": pose_m(&Iso3::identity()),
-        "point_stride": 24,
+        "pose": pose_m(&pose),
+        "point_stride": 12,
         "fields": [
-            {"name": "x", "offset": 0, "type": 8},
-            {"name": "y", "offset": 8, "type": 8},
-            {"name": "z", "offset": 16, "type": 8},
+            {"name": "x", "offset": 0, "type": 7},
+            {"name": "y", "offset": 4, "type": 7},
+            {"name": "z", "offset": 8, "type": 7},
         ],
         "data": base64::engine::general_purpose::STANDARD.encode(bytes),
     })
@@ -337,11 +349,19 @@ mod tests {
     }
 
     #[test]
-    fn point_cloud_data_is_little_endian_metres() {
-        let v = point_cloud(0, "vision", &[Point3::new(1000.0, -2000.0, 500.0)]);
+    fn point_cloud_data_is_float32_metres_about_the_centroid() {
+        let pts = [Point3::new(1000.0, -2000.0, 500.0), Point3::new(1100.0, -2000.0, 500.0)];
+        let v = point_cloud(0, "vision", &pts);
         let b = base64::engine::general_purpose::STANDARD.decode(v["data"].as_str().unwrap()).unwrap();
         assert_eq!(b.len(), 24);
-        assert_eq!(f64::from_le_bytes(b[0..8].try_into().unwrap()), 1.0);
-        assert_eq!(f64::from_le_bytes(b[8..16].try_into().unwrap()), -2.0);
+        let f = |k: usize| f64::from(f32::from_le_bytes(b[4 * k..4 * k + 4].try_into().unwrap()));
+        let origin = &v["pose"]["position"];
+        assert_eq!((origin["x"].as_f64(), origin["y"].as_f64()), (Some(1.05), Some(-2.0)));
+        // Each point back in mm, to float32's resolution.
+        for (i, p) in pts.iter().enumerate() {
+            let x = (origin["x"].as_f64().unwrap() + f(3 * i)) * 1e3;
+            assert!((x - p.x).abs() < 1e-5, "{x} vs {}", p.x);
+            assert!(f(3 * i + 1).abs() < 1e-12);
+        }
     }
 }

@@ -586,8 +586,11 @@ fn stray(
 /// and the indices of the rest.
 fn gross_outliers(points: &[Point3]) -> (Vec<(usize, f64)>, Vec<usize>) {
     let median = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v.get(v.len() / 2).copied().unwrap_or(0.0)
+        if v.is_empty() {
+            return 0.0;
+        }
+        let mid = v.len() / 2;
+        *v.select_nth_unstable_by(mid, f64::total_cmp).1
     };
     let m = Point3::new(
         median(points.iter().map(|p| p.x).collect()),

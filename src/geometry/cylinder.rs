@@ -67,7 +67,9 @@ impl Cylinder {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum CylinderInit {
-    /// PCA when the cloud is elongated, hemisphere search otherwise. Default.
+    /// Up to 5000 points: LM from each principal axis and the hemisphere
+    /// search's best, keeping the lowest cost. More: the principal axis
+    /// when the cloud is elongated, the search otherwise. Default.
     #[default]
     Auto,
     /// Principal direction of the points.
@@ -164,6 +166,15 @@ struct CylState {
     r: Real,
 }
 
+/// LM steps each candidate start gets before the best goes on.
+const SCREEN_STEPS: usize = 2;
+
+/// Up to this many points, the automatic start tries every candidate axis.
+const MULTI_START_POINTS: usize = 5000;
+
+/// Rows at which the residuals are computed on every core.
+const PARALLEL_ROWS: usize = 50_000;
+
 /// Geometric residuals on centred points (fitting.md §2.5 Jacobian),
 /// each scaled by `√wᵢ` when the points carry their own σ.
 struct CylProblem<'a> {
@@ -171,19 +182,68 @@ struct CylProblem<'a> {
     sqrt_w: Option<Vec<Real>>,
 }
 
+impl CylProblem<'_> {
+    /// Row `i` at `s`: the (weighted) residual and its Jacobian row.
+    #[inline]
+    fn row(&self, s: &CylState, (u, v): (Vector3, Vector3), i: usize) -> (Real, SVector<Real, 5>) {
+        let d = self.centred[i] - s.c;
+        let (si, du, dv) = (d.dot(&s.w), d.dot(&u), d.dot(&v));
+        // √ rather than hypot: coordinates are mm, far from overflow, and
+        // hypot was a quarter of a 2-million-point fit's time.
+        let rho = (du * du + dv * dv).sqrt().max(1e-300);
+        let inv = 1.0 / rho;
+        let (a, b) = (du * inv, dv * inv);
+        let row = SVector::<Real, 5>::new(-si * a, -si * b, -a, -b, -1.0);
+        match &self.sqrt_w {
+            None => (rho - s.r, row),
+            Some(w) => (w[i] * (rho - s.r), row * w[i]),
+        }
+    }
+}
+
 impl Problem<5> for CylProblem<'_> {
     type State = CylState;
     fn residuals(&self, s: &CylState, r: &mut Vec<Real>, j: &mut Vec<SVector<Real, 5>>) {
-        let (u, v) = perpendicular_basis(&s.w);
-        for (i, x) in self.centred.iter().enumerate() {
-            let d = x - s.c;
-            let (si, du, dv) = (d.dot(&s.w), d.dot(&u), d.dot(&v));
-            let rho = du.hypot(dv).max(1e-300);
-            let (a, b) = (du / rho, dv / rho);
-            let k = self.sqrt_w.as_ref().map_or(1.0, |w| w[i]);
-            r.push(k * (rho - s.r));
-            j.push(SVector::<Real, 5>::from_column_slice(&[-si * a, -si * b, -a, -b, -1.0]) * k);
+        let basis = perpendicular_basis(&s.w);
+        for i in 0..self.centred.len() {
+            let (ri, ji) = self.row(s, basis, i);
+            r.push(ri);
+            j.push(ji);
         }
+    }
+    /// Fused: the Jacobian rows go straight into the normal equations, and
+    /// a big scan's rows are summed on every core (a few hundred points are
+    /// faster on one: no thread hand-off).
+    fn normal_equations(
+        &self,
+        s: &CylState,
+        w: Option<&[Real]>,
+        r: &mut Vec<Real>,
+    ) -> (SMatrix<Real, 5, 5>, SVector<Real, 5>, Real) {
+        let basis = perpendicular_basis(&s.w);
+        let n = self.centred.len();
+        r.resize(n, 0.0);
+        let chunk = |start: usize, out: &mut [Real]| {
+            let mut acc = lm::Normal::<5>::default();
+            for (k, ri) in out.iter_mut().enumerate() {
+                let i = start + k;
+                let (res, jac) = self.row(s, basis, i);
+                *ri = res;
+                acc.add(w.map_or(1.0, |w| w[i]), res, &jac);
+            }
+            acc
+        };
+        let acc = if n >= PARALLEL_ROWS {
+            use rayon::prelude::*;
+            const CHUNK: usize = 16_384;
+            r.par_chunks_mut(CHUNK)
+                .enumerate()
+                .map(|(c, out)| chunk(c * CHUNK, out))
+                .reduce(lm::Normal::default, lm::Normal::merge)
+        } else {
+            chunk(0, r)
+        };
+        acc.finish()
     }
     fn retract(&self, s: &CylState, d: &SVector<Real, 5>) -> CylState {
         let (u, v) = perpendicular_basis(&s.w);
@@ -293,32 +353,64 @@ pub fn fit_cylinder_weighted(
     };
     let settings = lm::Settings::default();
     let loss = options.fit.robust.0;
+    let pca = |k: usize| Dir3::new_unchecked(vecs[k]);
     let starts: Vec<Dir3> = match options.init {
-        CylinderInit::Pca => vec![Dir3::new_unchecked(vecs[2])],
+        CylinderInit::Pca => vec![pca(2)],
         CylinderInit::Axis { direction } => vec![Dir3::new_normalize(Vector3::from(direction))],
         CylinderInit::Search => hemisphere_candidates(&centred, 3),
-        CylinderInit::Auto if l1 >= 1.5 * l2 => vec![Dir3::new_unchecked(vecs[2])],
-        CylinderInit::Auto => hemisphere_candidates(&centred, 3),
+        // Up to a few thousand points: every principal axis, screened. The
+        // largest covers a long barrel, the smallest a short one whose
+        // length is below its diameter (the thesis' Table 5-2 shape, where
+        // the largest alone missed about a third of 20-point fits), the
+        // middle a partial arc whose chord outspans the length. A cloud
+        // that is not clearly long adds the hemisphere search's best.
+        CylinderInit::Auto if points.len() <= MULTI_START_POINTS => {
+            let mut v = vec![pca(2), pca(0), pca(1)];
+            if l1 < 1.5 * l2 {
+                for w in hemisphere_candidates(&centred, 3) {
+                    if v.iter().all(|x| x.dot(&w).abs() < (5f64).to_radians().cos()) {
+                        v.push(w);
+                    }
+                }
+            }
+            v
+        }
+        // A big scan: one start when the barrel is clearly long.
+        CylinderInit::Auto if l1 >= 1.5 * l2 => vec![pca(2)],
+        CylinderInit::Auto => {
+            let mut v = hemisphere_candidates(&centred, 3);
+            v.push(pca(0));
+            v
+        }
     };
-    let mut best: Option<(lm::Solution<CylState, 5>, Real)> = None;
+    // Screen: a few plain LM steps from each start; the lowest cost goes
+    // on to the full (robust) solve. Wrong basins of a short barrel are far
+    // apart in cost after a few steps, and screening costs a fraction of a
+    // full solve per start.
+    let screen = lm::Settings { max_iterations: SCREEN_STEPS, ..settings };
+    let mut best: Option<(CylState, Real)> = None;
+    let single = starts.len() == 1;
     for w in starts {
         let Some(s0) = start_for_axis(&centred, w) else {
             continue;
         };
-        let (sol, scale) = lm::solve_robust(&problem, s0, loss, 1, &settings);
+        if single {
+            best = Some((s0, 0.0));
+            break;
+        }
+        let sol = lm::solve(&problem, s0, None, &screen);
         let cost = *sol.cost_trace.last().unwrap_or(&Real::INFINITY);
-        if cost.is_finite()
-            && best.as_ref().is_none_or(|(b, _)| cost < *b.cost_trace.last().unwrap_or(&Real::INFINITY))
-        {
-            best = Some((sol, scale));
+        if cost.is_finite() && best.as_ref().is_none_or(|(_, b)| cost < *b) {
+            best = Some((sol.state, cost));
         }
     }
-    let Some((sol, scale)) = best else {
+    let Some((start, _)) = best else {
         return Err(FitError::Degenerate {
             model: "cylinder",
             reason: "no cross-section circle could be fitted".into(),
         });
     };
+    let (sol, scale) = lm::solve_robust(&problem, start, loss, 1, &settings);
     if !sol.converged {
         let rms = (sol.residuals.iter().map(|r| r * r).sum::<Real>() / points.len() as Real).sqrt();
         return Err(FitError::NotConverged { model: "cylinder", iterations: sol.iterations, rms });
@@ -388,7 +480,7 @@ pub(crate) fn finish_cylinder(
         }
         let d = p - axis_point;
         let (si, du, dv) = (d.dot(&w), d.dot(&u), d.dot(&v));
-        let rho = du.hypot(dv).max(1e-300);
+        let rho = (du * du + dv * dv).sqrt().max(1e-300);
         let (a, b) = (du / rho, dv / rho);
         let row = SVector::<Real, 5>::from_column_slice(&[-si * a, -si * b, -a, -b, -1.0]);
         let wi = relative.map_or(1.0, |w| w[i]);

@@ -305,20 +305,22 @@ pub(crate) fn validate_points(
             return Err(FitError::NonFinite { index, x: p.x, y: p.y, z: p.z });
         }
     }
-    // Sort indices lexicographically to find exact repeats in O(N log N).
-    let mut idx: Vec<usize> = (0..points.len()).collect();
-    idx.sort_by(|&a, &b| {
-        let (p, q) = (points[a], points[b]);
-        p.x.total_cmp(&q.x).then(p.y.total_cmp(&q.y)).then(p.z.total_cmp(&q.z)).then(a.cmp(&b))
-    });
-    let mut dups = Vec::new();
-    for w in idx.windows(2) {
-        if (points[w[0]] - points[w[1]]).norm() <= 1e-9 {
-            dups.push(w[0].max(w[1]));
-        }
+    // Exact repeats (bit for bit, −0 = +0): the keys sorted in place, with
+    // their indices beside them. Sorting indices by the points they name
+    // was half of a 2-million-point fit (a random access per comparison),
+    // and a hash set no better (a cache miss per insert).
+    let key = |p: &Point3| [p.x, p.y, p.z].map(|c| if c == 0.0 { 0u64 } else { c.to_bits() });
+    let mut keyed: Vec<([u64; 3], usize)> = points.iter().enumerate().map(|(i, p)| (key(p), i)).collect();
+    if keyed.len() >= 50_000 {
+        use rayon::slice::ParallelSliceMut as _;
+        keyed.par_sort_unstable();
+    } else {
+        keyed.sort_unstable();
     }
+    // Equal keys sit together in index order: every one after the first
+    // is a repeat.
+    let mut dups: Vec<usize> = keyed.windows(2).filter(|w| w[0].0 == w[1].0).map(|w| w[1].1).collect();
     dups.sort_unstable();
-    dups.dedup();
     let distinct = points.len() - dups.len();
     if distinct < need {
         return Err(FitError::NotEnoughPoints { model, got: distinct, need });
@@ -333,7 +335,12 @@ pub(crate) fn angular_coverage_deg(angles: &mut [Real]) -> Real {
     if angles.len() < 2 {
         return 0.0;
     }
-    angles.sort_by(Real::total_cmp);
+    if angles.len() >= 50_000 {
+        use rayon::slice::ParallelSliceMut as _;
+        angles.par_sort_unstable_by(Real::total_cmp);
+    } else {
+        angles.sort_unstable_by(Real::total_cmp);
+    }
     let mut gap: Real = angles[0] + std::f64::consts::TAU - angles[angles.len() - 1];
     for w in angles.windows(2) {
         gap = gap.max(w[1] - w[0]);

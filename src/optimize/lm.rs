@@ -24,6 +24,79 @@ pub trait Problem<const P: usize> {
 
     /// Apply a local update `delta` to `state`.
     fn retract(&self, state: &Self::State, delta: &SVector<f64, P>) -> Self::State;
+
+    /// The residuals into `r` (cleared by the caller) and the normal
+    /// equations `(JᵀWJ, JᵀWr, Σ w r²)` at `state`, weights `w` per row (all
+    /// ones when `None`). The default goes through [`Problem::residuals`];
+    /// a problem with many rows may fuse the two so that no Jacobian is
+    /// stored (a 2-million-point scan's is 80 MB per step).
+    fn normal_equations(
+        &self,
+        state: &Self::State,
+        w: Option<&[f64]>,
+        r: &mut Vec<f64>,
+    ) -> (SMatrix<f64, P, P>, SVector<f64, P>, f64) {
+        let mut j = Vec::with_capacity(r.capacity());
+        self.residuals(state, r, &mut j);
+        let mut acc = Normal::default();
+        for (k, (ri, ji)) in r.iter().zip(&j).enumerate() {
+            acc.add(w.map_or(1.0, |w| w[k]), *ri, ji);
+        }
+        acc.finish()
+    }
+}
+
+/// A running sum of the normal equations, row by row (upper triangle; the
+/// lower is mirrored at the end).
+#[derive(Debug, Clone, Copy)]
+pub struct Normal<const P: usize> {
+    jtj: SMatrix<f64, P, P>,
+    jtr: SVector<f64, P>,
+    cost: f64,
+}
+
+impl<const P: usize> Default for Normal<P> {
+    fn default() -> Self {
+        Self { jtj: SMatrix::zeros(), jtr: SVector::zeros(), cost: 0.0 }
+    }
+}
+
+impl<const P: usize> Normal<P> {
+    /// Add row `j` with residual `r` and weight `w`.
+    #[inline]
+    pub fn add(&mut self, w: f64, r: f64, j: &SVector<f64, P>) {
+        if w == 0.0 {
+            return;
+        }
+        for a in 0..P {
+            let wja = w * j[a];
+            for b in a..P {
+                self.jtj[(a, b)] += wja * j[b];
+            }
+            self.jtr[a] += wja * r;
+        }
+        self.cost += w * r * r;
+    }
+
+    /// The sum of two partial sums (a parallel reduction).
+    #[must_use]
+    pub fn merge(mut self, other: Self) -> Self {
+        self.jtj += other.jtj;
+        self.jtr += other.jtr;
+        self.cost += other.cost;
+        self
+    }
+
+    /// `(JᵀWJ, JᵀWr, Σ w r²)`.
+    #[must_use]
+    pub fn finish(mut self) -> (SMatrix<f64, P, P>, SVector<f64, P>, f64) {
+        for a in 0..P {
+            for b in 0..a {
+                self.jtj[(a, b)] = self.jtj[(b, a)];
+            }
+        }
+        (self.jtj, self.jtr, self.cost)
+    }
 }
 
 /// Robust loss for iteratively re-weighted least squares.
@@ -120,40 +193,6 @@ pub struct Solution<S, const P: usize> {
     pub cost_trace: Vec<f64>,
 }
 
-fn accumulate<const P: usize>(
-    r: &[f64],
-    j: &[SVector<f64, P>],
-    w: &[f64],
-) -> (SMatrix<f64, P, P>, SVector<f64, P>, f64) {
-    let mut jtj = SMatrix::<f64, P, P>::zeros();
-    let mut jtr = SVector::<f64, P>::zeros();
-    let mut cost = 0.0;
-    for ((ri, ji), wi) in r.iter().zip(j).zip(w) {
-        if *wi == 0.0 {
-            continue;
-        }
-        // Rank-one update of the upper triangle only; mirrored below.
-        for a in 0..P {
-            let wja = wi * ji[a];
-            for b in a..P {
-                jtj[(a, b)] += wja * ji[b];
-            }
-            jtr[a] += wja * ri;
-        }
-        cost += wi * ri * ri;
-    }
-    for a in 0..P {
-        for b in 0..a {
-            jtj[(a, b)] = jtj[(b, a)];
-        }
-    }
-    (jtj, jtr, cost)
-}
-
-fn weighted_cost(r: &[f64], w: &[f64]) -> f64 {
-    r.iter().zip(w).map(|(ri, wi)| wi * ri * ri).sum()
-}
-
 /// Minimise `Σ w_i r_i²` from `start` with fixed weights `w` (all ones if
 /// `None`).
 #[must_use]
@@ -164,19 +203,17 @@ pub fn solve<Pb: Problem<P>, const P: usize>(
     settings: &Settings,
 ) -> Solution<Pb::State, P> {
     let mut r = Vec::new();
-    let mut j = Vec::new();
-    problem.residuals(&start, &mut r, &mut j);
+    let (mut jtj, mut jtr, mut cost) = problem.normal_equations(&start, weights, &mut r);
     let w: Vec<f64> = match weights {
         Some(w) => w.to_vec(),
         None => vec![1.0; r.len()],
     };
     let mut state = start;
-    let (mut jtj, mut jtr, mut cost) = accumulate(&r, &j, &w);
     let mut lambda = settings.initial_lambda;
     let mut cost_trace = vec![cost];
     let mut converged = false;
     let mut iterations = 0;
-    let (mut r_new, mut j_new) = (Vec::with_capacity(r.len()), Vec::with_capacity(j.len()));
+    let mut r_new = Vec::with_capacity(r.len());
     while iterations < settings.max_iterations {
         iterations += 1;
         let mut a = jtj;
@@ -198,15 +235,14 @@ pub fn solve<Pb: Problem<P>, const P: usize>(
         }
         let candidate = problem.retract(&state, &delta);
         r_new.clear();
-        j_new.clear();
-        problem.residuals(&candidate, &mut r_new, &mut j_new);
-        let new_cost = weighted_cost(&r_new, &w);
+        // One pass gives the candidate's cost and, if it is taken, its
+        // normal equations: no second pass over the rows.
+        let acc = problem.normal_equations(&candidate, Some(&w), &mut r_new);
+        let new_cost = acc.2;
         if new_cost.is_finite() && new_cost <= cost {
             let decrease = cost - new_cost;
             state = candidate;
             std::mem::swap(&mut r, &mut r_new);
-            std::mem::swap(&mut j, &mut j_new);
-            let acc = accumulate(&r, &j, &w);
             jtj = acc.0;
             jtr = acc.1;
             cost = acc.2;

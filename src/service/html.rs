@@ -197,6 +197,31 @@ fn circle_curve(r: f64) -> Vec<(f64, f64)> {
     (0..=180).map(|i| std::f64::consts::TAU * i as f64 / 180.0).map(|t| (r * t.cos(), r * t.sin())).collect()
 }
 
+/// Most points a scatter draws: an SVG circle is ~90 bytes, so a 2-million
+/// point scan drawn whole made a 374 MB page no browser renders. Above this
+/// the scatters show every k-th point and say so; the histograms bin them
+/// all.
+pub(crate) const MAX_PLOTTED: usize = 3000;
+
+/// Every `k`-th point, `k` the smallest stride that keeps at most
+/// [`MAX_PLOTTED`] (deterministic: the same page for the same points).
+fn decimate<T: Copy>(v: &[T]) -> (Vec<T>, usize) {
+    let k = v.len().div_ceil(MAX_PLOTTED).max(1);
+    (v.iter().step_by(k).copied().collect(), k)
+}
+
+/// The note under decimated plots.
+fn decimation_note(set: &str, n: usize, k: usize) -> String {
+    if k == 1 {
+        return String::new();
+    }
+    format!(
+        "<p class=\"note\">The {set} plots show every {k}th point ({} of {n}); the fit and the histogram use all of \
+         them.</p>",
+        n.div_ceil(k)
+    )
+}
+
 /// Flange: points in the circle's plane and edge-on; residuals in the plane.
 fn flange_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
     let f = &r.fits.flange_circle;
@@ -208,11 +233,13 @@ fn flange_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
     let circle = circle_curve(f.radius_mm);
     let edge = vec![(-f.radius_mm, 0.0), (f.radius_mm, 0.0)];
     let res: Vec<f64> = uv.iter().map(|(a, b)| (a * a + b * b).sqrt() - f.radius_mm).collect();
+    let ((uv_shown, k), (un_shown, _)) = (decimate(&uv), decimate(&un));
     format!(
-        "{}{}{}",
-        scatter("flange rim in its plane (u, v)", "u (mm)", "v (mm)", &uv, &[circle], true),
-        scatter("flange rim edge-on (u, normal)", "u (mm)", "normal (mm)", &un, &[edge], false),
-        histogram("flange: radial residuals", &res, sigma)
+        "{}{}{}{}",
+        scatter("flange rim in its plane (u, v)", "u (mm)", "v (mm)", &uv_shown, &[circle], true),
+        scatter("flange rim edge-on (u, normal)", "u (mm)", "normal (mm)", &un_shown, &[edge], false),
+        histogram("flange: radial residuals", &res, sigma),
+        decimation_note("flange", pts.len(), k)
     )
 }
 
@@ -229,11 +256,13 @@ fn barrel_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
     let lines =
         vec![vec![(t0, f.radius_mm), (t1, f.radius_mm)], vec![(t0, -f.radius_mm), (t1, -f.radius_mm)]];
     let res: Vec<f64> = cross.iter().map(|(x, y)| (x * x + y * y).sqrt() - f.radius_mm).collect();
+    let ((cross_shown, k), (side_shown, _)) = (decimate(&cross), decimate(&side));
     format!(
-        "{}{}{}",
-        scatter("barrel cross-section (along the axis)", "u (mm)", "v (mm)", &cross, &[circle], true),
-        scatter("barrel side view (axis, u)", "along the axis (mm)", "u (mm)", &side, &lines, false),
-        histogram("barrel: radial residuals", &res, sigma)
+        "{}{}{}{}",
+        scatter("barrel cross-section (along the axis)", "u (mm)", "v (mm)", &cross_shown, &[circle], true),
+        scatter("barrel side view (axis, u)", "along the axis (mm)", "u (mm)", &side_shown, &lines, false),
+        histogram("barrel: radial residuals", &res, sigma),
+        decimation_note("barrel", pts.len(), k)
     )
 }
 

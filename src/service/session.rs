@@ -571,15 +571,21 @@ async fn session_body(
     }
     lap("record_inputs", t);
     tracing::info!(source = %set.source, method = %req.method.method, "calibration session");
-    // The fits and the GA are CPU work: off the async threads.
-    let (set2, nominal2, settings2) = (set.clone(), nominal, settings.clone());
+    // The fits and the GA are CPU work: off the async threads. The set is
+    // shared, not copied: a 2-million-point scan's points and bytes are
+    // ~120 MB.
+    let shared = std::sync::Arc::new(set);
+    let (set2, nominal2, settings2) = (std::sync::Arc::clone(&shared), nominal, settings.clone());
     let span = tracing::Span::current();
     let calibrated = tokio::task::spawn_blocking(move || {
         let _g = span.enter();
         calibrate(&set2.calibration_input(), &nominal2, &settings2)
     })
-    .await
-    .map_err(|e| SessionError::Input(format!("the calibration task failed: {e}")))?;
+    .await;
+    // The task has ended and dropped its handle: the set is ours alone.
+    let set = std::sync::Arc::try_unwrap(shared).unwrap_or_else(|s| (*s).clone());
+    let calibrated =
+        calibrated.map_err(|e| SessionError::Input(format!("the calibration task failed: {e}")))?;
     let c = calibrated
         .map_err(|e| SessionError::Calibration { source_label: set.source.clone(), error: Box::new(e) })?;
     lap("calibrate", t);

@@ -63,10 +63,25 @@ fn every_channel_is_recorded_and_valid() {
     assert_eq!(schema_of("/vision/barrel_cylinder"), "foxglove.PointCloud");
     assert_eq!(schema_of("/scene"), "foxglove.SceneUpdate");
     assert_eq!(schema_of("/log"), "foxglove.Log");
-    // The barrel cloud holds the 549 input points, in metres.
+    // The barrel cloud holds the 549 input points: float32 metres about
+    // the cloud's pose, each within float32's resolution of the file's.
     let cloud = &log.json_on("/vision/barrel_cylinder")[0];
     let bytes = base64::engine::general_purpose::STANDARD.decode(cloud["data"].as_str().unwrap()).unwrap();
-    assert_eq!(bytes.len(), 549 * 24);
+    assert_eq!((bytes.len(), cloud["point_stride"].as_u64()), (549 * 12, Some(12)));
+    let origin = &cloud["pose"]["position"];
+    let o = [origin["x"].as_f64().unwrap(), origin["y"].as_f64().unwrap(), origin["z"].as_f64().unwrap()];
+    let file = toolcal::pointset::parse_points(
+        &std::fs::read_to_string(fixture("virtual-cell/barrel_cylinder.csv")).unwrap(),
+    )
+    .unwrap();
+    for (k, p) in file.points.iter().enumerate() {
+        for c in 0..3 {
+            let at = 12 * k + 4 * c;
+            let v = f32::from_le_bytes(bytes[at..at + 4].try_into().unwrap());
+            let mm = (o[c] + f64::from(v)) * 1e3;
+            assert!((mm - p[c]).abs() < 1e-4, "point {k} coordinate {c}: {mm} vs {}", p[c]);
+        }
+    }
     // The recorded result is the printed one.
     let rec = &log.json_on("/calibration/result")[0];
     assert_eq!(rec["tooldata"], result["tooldata"]);
