@@ -12,7 +12,7 @@
 //! * [`optimize`] — Levenberg-Marquardt and the thesis' genetic algorithm.
 //! * [`geometry`] — plane, circle and cylinder fits with covariance.
 //! * [`kinematics`] — IRB 4400/60 forward and inverse kinematics, confdata.
-//! * [`pointset`] — digitizer export parsing (`&str` in, points out).
+//! * [`pointset`] — point files (CSV, text, named, PTS, PLY, E57; bytes in, points in mm out).
 //! * [`rapid`] — RAPID literals and records (`tooldata`, `robtarget`, …) with
 //!   precision-aware output, modules.
 //! * [`calibration`] — the tool-calibration engine: frames from features,

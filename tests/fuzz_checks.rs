@@ -4,7 +4,7 @@
 // fuzzer once crashed on (`tests/integration/fuzz_corpus.rs`). A property
 // that fails panics: libFuzzer records the input; the test names it.
 
-use toolcal::pointset::{parse_points, to_csv};
+use toolcal::pointset::{parse_points, read_points, to_csv, Format, ReadOptions};
 use toolcal::rapid::literal::parse_value;
 use toolcal::rapid::module::{check_tools, parse_module, replace_tooldata};
 use toolcal::rapid::{Record as _, ToolData};
@@ -13,14 +13,32 @@ use toolcal::rws::wire::{parse_json, parse_xhtml};
 use toolcal::virtual_controller::controller::{Method, Request};
 use toolcal::virtual_controller::{Controller, DEFAULT_MODULES};
 
-/// The digitizer point-file parser: any text gives points or a clear
-/// error; what parses is finite and round-trips through `to_csv`.
+/// The point-file readers, every format, on any bytes (not only UTF-8):
+/// points or a clear error; what is read is finite, has one line number
+/// (and, where present, one positive σ and one name) per point, and
+/// round-trips through `to_csv`.
 pub(crate) fn points(data: &[u8]) {
-    let Ok(text) = std::str::from_utf8(data) else { return };
-    if let Ok(set) = parse_points(text) {
+    let check = |set: &toolcal::pointset::PointSet| {
+        let n = set.points.len();
+        assert!(n > 0 && set.lines.len() == n);
         assert!(set.points.iter().all(|p| p.coords.iter().all(|c| c.is_finite())));
+        if let Some(s) = &set.sigma_mm {
+            assert!(s.len() == n && s.iter().all(|x| x.is_finite() && *x > 0.0), "σ: {s:?}");
+        }
+        if let Some(names) = &set.names {
+            assert_eq!(names.len(), n);
+        }
         let again = parse_points(&to_csv(&set.points)).expect("to_csv output parses");
-        assert_eq!(again.points.len(), set.points.len());
+        assert_eq!(again.points.len(), n);
+    };
+    for format in Format::ALL {
+        let opts = ReadOptions { format: Some(format), ..ReadOptions::default() };
+        if let Ok(set) = read_points("fuzz", data, &opts) {
+            check(&set);
+        }
+    }
+    if let Ok(set) = read_points("fuzz.csv", data, &ReadOptions::default()) {
+        check(&set);
     }
 }
 

@@ -196,6 +196,59 @@ def scipy_cylinder(p):
     return q, w, g[4]
 
 
+def numpy_lm_cylinder(p, iterations=100):
+    """A plain Levenberg-Marquardt in numpy, as one would write it: the
+    geometric residual and its analytic Jacobian (fitting.md §2.5: tilts and
+    shifts of the axis in a basis perpendicular to it, and the radius), a
+    PCA axis and an algebraic (Kasa) cross-section to start, Marquardt
+    damping. The same algorithm as toolcal's LM, vectorised in numpy."""
+    c = p.mean(axis=0)
+    x = p - c
+    _, _, vt = np.linalg.svd(x, full_matrices=False)
+    w = vt[0]
+
+    def perp(w):
+        t = np.array([1.0, 0.0, 0.0]) if abs(w[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        u = unit(t - w * (t @ w))
+        return u, np.cross(w, u)
+
+    u, v = perp(w)
+    pu, pv = x @ u, x @ v
+    sol = np.linalg.lstsq(np.c_[pu, pv, np.ones_like(pu)], pu * pu + pv * pv, rcond=None)[0]
+    cu, cv = sol[0] / 2, sol[1] / 2
+    r = math.sqrt(sol[2] + cu * cu + cv * cv)
+    q = cu * u + cv * v
+
+    def resjac(q, w, r):
+        u, v = perp(w)
+        d = x - q
+        s, du, dv = d @ w, d @ u, d @ v
+        rho = np.sqrt(du * du + dv * dv)
+        a, b = du / rho, dv / rho
+        return rho - r, np.c_[-s * a, -s * b, -a, -b, -np.ones_like(a)], u, v
+
+    res, jac, u, v = resjac(q, w, r)
+    cost, lam = res @ res, 1e-3
+    for _ in range(iterations):
+        h, g = jac.T @ jac, jac.T @ res
+        step = -np.linalg.solve(h + lam * np.diag(np.diag(h)), g)
+        w2 = unit(w + u * step[0] + v * step[1])
+        q2 = q + u * step[2] + v * step[3]
+        q2 = q2 - w2 * (q2 @ w2)
+        r2 = r + step[4]
+        res2, jac2, u2, v2 = resjac(q2, w2, r2)
+        c2 = res2 @ res2
+        if c2 <= cost:
+            done = cost - c2 <= 1e-14 * c2 or np.max(np.abs(step)) < 1e-12
+            q, w, r, res, jac, u, v, cost = q2, w2, r2, res2, jac2, u2, v2, c2
+            lam = max(lam / 3, 1e-12)
+            if done:
+                break
+        else:
+            lam *= 4
+    return c + q, w, r
+
+
 # --- errors -----------------------------------------------------------------
 
 def line_angle(a, b):
@@ -253,6 +306,7 @@ def main():
     work = tempfile.mkdtemp(prefix="toolcal-peers-")
     cyl_methods = [
         ("toolcal LM (Rust, in-process)", "toolcal", fast),
+        ("numpy LM, the same algorithm vectorised", numpy_lm_cylinder, fast),
         ("scipy least_squares, geometric (baseline)", scipy_cylinder, 20 if q else 100),
         ("scikit-spatial Cylinder.best_fit", skspatial_cylinder, 3 if q else 15),
         ("cylinder_fitting.fit", cylinder_fitting_peer, 2 if q else 6),

@@ -67,9 +67,11 @@ impl Cylinder {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Default)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum CylinderInit {
-    /// Up to 5000 points: LM from each principal axis and the hemisphere
-    /// search's best, keeping the lowest cost. More: the principal axis
-    /// when the cloud is elongated, the search otherwise. Default.
+    /// A clearly long cloud (largest principal variance ≥ 4× the next): its
+    /// principal axis. Otherwise, up to 5000 points, every principal axis
+    /// (and the hemisphere search's best when not elongated at all),
+    /// screened by their cross-sections and a few LM steps; more points:
+    /// the principal axis when elongated, the search otherwise. Default.
     #[default]
     Auto,
     /// Principal direction of the points.
@@ -165,6 +167,10 @@ struct CylState {
     w: Dir3,
     r: Real,
 }
+
+/// An axis whose cross-section error is below this fraction of the next
+/// best is taken without screening by LM.
+const CLEAR_AHEAD: Real = 0.05;
 
 /// LM steps each candidate start gets before the best goes on.
 const SCREEN_STEPS: usize = 2;
@@ -364,6 +370,9 @@ pub fn fit_cylinder_weighted(
         // the largest alone missed about a third of 20-point fits), the
         // middle a partial arc whose chord outspans the length. A cloud
         // that is not clearly long adds the hemisphere search's best.
+        // Clearly long (a barrel: length 150 mm, radius 17, l1/l2 ≈ 12): its
+        // principal axis, alone.
+        CylinderInit::Auto if l1 >= 4.0 * l2 => vec![pca(2)],
         CylinderInit::Auto if points.len() <= MULTI_START_POINTS => {
             let mut v = vec![pca(2), pca(0), pca(1)];
             if l1 < 1.5 * l2 {
@@ -383,28 +392,34 @@ pub fn fit_cylinder_weighted(
             v
         }
     };
-    // Screen: a few plain LM steps from each start; the lowest cost goes
-    // on to the full (robust) solve. Wrong basins of a short barrel are far
-    // apart in cost after a few steps, and screening costs a fraction of a
-    // full solve per start.
-    let screen = lm::Settings { max_iterations: SCREEN_STEPS, ..settings };
-    let mut best: Option<(CylState, Real)> = None;
-    let single = starts.len() == 1;
-    for w in starts {
-        let Some(s0) = start_for_axis(&centred, w) else {
-            continue;
-        };
-        if single {
-            best = Some((s0, 0.0));
-            break;
-        }
-        let sol = lm::solve(&problem, s0, None, &screen);
-        let cost = *sol.cost_trace.last().unwrap_or(&Real::INFINITY);
-        if cost.is_finite() && best.as_ref().is_none_or(|(_, b)| cost < *b) {
-            best = Some((sol.state, cost));
-        }
-    }
-    let Some((start, _)) = best else {
+    // Screen the candidate axes. First by the algebraic error of each
+    // axis' cross-section (Eberly's G(w), a few µs each): a long barrel's
+    // axis, or a short one's, is far ahead of the others, and LM starts
+    // from it alone. When none is clearly ahead (a short barrel's noisy
+    // points, a partial arc), a few plain LM steps from each decide, and
+    // the lowest cost goes on to the full (robust) solve.
+    let mut scored: Vec<(Real, Dir3)> = starts
+        .iter()
+        .filter_map(|w| Some((if starts.len() == 1 { 0.0 } else { cross_section(&centred, w)?.0 }, *w)))
+        .collect();
+    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let clear = scored.len() == 1 || scored.len() >= 2 && scored[0].0 < CLEAR_AHEAD * scored[1].0;
+    let start = if clear {
+        scored.first().and_then(|(_, w)| start_for_axis(&centred, *w))
+    } else {
+        let screen = lm::Settings { max_iterations: SCREEN_STEPS, ..settings };
+        scored
+            .into_iter()
+            .filter_map(|(_, w)| start_for_axis(&centred, w))
+            .map(|s0| {
+                let sol = lm::solve(&problem, s0, None, &screen);
+                (*sol.cost_trace.last().unwrap_or(&Real::INFINITY), sol.state)
+            })
+            .filter(|(c, _)| c.is_finite())
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, s)| s)
+    };
+    let Some(start) = start else {
         return Err(FitError::Degenerate {
             model: "cylinder",
             reason: "no cross-section circle could be fitted".into(),
