@@ -253,6 +253,13 @@ pub fn solve<Pb: Problem<P>, const P: usize>(
                 converged = true;
                 break;
             }
+        } else if new_cost.is_finite() && new_cost - cost <= settings.cost_tolerance * cost.max(1e-300) {
+            // A step that changes the cost by less than its rounding: the
+            // minimum, to machine precision. Raising λ until it is
+            // astronomical would only spend ~27 more passes over the rows
+            // (seen on a full-circumference barrel: 37 iterations, 9 useful).
+            converged = true;
+            break;
         } else {
             lambda *= 4.0;
             if lambda > 1e16 {

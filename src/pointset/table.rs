@@ -254,72 +254,34 @@ pub(super) fn shape(text: &str) -> Option<Format> {
     }
 }
 
-/// Parse a text format.
-pub(super) fn parse(text: &str, format: Format, columns: Option<ColumnMap>) -> Result<Raw, PointSetError> {
-    if format == Format::Pts {
-        return parse_pts(text);
-    }
-    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
-    let mut raw = Raw::default();
-    let mut delim: Option<Delim> = None;
-    let mut layout: Option<Layout> = columns.map(Layout::from_map).transpose()?;
-    let mapped = layout.is_some();
-    let mut header_seen = false;
-    let mut extra_warned = false;
-    let mut sigma: Vec<f64> = Vec::new();
-    let mut names: Vec<String> = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let line_no = i + 1;
-        if let Some(c) = comment(line) {
-            if raw.units.is_none() {
-                if let Some(u) = units_in_comment(c) {
-                    raw.units = Some((u, format!("line {line_no}: {}", truncate(line.trim()))));
-                }
-            }
-            continue;
-        }
-        // A trailing `#` comment; a named point's name may hold anything, so
-        // not there.
-        let content =
-            if format == Format::Named { line.trim() } else { line.split('#').next().unwrap_or("").trim() };
-        if content.is_empty() {
-            continue;
-        }
-        // Named exports are "comma or whitespace separated" line by line;
-        // tables keep their first line's delimiter.
-        let d = if format == Format::Named {
-            delimiter(content)
-        } else {
-            *delim.get_or_insert_with(|| delimiter(content))
-        };
+/// What a data row gives.
+struct Row {
+    point: Point3,
+    sigma: Option<f64>,
+    name: Option<String>,
+    /// More values than the layout reads (warned about once).
+    extra: bool,
+}
+
+/// How the data rows of a table are read, once its first row has told.
+#[derive(Clone)]
+struct Table {
+    delim: Delim,
+    layout: Layout,
+    mapped: bool,
+    format: Format,
+}
+
+impl Table {
+    /// One data row (not a comment, not blank, trailing comment cut).
+    fn row(&self, content: &str, line_no: usize, d: Delim) -> Result<Row, PointSetError> {
+        let layout = &self.layout;
         let dc = d.decimal_comma();
         let fields = d.split(content);
-        if raw.points.is_empty() && !header_seen && is_header(&fields, dc) {
-            header_seen = true;
-            let (l, unit, ignored) = header_layout(&fields, line_no, content)?;
-            if let Some(u) = unit {
-                raw.units = Some((u, format!("line {line_no}: header {}", truncate(content))));
-            }
-            if !mapped {
-                if !ignored.is_empty() {
-                    raw.warnings.push(format!("line {line_no}: ignoring column(s) {}", ignored.join(", ")));
-                }
-                layout = Some(l);
-            }
-            continue;
-        }
-        let layout = match &layout {
-            Some(l) => l.clone(),
-            None => {
-                let l = default_layout(&fields, format, dc);
-                layout = Some(l.clone());
-                l
-            }
-        };
         // With `,` between values, a row wider than its layout whose values
         // have no decimal point is a decimal-comma row, not extra columns.
         let expected = if layout.width > 0 { layout.width } else { layout.need() };
-        if d == Delim::Comma && !mapped && fields.len() > expected {
+        if d == Delim::Comma && !self.mapped && fields.len() > expected {
             let numeric: Vec<&&str> = fields.iter().filter(|f| f.parse::<f64>().is_ok()).collect();
             if layout.width > 0 || numeric.iter().all(|f| !f.contains('.')) {
                 return Err(PointSetError::AmbiguousDecimalComma {
@@ -337,15 +299,6 @@ pub(super) fn parse(text: &str, format: Format, columns: Option<ColumnMap>) -> R
                 need: layout.need(),
             });
         }
-        if !mapped && layout.width == 0 && fields.len() > layout.need() && !extra_warned {
-            raw.warnings.push(format!(
-                "line {line_no}: {} values; reading {} and ignoring the rest (give columns = {{ … }} to read a σ \
-                 column)",
-                fields.len(),
-                describe(&layout)
-            ));
-            extra_warned = true;
-        }
         let value = |col: usize| -> Result<f64, PointSetError> {
             let f = fields[col];
             let v = number(f, dc).ok_or_else(|| PointSetError::NotANumber {
@@ -358,8 +311,8 @@ pub(super) fn parse(text: &str, format: Format, columns: Option<ColumnMap>) -> R
             }
             Ok(v)
         };
-        let p = Point3::new(value(layout.xyz[0])?, value(layout.xyz[1])?, value(layout.xyz[2])?);
-        let s = match (layout.sigma, layout.sxyz) {
+        let point = Point3::new(value(layout.xyz[0])?, value(layout.xyz[1])?, value(layout.xyz[2])?);
+        let sigma = match (layout.sigma, layout.sxyz) {
             (Some(c), _) => Some(value(c)?),
             (None, Some([a, b, c])) => {
                 let (a, b, c) = (value(a)?, value(b)?, value(c)?);
@@ -370,25 +323,217 @@ pub(super) fn parse(text: &str, format: Format, columns: Option<ColumnMap>) -> R
             }
             _ => None,
         };
-        if let Some(s) = s {
+        if let Some(s) = sigma {
             if s <= 0.0 {
                 return Err(PointSetError::BadSigma { line: line_no, value: s });
             }
-            sigma.push(s);
         }
-        if let Some(c) = layout.name {
-            names.push(fields[c].trim_matches('"').to_string());
+        let name = layout.name.map(|c| fields[c].trim_matches('"').to_string());
+        let extra = !self.mapped && layout.width == 0 && fields.len() > layout.need();
+        Ok(Row { point, sigma, name, extra })
+    }
+
+    /// The content of a line, `None` for a blank or comment line (whose
+    /// units statement, if any, goes to `units`).
+    fn content<'t>(
+        &self,
+        line: &'t str,
+        line_no: usize,
+        units: &mut Option<(Units, String)>,
+    ) -> Option<&'t str> {
+        if let Some(c) = comment(line) {
+            if units.is_none() {
+                if let Some(u) = units_in_comment(c) {
+                    *units = Some((u, format!("line {line_no}: {}", truncate(line.trim()))));
+                }
+            }
+            return None;
         }
-        raw.points.push(p);
-        raw.lines.push(line_no);
+        // A trailing `#` comment; a named point's name may hold anything, so
+        // not there.
+        let content = if self.format == Format::Named {
+            line.trim()
+        } else {
+            line.split('#').next().unwrap_or("").trim()
+        };
+        (!content.is_empty()).then_some(content)
     }
-    if !sigma.is_empty() {
-        raw.sigma = Some(sigma);
+
+    /// Named exports are "comma or whitespace separated" line by line;
+    /// tables keep their first line's delimiter.
+    fn delim_of(&self, content: &str) -> Delim {
+        if self.format == Format::Named {
+            delimiter(content)
+        } else {
+            self.delim
+        }
     }
-    if !names.is_empty() {
-        raw.names = Some(names);
+
+    /// Rows of `text`, whose first line is `first_line`, appended to `raw`.
+    /// The first failing row ends it (with its line number).
+    fn rows(
+        &self,
+        text: &str,
+        first_line: usize,
+        raw: &mut Raw,
+        extra_at: &mut Option<usize>,
+    ) -> Result<(), PointSetError> {
+        let mut sigma = Vec::new();
+        let mut names = Vec::new();
+        for (k, line) in text.lines().enumerate() {
+            let line_no = first_line + k;
+            let Some(content) = self.content(line, line_no, &mut raw.units) else { continue };
+            let row = self.row(content, line_no, self.delim_of(content))?;
+            if row.extra && extra_at.is_none() {
+                *extra_at = Some(line_no);
+            }
+            raw.points.push(row.point);
+            raw.lines.push(line_no);
+            sigma.extend(row.sigma);
+            names.extend(row.name);
+        }
+        if !sigma.is_empty() {
+            raw.sigma.get_or_insert_with(Vec::new).extend(sigma);
+        }
+        if !names.is_empty() {
+            raw.names.get_or_insert_with(Vec::new).extend(names);
+        }
+        Ok(())
+    }
+}
+
+/// Text past which the data rows are read on every core (a 2-million-point
+/// scan is ~68 MB; parsing it was a third of `calibrate`).
+const PARALLEL_BYTES: usize = 4 << 20;
+
+/// Parse a text format.
+pub(super) fn parse(text: &str, format: Format, columns: Option<ColumnMap>) -> Result<Raw, PointSetError> {
+    if format == Format::Pts {
+        return parse_pts(text);
+    }
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut raw = Raw::default();
+    let mapped = columns.is_some();
+    let mut layout: Option<Layout> = columns.map(Layout::from_map).transpose()?;
+    let mut header_seen = false;
+    let mut extra_at: Option<usize> = None;
+    // The first lines, one by one, until the first data row has fixed the
+    // delimiter and the layout: the header, comments, units.
+    let mut offset = 0;
+    let mut line_no = 0;
+    let mut table: Option<Table> = None;
+    for line in text.split_inclusive('\n') {
+        offset += line.len();
+        line_no += 1;
+        let line = line.strip_suffix('\n').unwrap_or(line);
+        let line = line.strip_suffix('\r').unwrap_or(line);
+        let probe = Table {
+            delim: Delim::Whitespace,
+            layout: Layout::from_map(ColumnMap { x: 1, y: 2, z: 3, sigma: None, name: None })?,
+            mapped,
+            format,
+        };
+        let Some(content) = probe.content(line, line_no, &mut raw.units) else { continue };
+        let d = delimiter(content);
+        let fields = d.split(content);
+        if !header_seen && is_header(&fields, d.decimal_comma()) {
+            header_seen = true;
+            let (l, unit, ignored) = header_layout(&fields, line_no, content)?;
+            if let Some(u) = unit {
+                raw.units = Some((u, format!("line {line_no}: header {}", truncate(content))));
+            }
+            if !mapped {
+                if !ignored.is_empty() {
+                    raw.warnings.push(format!("line {line_no}: ignoring column(s) {}", ignored.join(", ")));
+                }
+                layout = Some(l);
+            }
+            continue;
+        }
+        let l = layout.clone().unwrap_or_else(|| default_layout(&fields, format, d.decimal_comma()));
+        let t = Table { delim: d, layout: l, mapped, format };
+        t.rows(line, line_no, &mut raw, &mut extra_at)?;
+        table = Some(t);
+        break;
+    }
+    if let Some(t) = table {
+        let rest = &text[offset.min(text.len())..];
+        if rest.len() >= PARALLEL_BYTES {
+            parallel_rows(&t, rest, line_no + 1, &mut raw, &mut extra_at)?;
+        } else {
+            t.rows(rest, line_no + 1, &mut raw, &mut extra_at)?;
+        }
+        if let Some(at) = extra_at {
+            raw.warnings.push(format!(
+                "line {at}: more values than {}; reading those and ignoring the rest (give columns = {{ … }} to \
+                 read a σ column)",
+                describe(&t.layout)
+            ));
+        }
+    }
+    if raw.sigma.as_ref().is_some_and(|s| s.len() != raw.points.len()) {
+        return Err(PointSetError::Usage("some rows have a σ and some do not".into()));
     }
     Ok(raw)
+}
+
+/// The rows of a big text on every core: split at line ends into chunks,
+/// each parsed on its own, joined in order; the first failing line (in the
+/// file's order) is the error, as one pass would give it.
+fn parallel_rows(
+    t: &Table,
+    text: &str,
+    first_line: usize,
+    raw: &mut Raw,
+    extra_at: &mut Option<usize>,
+) -> Result<(), PointSetError> {
+    use rayon::prelude::*;
+    let want = rayon::current_num_threads().max(1) * 4;
+    let size = text.len().div_ceil(want).max(1);
+    let mut bounds = vec![0];
+    while let Some(&last) = bounds.last() {
+        if last >= text.len() {
+            break;
+        }
+        let target = (last + size).min(text.len());
+        let end = text[target..].find('\n').map_or(text.len(), |i| target + i + 1);
+        bounds.push(end);
+    }
+    let chunks: Vec<&str> = bounds.windows(2).map(|w| &text[w[0]..w[1]]).collect();
+    let lines: Vec<usize> = chunks.par_iter().map(|c| c.bytes().filter(|b| *b == b'\n').count()).collect();
+    let mut starts = Vec::with_capacity(chunks.len());
+    let mut at = first_line;
+    for n in &lines {
+        starts.push(at);
+        at += n;
+    }
+    let parts: Vec<(Result<(), PointSetError>, Raw, Option<usize>)> = chunks
+        .par_iter()
+        .zip(starts.par_iter())
+        .map(|(c, s)| {
+            let (mut part, mut extra) = (Raw::default(), None);
+            let r = t.rows(c, *s, &mut part, &mut extra);
+            (r, part, extra)
+        })
+        .collect();
+    for (r, part, extra) in parts {
+        r?;
+        raw.points.extend(part.points);
+        raw.lines.extend(part.lines);
+        if let Some(s) = part.sigma {
+            raw.sigma.get_or_insert_with(Vec::new).extend(s);
+        }
+        if let Some(n) = part.names {
+            raw.names.get_or_insert_with(Vec::new).extend(n);
+        }
+        if raw.units.is_none() {
+            raw.units = part.units;
+        }
+        if extra_at.is_none() {
+            *extra_at = extra;
+        }
+    }
+    Ok(())
 }
 
 fn describe(l: &Layout) -> String {

@@ -287,3 +287,32 @@ proptest! {
         let _ = read_points("x.e57", &e, &ReadOptions::default());
     }
 }
+
+#[test]
+fn a_big_table_read_on_every_core_is_the_same_as_one_pass() {
+    // ~7 MB: past the size where the rows are parsed in parallel chunks.
+    let n = 200_000;
+    let mut text = String::from("# units: mm\nx;y;z;sigma\n");
+    for i in 0..n {
+        text.push_str(&format!("{},5;{};-{},25;0,1\n", i, i % 977, i % 13));
+        if i % 50_000 == 7 {
+            text.push_str("# a comment in the middle\n\n");
+        }
+    }
+    let p = read("big.csv", &text).unwrap();
+    assert_eq!(p.points.len(), n);
+    assert_eq!(p.sigma_mm.as_ref().map(Vec::len), Some(n));
+    assert_eq!(
+        p.points[123_456],
+        Point3::new(123_456.5, (123_456 % 977) as f64, -((123_456 % 13) as f64 + 0.25))
+    );
+    // Line numbers count the comment and blank lines before them.
+    let k = 123_456;
+    assert_eq!(p.lines[k], k + 3 + 2 * (k / 50_000 + usize::from(k % 50_000 > 7)));
+    // The first bad line is the one reported, wherever its chunk is.
+    let mut bad: Vec<&str> = text.lines().collect();
+    bad[150_000] = "1;2;x;0,1";
+    bad[190_000] = "1;2;y;0,1";
+    let e = read("big.csv", &(bad.join("\n") + "\n")).unwrap_err();
+    assert_eq!(e, PointSetError::NotANumber { line: 150_001, column: 3, value: "x".into() });
+}
