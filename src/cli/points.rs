@@ -41,6 +41,19 @@ impl PointFileArgs {
 /// Read a point file; a refusal names the file (exit 4).
 pub(crate) fn read_point_file(path: &Path, args: &PointFileArgs) -> Result<PointSet, Failure> {
     let options = args.options()?;
+    // A FIFO would hang the read and a device never end it.
+    let meta = std::fs::metadata(path).input(|| format!("reading {}", path.display()))?;
+    if !meta.is_file() {
+        return Err(Failure::Input(anyhow!("reading {}: not a regular file", path.display())));
+    }
+    let cap = toolcal::service::files::MAX_SET_FILE_BYTES;
+    if meta.len() > cap {
+        return Err(Failure::Input(anyhow!(
+            "reading {}: {} bytes; a point file is at most {cap}",
+            path.display(),
+            meta.len()
+        )));
+    }
     let bytes = std::fs::read(path).input(|| format!("reading {}", path.display()))?;
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     read_points(&name, &bytes, &options).input(|| format!("reading points from {}", path.display()))

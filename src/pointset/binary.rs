@@ -1,7 +1,7 @@
 //! The binary and structured scan formats: PLY (`ply-rs-bw`, ASCII and
 //! binary) and E57 (`e57`). Both read from a byte slice: no file I/O.
 
-use super::{Format, PointSetError, Raw, Units};
+use super::{truncate, Format, PointSetError, Raw, Units};
 use crate::math::Point3;
 use ply_rs_bw::parser::Parser;
 use ply_rs_bw::ply::{Property, PropertyAccess, PropertyAccessResult};
@@ -59,19 +59,57 @@ impl PropertyAccess for Vertex {
 }
 
 fn malformed(format: Format, reason: impl std::fmt::Display) -> PointSetError {
-    PointSetError::Malformed { format, reason: reason.to_string() }
+    // A parser may echo a whole (megabyte) line: the cause, not the data.
+    let reason: String = reason.to_string().chars().take(300).collect();
+    PointSetError::Malformed { format, reason }
 }
 
-/// `comment units mm`, `comment Units: m` in a PLY header.
-fn ply_units(comments: &[String]) -> Option<(Units, String)> {
-    comments.iter().find_map(|c| {
-        let lower = c.to_ascii_lowercase();
-        let at = lower.find("unit")?;
-        let rest = lower[at..].trim_start_matches(|c: char| c.is_ascii_alphabetic());
-        let rest = rest.trim_start_matches(|c: char| c == ':' || c == '=' || c.is_whitespace());
-        let u = Units::parse(rest.split_whitespace().next().unwrap_or(""))?;
-        Some((u, format!("header comment {c:?}")))
-    })
+/// Refuse a PLY header that names a property twice in one element.
+fn check_duplicate_properties(bytes: &[u8]) -> Result<(), PointSetError> {
+    let end = bytes.windows(10).position(|w| w == b"end_header").unwrap_or(bytes.len().min(64 * 1024));
+    let header = String::from_utf8_lossy(&bytes[..end]);
+    let mut element = String::new();
+    let mut seen: Vec<String> = Vec::new();
+    for line in header.lines() {
+        let mut words = line.split_whitespace();
+        match words.next() {
+            Some("element") => {
+                element = words.next().unwrap_or("").to_string();
+                seen.clear();
+            }
+            Some("property") => {
+                let name = words.last().unwrap_or("").to_string();
+                if seen.contains(&name) {
+                    return Err(malformed(
+                        Format::Ply,
+                        format!("element {element:?} names property {name:?} twice"),
+                    ));
+                }
+                seen.push(name);
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// `comment units mm`, `comment Units: m` in a PLY header (the whole
+/// comment a statement, as for text).
+fn ply_units(comments: &[String]) -> Result<Option<(Units, String)>, PointSetError> {
+    let mut units = None;
+    for c in comments {
+        match super::units_statement(c) {
+            None => {}
+            Some(Ok(u)) => super::state_units(&mut units, u, format!("header comment {:?}", truncate(c)))?,
+            Some(Err(text)) => {
+                return Err(PointSetError::UnknownUnits {
+                    where_: format!("header comment {:?}", truncate(c)),
+                    text,
+                })
+            }
+        }
+    }
+    Ok(units)
 }
 
 /// Stanford PLY, ASCII or binary: the `vertex` element's x y z (float or
@@ -81,7 +119,10 @@ pub(super) fn ply(bytes: &[u8]) -> Result<Raw, PointSetError> {
     let mut reader = ply_rs_bw::parser::Reader::new(Cursor::new(bytes));
     let header =
         parser.read_header(&mut reader).map_err(|e| malformed(Format::Ply, format!("header: {e}")))?;
-    let mut raw = Raw { units: ply_units(&header.comments), ..Raw::default() };
+    let mut raw = Raw { units: ply_units(&header.comments)?, ..Raw::default() };
+    // A property named twice in one element: the map keeps one, the payload
+    // has both, and every record after would be read shifted.
+    check_duplicate_properties(bytes)?;
     let mut found = false;
     for (name, element) in &header.elements {
         let vertices = parser.read_payload_for_element(&mut reader, element, &header).map_err(|e| {
@@ -147,6 +188,22 @@ pub(super) fn e57(bytes: &[u8]) -> Result<Raw, PointSetError> {
     let mut record = 0usize;
     for (k, pc) in clouds.iter().enumerate() {
         let scan = pc.name.clone().unwrap_or_else(|| format!("scan {}", k + 1));
+        // The reader applies a scan's pose as given: a quaternion that is
+        // not unit would scale the points (×|q|²), a zero one collapse them.
+        if let Some(t) = &pc.transform {
+            let q = &t.rotation;
+            let norm = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z).sqrt();
+            let tr = &t.translation;
+            if !(norm.is_finite() && (norm - 1.0).abs() <= 1e-6) {
+                return Err(malformed(
+                    Format::E57,
+                    format!("{scan}: the pose's quaternion has norm {norm} (a rotation's is 1 within 1e-6)"),
+                ));
+            }
+            if !(tr.x.is_finite() && tr.y.is_finite() && tr.z.is_finite()) {
+                return Err(malformed(Format::E57, format!("{scan}: the pose's translation is not finite")));
+            }
+        }
         let iter =
             reader.pointcloud_simple(pc).map_err(|e| malformed(Format::E57, format!("{scan}: {e}")))?;
         for p in iter {

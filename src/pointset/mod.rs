@@ -121,7 +121,9 @@ impl Units {
     /// `Meter`, `inch`, …).
     #[must_use]
     pub fn parse(s: &str) -> Option<Self> {
-        match s.trim().trim_matches(|c: char| !c.is_ascii_alphanumeric()).to_ascii_lowercase().as_str() {
+        // Only brackets and spaces are stripped: `µm` must not become `m`.
+        let t = s.trim().trim_matches(|c: char| c.is_whitespace() || "[]()".contains(c)).to_lowercase();
+        match t.as_str() {
             "mm" | "millimeter" | "millimeters" | "millimetre" | "millimetres" => Some(Units::Mm),
             "m" | "meter" | "meters" | "metre" | "metres" => Some(Units::M),
             "in" | "inch" | "inches" => Some(Units::In),
@@ -248,6 +250,28 @@ pub enum PointSetError {
         /// Values the layout expects.
         expected: usize,
     },
+    /// A unit statement toolcal does not read (`cm`, `µm`, `ft`).
+    #[error("{where_}: units {text:?} are not ones toolcal reads (mm, m or in); convert the file, or state one of those")]
+    UnknownUnits {
+        /// Where the file says it.
+        where_: String,
+        /// What it says.
+        text: String,
+    },
+    /// Two statements of the file's units that disagree.
+    #[error(
+        "the file states its units twice, differently: {first} ({first_where}) and {second} ({second_where})"
+    )]
+    UnitsDisagree {
+        /// The first statement.
+        first: Units,
+        /// Where.
+        first_where: String,
+        /// The second.
+        second: Units,
+        /// Where.
+        second_where: String,
+    },
     /// A σ that is not a positive number.
     #[error("line {line}: σ {value} is not a positive number of mm")]
     BadSigma {
@@ -307,6 +331,44 @@ pub enum PointSetError {
     /// No points at all.
     #[error("no points found (empty file or only comments)")]
     Empty,
+}
+
+/// A comment that states the file's units: `units: mm`, `Unit = m`,
+/// `UNITS in` — the whole comment, the word `unit(s)` first and one unit
+/// after it. `None` for any other comment (a word "unit" in free text is
+/// not a statement); `Some(Err(text))` for a statement of a unit toolcal
+/// does not read.
+pub(crate) fn units_statement(comment: &str) -> Option<Result<Units, String>> {
+    let t = comment.trim();
+    let lower = t.to_lowercase();
+    let rest = lower.strip_prefix("units").or_else(|| lower.strip_prefix("unit"))?;
+    let rest = rest.trim_start();
+    let rest = rest.strip_prefix([':', '=']).unwrap_or(rest).trim();
+    if rest.is_empty() || rest.split_whitespace().count() != 1 {
+        return None;
+    }
+    Some(Units::parse(rest).ok_or_else(|| rest.to_string()))
+}
+
+/// Record a units statement; a second one that disagrees is refused.
+pub(crate) fn state_units(
+    units: &mut Option<(Units, String)>,
+    u: Units,
+    where_: String,
+) -> Result<(), PointSetError> {
+    match units {
+        Some((first, first_where)) if *first != u => Err(PointSetError::UnitsDisagree {
+            first: *first,
+            first_where: first_where.clone(),
+            second: u,
+            second_where: where_,
+        }),
+        Some(_) => Ok(()),
+        None => {
+            *units = Some((u, where_));
+            Ok(())
+        }
+    }
 }
 
 pub(crate) fn truncate(s: &str) -> String {

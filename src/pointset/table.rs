@@ -1,7 +1,7 @@
 //! The text formats: delimited and whitespace-separated tables (`csv`,
 //! `text`), named points (`named`) and Leica PTS (`pts`).
 
-use super::{truncate, ColumnMap, Format, PointSetError, Raw, Units};
+use super::{state_units, truncate, units_statement, ColumnMap, Format, PointSetError, Raw, Units};
 use crate::math::Point3;
 
 /// What separates the values of a row.
@@ -85,15 +85,6 @@ fn comment(line: &str) -> Option<&str> {
     t.strip_prefix("//").or_else(|| t.strip_prefix('#'))
 }
 
-/// `units: mm`, `Units = Millimeters`, `UNITS m` in a comment.
-fn units_in_comment(text: &str) -> Option<Units> {
-    let lower = text.to_ascii_lowercase();
-    let at = lower.find("unit")?;
-    let rest = lower[at..].trim_start_matches(|c: char| c.is_ascii_alphabetic());
-    let rest = rest.trim_start_matches(|c: char| c == ':' || c == '=' || c.is_whitespace());
-    Units::parse(rest.split(|c: char| c.is_whitespace() || c == ',' || c == ';').next().unwrap_or(""))
-}
-
 /// The role of a header column.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Role {
@@ -110,15 +101,20 @@ enum Role {
 
 /// A header name without decorations (`X [mm]`, `x_mm`, `"x"`), and the
 /// unit the decoration states.
-fn column(field: &str) -> (Role, Option<Units>) {
+fn column(field: &str) -> (Role, Option<Result<Units, String>>) {
     let f = field.trim().trim_matches('"').trim();
     let lower = f.to_lowercase();
     let (base, unit) = match lower.find(['[', '(']) {
-        Some(i) => (lower[..i].trim().to_string(), Units::parse(&lower[i..])),
+        Some(i) => (
+            lower[..i].trim().to_string(),
+            Some(Units::parse(&lower[i..]).ok_or_else(|| lower[i..].to_string())),
+        ),
         None => (lower.clone(), None),
     };
     let (base, unit) = match base.rsplit_once('_') {
-        Some((b, u)) if unit.is_none() && Units::parse(u).is_some() => (b.to_string(), Units::parse(u)),
+        Some((b, u)) if unit.is_none() && Units::parse(u).is_some() => {
+            (b.to_string(), Units::parse(u).map(Ok))
+        }
         _ => (base, unit),
     };
     let role = match base.as_str() {
@@ -176,7 +172,7 @@ fn header_layout(
     line: usize,
     text: &str,
 ) -> Result<(Layout, Option<Units>, Vec<String>), PointSetError> {
-    let cols: Vec<(Role, Option<Units>)> = fields.iter().map(|f| column(f)).collect();
+    let cols: Vec<(Role, Option<Result<Units, String>>)> = fields.iter().map(|f| column(f)).collect();
     let find = |want: Role, name: &'static str| {
         cols.iter().position(|(r, _)| *r == want).ok_or_else(|| PointSetError::MissingColumn {
             line,
@@ -190,7 +186,25 @@ fn header_layout(
         (Some(a), Some(b), Some(c)) => Some([a, b, c]),
         _ => None,
     };
-    let unit = xyz.iter().find_map(|i| cols[*i].1);
+    // The coordinates' and σ's units: each known, all the same.
+    let mut unit: Option<(Units, String)> = None;
+    for (i, (role, u)) in cols.iter().enumerate() {
+        let counts =
+            matches!(role, Role::X | Role::Y | Role::Z | Role::Sigma | Role::Sx | Role::Sy | Role::Sz);
+        match u {
+            Some(Ok(u)) if counts => {
+                state_units(&mut unit, *u, format!("line {line}: header column {:?}", truncate(fields[i])))?
+            }
+            Some(Err(t)) if counts => {
+                return Err(PointSetError::UnknownUnits {
+                    where_: format!("line {line}: header column {:?}", truncate(fields[i])),
+                    text: t.clone(),
+                })
+            }
+            _ => {}
+        }
+    }
+    let unit = unit.map(|(u, _)| u);
     let ignored: Vec<String> = fields
         .iter()
         .zip(&cols)
@@ -281,6 +295,25 @@ impl Table {
         // With `,` between values, a row wider than its layout whose values
         // have no decimal point is a decimal-comma row, not extra columns.
         let expected = if layout.width > 0 { layout.width } else { layout.need() };
+        // A named row with `,` between values: a name and more than three
+        // numbers none of which has a decimal point reads as well as a
+        // name and decimal-comma coordinates (`P1,1,5,2,5`).
+        if d == Delim::Comma
+            && !self.mapped
+            && layout.name == Some(0)
+            && layout.width == 0
+            && fields.len() > 4
+        {
+            let numbers = &fields[1..];
+            if numbers.iter().all(|f| !f.contains('.')) {
+                return Err(PointSetError::AmbiguousDecimalComma {
+                    line: line_no,
+                    text: truncate(content),
+                    fields: fields.len(),
+                    expected: 4,
+                });
+            }
+        }
         if d == Delim::Comma && !self.mapped && fields.len() > expected {
             let numeric: Vec<&&str> = fields.iter().filter(|f| f.parse::<f64>().is_ok()).collect();
             if layout.width > 0 || numeric.iter().all(|f| !f.contains('.')) {
@@ -340,14 +373,15 @@ impl Table {
         line: &'t str,
         line_no: usize,
         units: &mut Option<(Units, String)>,
-    ) -> Option<&'t str> {
+    ) -> Result<Option<&'t str>, PointSetError> {
         if let Some(c) = comment(line) {
-            if units.is_none() {
-                if let Some(u) = units_in_comment(c) {
-                    *units = Some((u, format!("line {line_no}: {}", truncate(line.trim()))));
-                }
+            let where_ = || format!("line {line_no}: {}", truncate(line.trim()));
+            match units_statement(c) {
+                None => {}
+                Some(Ok(u)) => state_units(units, u, where_())?,
+                Some(Err(text)) => return Err(PointSetError::UnknownUnits { where_: where_(), text }),
             }
-            return None;
+            return Ok(None);
         }
         // A trailing `#` comment; a named point's name may hold anything, so
         // not there.
@@ -356,7 +390,7 @@ impl Table {
         } else {
             line.split('#').next().unwrap_or("").trim()
         };
-        (!content.is_empty()).then_some(content)
+        Ok((!content.is_empty()).then_some(content))
     }
 
     /// Named exports are "comma or whitespace separated" line by line;
@@ -382,7 +416,7 @@ impl Table {
         let mut names = Vec::new();
         for (k, line) in text.lines().enumerate() {
             let line_no = first_line + k;
-            let Some(content) = self.content(line, line_no, &mut raw.units) else { continue };
+            let Some(content) = self.content(line, line_no, &mut raw.units)? else { continue };
             let row = self.row(content, line_no, self.delim_of(content))?;
             if row.extra && extra_at.is_none() {
                 *extra_at = Some(line_no);
@@ -433,14 +467,14 @@ pub(super) fn parse(text: &str, format: Format, columns: Option<ColumnMap>) -> R
             mapped,
             format,
         };
-        let Some(content) = probe.content(line, line_no, &mut raw.units) else { continue };
+        let Some(content) = probe.content(line, line_no, &mut raw.units)? else { continue };
         let d = delimiter(content);
         let fields = d.split(content);
         if !header_seen && is_header(&fields, d.decimal_comma()) {
             header_seen = true;
             let (l, unit, ignored) = header_layout(&fields, line_no, content)?;
             if let Some(u) = unit {
-                raw.units = Some((u, format!("line {line_no}: header {}", truncate(content))));
+                state_units(&mut raw.units, u, format!("line {line_no}: header {}", truncate(content)))?;
             }
             if !mapped {
                 if !ignored.is_empty() {
@@ -496,7 +530,10 @@ fn parallel_rows(
             break;
         }
         let target = (last + size).min(text.len());
-        let end = text[target..].find('\n').map_or(text.len(), |i| target + i + 1);
+        // Search bytes: `target` may fall inside a multi-byte character,
+        // a line end never does.
+        let end =
+            text.as_bytes()[target..].iter().position(|b| *b == b'\n').map_or(text.len(), |i| target + i + 1);
         bounds.push(end);
     }
     let chunks: Vec<&str> = bounds.windows(2).map(|w| &text[w[0]..w[1]]).collect();
@@ -526,8 +563,8 @@ fn parallel_rows(
         if let Some(n) = part.names {
             raw.names.get_or_insert_with(Vec::new).extend(n);
         }
-        if raw.units.is_none() {
-            raw.units = part.units;
+        if let Some((u, where_)) = part.units {
+            state_units(&mut raw.units, u, where_)?;
         }
         if extra_at.is_none() {
             *extra_at = extra;
@@ -578,10 +615,11 @@ fn parse_pts(text: &str) -> Result<Raw, PointSetError> {
     for (i, line) in text.lines().enumerate() {
         let line_no = i + 1;
         if let Some(c) = comment(line) {
-            if raw.units.is_none() {
-                if let Some(u) = units_in_comment(c) {
-                    raw.units = Some((u, format!("line {line_no}: {}", truncate(line.trim()))));
-                }
+            let where_ = || format!("line {line_no}: {}", truncate(line.trim()));
+            match units_statement(c) {
+                None => {}
+                Some(Ok(u)) => state_units(&mut raw.units, u, where_())?,
+                Some(Err(text)) => return Err(PointSetError::UnknownUnits { where_: where_(), text }),
             }
             continue;
         }

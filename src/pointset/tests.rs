@@ -316,3 +316,63 @@ fn a_big_table_read_on_every_core_is_the_same_as_one_pass() {
     let e = read("big.csv", &(bad.join("\n") + "\n")).unwrap_err();
     assert_eq!(e, PointSetError::NotANumber { line: 150_001, column: 3, value: "x".into() });
 }
+
+/// The hostile probe of 2026-12-17 (each case read wrong values with exit
+/// 0, or panicked).
+#[test]
+fn units_statements_are_whole_comments_known_units_and_agree() {
+    // Free text with the word "unit" states nothing.
+    for c in ["# Scanned by the metrology community in Ulm", "# Unit: M. Keller (QA)", "// unit in hall 3"] {
+        let p = read("s.txt", &format!("{c}\n1 2 3\n")).unwrap();
+        assert!(!p.units_stated && p.points[0] == Point3::new(1.0, 2.0, 3.0), "{c}");
+    }
+    // Units toolcal does not read are refused, never taken as mm or m.
+    for t in [
+        "x[µm],y[µm],z[µm]\n1,2,3\n",
+        "# units: µm\n1 2 3\n",
+        "X [cm],Y [cm],Z [cm]\n1,2,3\n",
+        "# units: cm\n1 2 3\n",
+    ] {
+        assert!(matches!(read("s.csv", t), Err(PointSetError::UnknownUnits { .. })), "{t}");
+    }
+    // Statements that disagree are refused, naming both.
+    for t in [
+        "# units: m\nx_mm,y_mm,z_mm\n1,2,3\n",
+        "x [mm],y [m],z [m]\n1,2,3\n",
+        "# Units: mm\n1 2 3\n# unit m\n4 5 6\n",
+        "x [m],y [m],z [m],sigma [mm]\n1,2,3,0.05\n",
+    ] {
+        let e = read("s.csv", t).unwrap_err();
+        assert!(matches!(e, PointSetError::UnitsDisagree { .. }), "{t}: {e}");
+    }
+    let ply = "ply\nformat ascii 1.0\ncomment units cm\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n";
+    assert!(matches!(read("a.ply", ply), Err(PointSetError::UnknownUnits { .. })));
+}
+
+#[test]
+fn probe_findings_on_rows_and_binary_formats() {
+    // A big text with non-ASCII comments: the parallel split lands inside a
+    // character somewhere; it must not panic.
+    let mut t = String::from("x,y,z\n");
+    for i in 0..130_000 {
+        t.push_str(&format!("{}.25,2.5,3.5 # für Öffnung\n", i % 1000));
+    }
+    assert_eq!(read("b.csv", &t).unwrap().points.len(), 130_000);
+    // Named rows with commas between values and decimal commas inside.
+    for r in ["P1,1,5,2,5\n", "P1,1,5,2,5,3,5\n"] {
+        assert!(matches!(read("n.txt", r), Err(PointSetError::AmbiguousDecimalComma { .. })), "{r}");
+    }
+    assert!(read("n.txt", "P1,1.5,2.5,3.5,0.1\n").unwrap().sigma_mm.is_some());
+    // A PLY property named twice would shift every record.
+    let dup = "ply\nformat ascii 1.0\nelement vertex 1\nproperty double x\nproperty double nx\nproperty double x\nproperty double y\nproperty double z\nend_header\n1 0 1 2 3\n";
+    let e = read("d.ply", dup).unwrap_err();
+    assert!(e.to_string().contains("twice"), "{e}");
+    // An E57 pose whose quaternion is not unit would scale the points.
+    let bad = e57::Transform {
+        rotation: e57::Quaternion { w: 2.0, x: 0.0, y: 0.0, z: 0.0 },
+        translation: e57::Translation { x: 0.0, y: 0.0, z: 0.0 },
+    };
+    let bytes = e57_bytes(&[(&[[0.1, 0.2, 0.3]], Some(bad))]);
+    let e = read_points("s.e57", &bytes, &ReadOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("quaternion has norm 2"), "{e}");
+}

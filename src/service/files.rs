@@ -51,13 +51,29 @@ pub fn write_atomic(path: &Path, content: &[u8], force: bool) -> Result<(), File
     result
 }
 
+/// A set's file is a regular file of the directory itself (a link, a FIFO
+/// or a device is refused: a FIFO would hang the read, `/dev/zero` never
+/// end it, a link read what is outside the set) and at most this size.
+pub const MAX_SET_FILE_BYTES: u64 = 2 << 30;
+
 /// A lookup for [`super::measurement::MeasurementSet::from_files`] over a
 /// directory: `None` for a file that does not exist.
 pub fn dir_lookup(dir: &Path) -> impl FnMut(&str) -> Option<Result<Vec<u8>, String>> + '_ {
     move |name| {
         let p = dir.join(name);
-        if !p.exists() {
-            return None;
+        let meta = match std::fs::symlink_metadata(&p) {
+            Ok(m) => m,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
+            Err(e) => return Some(Err(e.to_string())),
+        };
+        if meta.file_type().is_symlink() {
+            return Some(Err("a link; a set's files are read only as regular files of the set".into()));
+        }
+        if !meta.is_file() {
+            return Some(Err("not a regular file".into()));
+        }
+        if meta.len() > MAX_SET_FILE_BYTES {
+            return Some(Err(format!("{} bytes; a point file is at most {MAX_SET_FILE_BYTES}", meta.len())));
         }
         Some(std::fs::read(&p).map_err(|e| e.to_string()))
     }

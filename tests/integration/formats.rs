@@ -420,3 +420,26 @@ fn points_says_what_a_file_gives() {
     let s = String::from_utf8_lossy(&plain.stdout);
     assert!(s.contains("3 points, format named") && s.contains("duplicates: 1"), "{s}");
 }
+
+/// A set's file that is a link, or a FIFO given to `points`, is refused by
+/// name (a FIFO hung the read; a link to /dev/zero never ended it).
+#[test]
+fn links_fifos_and_devices_are_refused() {
+    let dir = temp_dir("links");
+    let good = set_with("csv", "", |_, p| toolcal::pointset::to_csv(p).into_bytes());
+    for (f, b) in &good {
+        if f != "barrel_cylinder.csv" {
+            std::fs::write(dir.join(f), b).unwrap();
+        }
+    }
+    std::os::unix::fs::symlink("/dev/zero", dir.join("barrel_cylinder.csv")).unwrap();
+    let out = toolcal().args(["calibrate", dir.to_str().unwrap(), "--json"]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(4), "{stderr}");
+    assert!(stderr.contains("barrel_cylinder.csv") && stderr.contains("a link"), "{stderr}");
+    let fifo = dir.join("pipe.csv");
+    assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let out = toolcal().args(["points", fifo.to_str().unwrap()]).output().unwrap();
+    assert_eq!(out.status.code(), Some(4));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a regular file"));
+}

@@ -68,6 +68,20 @@ async fn a_session_cancelled_at_any_write_stage_leaves_the_controller_settled() 
         slot.set(task.abort_handle()).unwrap();
         go.send(()).unwrap();
         let joined = task.await;
+        let finished = if stage == "read_back" { joined.as_ref().ok() } else { None };
+        if let Some(result) = finished {
+            // The read-back is the write-back's last stage: the session may
+            // finish without yielding again, so the abort never lands (seen
+            // once in CI). Then it must have ended verified, and the
+            // controller be settled as after any other session.
+            let report = result.as_ref().expect("the session ended");
+            let wb = report.write_back.as_ref().expect("a write-back report");
+            assert!(wb.verified, "{stage}: {}", wb.summary());
+            assert_eq!(h.sessions(), 0, "{stage}: no session left open");
+            let held = h.with_controller(|c| c.mastership.get("rapid").copied());
+            assert!(!matches!(held, Some(Holder::Session(_))), "{stage}: mastership {held:?}");
+            continue;
+        }
         assert!(joined.as_ref().is_err_and(|e| e.is_cancelled()), "{stage}: the task was cancelled");
         let settled = ctx.aborts.settle().await;
         assert_eq!(settled.len(), 1, "{stage}: one guard ran");
