@@ -121,7 +121,8 @@ fn column(field: &str) -> (Role, Option<Result<Units, String>>) {
         "x" => Role::X,
         "y" => Role::Y,
         "z" => Role::Z,
-        "sigma" | "σ" | "sd" | "std" | "stddev" | "uncertainty" | "u" => Role::Sigma,
+        // Not a bare `u`: `x y z u v w` is as often a normal as an uncertainty.
+        "sigma" | "σ" | "sd" | "std" | "stddev" | "uncertainty" => Role::Sigma,
         "sx" | "sigma_x" | "sd_x" | "ux" | "σx" => Role::Sx,
         "sy" | "sigma_y" | "sd_y" | "uy" | "σy" => Role::Sy,
         "sz" | "sigma_z" | "sd_z" | "uz" | "σz" => Role::Sz,

@@ -376,3 +376,12 @@ fn probe_findings_on_rows_and_binary_formats() {
     let e = read_points("s.e57", &bytes, &ReadOptions::default()).unwrap_err();
     assert!(e.to_string().contains("quaternion has norm 2"), "{e}");
 }
+
+#[test]
+fn a_u_column_is_not_taken_for_sigma() {
+    let p = read("n.csv", "x,y,z,u,v,w\n1,2,3,0.5,0.5,0.7\n").unwrap();
+    assert!(p.sigma_mm.is_none());
+    assert_eq!(p.warnings.len(), 1, "{:?}", p.warnings);
+    let q = read("n.csv", "x,y,z,uncertainty\n1,2,3,0.05\n").unwrap();
+    assert_eq!(q.sigma_mm.as_deref(), Some(&[0.05][..]));
+}
