@@ -75,6 +75,21 @@ fn number(field: &str, decimal_comma: bool) -> Option<f64> {
     }
 }
 
+/// Value `col` (0-based) of a row: a finite number, or a refusal naming
+/// the line, the 1-based column and the text.
+fn field_value(fields: &[&str], col: usize, line: usize, decimal_comma: bool) -> Result<f64, PointSetError> {
+    let f = fields[col];
+    let v = number(f, decimal_comma).ok_or_else(|| PointSetError::NotANumber {
+        line,
+        column: col + 1,
+        value: truncate(f),
+    })?;
+    if !v.is_finite() {
+        return Err(PointSetError::NonFinite { line, column: col + 1, value: truncate(f) });
+    }
+    Ok(v)
+}
+
 fn is_number(field: &str, decimal_comma: bool) -> bool {
     number(field, decimal_comma).is_some()
 }
@@ -333,18 +348,7 @@ impl Table {
                 need: layout.need(),
             });
         }
-        let value = |col: usize| -> Result<f64, PointSetError> {
-            let f = fields[col];
-            let v = number(f, dc).ok_or_else(|| PointSetError::NotANumber {
-                line: line_no,
-                column: col + 1,
-                value: truncate(f),
-            })?;
-            if !v.is_finite() {
-                return Err(PointSetError::NonFinite { line: line_no, column: col + 1, value: truncate(f) });
-            }
-            Ok(v)
-        };
+        let value = |col: usize| field_value(&fields, col, line_no, dc);
         let point = Point3::new(value(layout.xyz[0])?, value(layout.xyz[1])?, value(layout.xyz[2])?);
         let sigma = match (layout.sigma, layout.sxyz) {
             (Some(c), _) => Some(value(c)?),
@@ -645,16 +649,8 @@ fn parse_pts(text: &str) -> Result<Raw, PointSetError> {
             return Err(PointSetError::TooFewColumns { line: line_no, found: fields.len(), need: 3 });
         }
         let mut xyz = [0.0; 3];
-        for (k, f) in fields[..3].iter().enumerate() {
-            let v = number(f, true).ok_or_else(|| PointSetError::NotANumber {
-                line: line_no,
-                column: k + 1,
-                value: truncate(f),
-            })?;
-            if !v.is_finite() {
-                return Err(PointSetError::NonFinite { line: line_no, column: k + 1, value: truncate(f) });
-            }
-            xyz[k] = v;
+        for (k, c) in xyz.iter_mut().enumerate() {
+            *c = field_value(&fields, k, line_no, true)?;
         }
         raw.points.push(Point3::new(xyz[0], xyz[1], xyz[2]));
         raw.lines.push(line_no);
