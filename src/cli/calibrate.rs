@@ -193,6 +193,12 @@ impl CalibrateArgs {
         req.method = self.method.choice();
         req.no_tip = self.no_tip;
         req.robust = self.robust.clone();
+        // One set of bounds for the exit code and the write: the cell's and
+        // the command line's, never the measurement set's own.
+        req.bounds = Some(
+            gate_limits(self.policy.cell.as_deref(), self.policy.max_change_mm, self.policy.max_change_deg)?
+                .0,
+        );
         req.write_back = if self.write_back { Some(self.policy.policy()?) } else { None };
         req.audit = audited.then(|| self.audit.options("calibrate"));
         Ok(req)

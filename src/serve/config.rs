@@ -73,6 +73,13 @@ pub struct CellConfig {
     pub http_hosts: Vec<String>,
     /// A file that holds the API token (required off loopback).
     pub token_file: Option<PathBuf>,
+    /// The longest a client may take to send a request's headers, s
+    /// (`[http] header_timeout_s`): a client that sends them a byte at a
+    /// time is cut off.
+    pub header_timeout_s: f64,
+    /// The longest an upload's body may take to arrive, s (`[http]
+    /// body_timeout_s`; 408 after).
+    pub body_timeout_s: f64,
     /// Polling interval when the subscription is refused or lost, ms.
     pub poll_ms: u64,
     /// Seconds between the heartbeats of this service's claim on the
@@ -114,6 +121,8 @@ impl Default for CellConfig {
             listen: "127.0.0.1:0".into(),
             http_hosts: Vec::new(),
             token_file: None,
+            header_timeout_s: 10.0,
+            body_timeout_s: 30.0,
             poll_ms: 200,
             claim_heartbeat_s: 10.0,
             tool_locked_signal: None,
@@ -227,6 +236,8 @@ struct RawHttp {
     listen: Option<String>,
     token_file: Option<PathBuf>,
     hosts: Option<Vec<String>>,
+    header_timeout_s: Option<f64>,
+    body_timeout_s: Option<f64>,
 }
 
 impl CellConfig {
@@ -336,6 +347,8 @@ impl CellConfig {
         take("history.jump_position_mm", h.jump_position_mm.is_some(), format!("{}", d.jump_position_mm));
         take("history.jump_angle_deg", h.jump_angle_deg.is_some(), format!("{}", d.jump_angle_deg));
         take("http.listen", w.listen.is_some(), format!("{:?} (loopback, a free port)", d.listen));
+        take("http.header_timeout_s", w.header_timeout_s.is_some(), format!("{}", d.header_timeout_s));
+        take("http.body_timeout_s", w.body_timeout_s.is_some(), format!("{}", d.body_timeout_s));
         take(
             "http.token_file",
             w.token_file.is_some(),
@@ -423,6 +436,8 @@ impl CellConfig {
             listen: w.listen.unwrap_or(d.listen),
             http_hosts: w.hosts.unwrap_or_default(),
             token_file: rel(w.token_file),
+            header_timeout_s: positive("http.header_timeout_s", w.header_timeout_s, d.header_timeout_s)?,
+            body_timeout_s: positive("http.body_timeout_s", w.body_timeout_s, d.body_timeout_s)?,
             tool_locked_signal: match t.locked_signal {
                 Some(s) if s.split('/').count() != 3 || s.split('/').any(str::is_empty) => {
                     return Err(err(format!("tool.locked_signal = {s:?}: expected network/device/signal")))
@@ -482,7 +497,7 @@ mod tests {
         let (c, d) = CellConfig::from_toml("", "cell.toml", Path::new("/etc/toolcal")).unwrap();
         assert_eq!(c, CellConfig::default());
         assert!(d.iter().any(|k| k.key == "policy.out_of_bounds" && k.value == "\"hold\""));
-        assert_eq!(d.len(), 29);
+        assert_eq!(d.len(), 31);
         assert!(d.iter().any(|k| k.key == "envelope.max_tcp_mm" && k.value == "2000"));
     }
 

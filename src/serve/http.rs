@@ -178,6 +178,7 @@ async fn status(State(sh): Sh) -> Response {
         "tool_locked": st.tool_locked,
         "current": st.current.map(|id| json!({"id": id, "stage": st.stage})),
         "held": held,
+        "uploads_receiving": MAX_UPLOADS - sh.uploads.available_permits(),
     }))
     .into_response()
 }
@@ -316,12 +317,53 @@ struct Upload {
     files: BTreeMap<String, String>,
 }
 
-async fn upload(State(sh): Sh, headers: HeaderMap, body: axum::body::Bytes) -> Response {
+/// Uploads received at once; one more is answered 503 with `Retry-After`.
+pub const MAX_UPLOADS: usize = 2;
+/// Largest upload body, bytes (413 above).
+pub const MAX_UPLOAD_BYTES: usize = 32 << 20;
+
+async fn upload(State(sh): Sh, req: Request) -> Response {
     // The declared type only: a cross-site `no-cors` fetch can send
     // `text/plain` without a preflight, never `application/json`.
-    if !super::origin::is_content_type(header_str(&headers, header::CONTENT_TYPE), "application/json") {
+    if !super::origin::is_content_type(header_str(req.headers(), header::CONTENT_TYPE), "application/json") {
         return error(StatusCode::UNSUPPORTED_MEDIA_TYPE, "an upload is application/json");
     }
+    let declared = header_str(req.headers(), header::CONTENT_LENGTH).and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > MAX_UPLOAD_BYTES as u64) {
+        return error(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("an upload is at most {MAX_UPLOAD_BYTES} bytes"),
+        );
+    }
+    // The permit before the body: at most MAX_UPLOADS bodies in memory.
+    let Ok(_permit) = sh.uploads.try_acquire() else {
+        let mut r = error(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("{MAX_UPLOADS} uploads are being received; send this one again in a moment"),
+        );
+        r.headers_mut().insert(header::RETRY_AFTER, axum::http::HeaderValue::from_static("1"));
+        return r;
+    };
+    let body_timeout = std::time::Duration::from_secs_f64(sh.config().body_timeout_s);
+    let body =
+        match tokio::time::timeout(body_timeout, axum::body::to_bytes(req.into_body(), MAX_UPLOAD_BYTES))
+            .await
+        {
+            Err(_) => {
+                return error(
+                    StatusCode::REQUEST_TIMEOUT,
+                    format!("the body did not arrive within {} s", body_timeout.as_secs_f64()),
+                )
+            }
+            Ok(Err(e)) if is_length_limit(&e) => {
+                return error(
+                    StatusCode::PAYLOAD_TOO_LARGE,
+                    format!("an upload is at most {MAX_UPLOAD_BYTES} bytes"),
+                )
+            }
+            Ok(Err(e)) => return error(StatusCode::BAD_REQUEST, format!("reading the body: {e}")),
+            Ok(Ok(b)) => b,
+        };
     let u: Upload = match serde_json::from_slice(&body) {
         Ok(u) => u,
         Err(e) => {
@@ -333,14 +375,103 @@ async fn upload(State(sh): Sh, headers: HeaderMap, body: axum::body::Bytes) -> R
             )
         }
     };
+    drop(body);
     let name = u.name.unwrap_or_else(|| format!("upload-{}", super::inbox::now_ms()));
     let files: Vec<(String, Vec<u8>)> = u.files.into_iter().map(|(k, v)| (k, v.into_bytes())).collect();
-    match sh.upload(&name, &files) {
-        Ok(p) => (StatusCode::CREATED, Json(json!({"name": name, "path": p.display().to_string()})))
+    // File writes and the inbox's listing: off the async threads.
+    let (sh2, n) = (sh.clone(), name.clone());
+    let written = tokio::task::spawn_blocking(move || sh2.upload(&n, &files)).await;
+    use super::inbox::InboxErrorKind as K;
+    match written {
+        Ok(Ok(p)) => (StatusCode::CREATED, Json(json!({"name": name, "path": p.display().to_string()})))
             .into_response(),
-        Err(e) if e.message.contains("exists already") => error(StatusCode::CONFLICT, e.to_string()),
-        Err(e) => error(StatusCode::BAD_REQUEST, e.to_string()),
+        Ok(Err(e)) => {
+            let status = match e.kind {
+                K::Exists => StatusCode::CONFLICT,
+                K::Full => StatusCode::INSUFFICIENT_STORAGE,
+                K::Refused => StatusCode::BAD_REQUEST,
+                K::Io => StatusCode::INTERNAL_SERVER_ERROR,
+            };
+            error(status, e.to_string())
+        }
+        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, format!("the upload's task failed: {e}")),
     }
+}
+
+fn is_length_limit(e: &axum::Error) -> bool {
+    let mut source: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(s) = source {
+        if s.is::<http_body_util::LengthLimitError>() {
+            return true;
+        }
+        source = s.source();
+    }
+    false
+}
+
+/// Most connections served at once; more wait in the listen backlog, so
+/// the service never runs out of file descriptors of its own making.
+pub const MAX_CONNECTIONS: usize = 64;
+/// Serve `router` on `listener` until `stop`: at most [`MAX_CONNECTIONS`]
+/// at once, each request's headers within `header_timeout` (a client
+/// that sends them a byte at a time is cut off), an accept error (EMFILE
+/// under a low descriptor limit) said once while it lasts and waited out,
+/// not spun on. Connections in flight finish at a stop.
+pub async fn serve_api(
+    listener: tokio::net::TcpListener,
+    router: Router,
+    header_timeout: std::time::Duration,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    use hyper_util::rt::{TokioIo, TokioTimer};
+    let slots = Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS));
+    // The accept error last said, and when: said again only when it
+    // changes or a minute on (under EMFILE accepts fail and succeed in turns).
+    let mut failing: Option<(String, std::time::Instant)> = None;
+    let mut open = tokio::task::JoinSet::new();
+    loop {
+        let slot = tokio::select! {
+            s = slots.clone().acquire_owned() => match s { Ok(s) => s, Err(_) => break },
+            _ = stop.wait_for(|s| *s) => break,
+        };
+        let accepted = tokio::select! {
+            a = listener.accept() => a,
+            _ = stop.wait_for(|s| *s) => break,
+        };
+        let stream = match accepted {
+            Ok((stream, _)) => stream,
+            Err(e) => {
+                let said = e.to_string();
+                let again = failing.as_ref().is_none_or(|(m, at)| *m != said || at.elapsed().as_secs() >= 60);
+                if again {
+                    tracing::warn!("accepting a connection: {said} (said once a minute while it lasts)");
+                    failing = Some((said, std::time::Instant::now()));
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+                continue;
+            }
+        };
+        let service = hyper_util::service::TowerToHyperService::new(router.clone());
+        let mut stop = stop.clone();
+        while open.try_join_next().is_some() {}
+        open.spawn(async move {
+            let _slot = slot;
+            let conn = hyper::server::conn::http1::Builder::new()
+                .timer(TokioTimer::new())
+                .header_read_timeout(header_timeout)
+                .serve_connection(TokioIo::new(stream), service);
+            let mut conn = std::pin::pin!(conn);
+            let stopped = tokio::select! {
+                _ = conn.as_mut() => false,
+                r = stop.wait_for(|s| *s) => r.is_ok(),
+            };
+            if stopped {
+                conn.as_mut().graceful_shutdown();
+                let _ = conn.await;
+            }
+        });
+    }
+    while open.join_next().await.is_some() {}
 }
 
 async fn history_json(State(sh): Sh, Query(q): Query<ListQuery>) -> Response {

@@ -2,11 +2,14 @@
 //! set, complete once its `ready` file exists (the digitizer creates it
 //! last). Which set a request takes is [`super::rules::pick_set`]'s.
 //!
-//! A set is read whole into memory when taken, so what is calibrated and
-//! recorded is exactly what was read, whatever the digitizer does to the
-//! directory afterwards. Hostile sets are bounded: at most
-//! [`MAX_FILES`] regular files of at most [`MAX_FILE_BYTES`] each;
-//! sub-directories, links and other entries are refused by name.
+//! A scan lists the sets and hashes each one once (one file at a time,
+//! remembered by its listing); only the set a request takes is read whole,
+//! so what is calibrated and recorded is exactly what was read, whatever
+//! the digitizer does to the directory afterwards. Hostile sets are
+//! bounded by their listing, before a byte is read: at most [`MAX_FILES`]
+//! regular files of at most [`MAX_FILE_BYTES`] each and [`MAX_SET_BYTES`]
+//! in all; a set that is a link, sub-directories, links and other entries
+//! are refused by name; uploads stop at [`MAX_INBOX_BYTES`] pending.
 
 use super::rules::Candidate;
 use sha2::{Digest as _, Sha256};
@@ -24,8 +27,8 @@ pub const CONSUMED: &str = ".toolcal-consumed";
 /// The marker cannot be written (a read-only inbox): the journal still
 /// knows the set, and the caller says so.
 pub fn mark_consumed(inbox: &Path, name: &str, note: &str) -> Result<(), InboxError> {
-    check_name("set", name).map_err(|m| err(inbox, m))?;
-    let path = inbox.join(name).join(CONSUMED);
+    check_name("set", name).map_err(|m| refused(inbox, m))?;
+    let path = set_dir(inbox, name)?.join(CONSUMED);
     std::fs::write(&path, format!("{note}\n")).map_err(|e| err(&path, e))
 }
 
@@ -36,8 +39,8 @@ pub fn mark_consumed(inbox: &Path, name: &str, note: &str) -> Result<(), InboxEr
 /// The marker cannot be created (a read-only inbox).
 pub fn claim(inbox: &Path, name: &str, note: &str) -> Result<bool, InboxError> {
     use std::io::Write as _;
-    check_name("set", name).map_err(|m| err(inbox, m))?;
-    let path = inbox.join(name).join(CONSUMED);
+    check_name("set", name).map_err(|m| refused(inbox, m))?;
+    let path = set_dir(inbox, name)?.join(CONSUMED);
     match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
         Ok(mut f) => f.write_all(format!("{note}\n").as_bytes()).map(|()| true).map_err(|e| err(&path, e)),
         Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(false),
@@ -49,6 +52,25 @@ pub fn claim(inbox: &Path, name: &str, note: &str) -> Result<bool, InboxError> {
 pub const MAX_FILES: usize = 64;
 /// Largest file of a set, bytes.
 pub const MAX_FILE_BYTES: u64 = 64 << 20;
+/// Largest set (all its files), bytes.
+pub const MAX_SET_BYTES: u64 = 256 << 20;
+/// Most bytes the inbox's unconsumed sets may hold before an upload is
+/// refused as "insufficient storage" (507): a flood of uploads fills no disk.
+pub const MAX_INBOX_BYTES: u64 = 1 << 30;
+
+/// What went wrong with a set, for the caller that must answer for it
+/// (an upload's HTTP status; a scan's refusal).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InboxErrorKind {
+    /// The set breaks a rule (a name, a link, a count, a size).
+    Refused,
+    /// A set of that name exists already.
+    Exists,
+    /// The inbox is full (its byte limit, or the disk: `ENOSPC`).
+    Full,
+    /// The file system failed otherwise.
+    Io,
+}
 
 /// A set could not be listed, read or written.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
@@ -58,10 +80,39 @@ pub struct InboxError {
     pub path: String,
     /// What is wrong.
     pub message: String,
+    /// Which kind of failure.
+    pub kind: InboxErrorKind,
 }
 
-fn err(path: &Path, message: impl std::fmt::Display) -> InboxError {
-    InboxError { path: path.display().to_string(), message: message.to_string() }
+impl InboxError {
+    /// The error with its path relative to `inbox` (`set12/barrel.csv: …`):
+    /// what the robot's 80-character `tcMessage` can carry.
+    #[must_use]
+    pub fn within(&self, inbox: &Path) -> String {
+        let p = Path::new(&self.path);
+        match p.strip_prefix(inbox) {
+            Ok(rel) if !rel.as_os_str().is_empty() => format!("{}: {}", rel.display(), self.message),
+            _ => self.to_string(),
+        }
+    }
+}
+
+fn refused(path: &Path, message: impl std::fmt::Display) -> InboxError {
+    InboxError {
+        path: path.display().to_string(),
+        message: message.to_string(),
+        kind: InboxErrorKind::Refused,
+    }
+}
+
+fn err(path: &Path, e: std::io::Error) -> InboxError {
+    let kind = if e.kind() == std::io::ErrorKind::StorageFull || e.kind() == std::io::ErrorKind::QuotaExceeded
+    {
+        InboxErrorKind::Full
+    } else {
+        InboxErrorKind::Io
+    };
+    InboxError { path: path.display().to_string(), message: e.to_string(), kind }
 }
 
 fn ms_of(t: std::time::SystemTime) -> i64 {
@@ -74,15 +125,16 @@ pub fn now_ms() -> i64 {
     ms_of(std::time::SystemTime::now())
 }
 
-/// The set's files (not the `ready` marker), sorted by name, read whole.
-///
-/// # Errors
-/// Too many or too large files, an entry that is not a regular file, a
-/// file that cannot be read.
-pub fn read_set(dir: &Path, ready_file: &str) -> Result<Vec<(String, Vec<u8>)>, InboxError> {
+/// One file of a set as listed: name, path, size, modification time (ns).
+type Listed = (String, PathBuf, u64, i128);
+
+/// The set's files (not the `ready` marker, not hidden files), sorted by
+/// name, from the directory's listing only: nothing is read. Every rule a
+/// set must keep is checked here, so a hostile set costs a listing.
+fn list_set(dir: &Path, ready_file: &str) -> Result<Vec<Listed>, InboxError> {
     let mut files = Vec::new();
-    let entries = std::fs::read_dir(dir).map_err(|e| err(dir, e))?;
-    for entry in entries {
+    let mut total = 0u64;
+    for entry in std::fs::read_dir(dir).map_err(|e| err(dir, e))? {
         let entry = entry.map_err(|e| err(dir, e))?;
         let path = entry.path();
         let name = entry.file_name().to_string_lossy().into_owned();
@@ -90,22 +142,62 @@ pub fn read_set(dir: &Path, ready_file: &str) -> Result<Vec<(String, Vec<u8>)>, 
             continue;
         }
         let meta = std::fs::symlink_metadata(&path).map_err(|e| err(&path, e))?;
+        if meta.file_type().is_symlink() {
+            return Err(refused(&path, "a link (a set holds only regular files; links are refused)"));
+        }
         if !meta.file_type().is_file() {
-            return Err(err(&path, "not a regular file (a set holds only files)"));
+            return Err(refused(&path, "not a regular file (a set holds only files)"));
         }
         if meta.len() > MAX_FILE_BYTES {
-            return Err(err(
+            return Err(refused(
                 &path,
                 format!("{} bytes; a set's file is at most {MAX_FILE_BYTES}", meta.len()),
             ));
         }
-        if files.len() == MAX_FILES {
-            return Err(err(dir, format!("more than {MAX_FILES} files")));
+        total += meta.len();
+        if total > MAX_SET_BYTES {
+            return Err(refused(
+                dir,
+                format!("more than {MAX_SET_BYTES} bytes in all; a set is at most that"),
+            ));
         }
-        files.push((name, std::fs::read(&path).map_err(|e| err(&path, e))?));
+        if files.len() == MAX_FILES {
+            return Err(refused(dir, format!("more than {MAX_FILES} files")));
+        }
+        let mtime = meta
+            .modified()
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map_or(0, |d| d.as_nanos() as i128);
+        files.push((name, path, meta.len(), mtime));
     }
     files.sort();
     Ok(files)
+}
+
+/// A set directory itself must not be a link (it would be followed out of
+/// the inbox).
+fn set_dir(inbox: &Path, name: &str) -> Result<PathBuf, InboxError> {
+    let dir = inbox.join(name);
+    let meta = std::fs::symlink_metadata(&dir).map_err(|e| err(&dir, e))?;
+    if meta.file_type().is_symlink() {
+        return Err(refused(&dir, "a link (a set is a directory of the inbox itself; links are refused)"));
+    }
+    Ok(dir)
+}
+
+/// The set `name` of the inbox, read whole: its files sorted by name (not
+/// the `ready` marker). This is what a session calibrates and records.
+///
+/// # Errors
+/// The set breaks a rule (a link, a sub-directory, too many or too large
+/// files), or a file cannot be read.
+pub fn read_set(inbox: &Path, name: &str, ready_file: &str) -> Result<Vec<(String, Vec<u8>)>, InboxError> {
+    let dir = set_dir(inbox, name)?;
+    list_set(&dir, ready_file)?
+        .into_iter()
+        .map(|(n, path, _, _)| std::fs::read(&path).map(|b| (n, b)).map_err(|e| err(&path, e)))
+        .collect()
 }
 
 /// SHA-256 over the files' names, lengths and bytes, hex.
@@ -113,33 +205,63 @@ pub fn read_set(dir: &Path, ready_file: &str) -> Result<Vec<(String, Vec<u8>)>, 
 pub fn digest(files: &[(String, Vec<u8>)]) -> String {
     let mut h = Sha256::new();
     for (name, bytes) in files {
-        h.update((name.len() as u64).to_le_bytes());
-        h.update(name.as_bytes());
-        h.update((bytes.len() as u64).to_le_bytes());
-        h.update(bytes);
+        digest_one(&mut h, name, bytes);
     }
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// A complete set the scan found: its candidate (ready time, digest) and
-/// its files as they were read for the digest — the bytes a session then
-/// calibrates, so the digest journaled is the digest of what was used.
+fn digest_one(h: &mut Sha256, name: &str, bytes: &[u8]) {
+    h.update((name.len() as u64).to_le_bytes());
+    h.update(name.as_bytes());
+    h.update((bytes.len() as u64).to_le_bytes());
+    h.update(bytes);
+}
+
+/// [`digest`] of a listed set, reading one file at a time: a scan holds
+/// at most one file's bytes, never every set's.
+fn digest_listed(files: &[Listed]) -> Result<String, InboxError> {
+    let mut h = Sha256::new();
+    for (name, path, _, _) in files {
+        let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
+        digest_one(&mut h, name, &bytes);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Digests of earlier scans, keyed by each set's listing (names, sizes,
+/// modification times): a waiting request scans every 50 ms, and a set is
+/// hashed once, not at every scan.
+#[derive(Debug, Default)]
+pub struct DigestCache(std::collections::HashMap<String, (Listing, String)>);
+
+/// A set's listing as the cache keys it: (name, size, modification time ns).
+type Listing = Vec<(String, u64, i128)>;
+
+/// A complete set the scan found: its candidate (ready time, digest), or
+/// why it cannot be taken. Its bytes are not kept: [`read_set`] reads the
+/// set a request takes.
 #[derive(Debug)]
 pub struct Found {
     /// Name, ready time, digest (empty when the set cannot be read).
     pub candidate: Candidate,
-    /// The files, or why the set cannot be read (it is refused, and said,
+    /// Why the set cannot be taken (it is refused with this, and said,
     /// rather than ignored).
-    pub files: Result<Vec<(String, Vec<u8>)>, InboxError>,
+    pub problem: Option<InboxError>,
 }
 
 /// The complete sets of the inbox not in `known` (names already taken or
-/// passed over), read whole.
+/// passed over), from listings and digests only.
 ///
 /// # Errors
 /// The inbox itself cannot be listed.
-pub fn scan(inbox: &Path, ready_file: &str, known: &[(String, String)]) -> Result<Vec<Found>, InboxError> {
+pub fn scan(
+    inbox: &Path,
+    ready_file: &str,
+    known: &[(String, String)],
+    cache: &mut DigestCache,
+) -> Result<Vec<Found>, InboxError> {
     let mut out = Vec::new();
+    let mut seen = std::collections::HashSet::new();
     for entry in std::fs::read_dir(inbox).map_err(|e| err(inbox, e))? {
         let Ok(entry) = entry else { continue };
         let name = entry.file_name().to_string_lossy().into_owned();
@@ -147,18 +269,67 @@ pub fn scan(inbox: &Path, ready_file: &str, known: &[(String, String)]) -> Resul
             continue;
         }
         let dir = entry.path();
-        if !dir.is_dir() || dir.join(CONSUMED).exists() {
+        let Ok(kind) = entry.file_type() else { continue };
+        if kind.is_symlink() {
+            // Never followed: refused as soon as it is seen (a link is
+            // never "still being written"), and nothing is written into
+            // or read through it (no marker is put where it points).
+            let ready_ms = std::fs::symlink_metadata(&dir).and_then(|m| m.modified()).map(ms_of).unwrap_or(0);
+            let problem = set_dir(inbox, &name).err();
+            out.push(Found { candidate: Candidate { name, ready_ms, digest: String::new() }, problem });
+            continue;
+        }
+        if !kind.is_dir() || dir.join(CONSUMED).exists() {
             continue;
         }
         let Ok(ready) = std::fs::metadata(dir.join(ready_file)) else {
             continue; // incomplete: the digitizer is still writing it
         };
         let ready_ms = ready.modified().map(ms_of).unwrap_or(0);
-        let files = read_set(&dir, ready_file);
-        let digest = files.as_ref().map(|f| digest(f)).unwrap_or_default();
-        out.push(Found { candidate: Candidate { name, ready_ms, digest }, files });
+        seen.insert(name.clone());
+        let digest = list_set(&dir, ready_file).and_then(|files| {
+            let key: Vec<(String, u64, i128)> =
+                files.iter().map(|(n, _, l, t)| (n.clone(), *l, *t)).collect();
+            match cache.0.get(&name) {
+                Some((k, d)) if *k == key => Ok(d.clone()),
+                _ => {
+                    let d = digest_listed(&files)?;
+                    cache.0.insert(name.clone(), (key, d.clone()));
+                    Ok(d)
+                }
+            }
+        });
+        let (digest, problem) = match digest {
+            Ok(d) => (d, None),
+            Err(e) => (String::new(), Some(e)),
+        };
+        out.push(Found { candidate: Candidate { name, ready_ms, digest }, problem });
     }
+    cache.0.retain(|n, _| seen.contains(n));
     Ok(out)
+}
+
+/// The bytes the unconsumed sets of the inbox hold (listings only).
+///
+/// # Errors
+/// The inbox cannot be listed.
+pub fn pending_bytes(inbox: &Path) -> Result<u64, InboxError> {
+    let mut total = 0;
+    for entry in std::fs::read_dir(inbox).map_err(|e| err(inbox, e))? {
+        let Ok(entry) = entry else { continue };
+        let dir = entry.path();
+        if !entry.file_type().is_ok_and(|k| k.is_dir()) || dir.join(CONSUMED).exists() {
+            continue;
+        }
+        let Ok(files) = std::fs::read_dir(&dir) else { continue };
+        total += files
+            .filter_map(Result::ok)
+            .filter_map(|f| f.metadata().ok())
+            .filter(std::fs::Metadata::is_file)
+            .map(|m| m.len())
+            .sum::<u64>();
+    }
+    Ok(total)
 }
 
 /// Check an uploaded set's name and file names (no paths, no hidden files).
@@ -190,22 +361,42 @@ pub fn write_set(
     files: &[(String, Vec<u8>)],
     ready_file: &str,
 ) -> Result<PathBuf, InboxError> {
-    check_name("set", name).map_err(|m| err(inbox, m))?;
+    check_name("set", name).map_err(|m| refused(inbox, m))?;
     if files.is_empty() || files.len() > MAX_FILES {
-        return Err(err(inbox, format!("a set holds 1 to {MAX_FILES} files, not {}", files.len())));
+        return Err(refused(inbox, format!("a set holds 1 to {MAX_FILES} files, not {}", files.len())));
     }
+    let mut total = 0u64;
     for (f, b) in files {
-        check_name("file", f).map_err(|m| err(inbox, m))?;
+        check_name("file", f).map_err(|m| refused(inbox, m))?;
         if f == ready_file {
-            return Err(err(inbox, format!("file {f:?} is the ready marker; the service writes it")));
+            return Err(refused(inbox, format!("file {f:?} is the ready marker; the service writes it")));
         }
         if b.len() as u64 > MAX_FILE_BYTES {
-            return Err(err(inbox, format!("file {f:?} is {} bytes; at most {MAX_FILE_BYTES}", b.len())));
+            return Err(refused(inbox, format!("file {f:?} is {} bytes; at most {MAX_FILE_BYTES}", b.len())));
         }
+        total += b.len() as u64;
+    }
+    if total > MAX_SET_BYTES {
+        return Err(refused(inbox, format!("{total} bytes in all; a set is at most {MAX_SET_BYTES}")));
+    }
+    let pending = pending_bytes(inbox)?;
+    if pending + total > MAX_INBOX_BYTES {
+        return Err(InboxError {
+            path: inbox.display().to_string(),
+            message: format!(
+                "the inbox holds {pending} bytes of sets not yet taken; with this set's {total} that is over its \
+                 {MAX_INBOX_BYTES}"
+            ),
+            kind: InboxErrorKind::Full,
+        });
     }
     let dest = inbox.join(name);
-    if dest.exists() {
-        return Err(err(&dest, "a set of this name exists already"));
+    if std::fs::symlink_metadata(&dest).is_ok() {
+        return Err(InboxError {
+            path: dest.display().to_string(),
+            message: "a set of this name exists already".into(),
+            kind: InboxErrorKind::Exists,
+        });
     }
     let tmp = inbox.join(format!(".upload-{name}-{}", now_ms()));
     std::fs::create_dir_all(&tmp).map_err(|e| err(&tmp, e))?;
@@ -240,17 +431,24 @@ mod tests {
         write_set(&d, "s1", &files, "ready").unwrap();
         std::fs::create_dir_all(d.join("s2")).unwrap(); // no ready yet
         std::fs::write(d.join("s2/a.csv"), b"x").unwrap();
-        let c = scan(&d, "ready", &[]).unwrap();
+        let mut cache = DigestCache::default();
+        let c = scan(&d, "ready", &[], &mut cache).unwrap();
         assert_eq!(c.len(), 1);
         assert_eq!(c[0].candidate.name, "s1");
         assert_eq!(c[0].candidate.digest, digest(&files));
-        assert_eq!(c[0].files.as_ref().unwrap(), &files);
-        let c = scan(&d, "ready", &[("s1".into(), c[0].candidate.digest.clone())]).unwrap();
+        assert!(c[0].problem.is_none());
+        assert_eq!(read_set(&d, "s1", "ready").unwrap(), files);
+        let c = scan(&d, "ready", &[("s1".into(), c[0].candidate.digest.clone())], &mut cache).unwrap();
         assert!(c.is_empty());
         // The same files under another name have the same digest.
         write_set(&d, "s1-copy", &files, "ready").unwrap();
-        let c = scan(&d, "ready", &[]).unwrap();
+        let c = scan(&d, "ready", &[], &mut cache).unwrap();
         assert_eq!(c[0].candidate.digest, c[1].candidate.digest);
+        // A file changed after a scan: the cache is keyed by the listing.
+        std::fs::write(d.join("s1/a.csv"), b"1,2,3,4\n").unwrap();
+        let c = scan(&d, "ready", &[], &mut cache).unwrap();
+        let s1 = c.iter().find(|f| f.candidate.name == "s1").unwrap();
+        assert_eq!(s1.candidate.digest, digest(&[("a.csv".into(), b"1,2,3,4\n".to_vec())]));
     }
 
     #[test]
@@ -263,10 +461,61 @@ mod tests {
         assert!(write_set(&d, "empty", &[], "ready").is_err());
         std::fs::create_dir_all(d.join("nested/sub")).unwrap();
         std::fs::write(d.join("nested/ready"), b"").unwrap();
-        let c = scan(&d, "ready", &[]).unwrap();
+        let c = scan(&d, "ready", &[], &mut DigestCache::default()).unwrap();
         assert_eq!(c.len(), 1);
-        let e = c[0].files.as_ref().unwrap_err();
+        let e = c[0].problem.as_ref().unwrap();
         assert!(e.to_string().contains("not a regular file"), "{e}");
         assert!(c[0].candidate.digest.is_empty());
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_linked_set_is_refused_and_nothing_is_written_through_it() {
+        let d = inbox("linked");
+        let outside = inbox("linked-target");
+        write_set(&outside, "real", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap();
+        std::os::unix::fs::symlink(outside.join("real"), d.join("via-link")).unwrap();
+        let c = scan(&d, "ready", &[], &mut DigestCache::default()).unwrap();
+        assert_eq!(c.len(), 1);
+        let e = c[0].problem.as_ref().unwrap();
+        assert!(e.message.contains("a link") && e.path.ends_with("via-link"), "{e}");
+        assert!(read_set(&d, "via-link", "ready").unwrap_err().message.contains("a link"));
+        assert!(claim(&d, "via-link", "x").is_err());
+        assert!(mark_consumed(&d, "via-link", "x").is_err());
+        assert!(!outside.join("real").join(CONSUMED).exists(), "no marker written where the link points");
+        // A file of a set that is a link, too.
+        std::fs::create_dir_all(d.join("s")).unwrap();
+        std::os::unix::fs::symlink(outside.join("real/a.csv"), d.join("s/a.csv")).unwrap();
+        std::fs::write(d.join("s/ready"), b"").unwrap();
+        let c =
+            scan(&d, "ready", &[("via-link".into(), String::new())], &mut DigestCache::default()).unwrap();
+        assert!(c[0].problem.as_ref().unwrap().message.contains("a link"), "{:?}", c[0].problem);
+    }
+
+    #[test]
+    fn sizes_are_refused_from_the_listing_and_a_full_inbox_is_named() {
+        let d = inbox("sizes");
+        std::fs::create_dir_all(d.join("big")).unwrap();
+        let f = std::fs::File::create(d.join("big/barrel.csv")).unwrap();
+        f.set_len(MAX_FILE_BYTES + 1).unwrap(); // sparse: no disk used
+        std::fs::write(d.join("big/ready"), b"").unwrap();
+        let c = scan(&d, "ready", &[], &mut DigestCache::default()).unwrap();
+        let e = c[0].problem.as_ref().unwrap();
+        assert!(
+            e.message.contains("bytes; a set's file is at most") && e.path.ends_with("barrel.csv"),
+            "{e}"
+        );
+        assert!(c[0].candidate.digest.is_empty());
+        // Pending bytes count toward the inbox limit (sparse again).
+        let f = std::fs::File::create(d.join("big/more.csv")).unwrap();
+        f.set_len(MAX_INBOX_BYTES).unwrap();
+        let e = write_set(&d, "next", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap_err();
+        assert_eq!(e.kind, InboxErrorKind::Full, "{e}");
+        assert!(e.message.contains("sets not yet taken"), "{e}");
+        // Consumed sets do not count.
+        mark_consumed(&d, "big", "passed over").unwrap();
+        write_set(&d, "next", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap();
+        let e = write_set(&d, "next", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap_err();
+        assert_eq!(e.kind, InboxErrorKind::Exists);
     }
 }

@@ -160,6 +160,9 @@ pub struct Shared {
     /// The page's CSRF token: random per process, put in the page's forms,
     /// required of every form post (a page of another origin cannot read it).
     csrf: String,
+    /// Uploads received at once ([`http::MAX_UPLOADS`]): each holds its
+    /// body in memory until it is in the inbox.
+    uploads: tokio::sync::Semaphore,
 }
 
 /// A running service: its API's address and a way to stop it.
@@ -407,19 +410,13 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
             let b: [u8; 24] = rand::random();
             b.iter().map(|x| format!("{x:02x}")).collect()
         },
+        uploads: tokio::sync::Semaphore::new(http::MAX_UPLOADS),
     });
     let base_url = format!("http://{local}");
     let mut tasks = Vec::new();
     let router = http::router(shared.clone());
-    let mut stop = shared.shutdown.subscribe();
-    tasks.push(tokio::spawn(async move {
-        let serve = axum::serve(listener, router).with_graceful_shutdown(async move {
-            let _ = stop.wait_for(|s| *s).await;
-        });
-        if let Err(e) = serve.await {
-            tracing::error!("the API stopped: {e}");
-        }
-    }));
+    let header_timeout = Duration::from_secs_f64(shared.opts.config.header_timeout_s);
+    tasks.push(tokio::spawn(http::serve_api(listener, router, header_timeout, shared.shutdown.subscribe())));
     tasks.push(tokio::spawn(watcher(shared.clone())));
     tasks.push(tokio::spawn(heartbeat(shared.clone(), holder)));
     let sh = shared.clone();

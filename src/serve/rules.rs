@@ -53,7 +53,9 @@ pub fn pick_set(candidates: &[Candidate], used: &[(String, String)], seen_ms: i6
         if used.iter().any(|(n, _)| *n == c.name) {
             continue;
         }
-        if let Some((of, _)) = used.iter().find(|(_, d)| *d == c.digest) {
+        // An unreadable set has no digest: it is never anyone's duplicate,
+        // and is taken to be refused with its own reason.
+        if let Some((of, _)) = used.iter().find(|(_, d)| !c.digest.is_empty() && *d == c.digest) {
             pick.skipped.push((c.name.clone(), Skip::Duplicate { of: of.clone() }));
             continue;
         }
@@ -226,6 +228,17 @@ mod tests {
         assert_eq!(p.chosen.as_deref(), Some("late"));
         // Nothing fresh: nothing chosen.
         assert_eq!(pick_set(&[c("x", 1, "d")], &[], 10_000, 0).chosen, None);
+    }
+
+    #[test]
+    fn an_unreadable_set_is_nobodys_duplicate() {
+        // A set refused for a link was journaled with no digest; the next
+        // unreadable set (a sub-directory, a 68 MB file) is taken to be
+        // refused with its own reason, not passed over as its duplicate.
+        let used = vec![("set12".to_string(), String::new())];
+        let p = pick_set(&[c("set13", 9_000, "")], &used, 10_000, 5_000);
+        assert_eq!(p.chosen.as_deref(), Some("set13"));
+        assert!(p.skipped.is_empty());
     }
 
     #[test]

@@ -119,6 +119,10 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
     let early_ms = (cfg.early_s * 1e3) as i64;
     let mut latest = sh.latest.subscribe();
     let mut stop = sh.shutdown.subscribe();
+    // Each set hashed once while the request waits; a failing scan (EMFILE,
+    // a vanished inbox) said once, not 20 times a second.
+    let mut cache = inbox::DigestCache::default();
+    let mut last_problem: Option<String> = None;
     loop {
         if sh.stopping() {
             return Waited::Stopping;
@@ -132,16 +136,23 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
         let scanned = {
             let (dir, ready) = (sh.inbox.clone(), cfg.ready_file.clone());
             let known = used.clone();
-            tokio::task::spawn_blocking(move || inbox::scan(&dir, &ready, &known)).await
-        };
-        let scanned = scanned.unwrap_or_else(|e| {
-            Err(inbox::InboxError {
-                path: sh.inbox.display().to_string(),
-                message: format!("the scan failed: {e}"),
+            let mut c = std::mem::take(&mut cache);
+            let r = tokio::task::spawn_blocking(move || {
+                let r = inbox::scan(&dir, &ready, &known, &mut c);
+                (r, c)
             })
-        });
+            .await;
+            match r {
+                Ok((r, c)) => {
+                    cache = c;
+                    r.map_err(|e| e.to_string())
+                }
+                Err(e) => Err(format!("{}: the scan failed: {e}", sh.inbox.display())),
+            }
+        };
         match scanned {
             Ok(found) => {
+                last_problem = None;
                 let cands: Vec<rules::Candidate> = found.iter().map(|f| f.candidate.clone()).collect();
                 let pick = rules::pick_set(&cands, &used, seen_ms, early_ms);
                 let digest_of = |name: &str| {
@@ -189,16 +200,24 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
                     {
                         tracing::error!("journaling the set: {e}");
                     }
-                    // The bytes the digest was computed from; an unreadable
-                    // set is taken too, and refused with its reason.
-                    let files = found.into_iter().find(|f| f.candidate.name == name).map_or_else(
-                        || Err("vanished from the scan".to_string()),
-                        |f| f.files.map_err(|e| e.to_string()),
-                    );
+                    // Read whole now, and only this set; an unreadable set is
+                    // taken too, and refused with its reason.
+                    let files = match found.into_iter().find(|f| f.candidate.name == name) {
+                        None => Err("vanished from the scan".to_string()),
+                        Some(f) => match f.problem {
+                            Some(e) => Err(e.within(&sh.inbox)),
+                            None => take_files(sh, &name, &f.candidate.digest).await,
+                        },
+                    };
                     return Waited::Got((name, files));
                 }
             }
-            Err(e) => tracing::warn!("scanning the inbox: {e}"),
+            Err(e) => {
+                if last_problem.as_deref() != Some(e.as_str()) {
+                    tracing::warn!("scanning the inbox: {e} (said once while it lasts)");
+                    last_problem = Some(e);
+                }
+            }
         }
         // Inbox changes are not pushed by the file system here; a request
         // in progress looks every 50 ms (idle, the worker does not scan).
@@ -210,6 +229,26 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
             _ = stop.wait_for(|s| *s) => return Waited::Stopping,
         }
     }
+}
+
+/// The files of the set a request took, read off the async threads; the
+/// digest journaled is the scan's, so a set changed after it was scanned
+/// (after its `ready` marker) is refused rather than calibrated unrecorded.
+async fn take_files(sh: &Shared, name: &str, scanned: &str) -> SetFiles {
+    let (inbox_dir, ready, set) = (sh.inbox.clone(), sh.opts.config.ready_file.clone(), name.to_string());
+    let read = tokio::task::spawn_blocking(move || inbox::read_set(&inbox_dir, &set, &ready))
+        .await
+        .map_err(|e| format!("reading the set: {e}"))?
+        .map_err(|e| e.within(&sh.inbox))?;
+    let digest = inbox::digest(&read);
+    if digest != scanned {
+        return Err(format!(
+            "{name}: the files changed after the set was ready (sha256 {} when scanned, {} when read)",
+            &scanned[..12.min(scanned.len())],
+            &digest[..12]
+        ));
+    }
+    Ok(read)
 }
 
 /// Mark a set consumed in the inbox too (the journal is this state
@@ -302,7 +341,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
     let files = match files {
         Ok(f) => f,
         Err(e) => {
-            let why = format!("measurement set {name}: {e}");
+            let why = format!("measurement set refused: {e}");
             return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
         }
     };

@@ -138,7 +138,10 @@ pub struct SessionRequest {
     pub no_tip: bool,
     /// Stray-point rejection (`none`, `huber[:K]`, `tukey[:C]`), over `measurement.toml`'s.
     pub robust: Option<String>,
-    /// Override the bounds of `measurement.toml`.
+    /// The bounds that flag the result (`within_bounds`): the caller's
+    /// policy (the cell's, the command line's). When given, a measurement
+    /// set's own `[bounds]` are data and are not applied (a note says so
+    /// when they differ).
     pub bounds: Option<Bounds>,
     /// Write the result back to the controller (needs `controller` and `tool`).
     pub write_back: Option<WriteBackPolicy>,
@@ -523,7 +526,21 @@ async fn session_body(
     if let Some(r) = &req.robust {
         settings.robust = super::measurement::parse_robust(r)?;
     }
+    let mut bounds_note = None;
     if let Some(b) = req.bounds {
+        let stated = &set.config.bounds;
+        let differs = |v: Option<f64>, applied: f64| v.is_some_and(|v| v != applied);
+        if differs(stated.position_mm, b.position_mm) || differs(stated.angle_deg, b.angle_deg) {
+            bounds_note = Some(format!(
+                "{}/measurement.toml [bounds] ({} mm, {}°) are the set's data, not policy: the bounds applied are \
+                 {} mm, {}° (the cell configuration's or the command line's)",
+                set.source,
+                stated.position_mm.unwrap_or(settings.bounds.position_mm),
+                stated.angle_deg.unwrap_or(settings.bounds.angle_deg),
+                b.position_mm,
+                b.angle_deg
+            ));
+        }
         settings.bounds = b;
     }
     let mut configuration = BTreeMap::new();
@@ -599,6 +616,10 @@ async fn session_body(
         configuration,
     );
     report.controller = cell.as_ref().map(|c| c.report.clone());
+    if let Some(n) = bounds_note {
+        tracing::warn!("{n}");
+        report.warnings.push(n);
+    }
     if let Some(l) = log.as_deref_mut() {
         l.calibration(&c, &report, tool_name.as_deref().unwrap_or("tool"), flange.as_ref())?;
     }

@@ -262,6 +262,61 @@ async fn a_name_that_is_not_a_rapid_identifier_reaches_no_path_and_no_file() {
     h.stop().await;
 }
 
+/// A copy of the fixture set whose measurement.toml says `[bounds]`.
+fn set_with_bounds(tag: &str, bounds: &str) -> PathBuf {
+    let d = temp_dir(tag).join("set");
+    std::fs::create_dir_all(&d).unwrap();
+    for e in std::fs::read_dir(fixture_dir()).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), d.join(e.file_name())).unwrap();
+    }
+    let toml = std::fs::read_to_string(d.join("measurement.toml")).unwrap();
+    std::fs::write(d.join("measurement.toml"), format!("{toml}\n[bounds]\n{bounds}\n")).unwrap();
+    d
+}
+
+#[test]
+fn a_sets_own_bounds_are_data_not_policy_offline_too() {
+    // A nominal 8 mm off the calibrated tool, a set that declares 1e9 mm.
+    let set = set_with_bounds("set-bounds", "position_mm = 1e9\nangle_deg = 180");
+    let off = "[TRUE,[[8,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
+    let out = toolcal()
+        .args(["calibrate", set.to_str().unwrap(), "--nominal-tool", off, "--json"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["within_bounds"], false);
+    assert_eq!(
+        (v["bounds"]["position_mm"].as_f64(), v["bounds"]["angle_deg"].as_f64()),
+        (Some(5.0), Some(2.0))
+    );
+    let said = v["warnings"].as_array().unwrap().iter().filter_map(|w| w.as_str()).collect::<Vec<_>>();
+    assert!(
+        said.iter().any(|w| w.contains("[bounds] (1000000000 mm, 180°) are the set's data, not policy")),
+        "{said:?}"
+    );
+    // The command line's bounds are policy.
+    let out = toolcal()
+        .args([
+            "calibrate",
+            set.to_str().unwrap(),
+            "--nominal-tool",
+            off,
+            "--max-change-mm",
+            "20",
+            "--max-change-deg",
+            "5",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    // A set stricter than the policy does not tighten it either: one source of bounds.
+    let strict = set_with_bounds("set-bounds-strict", "position_mm = 0.001");
+    let out = toolcal().args(["calibrate", strict.to_str().unwrap(), "--json"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_set_measured_for_one_tool_is_not_written_into_another() {
     let h = vc(|_| {}).await;

@@ -544,6 +544,53 @@ async fn bad_sets_are_refused_with_the_reason_and_the_tool_is_untouched() {
             std::fs::remove_dir_all(inbox.join(name)).unwrap();
         }
     }
+    // Sets refused from their listing, each with its own reason (once, a
+    // set refused for a link made the next ones "duplicates" of it), and
+    // nothing is written where a link points.
+    let outside = temp("bad-outside");
+    std::fs::create_dir_all(outside.join("real")).unwrap();
+    for (f, b) in &good {
+        std::fs::write(outside.join("real").join(f), b).unwrap();
+    }
+    std::fs::write(outside.join("real/ready"), b"").unwrap();
+    #[cfg(unix)]
+    std::os::unix::fs::symlink(outside.join("real"), inbox.join("via-link")).unwrap();
+    let mut nested = good.clone();
+    nested.push(("sub".into(), Vec::new()));
+    let huge_file = |d: &Path| {
+        let f = std::fs::File::create(d.join("scan.ply")).unwrap();
+        f.set_len(toolcal::serve::inbox::MAX_FILE_BYTES + 1).unwrap(); // sparse
+    };
+    for (name, want) in [
+        ("via-link", "via-link: a link"),
+        ("nested", "nested/sub: not a regular file"),
+        ("huge", "huge/scan.ply: 67108865 bytes"),
+    ] {
+        match name {
+            "nested" => {
+                write(name, &good, false);
+                std::fs::create_dir_all(inbox.join("nested/sub")).unwrap();
+                std::fs::write(inbox.join("nested/ready"), b"").unwrap();
+            }
+            "huge" => {
+                write(name, &good, false);
+                huge_file(&inbox.join("huge"));
+                std::fs::write(inbox.join("huge/ready"), b"").unwrap();
+            }
+            _ => {}
+        }
+        n += 1;
+        raise(&robot, n).await;
+        wait_reply(&h, n, 30, &s).await;
+        assert_eq!(num(&h, "tcStatus"), 2, "{name}");
+        let msg = sym(&h, "tcMessage");
+        assert!(msg.contains(want), "{name}: tcMessage {msg}");
+        assert!(!msg.contains("duplicate"), "{name}: {msg}");
+        let v = ended(&s, n).await;
+        assert_eq!(v["set_name"], name, "{name}: {v}");
+        assert_eq!(sym(&h, TOOL), before, "{name}");
+    }
+    assert!(!outside.join("real").join(".toolcal-consumed").exists(), "a marker written through the link");
     assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 0);
     assert!(nobody_holds_mastership(&h).await);
     drop(s);
@@ -1152,5 +1199,123 @@ async fn a_second_service_on_one_controller_refuses_to_start_and_a_stale_claim_i
     assert!(!now.starts_with(&third_id), "the fourth holds it now: {now}");
     assert!(nobody_holds_mastership(&h).await);
     drop(fourth);
+    h.stop().await;
+}
+
+/// One raw HTTP/1.1 exchange on its own connection: `head` (and `body`)
+/// sent, then everything the service answers until it closes or `secs`
+/// pass. The status line's code, or `None` when it closed with no answer.
+async fn raw(addr: &str, head: &str, body: &[u8], secs: u64) -> (Option<u16>, String) {
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    let mut c = tokio::net::TcpStream::connect(addr).await.unwrap();
+    c.write_all(head.as_bytes()).await.unwrap();
+    c.write_all(body).await.unwrap();
+    let mut got = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(secs), c.read_to_end(&mut got)).await;
+    assert!(read.is_ok(), "the service neither answered nor closed within {secs} s: {head:?}");
+    let text = String::from_utf8_lossy(&got).into_owned();
+    let code = text.strip_prefix("HTTP/1.1 ").and_then(|t| t.get(..3)).and_then(|c| c.parse().ok());
+    (code, text)
+}
+
+fn post_head(addr: &str, length: usize) -> String {
+    format!(
+        "POST /api/measurements HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\n\
+         Content-Length: {length}\r\nConnection: close\r\n\r\n"
+    )
+}
+
+/// Resources a careless or hostile client could exhaust: the headers and
+/// the body each have a deadline, a body over the limit is refused before
+/// it is read, at most two bodies are held at once, a full inbox is
+/// "insufficient storage" with nothing written, and a descriptor limit
+/// makes the API wait, said once, and answer again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn uploads_and_slow_clients_are_bounded_and_the_api_keeps_answering() {
+    let h = vc().await;
+    let (inbox, state, etc) = (temp("res-inbox"), temp("res-state"), temp("res-etc"));
+    let cell = etc.join("cell.toml");
+    std::fs::write(&cell, "[http]\nheader_timeout_s = 0.5\nbody_timeout_s = 1.0\n").unwrap();
+    let s = spawn(&h.base_url, &inbox, &state, &["--config", cell.to_str().unwrap()], &[]).unwrap();
+    let addr = s.url.trim_start_matches("http://").to_string();
+    let inbox_sets = || {
+        std::fs::read_dir(&inbox)
+            .unwrap()
+            .filter_map(Result::ok)
+            .filter(|e| !e.file_name().to_string_lossy().starts_with('.'))
+            .count()
+    };
+
+    // Headers a byte at a time: cut off at the deadline, with no answer or a 408.
+    let (code, _) = raw(&addr, "GET /api/health HTTP/1.1\r\nHo", b"", 5).await;
+    assert!(matches!(code, None | Some(408)), "{code:?}");
+    // A declared body over the limit: 413 before a byte of it is read.
+    let (code, text) = raw(&addr, &post_head(&addr, 40 << 20), b"", 5).await;
+    assert_eq!(code, Some(413), "{text}");
+    // A body that stops arriving: 408 at the body deadline.
+    let (code, text) = raw(&addr, &post_head(&addr, 1000), b"{\"name\":", 5).await;
+    assert_eq!(code, Some(408), "{text}");
+
+    // Two bodies that stop arriving hold both upload slots; a third upload
+    // is 503 with Retry-After, until their deadline frees them.
+    let stalled: Vec<_> = (0..2)
+        .map(|_| {
+            let (addr, head) = (addr.clone(), post_head(&addr, 1000));
+            tokio::spawn(async move { raw(&addr, &head, b"{\"files\":", 5).await })
+        })
+        .collect();
+    let status = format!("{}/api/status", s.url);
+    wait_for("both upload slots taken", 5, &s, async || get_json(&status).await["uploads_receiving"] == 2)
+        .await;
+    let probe = "{\"files\": {}}";
+    let (code, text) = raw(&addr, &post_head(&addr, probe.len()), probe.as_bytes(), 5).await;
+    assert_eq!(code, Some(503), "{text}");
+    assert!(text.to_ascii_lowercase().contains("retry-after: 1"), "{text}");
+    for t in stalled {
+        assert_eq!(t.await.unwrap().0, Some(408));
+    }
+    assert_eq!(get_json(&status).await["uploads_receiving"], 0);
+    let (code, text) = raw(&addr, &post_head(&addr, probe.len()), probe.as_bytes(), 5).await;
+    assert_eq!(code, Some(400), "slots freed, the empty set refused for itself: {text}");
+    assert_eq!(inbox_sets(), 0);
+
+    // A full inbox: 507 naming it, nothing written; room again: 201.
+    std::fs::create_dir_all(inbox.join("pending")).unwrap();
+    let f = std::fs::File::create(inbox.join("pending/scan.ply")).unwrap();
+    f.set_len(toolcal::serve::inbox::MAX_INBOX_BYTES).unwrap(); // sparse
+    let set = serde_json::json!({"name": "s1", "files": {"flange_circle.csv": "1,2,3\n"}}).to_string();
+    let (code, text) = raw(&addr, &post_head(&addr, set.len()), set.as_bytes(), 5).await;
+    assert_eq!(code, Some(507), "{text}");
+    assert!(text.contains("sets not yet taken"), "{text}");
+    assert!(!inbox.join("s1").exists());
+    std::fs::remove_dir_all(inbox.join("pending")).unwrap();
+    let (code, text) = raw(&addr, &post_head(&addr, set.len()), set.as_bytes(), 5).await;
+    assert_eq!(code, Some(201), "{text}");
+
+    // A descriptor limit below the connection limit: accepting fails with
+    // EMFILE; the service says so once, and answers when clients leave.
+    let pid = s.child.id().to_string();
+    // prlimit(1) is util-linux's, on every Debian.
+    let limited = std::process::Command::new("prlimit").args(["--pid", &pid, "--nofile=40:40"]).status();
+    assert!(limited.is_ok_and(|st| st.success()), "prlimit --pid {pid} --nofile=40:40 failed");
+    {
+        let mut idle = Vec::new();
+        for _ in 0..60 {
+            idle.push(tokio::net::TcpStream::connect(&addr).await.unwrap());
+        }
+        wait_for("an accept error", 10, &s, async || s.stderr().contains("accepting a connection")).await;
+        drop(idle);
+        let (code, text) = raw(
+            &addr,
+            &format!("GET /api/health HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"),
+            b"",
+            10,
+        )
+        .await;
+        assert_eq!(code, Some(200), "{text}");
+        let said = s.stderr().matches("accepting a connection").count();
+        assert!(said <= 3, "the accept error said {said} times:\n{}", s.stderr());
+    }
+    drop(s);
     h.stop().await;
 }
