@@ -144,12 +144,15 @@ pub(crate) fn run_demo(args: &DemoArgs, ctx: &Context) -> Result<Outcome, Failur
     if args.json {
         let v = json!({
             "controller": d.controller,
+            "created_utc": r.created_utc,
             "tool": r.tool_name,
             "tool_error": r.tool_error,
             "stddev": r.stddev,
             "observable": r.observable,
             "truth": d.truth,
             "truth_error": d.truth_error,
+            "flange_pose": r.flange_pose,
+            "tcp_in_base": r.tcp_in_base,
             "write_back": {"written": written, "verified": verified, "rolled_back": rolled_back,
                            "outcome": wb.map(|w| &w.outcome), "before": wb.and_then(|w| w.before.clone()),
                            "new": wb.and_then(|w| w.new.clone())},

@@ -25,7 +25,7 @@ pub struct HistoryPoint {
     pub time: String,
     /// The TCP (`tframe.trans`) after the session, mm.
     pub tcp_mm: [f64; 3],
-    /// The change from the value before it.
+    /// The change from the previous session's result.
     pub step: Option<Step>,
     /// Above the jump threshold.
     pub jump: bool,
@@ -34,16 +34,22 @@ pub struct HistoryPoint {
 /// The history of applied changes (verified sessions), oldest first.
 #[must_use]
 pub fn history(rows_newest_first: &[SessionRow], jump_mm: f64, jump_deg: f64) -> Vec<HistoryPoint> {
-    let mut pts: Vec<HistoryPoint> = rows_newest_first
+    let mut previous: Option<ToolData> = None;
+    let pts: Vec<HistoryPoint> = rows_newest_first
         .iter()
         .rev()
         .filter(|r| r.outcome.as_deref() == Some("verified"))
         .filter_map(|r| {
             let t = ToolData::parse(r.result.as_deref()?).ok()?;
-            let step = match (r.change_mm, r.change_deg) {
-                (Some(p), Some(a)) => Some(Step { position_mm: p, angle_deg: a }),
-                _ => None,
-            };
+            // The step is from the previous session's result, not from the
+            // value the controller held before this one: a hand edit in
+            // between is not the tool moving. The first applied change
+            // corrects the nominal the tool started from: no step.
+            let step = previous.as_ref().map(|p| {
+                let (position_mm, angle_deg) = crate::service::result::change_between(p, &t);
+                Step { position_mm, angle_deg }
+            });
+            previous = Some(t);
             Some(HistoryPoint {
                 id: r.id,
                 request: r.request,
@@ -54,12 +60,8 @@ pub fn history(rows_newest_first: &[SessionRow], jump_mm: f64, jump_deg: f64) ->
             })
         })
         .collect();
-    // The first applied change corrects the nominal the tool started from,
-    // not a previous calibration: it is no step of the history.
-    if let Some(first) = pts.first_mut() {
-        first.step = None;
-    }
     let steps: Vec<Option<Step>> = pts.iter().map(|p| p.step).collect();
+    let mut pts = pts;
     for (p, j) in pts.iter_mut().zip(jumps(&steps, jump_mm, jump_deg)) {
         p.jump = j;
     }
@@ -344,6 +346,17 @@ mod tests {
         assert_eq!(h.iter().map(|p| p.id).collect::<Vec<_>>(), [1, 2, 3]);
         assert_eq!(h.iter().map(|p| p.jump).collect::<Vec<_>>(), [false, false, true]);
         assert_eq!(h[0].step, None, "the first corrects the nominal: no step");
+        assert!(
+            (h[2].step.unwrap().position_mm - 2.3).abs() < 1e-9,
+            "from the previous result: {:?}",
+            h[2].step
+        );
+        // Someone set the tool by hand before session 2: its change from the
+        // controller's value is 5 mm, but from session 1's result 0.1 mm.
+        rows.iter_mut().find(|r| r.id == 2).unwrap().change_mm = Some(5.0);
+        let h = history(&rows, 1.0, 0.5);
+        assert_eq!(h.iter().map(|p| p.jump).collect::<Vec<_>>(), [false, false, true]);
+        assert!((h[1].step.unwrap().position_mm - 0.1).abs() < 1e-9);
         let svg = history_svg("tRivetGun", &h);
         assert!(
             svg.starts_with("<svg") && svg.contains("exchange") && svg.contains("jump"),

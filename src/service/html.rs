@@ -335,6 +335,39 @@ fn warnings_section(warnings: &[String]) -> String {
     format!("<h2>Warnings</h2>\n<ul>{items}</ul>\n")
 }
 
+/// Where the tool is: the flange pose the robot reported while the set was
+/// measured (Appendix D's X,Y,Z,EZ,EY,EX) and the calibrated TCP in the
+/// robot's base frame (Eq. 3.15 composed with the tool frame).
+fn robot_section(r: &Report) -> String {
+    let mut h = String::from("<h2>Robot</h2>\n<table>\n");
+    match &r.flange_pose {
+        Some(p) => h.push_str(&row(&[
+            "flange pose (tool0 in base)".into(),
+            format!(
+                "X {:.3} Y {:.3} Z {:.3} mm · EZ {:.4} EY {:.4} EX {:.4}°",
+                p.xyz_mm[0], p.xyz_mm[1], p.xyz_mm[2], p.ezyx_deg[0], p.ezyx_deg[1], p.ezyx_deg[2]
+            ),
+        ])),
+        None => h.push_str(&row(&[
+            "flange pose".into(),
+            "not given (no controller, no [robot] flange_pose)".into(),
+        ])),
+    }
+    match r.tcp_in_base {
+        Some(t) => h.push_str(&row(&[
+            "TCP in base (calibrated)".into(),
+            format!("X {:.3} Y {:.3} Z {:.3} mm", t[0], t[1], t[2]),
+        ])),
+        None => h.push_str(&row(&["TCP in base".into(), "unknown without the flange pose".into()])),
+    }
+    h.push_str(&row(&[
+        "TCP in the flange (tframe)".into(),
+        format!("{:.3} {:.3} {:.3} mm", r.tframe.trans[0], r.tframe.trans[1], r.tframe.trans[2]),
+    ]));
+    h.push_str("</table>\n");
+    h
+}
+
 fn controller_section(c: &super::report::ControllerReport) -> String {
     let mut h = String::new();
     h.push_str(&format!(
@@ -424,12 +457,24 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     h.push_str(&page_head(tool));
     h.push_str(&format!("<h1>toolcal session: {}</h1>\n", esc(tool)));
     h.push_str(&format!(
-        "<p>toolcal {} · method <b>{}</b> · measurement <code>{}</code> (<code>{}</code>)</p>\n",
+        "<p>{} · toolcal {} · method <b>{}</b> · measurement <code>{}</code> (<code>{}</code>)</p>\n",
+        esc(r.created_utc.as_deref().unwrap_or("date not recorded")),
         esc(&r.toolcal_version),
         esc(&r.method),
         esc(&r.measurement_dir),
         esc(&r.measurement_digest)
     ));
+    if let Some(c) = &r.controller {
+        let id = |k: &str| c.identity.get(k).map_or("?", String::as_str);
+        h.push_str(&format!(
+            "<p>controller <b>{}</b> (RobotWare {}, system id <code>{}</code>) at <code>{}</code>, {}</p>\n",
+            esc(id("name")),
+            esc(id("rwversion")),
+            esc(id("sysid")),
+            esc(&c.url),
+            esc(id("opmode"))
+        ));
+    }
     if let Some(wb) = &r.write_back {
         h.push_str(&write_back_summary(wb));
     }
@@ -484,17 +529,13 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     if let Some(wb) = &r.write_back {
         h.push_str(&write_back_tables(wb));
     }
+    h.push_str(&robot_section(r));
     if let Some(c) = &r.controller {
         h.push_str(&controller_section(c));
     }
+    // The timings stay in the JSON report (`timings_ms`): a developer's
+    // numbers, not the operator's.
     h.push_str(&warnings_section(&r.warnings));
-    if !r.timings_ms.is_empty() {
-        h.push_str("<h2>Timings</h2>\n<table>");
-        for (k, v) in &r.timings_ms {
-            h.push_str(&row(&[esc(k), format!("{v:.1} ms")]));
-        }
-        h.push_str("</table>\n");
-    }
     if let Some(a) = &r.audit_file {
         h.push_str(&format!("<p>session log: <code>{}</code> (open it in Foxglove; <code>toolcal audit report</code> rebuilds this page)</p>\n", esc(a)));
     }

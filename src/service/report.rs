@@ -249,6 +249,10 @@ pub struct Report {
     /// controller holds, and this says what the record lacks.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub log_error: Option<String>,
+    /// When the session calibrated, UTC (`2026-12-18T01:23:45Z`); absent
+    /// in reports of earlier versions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub created_utc: Option<String>,
 }
 
 impl Report {
@@ -323,6 +327,7 @@ impl Report {
             audit_file: None,
             report_file: None,
             log_error: None,
+            created_utc: None,
         }
     }
 

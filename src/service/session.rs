@@ -616,6 +616,7 @@ async fn session_body(
         configuration,
     );
     report.controller = cell.as_ref().map(|c| c.report.clone());
+    report.created_utc = Some(now_utc());
     if let Some(n) = bounds_note {
         tracing::warn!("{n}");
         report.warnings.push(n);

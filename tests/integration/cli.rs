@@ -536,7 +536,26 @@ fn demo_runs_a_whole_session_and_reports_json() {
         .output()
         .unwrap();
     assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
-    assert!(std::fs::read_to_string(dir.join("again.html")).unwrap().matches("<svg").count() >= 7);
+    let again = std::fs::read_to_string(dir.join("again.html")).unwrap();
+    assert!(again.matches("<svg").count() >= 7);
+    // The report an engineer files: when, which controller, where the
+    // flange was and where the TCP is in the base frame; no developer's timings.
+    let page = std::fs::read_to_string(v["report_file"].as_str().unwrap()).unwrap();
+    let created = v["created_utc"].as_str().unwrap();
+    assert!(created.ends_with('Z') && created.starts_with("20") && created.len() == 20, "{created}");
+    let tcp = v["tcp_in_base"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>();
+    let pose = &v["flange_pose"];
+    for p in [&page, &again] {
+        assert!(p.contains(created), "the date");
+        assert!(p.contains("controller <b>IRB4400-toolcal</b>"), "the controller's name");
+        assert!(
+            p.contains(&format!("X {:.3} Y {:.3} Z {:.3} mm", tcp[0], tcp[1], tcp[2])),
+            "the TCP in base"
+        );
+        let x = pose["xyz_mm"][0].as_f64().unwrap();
+        assert!(p.contains(&format!("flange pose (tool0 in base)</td><td>X {x:.3}")), "the flange pose");
+        assert!(!p.contains("Timings"), "no timings table");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 
