@@ -378,6 +378,14 @@ impl CellConfig {
                 None => Ok(default),
             }
         };
+        // A time limit of the API: positive and at most an hour (a larger
+        // one is no limit, and overflows a deadline).
+        let at_most_an_hour = |key: &str, v: Option<f64>, default: f64| -> Result<f64, ConfigError> {
+            match positive(key, v, default)? {
+                x if x > 3600.0 => Err(err(format!("{key} = {x}: at most 3600 s"))),
+                x => Ok(x),
+            }
+        };
         let cfg = Self {
             controller_url: c.url,
             rws2,
@@ -436,8 +444,12 @@ impl CellConfig {
             listen: w.listen.unwrap_or(d.listen),
             http_hosts: w.hosts.unwrap_or_default(),
             token_file: rel(w.token_file),
-            header_timeout_s: positive("http.header_timeout_s", w.header_timeout_s, d.header_timeout_s)?,
-            body_timeout_s: positive("http.body_timeout_s", w.body_timeout_s, d.body_timeout_s)?,
+            header_timeout_s: at_most_an_hour(
+                "http.header_timeout_s",
+                w.header_timeout_s,
+                d.header_timeout_s,
+            )?,
+            body_timeout_s: at_most_an_hour("http.body_timeout_s", w.body_timeout_s, d.body_timeout_s)?,
             tool_locked_signal: match t.locked_signal {
                 Some(s) if s.split('/').count() != 3 || s.split('/').any(str::is_empty) => {
                     return Err(err(format!("tool.locked_signal = {s:?}: expected network/device/signal")))
@@ -546,6 +558,8 @@ token_file = "/etc/toolcal/token"
             ("[policy]\nout_of_bounds = \"maybe\"\n", "policy.out_of_bounds = \"maybe\""),
             ("[controller]\nrws = \"3\"\n", "controller.rws = \"3\""),
             ("[http]\nlisten = \"localhost\"\n", "http.listen = \"localhost\""),
+            ("[http]\nheader_timeout_s = 1e300\n", "at most 3600 s"),
+            ("[http]\nbody_timeout_s = 0\n", "http.body_timeout_s = 0: must be a positive number"),
             ("[inbox]\nready_file = \"../x\"\n", "inbox.ready_file"),
             ("\n\n[tool\n", "line 3"),
             ("[controller]\npassword = \"secret\"\n", "password"),

@@ -45,7 +45,10 @@ pub fn router(sh: Arc<Shared>) -> Router {
         .route("/login", get(login_page).post(login))
         .layer(middleware::from_fn_with_state(sh.clone(), auth))
         .layer(middleware::from_fn_with_state(sh.clone(), boundary))
-        .layer(DefaultBodyLimit::max(32 << 20))
+        // Forms (sign-in, approve, reject) are small: a client that has not
+        // signed in cannot make the service hold megabytes per connection.
+        // Uploads read their body themselves, under MAX_UPLOAD_BYTES.
+        .layer(DefaultBodyLimit::max(64 << 10))
         .with_state(sh)
 }
 
@@ -336,7 +339,7 @@ async fn upload(State(sh): Sh, req: Request) -> Response {
         );
     }
     // The permit before the body: at most MAX_UPLOADS bodies in memory.
-    let Ok(_permit) = sh.uploads.try_acquire() else {
+    let Ok(permit) = sh.uploads.clone().try_acquire_owned() else {
         let mut r = error(
             StatusCode::SERVICE_UNAVAILABLE,
             format!("{MAX_UPLOADS} uploads are being received; send this one again in a moment"),
@@ -379,8 +382,14 @@ async fn upload(State(sh): Sh, req: Request) -> Response {
     let name = u.name.unwrap_or_else(|| format!("upload-{}", super::inbox::now_ms()));
     let files: Vec<(String, Vec<u8>)> = u.files.into_iter().map(|(k, v)| (k, v.into_bytes())).collect();
     // File writes and the inbox's listing: off the async threads.
+    // The permit goes with the write: a client that hangs up does not free
+    // it while its files are still being written.
     let (sh2, n) = (sh.clone(), name.clone());
-    let written = tokio::task::spawn_blocking(move || sh2.upload(&n, &files)).await;
+    let written = tokio::task::spawn_blocking(move || {
+        let _permit = permit;
+        sh2.upload(&n, &files)
+    })
+    .await;
     use super::inbox::InboxErrorKind as K;
     match written {
         Ok(Ok(p)) => (StatusCode::CREATED, Json(json!({"name": name, "path": p.display().to_string()})))
@@ -440,6 +449,15 @@ pub async fn serve_api(
         };
         let stream = match accepted {
             Ok((stream, _)) => stream,
+            // The client went away before it was accepted: nothing to wait out.
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::ConnectionAborted | std::io::ErrorKind::ConnectionReset
+                ) =>
+            {
+                continue
+            }
             Err(e) => {
                 let said = e.to_string();
                 let again = failing.as_ref().is_none_or(|(m, at)| *m != said || at.elapsed().as_secs() >= 60);
@@ -471,7 +489,18 @@ pub async fn serve_api(
             }
         });
     }
-    while open.join_next().await.is_some() {}
+    // New clients are refused at once, not left in the backlog; those in
+    // flight get a moment to finish, then are cut (a client that never
+    // reads its answer does not hold up a stop).
+    drop(listener);
+    let drained = tokio::time::timeout(std::time::Duration::from_secs(5), async {
+        while open.join_next().await.is_some() {}
+    })
+    .await;
+    if drained.is_err() {
+        tracing::warn!("{} connections still open 5 s after the stop: closed", open.len());
+        open.abort_all();
+    }
 }
 
 async fn history_json(State(sh): Sh, Query(q): Query<ListQuery>) -> Response {

@@ -28,8 +28,26 @@ pub const CONSUMED: &str = ".toolcal-consumed";
 /// knows the set, and the caller says so.
 pub fn mark_consumed(inbox: &Path, name: &str, note: &str) -> Result<(), InboxError> {
     check_name("set", name).map_err(|m| refused(inbox, m))?;
+    use std::io::Write as _;
     let path = set_dir(inbox, name)?.join(CONSUMED);
-    std::fs::write(&path, format!("{note}\n")).map_err(|e| err(&path, e))
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt as _;
+        // A marker planted as a link is not followed out of the set.
+        options.custom_flags(libc::O_NOFOLLOW);
+    }
+    options
+        .open(&path)
+        .and_then(|mut f| f.write_all(format!("{note}\n").as_bytes()))
+        .map_err(|e| err(&path, e))
+}
+
+/// Whether a set carries the consumed marker (a link named so counts: it
+/// is never followed, and the set is never taken).
+fn is_consumed(dir: &Path) -> bool {
+    std::fs::symlink_metadata(dir.join(CONSUMED)).is_ok()
 }
 
 /// Claim a set for this service: create its [`CONSUMED`] marker only if no
@@ -106,11 +124,11 @@ fn refused(path: &Path, message: impl std::fmt::Display) -> InboxError {
 }
 
 fn err(path: &Path, e: std::io::Error) -> InboxError {
-    let kind = if e.kind() == std::io::ErrorKind::StorageFull || e.kind() == std::io::ErrorKind::QuotaExceeded
-    {
-        InboxErrorKind::Full
-    } else {
-        InboxErrorKind::Io
+    let kind = match e.kind() {
+        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded => InboxErrorKind::Full,
+        // A file the service may not read is the set's problem, for good.
+        std::io::ErrorKind::PermissionDenied => InboxErrorKind::Refused,
+        _ => InboxErrorKind::Io,
     };
     InboxError { path: path.display().to_string(), message: e.to_string(), kind }
 }
@@ -196,8 +214,51 @@ pub fn read_set(inbox: &Path, name: &str, ready_file: &str) -> Result<Vec<(Strin
     let dir = set_dir(inbox, name)?;
     list_set(&dir, ready_file)?
         .into_iter()
-        .map(|(n, path, _, _)| std::fs::read(&path).map(|b| (n, b)).map_err(|e| err(&path, e)))
+        .map(|(n, path, len, _)| read_listed(&path, len).map(|b| (n, b)))
         .collect()
+}
+
+/// Read a file as it was listed, and only that: opened without following
+/// a link (`O_NOFOLLOW`) and without blocking on a FIFO (`O_NONBLOCK`), the
+/// open file must still be a regular file of the listed length, and no
+/// more than that length is read. A file swapped for a link, a FIFO or a
+/// bigger file between the listing and the read is refused, never read
+/// without bound or waited on.
+fn read_listed(path: &Path, len: u64) -> Result<Vec<u8>, InboxError> {
+    use std::io::Read as _;
+    let mut options = std::fs::OpenOptions::new();
+    options.read(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt as _;
+        options.custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK);
+    }
+    let file = options.open(path).map_err(|e| {
+        if e.raw_os_error() == Some(libc::ELOOP) {
+            refused(path, "a link (a set holds only regular files; links are refused)")
+        } else {
+            err(path, e)
+        }
+    })?;
+    let meta = file.metadata().map_err(|e| err(path, e))?;
+    if !meta.file_type().is_file() {
+        return Err(refused(path, "not a regular file (a set holds only files)"));
+    }
+    if meta.len() != len {
+        return Err(refused(
+            path,
+            format!("changed while it was read ({len} bytes listed, {} now)", meta.len()),
+        ));
+    }
+    let mut bytes = Vec::with_capacity(len as usize);
+    file.take(len + 1).read_to_end(&mut bytes).map_err(|e| err(path, e))?;
+    if bytes.len() as u64 != len {
+        return Err(refused(
+            path,
+            format!("changed while it was read ({len} bytes listed, {} read)", bytes.len()),
+        ));
+    }
+    Ok(bytes)
 }
 
 /// SHA-256 over the files' names, lengths and bytes, hex.
@@ -221,8 +282,8 @@ fn digest_one(h: &mut Sha256, name: &str, bytes: &[u8]) {
 /// at most one file's bytes, never every set's.
 fn digest_listed(files: &[Listed]) -> Result<String, InboxError> {
     let mut h = Sha256::new();
-    for (name, path, _, _) in files {
-        let bytes = std::fs::read(path).map_err(|e| err(path, e))?;
+    for (name, path, len, _) in files {
+        let bytes = read_listed(path, *len)?;
         digest_one(&mut h, name, &bytes);
     }
     Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
@@ -264,13 +325,17 @@ pub fn scan(
     let mut seen = std::collections::HashSet::new();
     for entry in std::fs::read_dir(inbox).map_err(|e| err(inbox, e))? {
         let Ok(entry) = entry else { continue };
-        let name = entry.file_name().to_string_lossy().into_owned();
+        // A set's name goes into paths, the journal and tcMessage: a name
+        // that is not UTF-8 is no set (it could not be opened again by name).
+        let Ok(name) = entry.file_name().into_string() else { continue };
         if name.starts_with('.') || known.iter().any(|(n, _)| *n == name) {
             continue;
         }
         let dir = entry.path();
         let Ok(kind) = entry.file_type() else { continue };
-        if kind.is_symlink() {
+        // A link to a directory (a set elsewhere) is refused by name; a link
+        // to anything else is no set and is ignored, as a file would be.
+        if kind.is_symlink() && std::fs::metadata(&dir).is_ok_and(|m| m.is_dir()) {
             // Never followed: refused as soon as it is seen (a link is
             // never "still being written"), and nothing is written into
             // or read through it (no marker is put where it points).
@@ -279,7 +344,7 @@ pub fn scan(
             out.push(Found { candidate: Candidate { name, ready_ms, digest: String::new() }, problem });
             continue;
         }
-        if !kind.is_dir() || dir.join(CONSUMED).exists() {
+        if !kind.is_dir() || is_consumed(&dir) {
             continue;
         }
         let Ok(ready) = std::fs::metadata(dir.join(ready_file)) else {
@@ -301,6 +366,12 @@ pub fn scan(
         });
         let (digest, problem) = match digest {
             Ok(d) => (d, None),
+            // The file system failed (EMFILE, EIO): not the set's fault;
+            // left for a later scan, never refused for it.
+            Err(e) if e.kind == InboxErrorKind::Io => {
+                tracing::debug!(set = %name, "not scanned this time: {e}");
+                continue;
+            }
             Err(e) => (String::new(), Some(e)),
         };
         out.push(Found { candidate: Candidate { name, ready_ms, digest }, problem });
@@ -318,7 +389,7 @@ pub fn pending_bytes(inbox: &Path) -> Result<u64, InboxError> {
     for entry in std::fs::read_dir(inbox).map_err(|e| err(inbox, e))? {
         let Ok(entry) = entry else { continue };
         let dir = entry.path();
-        if !entry.file_type().is_ok_and(|k| k.is_dir()) || dir.join(CONSUMED).exists() {
+        if !entry.file_type().is_ok_and(|k| k.is_dir()) || is_consumed(&dir) {
             continue;
         }
         let Ok(files) = std::fs::read_dir(&dir) else { continue };
@@ -398,14 +469,25 @@ pub fn write_set(
             kind: InboxErrorKind::Exists,
         });
     }
-    let tmp = inbox.join(format!(".upload-{name}-{}", now_ms()));
-    std::fs::create_dir_all(&tmp).map_err(|e| err(&tmp, e))?;
+    // A directory of its own (created, never reused: two uploads of one
+    // name at once do not mix), complete with its `ready` marker before one
+    // rename puts it in place: a failure leaves nothing behind.
+    let tag: u64 = rand::random();
+    let tmp = inbox.join(format!(".upload-{name}-{tag:016x}"));
+    std::fs::create_dir(&tmp).map_err(|e| err(&tmp, e))?;
     let result = (|| {
         for (f, b) in files {
             std::fs::write(tmp.join(f), b).map_err(|e| err(&tmp.join(f), e))?;
         }
-        std::fs::rename(&tmp, &dest).map_err(|e| err(&dest, e))?;
-        std::fs::write(dest.join(ready_file), b"").map_err(|e| err(&dest.join(ready_file), e))
+        std::fs::write(tmp.join(ready_file), b"").map_err(|e| err(&tmp.join(ready_file), e))?;
+        std::fs::rename(&tmp, &dest).map_err(|e| match e.kind() {
+            std::io::ErrorKind::DirectoryNotEmpty | std::io::ErrorKind::AlreadyExists => InboxError {
+                path: dest.display().to_string(),
+                message: "a set of this name exists already".into(),
+                kind: InboxErrorKind::Exists,
+            },
+            _ => err(&dest, e),
+        })
     })();
     if result.is_err() {
         let _ = std::fs::remove_dir_all(&tmp);
@@ -490,6 +572,44 @@ mod tests {
         let c =
             scan(&d, "ready", &[("via-link".into(), String::new())], &mut DigestCache::default()).unwrap();
         assert!(c[0].problem.as_ref().unwrap().message.contains("a link"), "{:?}", c[0].problem);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_file_swapped_after_the_listing_is_refused_not_followed_or_waited_on() {
+        let d = inbox("swapped");
+        write_set(&d, "s", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap();
+        let listed = list_set(&d.join("s"), "ready").unwrap();
+        let (path, len) = (listed[0].1.clone(), listed[0].2);
+        assert_eq!(read_listed(&path, len).unwrap(), b"1,2,3\n");
+        // A bigger file in its place.
+        std::fs::write(&path, b"1,2,3\n4,5,6\n").unwrap();
+        assert!(read_listed(&path, len).unwrap_err().message.contains("changed while it was read"));
+        // A link in its place (to a file outside the set).
+        let outside = d.join("outside.csv");
+        std::fs::write(&outside, b"9,9,9\n").unwrap();
+        std::fs::remove_file(&path).unwrap();
+        std::os::unix::fs::symlink(&outside, &path).unwrap();
+        let e = read_listed(&path, len).unwrap_err();
+        assert!(e.message.contains("a link") && e.kind == InboxErrorKind::Refused, "{e}");
+        // A FIFO in its place: refused at once, never waited on.
+        std::fs::remove_file(&path).unwrap();
+        let c = std::ffi::CString::new(path.to_str().unwrap()).unwrap();
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        assert!(read_listed(&path, len).unwrap_err().message.contains("not a regular file"));
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_marker_planted_as_a_link_is_not_followed() {
+        let d = inbox("marker-link");
+        let target = d.join("planted-target");
+        write_set(&d, "s", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap();
+        std::os::unix::fs::symlink(&target, d.join("s").join(CONSUMED)).unwrap();
+        // Counted as consumed (never taken), and no marker is written through it.
+        assert!(scan(&d, "ready", &[], &mut DigestCache::default()).unwrap().is_empty());
+        assert!(mark_consumed(&d, "s", "x").is_err());
+        assert!(!target.exists(), "a file created where the link points");
     }
 
     #[test]

@@ -162,7 +162,7 @@ pub struct Shared {
     csrf: String,
     /// Uploads received at once ([`http::MAX_UPLOADS`]): each holds its
     /// body in memory until it is in the inbox.
-    uploads: tokio::sync::Semaphore,
+    uploads: Arc<tokio::sync::Semaphore>,
 }
 
 /// A running service: its API's address and a way to stop it.
@@ -410,7 +410,7 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
             let b: [u8; 24] = rand::random();
             b.iter().map(|x| format!("{x:02x}")).collect()
         },
-        uploads: tokio::sync::Semaphore::new(http::MAX_UPLOADS),
+        uploads: Arc::new(tokio::sync::Semaphore::new(http::MAX_UPLOADS)),
     });
     let base_url = format!("http://{local}");
     let mut tasks = Vec::new();
