@@ -426,7 +426,9 @@ pub struct FitSummary {
 }
 
 impl FitSummary {
-    fn circle(f: &CircleFit) -> Self {
+    /// The summary of a circle fit (no quality gate applied).
+    #[must_use]
+    pub fn circle(f: &CircleFit) -> Self {
         Self {
             method: f.method.clone(),
             n_points: f.n_points,
@@ -446,7 +448,9 @@ impl FitSummary {
             covariance: serde_json::to_value(&f.covariance).unwrap_or_default(),
         }
     }
-    fn cylinder(f: &CylinderFit) -> Self {
+    /// The summary of a cylinder fit (no quality gate applied).
+    #[must_use]
+    pub fn cylinder(f: &CylinderFit) -> Self {
         Self {
             method: f.method.clone(),
             n_points: f.n_points,

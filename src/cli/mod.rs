@@ -147,6 +147,9 @@ impl From<toolcal::service::SessionFailure> for Failure {
         if let Some(p) = &f.audit_file {
             eprintln!("audit log: {}", p.display());
         }
+        if let Some(p) = &f.report_file {
+            eprintln!("report (why it was refused: the points and their residuals): {}", p.display());
+        }
         f.error.into()
     }
 }

@@ -8,6 +8,7 @@
 use super::measurement::MeasurementSet;
 use super::report::Report;
 use super::writeback::WriteBackReport;
+use crate::calibration::pipeline::FitSummary;
 use crate::math::{perpendicular_basis, Dir3, Point3, Vector3};
 use plotters::prelude::*;
 
@@ -223,8 +224,7 @@ fn decimation_note(set: &str, n: usize, k: usize) -> String {
 }
 
 /// Flange: points in the circle's plane and edge-on; residuals in the plane.
-fn flange_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
-    let f = &r.fits.flange_circle;
+fn flange_plots(f: &FitSummary, pts: &[Point3], sigma: f64) -> String {
     let c = Point3::from(v3(f.point));
     let n = Dir3::new_normalize(v3(f.direction));
     let (u, v) = perpendicular_basis(&n);
@@ -244,8 +244,7 @@ fn flange_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
 }
 
 /// Barrel: cross-section along the axis and a side view; radial residuals.
-fn barrel_plots(r: &Report, pts: &[Point3], sigma: f64) -> String {
-    let f = &r.fits.barrel_cylinder;
+fn barrel_plots(f: &FitSummary, pts: &[Point3], sigma: f64) -> String {
     let c = Point3::from(v3(f.point));
     let a = Dir3::new_normalize(v3(f.direction));
     let (u, v) = perpendicular_basis(&a);
@@ -515,8 +514,8 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     h.push_str("</table>\n");
     if let Some(s) = set {
         h.push_str("<div class=\"plots\">");
-        h.push_str(&flange_plots(r, &s.flange_circle, sigma));
-        h.push_str(&barrel_plots(r, &s.barrel, sigma));
+        h.push_str(&flange_plots(&r.fits.flange_circle, &s.flange_circle, sigma));
+        h.push_str(&barrel_plots(&r.fits.barrel_cylinder, &s.barrel, sigma));
         h.push_str("</div>\n");
     }
     h.push_str("<h2>Tooldata</h2>\n<table>\n");
@@ -539,6 +538,46 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     if let Some(a) = &r.audit_file {
         h.push_str(&format!("<p>session log: <code>{}</code> (open it in Foxglove; <code>toolcal audit report</code> rebuilds this page)</p>\n", esc(a)));
     }
+    h.push_str("</body></html>\n");
+    h
+}
+
+/// The page of a session a gate refused (`calibrate` exit 8, a set `serve`
+/// refused): the reason first, then each set's points and residuals
+/// against a plain fit with no gate — stray points, a wrong unit or a
+/// swapped file show in the plots — so the operator can see why.
+/// `when` is the session's UTC time.
+#[must_use]
+pub fn render_refused(tool: &str, when: &str, reason: &str, set: &MeasurementSet) -> String {
+    use crate::geometry::{circle, cylinder};
+    let sigma = set.config.sigma_mm.unwrap_or(0.1);
+    let mut h = page_head(tool);
+    h.push_str(&format!("<h1>toolcal session refused: {}</h1>\n", esc(tool)));
+    h.push_str(&format!(
+        "<p>{} · toolcal {} · measurement <code>{}</code> (<code>{}</code>)</p>\n",
+        esc(when),
+        env!("CARGO_PKG_VERSION"),
+        esc(&set.source),
+        esc(&set.digest)
+    ));
+    h.push_str(&format!(
+        "<p class=\"bad\">Refused: {}</p>\n<p>Nothing was written. The plots below fit each set plainly, with no \
+         quality gate and no stray-point rejection: they show the data as measured, not a result.</p>\n",
+        esc(reason)
+    ));
+    h.push_str("<div class=\"plots\">");
+    match circle::fit_circle_3d(&set.flange_circle, &circle::CircleOptions::default()) {
+        Ok(f) => h.push_str(&flange_plots(&FitSummary::circle(&f), &set.flange_circle, sigma)),
+        Err(e) => h.push_str(&format!("<p>flange circle: no plain fit either ({})</p>", esc(&e.to_string()))),
+    }
+    match cylinder::fit_cylinder(&set.barrel, &cylinder::CylinderOptions::default()) {
+        Ok(f) => h.push_str(&barrel_plots(&FitSummary::cylinder(&f), &set.barrel, sigma)),
+        Err(e) => {
+            h.push_str(&format!("<p>barrel cylinder: no plain fit either ({})</p>", esc(&e.to_string())))
+        }
+    }
+    h.push_str("</div>\n");
+    h.push_str(&warnings_section(&set.warnings));
     h.push_str("</body></html>\n");
     h
 }

@@ -184,6 +184,9 @@ pub struct SessionFailure {
     pub error: SessionError,
     /// The session log, when one was written.
     pub audit_file: Option<PathBuf>,
+    /// The HTML page of a refused calibration (the reason, the points and
+    /// their residuals), when the session asked for HTML.
+    pub report_file: Option<PathBuf>,
 }
 
 impl std::fmt::Display for SessionFailure {
@@ -194,7 +197,7 @@ impl std::fmt::Display for SessionFailure {
 
 impl From<SessionError> for SessionFailure {
     fn from(error: SessionError) -> Self {
-        Self { error, audit_file: None }
+        Self { error, audit_file: None, report_file: None }
     }
 }
 
@@ -356,7 +359,9 @@ async fn run_inner(
         Some(c) => Some(ControllerSide::open(c, &req.task, req.module.as_deref(), aborts)?),
         None => None,
     };
-    let result = session_body(&req, log.as_mut(), side.as_ref(), &mut timings, &mut t).await;
+    let mut refused_set = None;
+    let result =
+        session_body(&req, log.as_mut(), side.as_ref(), &mut timings, &mut t, &mut refused_set).await;
     // Log out on every path.
     if let Some(side) = side.as_mut() {
         side.close(log.as_mut()).await;
@@ -389,7 +394,11 @@ async fn run_inner(
                     return Ok(report);
                 }
                 Err(e) => {
-                    return Err(SessionFailure { error: e.into(), audit_file: Some(audit_path.clone()) })
+                    return Err(SessionFailure {
+                        error: e.into(),
+                        audit_file: Some(audit_path.clone()),
+                        report_file: None,
+                    })
                 }
             }
             if html {
@@ -409,7 +418,11 @@ async fn run_inner(
                 });
                 if let Err(e) = written {
                     if !wrote {
-                        return Err(SessionFailure { error: e.into(), audit_file: Some(audit_path.clone()) });
+                        return Err(SessionFailure {
+                            error: e.into(),
+                            audit_file: Some(audit_path.clone()),
+                            report_file: None,
+                        });
                     }
                     report.report_file = None;
                     report.log_error = Some(format!("the HTML report could not be written: {e}"));
@@ -420,7 +433,29 @@ async fn run_inner(
         Err(e) => {
             let _ = log.refused(&e.to_string());
             let path = log.finish().ok();
-            Err(SessionFailure { error: e, audit_file: path.or(Some(audit_path)) })
+            // A refused calibration gets its page too: the operator looks
+            // at the residual plots to see why (docs/OPERATIONS.md).
+            let mut report_file = None;
+            if let (Some(set), true) = (refused_set, req.audit.as_ref().is_some_and(|a| a.html)) {
+                let html_path = audit_path.with_extension("html");
+                let tool = req
+                    .tool
+                    .clone()
+                    .or_else(|| set.config.tool.name.clone())
+                    .unwrap_or_else(|| "tool".into());
+                let (why, p2) = (e.to_string(), html_path.clone());
+                let written = tokio::task::spawn_blocking(move || {
+                    let page = super::html::render_refused(&tool, &now_utc(), &why, &set);
+                    super::files::write_atomic(&p2, page.as_bytes(), true)
+                })
+                .await;
+                match written {
+                    Ok(Ok(())) => report_file = Some(html_path),
+                    Ok(Err(err)) => tracing::warn!("the refused session's page could not be written: {err}"),
+                    Err(err) => tracing::warn!("rendering the refused session's page: {err}"),
+                }
+            }
+            Err(SessionFailure { error: e, audit_file: path.or(Some(audit_path)), report_file })
         }
     }
 }
@@ -431,6 +466,7 @@ async fn session_body(
     side: Option<&ControllerSide>,
     timings: &mut Vec<(String, f64)>,
     t: &mut Instant,
+    refused_set: &mut Option<MeasurementSet>,
 ) -> Result<(Report, MeasurementSet), SessionError> {
     let mut lap = |name: &str, t: &mut Instant| {
         timings.push((name.to_string(), ms(*t)));
@@ -533,7 +569,7 @@ async fn session_body(
         if differs(stated.position_mm, b.position_mm) || differs(stated.angle_deg, b.angle_deg) {
             bounds_note = Some(format!(
                 "{}/measurement.toml [bounds] ({} mm, {}°) are the set's data, not policy: the bounds applied are \
-                 {} mm, {}° (the cell configuration's or the command line's)",
+                 {} mm, {}° (the caller's: the cell configuration's or the command line's, or a replay's recorded)",
                 set.source,
                 stated.position_mm.unwrap_or(settings.bounds.position_mm),
                 stated.angle_deg.unwrap_or(settings.bounds.angle_deg),
@@ -603,8 +639,14 @@ async fn session_body(
     let set = std::sync::Arc::try_unwrap(shared).unwrap_or_else(|s| (*s).clone());
     let calibrated =
         calibrated.map_err(|e| SessionError::Input(format!("the calibration task failed: {e}")))?;
-    let c = calibrated
-        .map_err(|e| SessionError::Calibration { source_label: set.source.clone(), error: Box::new(e) })?;
+    let c = match calibrated {
+        Ok(c) => c,
+        Err(e) => {
+            let error = SessionError::Calibration { source_label: set.source.clone(), error: Box::new(e) };
+            *refused_set = Some(set);
+            return Err(error);
+        }
+    };
     lap("calibrate", t);
     let mut report = Report::new(
         &c,
@@ -852,7 +894,11 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<ToolResult, Session
         )
         .map_err(SessionError::from)?;
         let audit_path = log.rec.path().to_path_buf();
-        let fail = |e: SessionError| SessionFailure { error: e, audit_file: Some(audit_path.clone()) };
+        let fail = |e: SessionError| SessionFailure {
+            error: e,
+            audit_file: Some(audit_path.clone()),
+            report_file: None,
+        };
         log.rec.attach("result.json", "application/json", &req.report_bytes).map_err(|e| fail(e.into()))?;
         let mut side = ControllerSide::open(
             &req.controller,

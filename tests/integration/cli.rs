@@ -719,6 +719,49 @@ fn virtual_controller_config_file() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A calibration a quality gate refuses (exit 8) still gets its page: the
+/// reason, and the points with their residuals against a plain fit, so the
+/// operator can see why; its path is said on stderr.
+#[test]
+fn a_refused_calibration_writes_a_page_that_shows_why() {
+    let dir = temp_dir("refused-page");
+    let set = dir.join("set");
+    std::fs::create_dir_all(&set).unwrap();
+    for e in std::fs::read_dir(fixture("virtual-cell")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), set.join(e.file_name())).unwrap();
+    }
+    // The digitizer's σ stated 4× too small: the χ² gate refuses.
+    let toml = std::fs::read_to_string(set.join("measurement.toml"))
+        .unwrap()
+        .replace("sigma_mm = 0.1", "sigma_mm = 0.025");
+    std::fs::write(set.join("measurement.toml"), toml).unwrap();
+    let out =
+        toolcal().env("TOOLCAL_AUDIT_DIR", &dir).args(["calibrate", set.to_str().unwrap()]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(8), "{err}");
+    let path = err
+        .lines()
+        .find_map(|l| l.strip_prefix("report (why it was refused: the points and their residuals): "))
+        .unwrap_or_else(|| panic!("no report path in: {err}"));
+    let page = std::fs::read_to_string(path).unwrap();
+    assert!(
+        page.contains("toolcal session refused: tRivetGun") || page.contains("toolcal session refused: tool")
+    );
+    assert!(page.contains("Refused: ") && page.contains("declared σ 0.025"), "the reason");
+    assert!(page.contains("Nothing was written"));
+    assert!(
+        page.contains("flange: radial residuals") && page.contains("barrel: radial residuals"),
+        "both sets' residuals"
+    );
+    assert!(page.matches("<svg").count() >= 6);
+    // The session log says it was refused.
+    let audit = err.lines().find_map(|l| l.strip_prefix("audit log: ")).unwrap();
+    let log = toolcal::audit::read_log(&std::fs::read(audit).unwrap(), true);
+    assert!(log.json_on("/events").iter().any(|e| e["state"] == "refused"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// Issue #12, items 1, 6 and 7: a failed GA and a σ the residuals
 /// contradict are refused with exit 8; human text for identify; `--json`
 /// on export, audit export, audit recover and virtual-controller, which
