@@ -328,8 +328,11 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     assert_eq!(again.status(), 409);
     assert_eq!(ended(&s, 2).await["outcome"], "rejected");
 
-    // 3. kill -9 while the write is in flight (the controller answers the
-    // write after 1.5 s); the restarted service settles it by reading back.
+    // 3. kill -9 while the write is in flight: the controller applies the
+    // write at once and holds its answer back 1.5 s; the service is killed
+    // once the write is applied (an event, not a guess), so there is one
+    // right outcome: the restarted service reads the new value back and
+    // answers "verified", and nothing is written twice.
     h.with_controller(|c| {
         c.faults.push(FaultRule {
             path_contains: format!("TcToolData/{TOOL}?action=set"),
@@ -343,34 +346,32 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     let writes_before = h.with_controller(|c| c.writes_of(TOOL));
     raise(&robot, 3).await;
     let mut s = s;
-    wait_for("the write stage", 30, &s, async || {
-        get_json(&format!("{}/api/status", s.url)).await["current"]["stage"] == "writing"
+    wait_for("the write applied", 30, &s, async || {
+        h.with_controller(|c| c.writes_of(TOOL)) == writes_before + 1
     })
     .await;
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(
+        get_json(&format!("{}/api/status", s.url)).await["current"]["stage"],
+        "writing",
+        "killed while the write's answer is owed"
+    );
     s.child.kill().unwrap(); // SIGKILL
     s.child.wait().unwrap();
     assert_eq!(num(&h, "tcReply"), 2, "the killed service did not answer");
-    // The write was applied at once and its answer held back 1.5 s; the
-    // killed service's connections are gone, and its mastership with them
-    // a second later.
-    tokio::time::sleep(Duration::from_millis(1600)).await;
+    let written = tool_of(&h);
+    // The killed service's connections are gone; the controller frees the
+    // mastership they held a moment later.
+    wait_for("the killed service's mastership freed", 10, &s, async || nobody_holds_mastership(&h).await)
+        .await;
     let s2 = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
     wait_reply(&h, 3, 30, &s2).await;
-    let holds = tool_of(&h);
-    let writes = h.with_controller(|c| c.writes_of(TOOL)) - writes_before;
-    match num(&h, "tcStatus") {
-        1 => {
-            assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &holds));
-            assert_eq!(writes, 1, "written once, never twice");
-        }
-        2 => assert!(same_at_controller_precision(&holds, &new), "the old value is back"),
-        other => panic!("tcStatus {other}"),
-    }
+    assert_eq!(num(&h, "tcStatus"), 1, "verified by reading back: {}", sym(&h, "tcMessage"));
+    assert!(same_at_controller_precision(&tool_of(&h), &written), "recovery wrote nothing over it");
+    assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &written));
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)) - writes_before, 1, "written once, never twice");
     assert!(nobody_holds_mastership(&h).await);
     let v = ended(&s2, 3).await;
-    assert_eq!(v["state"], "done", "{v}");
-    assert!(["verified", "not_written", "rolled_back"].contains(&v["outcome"].as_str().unwrap()), "{v}");
+    assert_eq!((v["state"].as_str(), v["outcome"].as_str()), (Some("done"), Some("verified")), "{v}");
     // The recovery is in the audit trail too.
     let logs: Vec<_> = std::fs::read_dir(state.join("sessions"))
         .unwrap()
@@ -446,8 +447,15 @@ async fn a_newer_request_supersedes_a_waiting_one_and_each_request_is_answered_o
     }
     std::fs::write(copy.join("ready"), b"").unwrap();
     raise(&robot, 3).await;
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // The decision is an event: the copy is marked passed over in the inbox.
+    let marker = copy.join(".toolcal-consumed");
+    wait_for("the copy passed over", 20, &s, async || {
+        std::fs::read_to_string(&marker)
+            .is_ok_and(|m| m.contains("passed over by request 3: duplicate of set-x"))
+    })
+    .await;
     assert_eq!(num(&h, "tcReply"), 2, "a duplicate set is not calibrated");
+    assert_eq!(session_of(&s, 3).await.unwrap()["state"], "running", "request 3 still waits for a set");
     drop_set(&inbox, "set-y", &Scene::thesis_like(), 10);
     wait_reply(&h, 3, 30, &s).await;
     assert_eq!(num(&h, "tcStatus"), 1);
@@ -995,7 +1003,8 @@ async fn a_held_result_expires_is_superseded_or_survives_a_kill() {
     let mut s = s;
     s.child.kill().unwrap();
     s.child.wait().unwrap();
-    tokio::time::sleep(Duration::from_millis(1200)).await;
+    wait_for("the killed service's mastership freed", 10, &s, async || nobody_holds_mastership(&h).await)
+        .await;
     let s2 = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
     assert!(held_of(&s2, 4).await, "held across the restart");
     assert_eq!(sym(&h, TOOL), verified, "not written while held");
