@@ -1,4 +1,4 @@
-"""Independent check of toolcal session logs (issue #6): read each file with
+"""Independent check of toolcal session logs: read each file with
 the Python `mcap` package (not toolcal's reader) and validate every JSON
 message against the JSON Schema its channel carries, with `jsonschema`."""
 import json

@@ -1,4 +1,4 @@
-"""Issue #20 acceptance with independent writers.
+"""The measurement-file formats, checked with independent writers.
 
 Writes the virtual cell's measurement set (fixtures/virtual-cell) again as
 PLY (ASCII, binary double, binary float32) with Python's `plyfile`, and as

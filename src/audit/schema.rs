@@ -3,7 +3,7 @@
 //! Pure: builds JSON values; no I/O. Foxglove's well-known schemas are
 //! vendored (`src/audit/schemas/foxglove/`, MIT) so that the Foxglove 3-D
 //! panel shows a session; toolcal's own channels have their own schemas
-//! (`src/audit/schemas/toolcal/`). Facts: `../shared/reference/mcap-foxglove.md`.
+//! (`src/audit/schemas/toolcal/`). Facts: `mcap-foxglove.md` (docs/SOURCES.md).
 //!
 //! Foxglove JSON conventions (mcap-foxglove.md §2.1): every field present,
 //! enums as integers, quaternions `{x,y,z,w}`, times `{sec,nsec}`, binary as

@@ -1,4 +1,4 @@
-//! The provenance header of an exported tool module (issue #4): who wrote
+//! The provenance header of an exported tool module: who wrote
 //! it, when, from which measurement set, with which method, what changed by
 //! how much and how certain, and the nominal it replaces.
 //!

@@ -2,7 +2,7 @@
 //! modules (parse, check, write, update in place).
 //!
 //! Pure: works on `&str` and values; the caller reads and writes files.
-//! Facts: `../shared/reference/rapid-tooldata.md`.
+//! Facts: `rapid-tooldata.md` (docs/SOURCES.md).
 
 pub mod export;
 pub mod literal;

@@ -1,7 +1,7 @@
 //! Errors of the RWS client, and how a failure is named: transport, HTTP,
 //! controller codes apart; a URL checked before anything is sent; the
 //! dialect seen from the authentication a controller asks for; hints for
-//! TLS and connection failures (issue #12: only a real 401 says
+//! TLS and connection failures (only a real 401 says
 //! "credentials").
 
 use super::wire::{Dialect, WireError};

@@ -1,7 +1,7 @@
 //! RWS 1.0 wire formats: resource paths, XHTML and `?json=1` bodies, the
 //! controller's error bodies and return codes, typed resources.
 //!
-//! Pure: strings in, values out; no HTTP. Facts: `../shared/reference/rws.md`
+//! Pure: strings in, values out; no HTTP. Facts: `rws.md` (docs/SOURCES.md)
 //! (§1 shapes, §3 motion, §4 symbols, §5 mastership, §7 panel/execution,
 //! §10 errors). Parsers are tolerant where real controllers vary (missing
 //! `xmlns`, `<base href= "...">`, entity-escaped text, the JSON key quirks of

@@ -1,4 +1,4 @@
-//! MCAP session audit (issue #6 acceptance): channel contents and schema
+//! MCAP session audit: channel contents and schema
 //! validity, crash safety with `kill -9`-style aborts at every step followed
 //! by recover and verify, replay, hostile files, recording failures.
 

@@ -1,4 +1,4 @@
-//! The operator's page in a real browser (issue #11): Debian's Chromium,
+//! The operator's page in a real browser: Debian's Chromium,
 //! driven through chromedriver by a WebDriver client (fantoccini). An
 //! operator approves a held session by clicking its button, and the test
 //! checks that the robot got the new tool.

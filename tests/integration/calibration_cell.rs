@@ -1,4 +1,4 @@
-//! The calibration pipeline on the virtual cell (issue #3 acceptance):
+//! The calibration pipeline on the virtual cell:
 //! Appendix D's flange pose, the nominal tool of Appendix E (370.5 mm),
 //! σ = 0.1 mm, 58 flange and 549 barrel points, ≥ 200 seeded trials.
 

@@ -1,5 +1,5 @@
 //! Reproduction of the thesis' calibration tables from its Table 6-4 frames
-//! (`fixtures/thesis/table_6_4.json`; issue #3 acceptance). What each number
+//! (`fixtures/thesis/table_6_4.json`). What each number
 //! means and why some differ: `docs/THESIS.md`.
 
 use nalgebra::Matrix3;

@@ -762,7 +762,7 @@ fn a_refused_calibration_writes_a_page_that_shows_why() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// Issue #12, items 1, 6 and 7: a failed GA and a σ the residuals
+/// A failed GA and a σ the residuals
 /// contradict are refused with exit 8; human text for identify; `--json`
 /// on export, audit export, audit recover and virtual-controller, which
 /// also lists its tools; every export is recorded with its module, and the

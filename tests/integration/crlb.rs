@@ -1,7 +1,7 @@
 //! Monte-Carlo accuracy of the circle and cylinder fits against the
 //! closed-form Cramér-Rao (KCR) bounds of `fitting.md` §1.4 and §2.7.
 //!
-//! Issue #2 acceptance: with σ = 0.1 mm, 58 flange points (R = 63 mm) on full,
+//! With σ = 0.1 mm, 58 flange points (R = 63 mm) on full,
 //! 180° and 90° arcs, and 549 barrel points (r = 17.44 mm, L = 150 mm) on full,
 //! 180°, 120° and 90° arcs, in a general direction, nearly parallel to the XY
 //! plane (1°) and exactly parallel, about 2 m from the origin: RMS/CRLB ≤ 1.10
@@ -198,7 +198,7 @@ fn reported_cylinder_sigma_matches_the_spread() {
     assert!((ratio - 1.0).abs() < 0.1, "{ratio}");
 }
 
-/// Issue #20: points with their own σ. Half the points (chosen at random,
+/// Points with their own σ. Half the points (chosen at random,
 /// independent of where they lie) have σ = 0.05 mm, the rest 0.2 mm. The
 /// weighted bound is the closed form with `σ²/n` replaced by
 /// `1/Σ(1/σᵢ²)` (the Fisher information of weighted least squares is

@@ -1,4 +1,4 @@
-//! Controller errors named right (issue #12): each mistake a user makes
+//! Controller errors named right: each mistake a user makes
 //! gets its own message class, and only a real refusal of the credentials
 //! says "credentials". Against the virtual controller in both dialects.
 

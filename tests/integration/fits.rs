@@ -1,5 +1,5 @@
 //! Behaviour of the fits beyond accuracy: robustness to stray points, rigid
-//! motion invariance, warnings for suspicious input (issue #2).
+//! motion invariance, warnings for suspicious input.
 
 use crate::util::{rms, rng};
 use proptest::prelude::*;

@@ -1,4 +1,4 @@
-//! Issue #20 acceptance: real measurement files in. The virtual cell's set
+//! Real measurement files in. The virtual cell's set
 //! (`fixtures/virtual-cell`) written in every format calibrates to the same
 //! tframe as its CSV set; σ columns are read and used, or the set is
 //! refused; bad files get exit 4 with their cause named and nothing fitted.

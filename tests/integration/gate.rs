@@ -1,4 +1,4 @@
-//! The one gate to the robot (issue #18): each route that once wrote a wrong
+//! The one gate to the robot: each route that once wrote a wrong
 //! or unintended tooldata, or told an untrue outcome, against the virtual
 //! controller. Every test asserts what the controller holds (its value, how
 //! many writes it applied, how many requests reached it), who holds

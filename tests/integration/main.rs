@@ -1,7 +1,7 @@
 //! The integration-test binary (one binary, several modules; house style §3.5).
 //!
 //! * `crlb` — seeded Monte-Carlo accuracy of the fits against the closed-form
-//!   Cramér-Rao bounds of `fitting.md` (issue #2 acceptance).
+//!   Cramér-Rao bounds of `fitting.md`.
 //! * `thesis` — reproductions of the thesis' tables and its documented
 //!   failure modes.
 //! * `cli` — the `toolcal` binary: exit codes, stdout/stderr, JSON shape.

@@ -1,4 +1,4 @@
-//! No silent wrong answer (issue #12): the default calibration rejects
+//! No silent wrong answer: the default calibration rejects
 //! stray points and says which, refuses data its residuals contradict, and
 //! never reports an uncertainty smaller than the data allow. Seeded
 //! Monte-Carlo against the virtual cell's truth.

@@ -1,5 +1,5 @@
 //! RAPID: robot-side modules, controller-style fixtures, golden output,
-//! the controller's f32 re-save (issue #4 acceptance).
+//! the controller's f32 re-save.
 
 use toolcal::rapid::export::{header_lines, DofLine, Provenance};
 use toolcal::rapid::module::{check_tools, parse_module, write_tool_module, DeclKind, ToolModule};

@@ -1,4 +1,4 @@
-//! Fixture tests of the RWS wire parsers (`fixtures/rws/`, issue #5): each
+//! Fixture tests of the RWS wire parsers (`fixtures/rws/`): each
 //! documented sample body against the values its parser must extract.
 
 use toolcal::rws::wire::{self, Body, JointTarget, RobTarget};

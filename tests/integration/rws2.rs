@@ -1,4 +1,4 @@
-//! RWS 2.0 (OmniCore) behind the same client API (issue #5): the client
+//! RWS 2.0 (OmniCore) behind the same client API: the client
 //! over HTTPS with a pinned self-signed certificate against the virtual
 //! controller in RWS 2.0 mode, and raw checks of that mode's wire format.
 

@@ -1,4 +1,4 @@
-//! The RWS client against the virtual controller on port 0 (issue #5):
+//! The RWS client against the virtual controller on port 0:
 //! XHTML and JSON, authentication, sessions, mastership, refusals; plus raw
 //! HTTP checks of the virtual controller's wire format.
 
@@ -47,8 +47,8 @@ async fn flange_pose_in_xhtml_and_json() {
     h.stop().await;
 }
 
-/// Identity, mechanical unit, tasks and the speed override (issue #5's
-/// resource list), in XHTML and JSON.
+/// Identity, mechanical unit, tasks and the speed override, in XHTML and
+/// JSON.
 #[tokio::test]
 async fn controller_resources_in_xhtml_and_json() {
     let h = start(ServerConfig::default()).await;
@@ -810,7 +810,7 @@ type Call = for<'a> fn(
     &'a RwsClient,
 ) -> std::pin::Pin<Box<dyn std::future::Future<Output = Result<(), RwsError>> + 'a>>;
 
-/// Every client call in issue #5's list, with the path text and method a
+/// Every client call in the client's list, with the path text and method a
 /// fault rule needs to hit it alone. Each is repeatable on the default cell.
 fn every_call() -> Vec<(&'static str, Option<Method>, Call)> {
     use std::future::Future;
@@ -913,7 +913,7 @@ fn every_call() -> Vec<(&'static str, Option<Method>, Call)> {
 }
 
 /// Every client call against the refusals that do not depend on the
-/// resource (issue #5 "Bad input and faults"): a wrong password is an
+/// resource (bad input and faults): a wrong password is an
 /// authentication error, a full controller a 503 that says so, an answer
 /// slower than the client's timeout a transport error naming the path (GETs
 /// retried first), and a controller restart between requests is survived by
@@ -996,7 +996,7 @@ async fn every_call_under_every_refusal() {
     h.stop().await;
 }
 
-/// Every client call in issue #5's list against every kind of broken answer:
+/// Every client call in the client's list against every kind of broken answer:
 /// a 5xx is always an error naming the status; a lost, truncated or
 /// malformed answer is either recovered (GETs retry) or an error that names
 /// the resource; nothing panics, the session survives and no mastership is

@@ -1,4 +1,4 @@
-//! `toolcal serve` end to end (issue #11): the test plays the robot program
+//! `toolcal serve` end to end: the test plays the robot program
 //! by writing `tcRequest` over RWS to an in-process virtual IRC5, drops
 //! measurement sets into the inbox as a digitizer would, and runs the
 //! service as a real process (so that it can be killed with SIGKILL). Each
@@ -1159,7 +1159,7 @@ async fn a_fresh_state_dir_never_re_serves_an_answered_request_nor_takes_a_consu
     h.stop().await;
 }
 
-/// One service per controller (issue #19): a second `serve` process on the
+/// One service per controller: a second `serve` process on the
 /// same controller, with its own state directory, refuses to start while
 /// the first one's claim (`tcOwner`) beats; the robot's request is served
 /// once, by the first. A service stopped with SIGTERM releases the claim,

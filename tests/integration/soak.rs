@@ -1,4 +1,4 @@
-//! Cancelled sessions and the fault soak (issue #13): a session task
+//! Cancelled sessions and the fault soak: a session task
 //! aborted at each write-back stage leaves the controller holding the
 //! backup or the new value it verified, no session of ours open, nobody
 //! remote holding mastership, and a session log that verifies (ending in

@@ -1,5 +1,5 @@
 //! Reproductions of the thesis' fitting results and of its documented
-//! failure (§5.3, §6.2; issue #2 acceptance).
+//! failure (§5.3, §6.2).
 
 use crate::util::rng;
 use toolcal::cell::{self, Arc, Noise};

@@ -1,4 +1,4 @@
-//! Safe write-back end to end against the virtual controller (issue #10):
+//! Safe write-back end to end against the virtual controller:
 //! every fault ends in a recorded outcome, and each test asserts the state
 //! the write-back protects — the controller's value (backup or verified new
 //! value), how many writes were applied, who holds mastership, the

@@ -149,7 +149,7 @@ struct Symbol {
     value: String,
 }
 
-/// A fault the simulator injects (rws.md §14; issue #5 fault injection).
+/// A fault the simulator injects (rws.md §14).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Fault {
     /// Delay the answer by this many milliseconds.
