@@ -176,7 +176,9 @@ impl CalibrateArgs {
         let mut req = SessionRequest::offline(MeasurementSource::Dir(self.dir.clone()));
         req.nominal = match (&self.nominal_tool, &self.nominal_module) {
             (Some(t), _) => NominalSource::Literal(t.clone()),
-            (None, Some(m)) => NominalSource::Module { path: m.display().to_string(), text: read_text(m)? },
+            (None, Some(m)) => {
+                NominalSource::Module { path: m.display().to_string(), text: super::read_module_text(m)? }
+            }
             (None, None) => NominalSource::Auto,
         };
         req.flange_pose = match &self.flange_pose {

@@ -49,7 +49,7 @@ fn from_config(path: &std::path::Path) -> Result<(Controller, ServerConfig), Fai
     let mut modules = Vec::new();
     for m in config::module_files(&text).map_err(bad)? {
         let p = path.parent().unwrap_or(std::path::Path::new(".")).join(m);
-        modules.push(super::read_text(&p)?);
+        modules.push(super::read_module_text(&p)?);
     }
     config::from_toml(&text, &modules).map_err(bad)
 }

@@ -221,6 +221,12 @@ pub(crate) fn read_text(path: &std::path::Path) -> Result<String, Failure> {
     std::fs::read_to_string(path).input(|| format!("reading {}", path.display()))
 }
 
+/// A RAPID module file's text, UTF-8 or Latin-1 (an IRC5's files are).
+pub(crate) fn read_module_text(path: &std::path::Path) -> Result<String, Failure> {
+    let bytes = std::fs::read(path).input(|| format!("reading {}", path.display()))?;
+    Ok(toolcal::rapid::module::decode_module(&bytes).0)
+}
+
 /// `[x, y, z]` for JSON.
 pub(crate) fn xyz(v: &nalgebra::Vector3<f64>) -> [f64; 3] {
     [v.x, v.y, v.z]

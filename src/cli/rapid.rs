@@ -196,7 +196,9 @@ fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<(Outcome, 
         Ok(ok)
     };
     if let Some(existing) = &args.in_place {
-        let old = read_text(existing)?;
+        let old_bytes = std::fs::read(existing).input(|| format!("reading {}", existing.display()))?;
+        // Written back in the encoding it came in (an IRC5 module is Latin-1).
+        let (old, encoding) = toolcal::rapid::module::decode_module(&old_bytes);
         let m = parse_module(&old).input(|| format!("parsing {}", existing.display()))?;
         // Only tframe changes; the module's own load and robhold stay.
         let current = m
@@ -222,9 +224,11 @@ fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<(Outcome, 
             .input(|| format!("updating {} in {}", args.tool, existing.display()))?;
         let out = args.out.clone().unwrap_or_else(|| existing.clone());
         let backup = PathBuf::from(format!("{}.bak", existing.display()));
-        write_atomic(&backup, old.as_bytes(), args.force)?;
+        let new_bytes = toolcal::rapid::module::encode_module(&new, encoding)
+            .map_err(|e| Failure::Input(anyhow!("{}: {e}", existing.display())))?;
+        write_atomic(&backup, &old_bytes, args.force)?;
         // Overwriting the module itself is what --in-place asks for.
-        write_atomic(&out, new.as_bytes(), args.force || out == *existing)?;
+        write_atomic(&out, &new_bytes, args.force || out == *existing)?;
         audit(log.exported(&out.display().to_string(), &new, &args.tool, &applied.after.to_string()))?;
         for d in &applied.diff {
             eprintln!("  {}: {} → {}", d.field, d.before, d.after);
@@ -272,6 +276,11 @@ fn export_recorded(args: &ExportArgs, log: &mut SessionLog) -> Result<(Outcome, 
         if args.task_pers { "TASK PERS" } else { "PERS" },
         args.tool
     );
+    eprintln!(
+        "  note: if {} is already declared PERS in a module loaded on the controller, loading this one keeps the \
+         old value (a PERS keeps its current value); update that module with --in-place, or unload it first",
+        args.tool
+    );
     Ok((
         Outcome::Success,
         Written { file: out.display().to_string(), value: calibrated.to_string(), diff: Vec::new() },
@@ -298,10 +307,7 @@ pub(crate) fn run_rapid(cmd: &RapidCommand) -> Result<Outcome, Failure> {
     let path = args.file.display().to_string();
     let bytes = std::fs::read(&args.file).input(|| format!("reading {path}"))?;
     // Controller files are Latin-1; map bytes to chars one to one.
-    let text: String = match String::from_utf8(bytes) {
-        Ok(s) => s,
-        Err(e) => e.into_bytes().iter().map(|b| *b as char).collect(),
-    };
+    let (text, _) = toolcal::rapid::module::decode_module(&bytes);
     let m = parse_module(&text).input(|| format!("parsing {path}"))?;
     let problems = check_tools(&m);
     let errors = problems.iter().filter(|p| p.severity == "error").count();

@@ -79,6 +79,12 @@ pub fn header_lines(p: &Provenance) -> Vec<String> {
         }
     ));
     v.push(format!("nominal {}", p.nominal));
+    // RAPID PERS semantics: a persistent already declared in a loaded
+    // module keeps its current value when another module declares it
+    // again, so this file loaded beside the old one changes nothing.
+    v.push(format!("LOAD: where {} is already PERS in a loaded module,", p.tool_name));
+    v.push("  loading this one keeps the OLD value: update that module".to_string());
+    v.push("  (toolcal export --in-place) or unload it first".to_string());
     v
 }
 

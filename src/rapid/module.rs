@@ -313,6 +313,47 @@ fn skip_header(text: &str) -> (usize, bool, usize) {
     }
 }
 
+/// How a module file's bytes became text, so that text written back has
+/// the same bytes everywhere it was not changed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModuleEncoding {
+    /// UTF-8 (RobotWare 7 and later, and any ASCII file).
+    Utf8,
+    /// Latin-1, one byte per character (IRC5 controller files: `°`, `é` in
+    /// comments and strings are single bytes there).
+    Latin1,
+}
+
+/// A module file's text: UTF-8 when the bytes are, else Latin-1 (every
+/// byte a character, so nothing is lost and a Latin-1 module that `rapid
+/// check` reads is also one that `export --in-place` can update).
+#[must_use]
+pub fn decode_module(bytes: &[u8]) -> (String, ModuleEncoding) {
+    match std::str::from_utf8(bytes) {
+        Ok(s) => (s.to_string(), ModuleEncoding::Utf8),
+        Err(_) => (bytes.iter().map(|b| char::from(*b)).collect(), ModuleEncoding::Latin1),
+    }
+}
+
+/// Text back into bytes in `encoding`.
+///
+/// # Errors
+/// A character Latin-1 cannot hold (above U+00FF) in a Latin-1 module:
+/// its 1-based line and the character.
+pub fn encode_module(text: &str, encoding: ModuleEncoding) -> Result<Vec<u8>, String> {
+    match encoding {
+        ModuleEncoding::Utf8 => Ok(text.as_bytes().to_vec()),
+        ModuleEncoding::Latin1 => text
+            .chars()
+            .map(|c| u8::try_from(u32::from(c)).map_err(|_| c))
+            .collect::<Result<Vec<u8>, char>>()
+            .map_err(|c| {
+                let line = text.split(c).next().map_or(1, |before| before.matches('\n').count() + 1);
+                format!("line {line}: {c:?} cannot be written in a Latin-1 module")
+            }),
+    }
+}
+
 /// Parse a module.
 ///
 /// # Errors
@@ -877,5 +918,19 @@ mod tests {
                 let _ = check_tools(&m);
             }
         }
+    }
+
+    #[test]
+    fn a_latin1_module_round_trips_byte_for_byte() {
+        let bytes = b"MODULE M\n  ! Winkel 90\xb0, Gr\xfc\xdfe\n  PERS tooldata t:=[TRUE,[[0,0,1],[1,0,0,0]],[1,[0,0,1],[1,0,0,0],0,0,0]];\nENDMODULE\n";
+        let (text, enc) = decode_module(bytes);
+        assert_eq!(enc, ModuleEncoding::Latin1);
+        assert!(text.contains("90°, Grüße"));
+        assert_eq!(encode_module(&text, enc).unwrap(), bytes.to_vec());
+        assert!(parse_module(&text).is_ok());
+        let e = encode_module("MODULE M\n ! σ\nENDMODULE\n", ModuleEncoding::Latin1).unwrap_err();
+        assert!(e.starts_with("line 2:"), "{e}");
+        let (t, enc) = decode_module("MODULE M\n ! 90°\nENDMODULE\n".as_bytes());
+        assert_eq!((t.as_str(), enc), ("MODULE M\n ! 90°\nENDMODULE\n", ModuleEncoding::Utf8));
     }
 }

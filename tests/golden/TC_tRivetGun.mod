@@ -15,6 +15,9 @@ MODULE TC_tRivetGun
   !   - rz    +0.0000 deg
   ! TCP moved 1.006 mm, orientation changed 1.117 deg: within the validation bounds
   ! nominal [TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]
+  ! LOAD: where tRivetGun is already PERS in a loaded module,
+  !   loading this one keeps the OLD value: update that module
+  !   (toolcal export --in-place) or unload it first
   ! tframe EulerZYX [deg] EZ=0 EY=-0.00659526 EX=-1.11686
   PERS tooldata tRivetGun:=[TRUE,[[-0.600342,-0.677263,370.94],[0.999953,-0.00974629,-5.75518E-05,-5.60944E-07]],[5,[0,0,120],[1,0,0,0],0,0,0]];
 ENDMODULE

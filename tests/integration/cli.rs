@@ -354,6 +354,32 @@ fn export_in_place_preserves_every_other_byte() {
     let new_value = v["tooldata"].as_str().unwrap();
     assert_eq!(updated, original.replacen(old_value, new_value, 1));
     assert_eq!(std::fs::read_to_string(dir.join("CalibData.mod.bak")).unwrap(), original);
+    // A Latin-1 module (as an IRC5 saves it: ° is one byte 0xB0), which
+    // `rapid check` reads, is updated too, and keeps every other byte.
+    let latin1 = dir.join("Latin1.mod");
+    let mut bytes = b"MODULE Latin1\n  ! Winkel 90\xb0, Gr\xfc\xdfe\n".to_vec();
+    bytes.extend_from_slice(format!("  PERS tooldata tRivetGun:={old_value};\nENDMODULE\n").as_bytes());
+    std::fs::write(&latin1, &bytes).unwrap();
+    let check = toolcal().args(["rapid", "check", latin1.to_str().unwrap()]).output().unwrap();
+    assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stderr));
+    let out = toolcal()
+        .args([
+            "export",
+            result.to_str().unwrap(),
+            "--tool",
+            "tRivetGun",
+            "--in-place",
+            latin1.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let want = String::from_utf8_lossy(&bytes).replacen(old_value, new_value, 1);
+    let got = std::fs::read(&latin1).unwrap();
+    assert_eq!(got.len(), bytes.len() - old_value.len() + new_value.len());
+    assert!(got.starts_with(b"MODULE Latin1\n  ! Winkel 90\xb0, Gr\xfc\xdfe\n"), "Latin-1 bytes kept");
+    assert!(String::from_utf8_lossy(&got) == want, "only the value changed");
+    assert_eq!(std::fs::read(dir.join("Latin1.mod.bak")).unwrap(), bytes, "the backup is the file as it was");
     // A second in-place run refuses to overwrite the backup without --force.
     let again = toolcal()
         .args([
