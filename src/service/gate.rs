@@ -257,6 +257,20 @@ impl Cause {
         }
     }
 
+    /// The command's exit code for a refusal with this cause
+    /// (`docs/cli.md`): 3 a change beyond the bounds; 4 a controller that
+    /// could not be read or is no RWS server — the same code `calibrate
+    /// --controller` gives when it cannot read its inputs there; 5 every
+    /// other refusal (nothing was written).
+    #[must_use]
+    pub fn exit_code(self) -> u8 {
+        match self {
+            Cause::OutOfBounds => 3,
+            Cause::Controller | Cause::NotRws => 4,
+            _ => 5,
+        }
+    }
+
     /// Every cause, in the order of `docs/OPERATIONS.md`'s table.
     pub const ALL: [Cause; 19] = [
         Cause::OutOfBounds,

@@ -392,8 +392,8 @@ impl WriteBackReport {
     pub fn exit_code(&self) -> u8 {
         match &self.outcome {
             WriteBackOutcome::Verified | WriteBackOutcome::DryRun => 0,
-            WriteBackOutcome::Refused { cause: Cause::OutOfBounds, .. } => 3,
-            WriteBackOutcome::Refused { .. } | WriteBackOutcome::NotWritten { .. } => 5,
+            WriteBackOutcome::Refused { cause, .. } => cause.exit_code(),
+            WriteBackOutcome::NotWritten { .. } => 5,
             WriteBackOutcome::RolledBack { .. } => 6,
             WriteBackOutcome::Unknown { .. } => 7,
         }

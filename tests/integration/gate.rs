@@ -388,7 +388,8 @@ async fn a_server_that_is_not_rws_is_named_before_any_tool_is_looked_up() {
     let out =
         run(&dir, args(&["push", result.to_str().unwrap(), "--controller", &url, "--tool", TOOL])).await;
     let stdout = text(&out.stdout);
-    assert_eq!(out.status.code(), Some(5), "{stdout}{}", text(&out.stderr));
+    // 4, as `calibrate --controller` exits when it cannot read its inputs there.
+    assert_eq!(out.status.code(), Some(4), "{stdout}{}", text(&out.stderr));
     assert!(
         stdout.contains("refused (not_rws)")
             && stdout.contains("does not answer as an ABB Robot Web Services"),
@@ -796,7 +797,7 @@ fn the_operations_table_names_every_refusal_and_its_exit_code() {
             })
             .unwrap_or_else(|| panic!("docs/OPERATIONS.md has no row for `{}`", cause.as_str()));
         let exit = row.trim_end().trim_end_matches('|').rsplit('|').next().unwrap().trim();
-        let want = if cause == Cause::OutOfBounds { "3" } else { "5" };
-        assert!(exit.starts_with(want), "`{}`: exit {exit:?}, the CLI exits {want}", cause.as_str());
+        let want = cause.exit_code().to_string();
+        assert!(exit.starts_with(&want), "`{}`: exit {exit:?}, the CLI exits {want}", cause.as_str());
     }
 }
