@@ -35,6 +35,9 @@ pub fn verify(log: &SessionLog) -> Verification {
     if let Some(why) = &log.stopped {
         v.problems.push(format!("structure: {why}; `toolcal audit recover` can rewrite what was read"));
     }
+    for d in &log.damaged {
+        v.problems.push(format!("damaged: {d}; `toolcal audit recover` rewrites the rest"));
+    }
     let mut schemas = std::collections::BTreeMap::new();
     for (id, s) in &log.schemas {
         match serde_json::from_slice::<serde_json::Value>(&s.data) {

@@ -77,6 +77,11 @@ pub struct SessionLog {
     pub complete: bool,
     /// Why reading stopped early, if it did.
     pub stopped: Option<String>,
+    /// Records that were read whole but could not be parsed (an attachment
+    /// whose CRC fails, a damaged metadata record): skipped, each named
+    /// here, and reading went on — one damaged attachment does not lose
+    /// the records after it (the write-back's among them).
+    pub damaged: Vec<String>,
 }
 
 impl SessionLog {
@@ -110,8 +115,17 @@ struct Records<'a> {
     reader: LinearReader,
 }
 
+/// What the record stream yields: a record, a record read whole that does
+/// not parse (its boundary is known: reading can go on past it), or a
+/// failure of the stream itself (reading stops).
+enum Read {
+    Record(Record<'static>),
+    Damaged { opcode: u8, error: mcap::McapError },
+    Stopped(mcap::McapError),
+}
+
 impl<'a> Iterator for Records<'a> {
-    type Item = Result<Record<'static>, mcap::McapError>;
+    type Item = Read;
 
     fn next(&mut self) -> Option<Self::Item> {
         while let Some(event) = self.reader.next_event() {
@@ -123,9 +137,12 @@ impl<'a> Iterator for Records<'a> {
                     self.buf = &self.buf[len..];
                 }
                 Ok(LinearReadEvent::Record { data, opcode }) => {
-                    return Some(parse_record(opcode, data).map(|r| r.into_owned()));
+                    return Some(match parse_record(opcode, data) {
+                        Ok(r) => Read::Record(r.into_owned()),
+                        Err(error) => Read::Damaged { opcode, error },
+                    });
                 }
-                Err(e) => return Some(Err(e)),
+                Err(e) => return Some(Read::Stopped(e)),
             }
         }
         None
@@ -156,7 +173,33 @@ pub fn read_log(buf: &[u8], validate_crcs: bool) -> SessionLog {
         .with_record_length_limit(limit);
     let reader = Records { buf, reader: LinearReader::new_with_options(options) };
     let mut data_end = false;
-    for rec in reader {
+    for read in reader {
+        let rec = match read {
+            Read::Record(r) => Ok(r),
+            Read::Stopped(e) => Err(e),
+            Read::Damaged { opcode, error } => {
+                let what = match opcode {
+                    mcap::records::op::ATTACHMENT => "an attachment",
+                    mcap::records::op::METADATA => "a metadata record",
+                    mcap::records::op::MESSAGE => "a message",
+                    _ => "a record",
+                };
+                // Only records whose loss leaves the rest readable are
+                // skipped; a damaged header, schema or channel stops.
+                if matches!(
+                    opcode,
+                    mcap::records::op::ATTACHMENT | mcap::records::op::METADATA | mcap::records::op::MESSAGE
+                ) {
+                    log.damaged.push(format!(
+                        "{what} after {} attachment(s) and {} message(s), skipped: {error}",
+                        log.attachments.len(),
+                        log.messages.len()
+                    ));
+                    continue;
+                }
+                Err(error)
+            }
+        };
         match rec {
             Err(e) => {
                 log.stopped = Some(e.to_string());

@@ -156,7 +156,7 @@ fn summary(a: &FileArgs) -> Result<Outcome, Failure> {
     let meta = log.metadata("toolcal").cloned().unwrap_or_default();
     if a.json {
         let v = json!({
-            "file": path, "complete": log.complete, "stopped": log.stopped, "toolcal": meta,
+            "file": path, "complete": log.complete, "stopped": log.stopped, "damaged": log.damaged, "toolcal": meta,
             "configuration": log.metadata("configuration"), "steps": steps,
             "inputs": log.attachments.iter().map(|x| json!({"name": x.name, "bytes": x.data.len()})).collect::<Vec<_>>(),
             "tooldata": tool, "result": result, "warnings": warnings, "messages": log.messages.len(),
@@ -175,6 +175,9 @@ fn summary(a: &FileArgs) -> Result<Outcome, Failure> {
     );
     if !log.complete {
         println!("  the file is incomplete: {}", log.stopped.as_deref().unwrap_or("truncated"));
+    }
+    for d in &log.damaged {
+        println!("  damaged: {d}");
     }
     println!("  steps: {}", steps.join(" → "));
     let inputs: Vec<String> =
@@ -382,7 +385,8 @@ fn recover(a: &RecoverArgs) -> Result<Outcome, Failure> {
         .map_err(|e| Failure::Other(anyhow!("writing {}: {e}", a.output.display())))?;
     if a.json {
         let v = json!({"input": path, "output": a.output.display().to_string(), "messages": kept,
-                       "attachments": log.attachments.len(), "metadata": log.metadata.len(), "stopped": log.stopped});
+                       "attachments": log.attachments.len(), "metadata": log.metadata.len(), "stopped": log.stopped,
+                       "damaged": log.damaged});
         println!("{}", serde_json::to_string_pretty(&v).map_err(anyhow::Error::from)?);
         return Ok(Outcome::Success);
     }
@@ -393,5 +397,8 @@ fn recover(a: &RecoverArgs) -> Result<Outcome, Failure> {
         a.output.display(),
         log.stopped.as_ref().map(|s| format!(" (reading stopped: {s})")).unwrap_or_default()
     );
+    for d in &log.damaged {
+        println!("  not recovered: {d}");
+    }
     Ok(Outcome::Success)
 }

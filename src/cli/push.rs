@@ -109,7 +109,11 @@ pub(crate) fn run_push(args: &PushArgs, ctx: &Context) -> Result<Outcome, Failur
             println!("  audit log: {a}");
         }
     }
-    if !wb.verified && !matches!(wb.outcome, toolcal::service::writeback::WriteBackOutcome::DryRun) {
+    // The failure on stderr too, for a script that keeps only stdout — but
+    // not twice on one terminal, where the summary above already says it.
+    use std::io::IsTerminal as _;
+    let said = !args.json && std::io::stdout().is_terminal() && std::io::stderr().is_terminal();
+    if !wb.verified && !matches!(wb.outcome, toolcal::service::writeback::WriteBackOutcome::DryRun) && !said {
         eprintln!("error: {}", wb.summary());
     }
     Ok(push_outcome(wb))

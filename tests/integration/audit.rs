@@ -364,3 +364,50 @@ fn controller_session_is_recorded_without_secrets() {
     assert!(replay.status.success(), "{}", String::from_utf8_lossy(&replay.stdout));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// One damaged attachment (its CRC fails) is skipped and named; the records
+/// after it — the calibration, the write-back — are still read by `audit
+/// summary`, and `audit recover` rewrites everything else into a file that
+/// verifies.
+#[test]
+fn a_damaged_attachment_loses_only_itself() {
+    let dir = temp_dir("audit-damaged-attachment");
+    let out = toolcal().args(["demo", "--json", "--out", dir.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut bytes = std::fs::read(v["audit_file"].as_str().unwrap()).unwrap();
+    // Inside the first measurement file's bytes (attached first).
+    let at = bytes.windows(14).position(|w| w == b"# toolcal demo").expect("the first input's text") + 50;
+    bytes[at..at + 8].copy_from_slice(b"XXXXXXXX");
+    let damaged = dir.join("damaged.mcap");
+    std::fs::write(&damaged, &bytes).unwrap();
+    let log = read_log(&bytes, true);
+    assert!(log.complete, "read to the footer: {:?}", log.stopped);
+    assert_eq!(log.damaged.len(), 1, "{:?}", log.damaged);
+    assert!(log.damaged[0].contains("an attachment") && log.damaged[0].contains("CRC"), "{:?}", log.damaged);
+    assert!(verify(&log).problems.iter().any(|p| p.starts_with("damaged: an attachment")));
+    let summary = toolcal().args(["audit", "summary", damaged.to_str().unwrap()]).output().unwrap();
+    let text = String::from_utf8_lossy(&summary.stdout);
+    assert!(text.contains("damaged: an attachment"), "{text}");
+    assert!(
+        text.contains("write-back: tRivetGun written and verified"),
+        "the write-back is still read: {text}"
+    );
+    assert!(text.contains("result (lm)"), "{text}");
+    let recovered = dir.join("recovered.mcap");
+    let r = toolcal()
+        .args(["audit", "recover", damaged.to_str().unwrap(), recovered.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(String::from_utf8_lossy(&r.stdout).contains("not recovered: an attachment"));
+    let again = read_log(&std::fs::read(&recovered).unwrap(), true);
+    // What it lacks is said: the damaged attachment, and only that.
+    let checked = verify(&again);
+    assert_eq!(checked.problems.len(), 1, "{:?}", checked.problems);
+    assert!(checked.problems[0].contains("is recorded but missing"), "{:?}", checked.problems);
+    assert!(again.json_on("/events").iter().any(|e| e["state"] == "verified" || e["state"] == "read_back"));
+    assert_eq!(again.attachments.len(), log.attachments.len(), "every other attachment kept");
+    assert!(again.damaged.is_empty() && again.complete);
+    std::fs::remove_dir_all(&dir).ok();
+}
