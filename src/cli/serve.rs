@@ -301,10 +301,11 @@ pub(crate) fn run_history(args: &HistoryArgs) -> Result<Outcome, Failure> {
 /// Index rows from the session logs of `dir` (`serve request N session ID`
 /// and `serve approve …` logs; the later log of a session wins).
 fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
+    use toolcal::serve::rules;
     use toolcal::service::writeback::WriteBackOutcome;
     let mut by_id: std::collections::BTreeMap<i64, SessionRow> = std::collections::BTreeMap::new();
     let mut skipped = Vec::new();
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+    let files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map(|d| {
             d.filter_map(Result::ok)
                 .map(|e| e.path())
@@ -312,7 +313,9 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
                 .collect()
         })
         .unwrap_or_default();
-    files.sort();
+    // In the order they were written: a log's first record's time (names
+    // of one second do not sort that way: `…Z_reject_t…` before `…Z_t…_1`).
+    let mut logs = Vec::new();
     for f in files {
         let name = f.display().to_string();
         let Ok(bytes) = std::fs::read(&f) else {
@@ -320,6 +323,12 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
             continue;
         };
         let log = toolcal::audit::reader::read_log(&bytes, true);
+        let first = log.messages.iter().map(|m| m.log_time).min().unwrap_or(u64::MAX);
+        logs.push((first, f, log));
+    }
+    logs.sort_by(|a, b| a.0.cmp(&b.0).then_with(|| a.1.cmp(&b.1)));
+    for (_, f, log) in logs {
+        let name = f.display().to_string();
         let Some(cmd) = log.metadata("toolcal").and_then(|m| m.get("command")).cloned() else {
             skipped.push((name, "no toolcal metadata".into()));
             continue;
@@ -337,14 +346,20 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
         else {
             continue; // not a serve session (a calibrate, a demo)
         };
+        let word_after = |key: &str| {
+            words
+                .iter()
+                .position(|w| *w == key)
+                .and_then(|i| words.get(i + 1))
+                .map(|s| s.trim_end_matches(':').to_string())
+        };
         let report = log
             .attachments
             .iter()
             .rev()
             .find(|a| a.name == "report.json")
             .and_then(|a| toolcal::service::Report::parse(&String::from_utf8_lossy(&a.data), &name).ok());
-        let set_name =
-            words.iter().position(|w| *w == "set").and_then(|i| words.get(i + 1)).map(|s| (*s).to_string());
+        let set_name = word_after("set");
         let e = by_id.entry(id).or_insert_with(|| SessionRow {
             id,
             tool: String::new(),
@@ -369,18 +384,47 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
         if set_name.is_some() {
             e.set_name = set_name;
         }
+        // The tool the service served (logs before it was in the command:
+        // the report's, below).
+        if let Some(t) = word_after("tool") {
+            e.tool = t;
+        }
         e.audit_file = Some(name.clone());
         let html = f.with_extension("html");
         if html.is_file() {
             e.report_file = Some(html.display().to_string());
         }
-        let stamp = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        // The journal's times are ISO 8601 UTC; a log's name starts with its.
+        let stem = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let stamp = rules::time_of_stem(&stem).unwrap_or(stem);
         if e.started.is_empty() {
             e.started.clone_from(&stamp);
         }
         e.updated = stamp;
+        // Recovery after a crash says how it settled the session.
+        if words.get(1) == Some(&"recover") {
+            let settled = log.json_on("/events").into_iter().rev().find(|ev| ev["state"] == "settled");
+            if let Some(detail) = settled.as_ref().and_then(|ev| ev["detail"].as_str()) {
+                let (o, why) = detail.split_once(": ").unwrap_or((detail, ""));
+                e.outcome = Some(o.to_string());
+                e.status = Some(rules::status_of(o));
+                e.message = Some(why.to_string());
+            }
+            continue;
+        }
+        // A held session's end that wrote nothing has a log of its own.
+        if let Some((o, st)) = words.get(1).and_then(|v| rules::decision_outcome(v)) {
+            e.outcome = Some(o.into());
+            e.status = Some(st);
+            let said = log.json_on("/events").into_iter().rev().find(|ev| ev["state"] == o);
+            e.message = said.and_then(|ev| ev["detail"].as_str().map(str::to_string)).or(e.message.take());
+            e.result = None;
+            continue;
+        }
         if let Some(r) = report {
-            e.tool = r.tool_name.clone().unwrap_or_default();
+            if e.tool.is_empty() {
+                e.tool = r.tool_name.clone().unwrap_or_default();
+            }
             if let Some(wb) = &r.write_back {
                 e.before.clone_from(&wb.before);
                 e.new.clone_from(&wb.new);
@@ -388,19 +432,12 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
                     e.change_mm = Some(c.position_mm);
                     e.change_deg = Some(c.angle_deg);
                 }
-                let (o, s) = match &wb.outcome {
-                    WriteBackOutcome::Verified => ("verified", 1),
-                    WriteBackOutcome::Refused {
-                        cause: toolcal::service::gate::Cause::OutOfBounds, ..
-                    } => ("out_of_bounds", 3),
-                    WriteBackOutcome::RolledBack { .. } => ("rolled_back", 2),
-                    WriteBackOutcome::Unknown { .. } => ("unknown", 2),
-                    _ => ("refused", 2),
-                };
+                let (o, s) = rules::journal_outcome(&wb.outcome);
                 e.outcome = Some(o.into());
                 e.status = Some(s);
                 e.message = Some(wb.summary());
-                e.result = if o == "verified" { wb.new.clone() } else { None };
+                e.result =
+                    if matches!(wb.outcome, WriteBackOutcome::Verified) { wb.new.clone() } else { None };
             }
         }
     }

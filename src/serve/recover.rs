@@ -52,7 +52,7 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
             &sh.state_dir.join("sessions"),
             &crate::service::session::log_label("recover", &sh.tool),
             crate::audit::Durability::Disk,
-            &format!("serve recover request {n} session {id}"),
+            &format!("serve recover request {n} session {id} tool {}", sh.tool),
             None,
         )
         .ok();

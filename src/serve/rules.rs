@@ -70,6 +70,57 @@ pub fn pick_set(candidates: &[Candidate], used: &[(String, String)], seen_ms: i6
     pick
 }
 
+/// The journal's outcome and `tcStatus` of a write-back that was not held:
+/// one mapping for the worker and for `history --rebuild` (which rebuilds
+/// the index from the session logs).
+#[must_use]
+pub fn journal_outcome(wb: &crate::service::writeback::WriteBackOutcome) -> (&'static str, u8) {
+    use crate::service::gate::Cause;
+    use crate::service::writeback::WriteBackOutcome as W;
+    match wb {
+        W::Verified => ("verified", status::VERIFIED),
+        W::Refused { cause: Cause::OutOfBounds, .. } => ("out_of_bounds", status::OUT_OF_BOUNDS),
+        W::RolledBack { .. } => ("rolled_back", status::REFUSED),
+        W::Unknown { .. } => ("unknown", status::REFUSED),
+        _ => ("refused", status::REFUSED),
+    }
+}
+
+/// The journal's outcome of a serve log that records a decision, by its
+/// command's second word (`serve reject …`, `serve expire …`): a held
+/// session's end that no write-back report holds.
+#[must_use]
+pub fn decision_outcome(verb: &str) -> Option<(&'static str, u8)> {
+    match verb {
+        "reject" => Some(("rejected", status::OUT_OF_BOUNDS)),
+        "expire" => Some(("expired", status::OUT_OF_BOUNDS)),
+        _ => None,
+    }
+}
+
+/// The `tcStatus` the robot is told for a journal outcome
+/// (docs/OPERATIONS.md, "Outcomes, and what to do").
+#[must_use]
+pub fn status_of(outcome: &str) -> u8 {
+    match outcome {
+        "verified" => status::VERIFIED,
+        "out_of_bounds" | "rejected" | "expired" | "stopped" => status::OUT_OF_BOUNDS,
+        _ => status::REFUSED,
+    }
+}
+
+/// A session log's file stem (`20261218T025021Z_tRivetGun`) as the
+/// journal's time (`2026-12-18T02:50:21Z`); `None` when it is not one.
+#[must_use]
+pub fn time_of_stem(stem: &str) -> Option<String> {
+    let t = stem.get(..16)?;
+    let b = t.as_bytes();
+    let digits = |r: std::ops::Range<usize>| b[r].iter().all(u8::is_ascii_digit);
+    (digits(0..8) && b[8] == b'T' && digits(9..15) && b[15] == b'Z').then(|| {
+        format!("{}-{}-{}T{}:{}:{}Z", &t[0..4], &t[4..6], &t[6..8], &t[9..11], &t[11..13], &t[13..15])
+    })
+}
+
 /// `tcStatus` values (docs/HANDSHAKE.md).
 pub mod status {
     /// New tooldata verified.
@@ -228,6 +279,18 @@ mod tests {
         assert_eq!(p.chosen.as_deref(), Some("late"));
         // Nothing fresh: nothing chosen.
         assert_eq!(pick_set(&[c("x", 1, "d")], &[], 10_000, 0).chosen, None);
+    }
+
+    #[test]
+    fn a_log_stem_is_the_journals_time() {
+        assert_eq!(time_of_stem("20261218T025021Z_tRivetGun").as_deref(), Some("2026-12-18T02:50:21Z"));
+        assert_eq!(time_of_stem("20261218T025021Z").as_deref(), Some("2026-12-18T02:50:21Z"));
+        for bad in ["", "2026121", "20261218X025021Z_x", "2026121aT025021Z", "é0261218T025021Z"] {
+            assert_eq!(time_of_stem(bad), None, "{bad}");
+        }
+        assert_eq!(decision_outcome("reject"), Some(("rejected", 3)));
+        assert_eq!(decision_outcome("expire"), Some(("expired", 3)));
+        assert_eq!(decision_outcome("request"), None);
     }
 
     #[test]

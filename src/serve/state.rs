@@ -529,8 +529,10 @@ impl Store {
         list(&self.conn, tool, limit).map_err(|e| self.err(e))
     }
 
-    /// Replace the index with `rows` (a rebuild from the MCAP logs); the
-    /// journal's `last_answered` is kept.
+    /// Replace the index with `rows` (a rebuild from the MCAP logs), each
+    /// under its own session id (the sets journal and the logs name it); a
+    /// session still open in the journal keeps its row. The journal's
+    /// `last_answered` is kept.
     ///
     /// # Errors
     /// The database cannot be written.
@@ -540,9 +542,9 @@ impl Store {
         tx.execute("DELETE FROM sessions WHERE state = 'done'", []).map_err(&sql)?;
         for r in rows {
             tx.execute(
-                "INSERT INTO sessions (tool, request, started, updated, state, stage, set_name, before, new, result, change_mm, \
-                 change_deg, outcome, status, message, audit_file, report_file) VALUES (?1, ?2, ?3, ?4, 'done', ?5, ?6, ?7, ?8, ?9, \
-                 ?10, ?11, ?12, ?13, ?14, ?15, ?16)",
+                "INSERT OR IGNORE INTO sessions (id, tool, request, started, updated, state, stage, set_name, before, new, result, \
+                 change_mm, change_deg, outcome, status, message, audit_file, report_file) VALUES (?17, ?1, ?2, ?3, ?4, 'done', ?5, \
+                 ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16)",
                 params![
                     r.tool,
                     r.request,
@@ -559,7 +561,8 @@ impl Store {
                     r.status.map(i64::from),
                     r.message,
                     r.audit_file,
-                    r.report_file
+                    r.report_file,
+                    r.id
                 ],
             )
             .map_err(&sql)?;

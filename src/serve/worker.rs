@@ -371,7 +371,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
     req.controller = Some(sh.opts.controller.clone());
     req.bounds = Some(sh.opts.config.bounds);
     req.write_back = Some(policy(sh));
-    req.audit = Some(sh.audit(format!("serve request {n} session {id} set {name}")));
+    req.audit = Some(sh.audit(format!("serve request {n} session {id} set {name} tool {}", sh.tool)));
     req.stage_hook = Some(hook(sh, id));
     let result = session::run(req, &sh.ctx).await;
     let report = match result {
@@ -458,12 +458,8 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
         }
         other => {
             let why = wb.summary();
-            let outcome = match other {
-                WriteBackOutcome::RolledBack { .. } => "rolled_back",
-                WriteBackOutcome::Unknown { .. } => "unknown",
-                _ => "refused",
-            };
-            end(sh, id, n, outcome, Answer::refused(n, status::REFUSED, &why), &why).await;
+            let (outcome, st) = rules::journal_outcome(other);
+            end(sh, id, n, outcome, Answer::refused(n, st, &why), &why).await;
         }
     }
 }
@@ -600,7 +596,7 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
     match decision {
         Waited::Got(v) if v.decision == Decision::Reject => {
             let why = format!("{} (outside the bounds)", v.describe());
-            record_decision(sh, id, n, &v);
+            record_decision(sh, id, n, &v, &why);
             end(sh, id, n, "rejected", Answer::refused(n, status::OUT_OF_BOUNDS, &why), &why).await;
         }
         Waited::Got(v) => approve(sh, id, n, &v).await,
@@ -611,6 +607,7 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
         Waited::TimedOut => {
             let why =
                 format!("held {} s for an operator; nobody answered", sh.opts.config.approval_timeout_s);
+            record_held_end(sh, id, n, "expire", "expired", &why, None);
             end(sh, id, n, "expired", Answer::refused(n, status::OUT_OF_BOUNDS, &why), &why).await;
         }
         Waited::Stopping => {
@@ -622,30 +619,38 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
 
 /// A rejection writes nothing, so no session log would hold it: it gets a
 /// log of its own, as an approval's write-back does.
-fn record_decision(sh: &Shared, id: i64, n: i64, v: &Verdict) {
+fn record_decision(sh: &Shared, id: i64, n: i64, v: &Verdict, why: &str) {
+    record_held_end(sh, id, n, "reject", "rejected", why, Some(v));
+}
+
+/// The end of a held session that wrote nothing (rejected, expired), in a
+/// log of its own: `history --rebuild` reads it back as the journal had it.
+fn record_held_end(sh: &Shared, id: i64, n: i64, verb: &str, step: &str, detail: &str, v: Option<&Verdict>) {
     let log = crate::service::record::SessionLog::start(
         &sh.state_dir.join("sessions"),
-        &crate::service::session::log_label("reject", &sh.tool),
+        &crate::service::session::log_label(verb, &sh.tool),
         crate::audit::Durability::Disk,
-        &format!("serve reject request {n} session {id}"),
+        &format!("serve {verb} request {n} session {id} tool {}", sh.tool),
         None,
     );
     let recorded = log.and_then(|mut l| {
-        l.rec.metadata("operator", {
-            let mut m = std::collections::BTreeMap::new();
-            m.insert("operator".to_string(), v.operator.clone());
-            m.insert("reason".to_string(), v.reason.clone().unwrap_or_default());
-            m.insert("session".to_string(), id.to_string());
-            m
-        })?;
-        l.step("rejected", &v.describe())?;
+        if let Some(v) = v {
+            l.rec.metadata("operator", {
+                let mut m = std::collections::BTreeMap::new();
+                m.insert("operator".to_string(), v.operator.clone());
+                m.insert("reason".to_string(), v.reason.clone().unwrap_or_default());
+                m.insert("session".to_string(), id.to_string());
+                m
+            })?;
+        }
+        l.step(step, detail)?;
         l.finish()
     });
     match recorded {
         Ok(p) => {
             let _ = sh.db(|st| st.report_paths(id, &p, &now()));
         }
-        Err(e) => tracing::error!(session = id, "the rejection could not be logged: {e}"),
+        Err(e) => tracing::error!(session = id, "the {step} session could not be logged: {e}"),
     }
 }
 
@@ -665,6 +670,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
                 "{}, but the robot no longer waits for request {n} (tcRequest {req}, tcReply {reply}); nothing written",
                 verdict.describe()
             );
+            record_held_end(sh, id, n, "expire", "expired", &why, Some(verdict));
             return close_unanswered(sh, id, "expired", why, None);
         }
     }
@@ -697,7 +703,11 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
             tool: sh.tool.clone(),
         },
         policy,
-        audit: sh.audit(format!("serve approve request {n} session {id}: {}", verdict.describe())),
+        audit: sh.audit(format!(
+            "serve approve request {n} session {id} tool {}: {}",
+            sh.tool,
+            verdict.describe()
+        )),
         stage_hook: Some(hook(sh, id)),
     };
     match session::push(req, &sh.ctx).await {

@@ -379,7 +379,32 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
         .filter(|e| e.file_name().to_string_lossy().contains("recover_"))
         .collect();
     assert_eq!(logs.len(), 1);
+    // The index rebuilt from the session logs says what the live journal
+    // says: verified, rejected, recovered-verified, each under its tool,
+    // with ISO times.
+    let live = sessions(&s2).await;
     drop(s2);
+    let out = toolcal()
+        .args(["history", "--state", state.to_str().unwrap(), "--rebuild", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let tools = v["tools"].as_array().unwrap();
+    assert_eq!(tools.len(), 1, "one tool, no \"\": {v}");
+    assert_eq!(tools[0]["tool"], TOOL);
+    let rebuilt = tools[0]["sessions"].as_array().unwrap();
+    assert_eq!(rebuilt.len(), live.len(), "{rebuilt:?}");
+    for l in &live {
+        let r = rebuilt.iter().find(|r| r["id"] == l["id"]).unwrap_or_else(|| panic!("{l} not rebuilt"));
+        for k in ["outcome", "status", "tool", "request"] {
+            assert_eq!(r[k], l[k], "session {}: {k}: rebuilt {r} live {l}", l["id"]);
+        }
+        let t = r["updated"].as_str().unwrap();
+        assert!(t.len() == 20 && t.ends_with('Z') && t.as_bytes()[10] == b'T', "an ISO time: {t}");
+    }
+    let outcomes: Vec<&str> = live.iter().filter_map(|l| l["outcome"].as_str()).collect();
+    assert!(outcomes.contains(&"rejected") && outcomes.contains(&"verified"), "{outcomes:?}");
     h.stop().await;
 }
 
