@@ -1132,13 +1132,63 @@ async fn credentials_come_from_a_file_or_the_environment_and_are_never_shown() {
     .unwrap();
     std::fs::write(dir.join("cell.toml"), "[controller]\ncredentials_file = \"rws.credentials\"\n").unwrap();
     let cfg = dir.join("cell.toml").display().to_string();
-    let s = spawn(&h.base_url, &inbox, &temp("cred-state2"), &["--config", &cfg], &[]).unwrap();
+    let state2 = temp("cred-state2");
+    let s = spawn(&h.base_url, &inbox, &state2, &["--config", &cfg], &[]).unwrap();
     wait_for("the subscription", 20, &s, async || {
         get_json(&format!("{}/api/status", s.url)).await["controller"]["link"]["mode"] == "subscription"
     })
     .await;
-    assert!(!s.stderr().contains(secret));
+    // A whole exchange with it: calibrated, written, answered.
+    let robot = RwsClient::with_options(
+        &h.base_url,
+        Credentials { user: "Default User".into(), password: secret.into() },
+        ClientOptions::rws1(Format::Xhtml, Duration::from_secs(3)),
+    )
+    .unwrap();
+    drop_set(&inbox, "cred-set", &Scene::thesis_like(), 21);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", sym(&h, "tcMessage"));
+    let page = reqwest::get(format!("{}/", s.url)).await.unwrap().text().await.unwrap();
+    let status = reqwest::get(format!("{}/api/status", s.url)).await.unwrap().text().await.unwrap();
+    let sessions_json = reqwest::get(format!("{}/api/sessions", s.url)).await.unwrap().text().await.unwrap();
     drop(s);
+    // The password, and the Basic header that would carry it, are in no
+    // file the service wrote (SQLite journal, MCAP logs, HTML reports,
+    // backup modules), no page and no output.
+    use base64::Engine as _;
+    let basic = base64::engine::general_purpose::STANDARD.encode(format!("Default User:{secret}"));
+    let mut files = Vec::new();
+    let mut dirs = vec![state2.clone()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else {
+                files.push(p);
+            }
+        }
+    }
+    let kinds: std::collections::BTreeSet<String> =
+        files.iter().filter_map(|p| p.extension().map(|x| x.to_string_lossy().into_owned())).collect();
+    for want in ["mcap", "html", "mod"] {
+        assert!(kinds.contains(want), "a {want} file was written: {kinds:?}");
+    }
+    assert!(
+        files.iter().any(|p| p.to_string_lossy().contains("sqlite") || p.to_string_lossy().ends_with(".db")),
+        "{files:?}"
+    );
+    for f in &files {
+        let bytes = std::fs::read(f).unwrap();
+        for needle in [secret.as_bytes(), basic.as_bytes()] {
+            assert!(!bytes.windows(needle.len()).any(|w| w == needle), "{} holds the password", f.display());
+        }
+    }
+    for (what, text) in [("page", &page), ("status", &status), ("sessions", &sessions_json)] {
+        assert!(!text.contains(secret) && !text.contains(&basic), "{what}");
+        assert!(!text.contains("Default User"), "{what} shows the RWS user");
+    }
     h.stop().await;
 }
 
