@@ -456,8 +456,9 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     h.push_str(&page_head(tool));
     h.push_str(&format!("<h1>toolcal session: {}</h1>\n", esc(tool)));
     h.push_str(&format!(
-        "<p>{} · toolcal {} · method <b>{}</b> · measurement <code>{}</code> (<code>{}</code>)</p>\n",
+        "<p>{} · operator {} · toolcal {} · method <b>{}</b> · measurement <code>{}</code> (<code>{}</code>)</p>\n",
         esc(r.created_utc.as_deref().unwrap_or("date not recorded")),
+        esc(r.operator.as_deref().unwrap_or("not recorded")),
         esc(&r.toolcal_version),
         esc(&r.method),
         esc(&r.measurement_dir),

@@ -63,6 +63,15 @@ fn fit_message(set: &str, shape: &str, f: &crate::calibration::pipeline::FitSumm
     })
 }
 
+/// Who ran the session: `$TOOLCAL_OPERATOR` (the name an engineer signs
+/// a report with), else the account (`$USER`, `$LOGNAME`).
+#[must_use]
+pub fn operator() -> Option<String> {
+    ["TOOLCAL_OPERATOR", "USER", "LOGNAME"]
+        .iter()
+        .find_map(|k| std::env::var(k).ok().map(|v| v.trim().to_string()).filter(|v| !v.is_empty()))
+}
+
 impl SessionLog {
     /// Create the log in `dir` and write the metadata and the first step.
     ///
@@ -82,10 +91,7 @@ impl SessionLog {
         m.insert("build".into(), format!("{} {}", std::env::consts::ARCH, std::env::consts::OS));
         m.insert("command".into(), command.into());
         m.insert("host".into(), host());
-        m.insert(
-            "user".into(),
-            std::env::var("USER").or_else(|_| std::env::var("LOGNAME")).unwrap_or_else(|_| "unknown".into()),
-        );
+        m.insert("user".into(), operator().unwrap_or_else(|| "unknown".into()));
         s.rec.metadata("toolcal", m)?;
         s.step("session_started", command)?;
         Ok(s)

@@ -253,6 +253,9 @@ pub struct Report {
     /// in reports of earlier versions.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub created_utc: Option<String>,
+    /// Who ran it (`$TOOLCAL_OPERATOR`, else the account).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub operator: Option<String>,
 }
 
 impl Report {
@@ -328,6 +331,7 @@ impl Report {
             report_file: None,
             log_error: None,
             created_utc: None,
+            operator: None,
         }
     }
 

@@ -659,6 +659,7 @@ async fn session_body(
     );
     report.controller = cell.as_ref().map(|c| c.report.clone());
     report.created_utc = Some(now_utc());
+    report.operator = super::record::operator();
     if let Some(n) = bounds_note {
         tracing::warn!("{n}");
         report.warnings.push(n);

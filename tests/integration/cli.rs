@@ -539,7 +539,11 @@ fn results_go_to_their_own_tool_and_in_place_keeps_the_load() {
 #[test]
 fn demo_runs_a_whole_session_and_reports_json() {
     let dir = temp_dir("demo");
-    let out = toolcal().args(["demo", "--json", "--out", dir.to_str().unwrap()]).output().unwrap();
+    let out = toolcal()
+        .env("TOOLCAL_OPERATOR", "B. Okafor")
+        .args(["demo", "--json", "--out", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for k in ["audit_file", "module_file", "report_file"] {
@@ -573,6 +577,7 @@ fn demo_runs_a_whole_session_and_reports_json() {
     let pose = &v["flange_pose"];
     for p in [&page, &again] {
         assert!(p.contains(created), "the date");
+        assert!(p.contains("operator B. Okafor"), "who ran it");
         assert!(p.contains("controller <b>IRB4400-toolcal</b>"), "the controller's name");
         assert!(
             p.contains(&format!("X {:.3} Y {:.3} Z {:.3} mm", tcp[0], tcp[1], tcp[2])),
