@@ -334,24 +334,19 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
             continue;
         };
         let words: Vec<&str> = cmd.split_whitespace().collect();
-        let num = |key: &str| {
-            words
-                .iter()
-                .position(|w| *w == key)
-                .and_then(|i| words.get(i + 1))
-                .and_then(|v| v.parse::<i64>().ok())
-        };
-        let (Some("serve"), Some(request), Some(id)) =
-            (words.first().copied(), num("request"), num("session"))
-        else {
-            continue; // not a serve session (a calibrate, a demo)
-        };
+        // `… request N session ID set S tool T[:]`: the word after a key.
         let word_after = |key: &str| {
             words
                 .iter()
                 .position(|w| *w == key)
                 .and_then(|i| words.get(i + 1))
                 .map(|s| s.trim_end_matches(':').to_string())
+        };
+        let num = |key: &str| word_after(key).and_then(|v| v.parse::<i64>().ok());
+        let (Some("serve"), Some(request), Some(id)) =
+            (words.first().copied(), num("request"), num("session"))
+        else {
+            continue; // not a serve session (a calibrate, a demo)
         };
         let report = log
             .attachments

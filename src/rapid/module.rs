@@ -335,21 +335,31 @@ pub fn decode_module(bytes: &[u8]) -> (String, ModuleEncoding) {
     }
 }
 
+/// A character a Latin-1 module cannot hold.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("line {line}: {ch:?} cannot be written in a Latin-1 module")]
+pub struct EncodeError {
+    /// 1-based line of the character.
+    pub line: usize,
+    /// The character (above U+00FF).
+    pub ch: char,
+}
+
 /// Text back into bytes in `encoding`.
 ///
 /// # Errors
 /// A character Latin-1 cannot hold (above U+00FF) in a Latin-1 module:
 /// its 1-based line and the character.
-pub fn encode_module(text: &str, encoding: ModuleEncoding) -> Result<Vec<u8>, String> {
+pub fn encode_module(text: &str, encoding: ModuleEncoding) -> Result<Vec<u8>, EncodeError> {
     match encoding {
         ModuleEncoding::Utf8 => Ok(text.as_bytes().to_vec()),
         ModuleEncoding::Latin1 => text
             .chars()
             .map(|c| u8::try_from(u32::from(c)).map_err(|_| c))
             .collect::<Result<Vec<u8>, char>>()
-            .map_err(|c| {
-                let line = text.split(c).next().map_or(1, |before| before.matches('\n').count() + 1);
-                format!("line {line}: {c:?} cannot be written in a Latin-1 module")
+            .map_err(|ch| {
+                let line = text.split(ch).next().map_or(1, |before| before.matches('\n').count() + 1);
+                EncodeError { line, ch }
             }),
     }
 }
@@ -929,7 +939,8 @@ mod tests {
         assert_eq!(encode_module(&text, enc).unwrap(), bytes.to_vec());
         assert!(parse_module(&text).is_ok());
         let e = encode_module("MODULE M\n ! σ\nENDMODULE\n", ModuleEncoding::Latin1).unwrap_err();
-        assert!(e.starts_with("line 2:"), "{e}");
+        assert_eq!((e.line, e.ch), (2, 'σ'));
+        assert!(e.to_string().starts_with("line 2:"), "{e}");
         let (t, enc) = decode_module("MODULE M\n ! 90°\nENDMODULE\n".as_bytes());
         assert_eq!((t.as_str(), enc), ("MODULE M\n ! 90°\nENDMODULE\n", ModuleEncoding::Utf8));
     }

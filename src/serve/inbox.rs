@@ -32,16 +32,22 @@ pub fn mark_consumed(inbox: &Path, name: &str, note: &str) -> Result<(), InboxEr
     let path = set_dir(inbox, name)?.join(CONSUMED);
     let mut options = std::fs::OpenOptions::new();
     options.write(true).create(true).truncate(true);
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::OpenOptionsExt as _;
-        // A marker planted as a link is not followed out of the set.
-        options.custom_flags(libc::O_NOFOLLOW);
-    }
-    options
+    // A marker planted as a link (or a FIFO) is not followed out of the set.
+    not_following(&mut options)
         .open(&path)
         .and_then(|mut f| f.write_all(format!("{note}\n").as_bytes()))
         .map_err(|e| err(&path, e))
+}
+
+/// `options` that open the last path component only if it is no link
+/// (`O_NOFOLLOW`: ELOOP otherwise) and never wait on a FIFO (`O_NONBLOCK`).
+fn not_following(options: &mut std::fs::OpenOptions) -> &mut std::fs::OpenOptions {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt as _;
+        options.custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK);
+    }
+    options
 }
 
 /// Whether a set carries the consumed marker (a link named so counts: it
@@ -228,12 +234,7 @@ fn read_listed(path: &Path, len: u64) -> Result<Vec<u8>, InboxError> {
     use std::io::Read as _;
     let mut options = std::fs::OpenOptions::new();
     options.read(true);
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::OpenOptionsExt as _;
-        options.custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK);
-    }
-    let file = options.open(path).map_err(|e| {
+    let file = not_following(&mut options).open(path).map_err(|e| {
         if e.raw_os_error() == Some(libc::ELOOP) {
             refused(path, "a link (a set holds only regular files; links are refused)")
         } else {

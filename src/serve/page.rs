@@ -35,7 +35,7 @@ pub struct HistoryPoint {
 #[must_use]
 pub fn history(rows_newest_first: &[SessionRow], jump_mm: f64, jump_deg: f64) -> Vec<HistoryPoint> {
     let mut previous: Option<ToolData> = None;
-    let pts: Vec<HistoryPoint> = rows_newest_first
+    let mut pts: Vec<HistoryPoint> = rows_newest_first
         .iter()
         .rev()
         .filter(|r| r.outcome.as_deref() == Some("verified"))
@@ -61,7 +61,6 @@ pub fn history(rows_newest_first: &[SessionRow], jump_mm: f64, jump_deg: f64) ->
         })
         .collect();
     let steps: Vec<Option<Step>> = pts.iter().map(|p| p.step).collect();
-    let mut pts = pts;
     for (p, j) in pts.iter_mut().zip(jumps(&steps, jump_mm, jump_deg)) {
         p.jump = j;
     }

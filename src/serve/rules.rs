@@ -91,11 +91,12 @@ pub fn journal_outcome(wb: &crate::service::writeback::WriteBackOutcome) -> (&'s
 /// session's end that no write-back report holds.
 #[must_use]
 pub fn decision_outcome(verb: &str) -> Option<(&'static str, u8)> {
-    match verb {
-        "reject" => Some(("rejected", status::OUT_OF_BOUNDS)),
-        "expire" => Some(("expired", status::OUT_OF_BOUNDS)),
-        _ => None,
-    }
+    let outcome = match verb {
+        "reject" => "rejected",
+        "expire" => "expired",
+        _ => return None,
+    };
+    Some((outcome, status_of(outcome)))
 }
 
 /// The `tcStatus` the robot is told for a journal outcome
