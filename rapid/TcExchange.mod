@@ -15,6 +15,10 @@ MODULE TcExchange
   PERS num tcReply:=0;
   ! 1 = new tooldata verified, 2 = refused, 3 = outside the bounds.
   PERS num tcStatus:=0;
+  ! The tool the robot mounted, by name: set by TcAfterToolChange before it
+  ! raises tcRequest; toolcal calibrates and writes that tool, and refuses a
+  ! tool it does not serve (docs/HANDSHAKE.md, "Several tools").
+  PERS string tcTool:="";
   ! Why toolcal refused (empty on success).
   PERS string tcMessage:="";
   ! The verified new tooldata, read back by toolcal before it answered.
@@ -39,6 +43,8 @@ MODULE TcExchange
     nSeq := tcRequest + 1;
     tcStatus := 0;
     tcMessage := "";
+    ! The name of the data object passed as tool (ArgName), before the request.
+    tcTool := ArgName(tool);
     tcRequest := nSeq;
     WaitUntil tcReply = nSeq \MaxTime:=tcTimeout \TimeFlag:=bTimeout;
     IF bTimeout THEN

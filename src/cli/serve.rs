@@ -26,9 +26,10 @@ pub(crate) struct ServeArgs {
     /// TOOLCAL_RWS_PASSWORD or [controller] credentials_file, never here.
     #[arg(long)]
     controller: Option<String>,
-    /// The tooldata to calibrate [tool.name].
+    /// The tooldata to calibrate [tool.name]; repeated, the tools the
+    /// robot may name in tcTool [[tools]] (each keeps its [[tools]] bounds).
     #[arg(long)]
-    tool: Option<String>,
+    tool: Vec<String>,
     /// RAPID task [tool.task].
     #[arg(long)]
     task: Option<String>,
@@ -97,7 +98,23 @@ fn resolve(args: &ServeArgs) -> Result<CellConfig, Failure> {
         };
     }
     set!(controller_url, args.controller.clone().map(Some));
-    set!(tool, args.tool.clone().map(Some));
+    if !args.tool.is_empty() {
+        // Named on the command line: these tools, each with what
+        // [[tools]] says of it (its bounds, module, changer id), if anything.
+        let entries = args
+            .tool
+            .iter()
+            .map(|n| {
+                c.tools
+                    .iter()
+                    .find(|e| e.name.eq_ignore_ascii_case(n))
+                    .cloned()
+                    .unwrap_or_else(|| toolcal::serve::config::ToolEntry::named(n))
+            })
+            .collect();
+        c.tools = entries;
+        c.tool = None;
+    }
     set!(module, args.module.clone().map(Some));
     set!(inbox, args.inbox.clone().map(Some));
     set!(state, args.state.clone().map(Some));
@@ -466,6 +483,18 @@ pub(crate) fn run_config(cmd: &ConfigCommand) -> Result<Outcome, Failure> {
         println!("  {:<28} not set: {}", d.key, d.value);
     }
     let mut problems = Vec::new();
+    if let Ok(tools) = cfg.served_tools() {
+        for t in tools {
+            println!(
+                "  tool {:<23} bounds {} mm, {}°{}{}",
+                t.name,
+                t.bounds.position_mm,
+                t.bounds.angle_deg,
+                t.module.map(|m| format!(", module {m}")).unwrap_or_default(),
+                t.changer_id.map(|i| format!(", changer id {i}")).unwrap_or_default()
+            );
+        }
+    }
     for (what, p) in [("inbox.dir", &cfg.inbox), ("state.dir", &cfg.state)] {
         match p {
             Some(p) if !p.is_dir() => {
@@ -552,10 +581,28 @@ async fn check_connection(
             format!("handshake {}/{} (load rapid/TcExchange.mod): {e}", place.task, place.module),
         )),
     }
-    if let Some(tool) = &cfg.tool {
-        match client.symbol_value(&cfg.task, cfg.module.as_deref(), tool).await {
+    for t in cfg.served_tools().unwrap_or_default() {
+        let tool = &t.name;
+        match client.symbol_value(&cfg.task, t.module.as_deref(), tool).await {
             Ok(v) => out.push((true, format!("tool {tool} = {v}"))),
             Err(e) => out.push((false, format!("tool {tool}: {e}"))),
+        }
+    }
+    match toolcal::serve::handshake::read_tool(&client, &place).await {
+        Ok(toolcal::serve::rules::Named::NoSymbol) => out.push((
+            cfg.served_tools().map_or(true, |t| t.len() == 1),
+            format!(
+                "{}/{} has no tcTool: the robot cannot name its tool (load the current rapid/TcExchange.mod)",
+                place.task, place.module
+            ),
+        )),
+        Ok(n) => out.push((true, format!("tcTool: {n:?}"))),
+        Err(e) => out.push((false, e)),
+    }
+    if let Some(sig) = &cfg.tool_id_signal {
+        match client.signal(sig).await {
+            Ok(v) => out.push((true, format!("tool changer id {sig} = {v}"))),
+            Err(e) => out.push((false, format!("tool changer id {sig}: {e}"))),
         }
     }
     if let Some(sig) = &cfg.tool_locked_signal {

@@ -33,9 +33,17 @@ pub struct CellConfig {
     pub credentials_file: Option<PathBuf>,
     /// Per-request timeout, s.
     pub timeout_s: f64,
-    /// The tooldata to calibrate.
+    /// The tooldata to calibrate (`[tool] name`, one tool; see
+    /// [`CellConfig::served_tools`]).
     pub tool: Option<String>,
-    /// Its RAPID task.
+    /// The tools of the cell, each with its own bounds (`[[tools]]`); the
+    /// robot names the one it mounted in `tcTool`.
+    pub tools: Vec<ToolEntry>,
+    /// The tool changer's tool-id group input (`[tool] id_signal`,
+    /// `network/device/signal`): checked against the tool the robot names,
+    /// through each tool's `changer_id`.
+    pub tool_id_signal: Option<String>,
+    /// The RAPID task of the tools and the handshake.
     pub task: String,
     /// The module that declares it (default: wherever the task has it).
     pub module: Option<String>,
@@ -101,6 +109,8 @@ impl Default for CellConfig {
             credentials_file: None,
             timeout_s: 5.0,
             tool: None,
+            tools: Vec::new(),
+            tool_id_signal: None,
             task: "T_ROB1".into(),
             module: None,
             handshake_module: "TcExchange".into(),
@@ -130,6 +140,44 @@ impl Default for CellConfig {
     }
 }
 
+/// One `[[tools]]` entry as written: a key left out takes the cell's
+/// value (`[tool] module`, `[bounds]`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ToolEntry {
+    /// The tooldata's name.
+    pub name: String,
+    /// The module that declares it.
+    pub module: Option<String>,
+    /// Its own `bounds.position_mm`.
+    pub position_mm: Option<f64>,
+    /// Its own `bounds.angle_deg`.
+    pub angle_deg: Option<f64>,
+    /// The id the tool changer reports for it on `[tool] id_signal`.
+    pub changer_id: Option<u32>,
+}
+
+impl ToolEntry {
+    /// An entry of a name alone (`[tool] name`, `--tool`).
+    #[must_use]
+    pub fn named(name: &str) -> Self {
+        Self { name: name.into(), module: None, position_mm: None, angle_deg: None, changer_id: None }
+    }
+}
+
+/// A tool the service serves, resolved against the cell's settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServedTool {
+    /// The tooldata's name (a RAPID identifier).
+    pub name: String,
+    /// The module that declares it (`None`: wherever the task has it).
+    pub module: Option<String>,
+    /// The largest change applied without an operator.
+    pub bounds: Bounds,
+    /// The tool changer's id for it.
+    pub changer_id: Option<u32>,
+}
+
 /// A key that was not given, and what it defaults to.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Defaulted {
@@ -154,6 +202,7 @@ pub struct ConfigError {
 struct Raw {
     controller: Option<RawController>,
     tool: Option<RawTool>,
+    tools: Option<Vec<ToolEntry>>,
     bounds: Option<RawBounds>,
     envelope: Option<RawEnvelope>,
     policy: Option<RawPolicy>,
@@ -183,6 +232,7 @@ struct RawTool {
     task: Option<String>,
     module: Option<String>,
     locked_signal: Option<String>,
+    id_signal: Option<String>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -327,6 +377,8 @@ impl CellConfig {
         take("tool.task", t.task.is_some(), format!("{:?}", d.task));
         take("tool.module", t.module.is_some(), "wherever the task declares the tool".into());
         take("tool.locked_signal", t.locked_signal.is_some(), "none: the tool changer is not watched".into());
+        take("tool.id_signal", t.id_signal.is_some(), "none: the tool changer's id is not checked".into());
+        take("tools", raw.tools.is_some(), "the one tool of [tool] name".into());
         take("bounds.position_mm", b.position_mm.is_some(), format!("{}", d.bounds.position_mm));
         take("bounds.angle_deg", b.angle_deg.is_some(), format!("{}", d.bounds.angle_deg));
         take("policy.out_of_bounds", p.out_of_bounds.is_some(), "\"hold\"".into());
@@ -404,6 +456,13 @@ impl CellConfig {
                 d.claim_heartbeat_s,
             )?,
             tool: t.name,
+            tools: raw.tools.unwrap_or_default(),
+            tool_id_signal: match t.id_signal {
+                Some(s) if !is_signal_path(&s) => {
+                    return Err(err(format!("tool.id_signal = {s:?}: expected network/device/signal")))
+                }
+                other => other,
+            },
             task: t.task.unwrap_or(d.task),
             module: t.module,
             bounds: Bounds {
@@ -451,7 +510,7 @@ impl CellConfig {
             )?,
             body_timeout_s: at_most_an_hour("http.body_timeout_s", w.body_timeout_s, d.body_timeout_s)?,
             tool_locked_signal: match t.locked_signal {
-                Some(s) if s.split('/').count() != 3 || s.split('/').any(str::is_empty) => {
+                Some(s) if !is_signal_path(&s) => {
                     return Err(err(format!("tool.locked_signal = {s:?}: expected network/device/signal")))
                 }
                 other => other,
@@ -459,7 +518,73 @@ impl CellConfig {
         };
         cfg.listen_addr().map_err(err)?;
         cfg.check_timeouts().map_err(err)?;
+        if cfg.tool.is_some() && !cfg.tools.is_empty() {
+            return Err(err("[tool] name and [[tools]] both name tools: give one or the other".into()));
+        }
+        if cfg.tool.is_some() || !cfg.tools.is_empty() {
+            cfg.served_tools().map_err(err)?;
+        }
         Ok((cfg, defaulted))
+    }
+
+    /// The tools this service serves: `[[tools]]` (or repeated `--tool`),
+    /// else `[tool] name`; each takes the cell's module and bounds where it
+    /// gives none.
+    ///
+    /// # Errors
+    /// No tool; a name that is not a RAPID identifier or is given twice
+    /// (RAPID names ignore case); bounds that are not positive; with
+    /// `[tool] id_signal`, a tool without a `changer_id` or an id given twice.
+    pub fn served_tools(&self) -> Result<Vec<ServedTool>, String> {
+        let entries: Vec<ToolEntry> = if self.tools.is_empty() {
+            self.tool.iter().map(|n| ToolEntry::named(n)).collect()
+        } else {
+            self.tools.clone()
+        };
+        if entries.is_empty() {
+            return Err("serve needs --tool NAME (or [tool] name, or [[tools]])".into());
+        }
+        let mut out: Vec<ServedTool> = Vec::with_capacity(entries.len());
+        for e in entries {
+            crate::rapid::module::check_identifier(&e.name).map_err(|x| format!("tools: {x}"))?;
+            if out.iter().any(|o| o.name.eq_ignore_ascii_case(&e.name)) {
+                return Err(format!("tools: {} is given twice", e.name));
+            }
+            for (key, v) in [("position_mm", e.position_mm), ("angle_deg", e.angle_deg)] {
+                if let Some(x) = v.filter(|x| !(x.is_finite() && *x > 0.0)) {
+                    return Err(format!("tools: {}'s {key} = {x}: must be a positive number", e.name));
+                }
+            }
+            if let Some(m) = &e.module {
+                crate::rapid::module::check_identifier(m)
+                    .map_err(|x| format!("tools: {}'s module: {x}", e.name))?;
+            }
+            if let Some(sig) = &self.tool_id_signal {
+                match e.changer_id {
+                    None => {
+                        return Err(format!(
+                            "tools: {} has no changer_id, and tool.id_signal = {sig:?} reports one for every tool",
+                            e.name
+                        ))
+                    }
+                    Some(id) => {
+                        if let Some(o) = out.iter().find(|o| o.changer_id == Some(id)) {
+                            return Err(format!("tools: changer_id {id} is given to {} and {}", o.name, e.name));
+                        }
+                    }
+                }
+            }
+            out.push(ServedTool {
+                module: e.module.or_else(|| self.module.clone()),
+                bounds: Bounds {
+                    position_mm: e.position_mm.unwrap_or(self.bounds.position_mm),
+                    angle_deg: e.angle_deg.unwrap_or(self.bounds.angle_deg),
+                },
+                changer_id: e.changer_id,
+                name: e.name,
+            });
+        }
+        Ok(out)
     }
 
     /// The API's socket address.
@@ -471,6 +596,11 @@ impl CellConfig {
             .parse()
             .map_err(|_| format!("http.listen = {:?}: expected ip:port, e.g. 127.0.0.1:8088", self.listen))
     }
+}
+
+/// `network/device/signal`, each part non-empty.
+fn is_signal_path(s: &str) -> bool {
+    s.split('/').count() == 3 && !s.split('/').any(str::is_empty)
 }
 
 /// Credentials from a credentials file's text: `user = "…"`, `password = "…"`.
@@ -509,7 +639,7 @@ mod tests {
         let (c, d) = CellConfig::from_toml("", "cell.toml", Path::new("/etc/toolcal")).unwrap();
         assert_eq!(c, CellConfig::default());
         assert!(d.iter().any(|k| k.key == "policy.out_of_bounds" && k.value == "\"hold\""));
-        assert_eq!(d.len(), 31);
+        assert_eq!(d.len(), 33);
         assert!(d.iter().any(|k| k.key == "envelope.max_tcp_mm" && k.value == "2000"));
     }
 
@@ -568,6 +698,59 @@ token_file = "/etc/toolcal/token"
             let e = CellConfig::from_toml(text, "cell.toml", Path::new(".")).unwrap_err();
             assert!(e.to_string().contains(want), "{text:?}: {e}");
             assert!(e.to_string().starts_with("cell.toml: "), "{e}");
+        }
+    }
+
+    #[test]
+    fn tools_take_the_cells_bounds_and_module_where_they_give_none() {
+        let text = r#"
+[tool]
+module = "TcToolData"
+id_signal = "Local/IO_TC/giToolId"
+[bounds]
+position_mm = 3
+[[tools]]
+name = "tRivetGun"
+changer_id = 1
+[[tools]]
+name = "tGripper"
+module = "Grippers"
+position_mm = 5
+angle_deg = 0.5
+changer_id = 2
+"#;
+        let (c, _) = CellConfig::from_toml(text, "cell.toml", Path::new(".")).unwrap();
+        let t = c.served_tools().unwrap();
+        assert_eq!(t.len(), 2);
+        assert_eq!(t[0].name, "tRivetGun");
+        assert_eq!(t[0].module.as_deref(), Some("TcToolData"));
+        assert_eq!(t[0].bounds, Bounds { position_mm: 3.0, angle_deg: Bounds::default().angle_deg });
+        assert_eq!(t[1].module.as_deref(), Some("Grippers"));
+        assert_eq!(t[1].bounds, Bounds { position_mm: 5.0, angle_deg: 0.5 });
+        assert_eq!(t[1].changer_id, Some(2));
+        // One tool of [tool] name alone.
+        let (c, _) = CellConfig::from_toml("[tool]\nname = \"tA\"\n", "c", Path::new(".")).unwrap();
+        assert_eq!(c.served_tools().unwrap()[0].name, "tA");
+        assert!(CellConfig::default().served_tools().unwrap_err().contains("--tool NAME"));
+        let bad = [
+            ("[tool]\nname = \"tA\"\n[[tools]]\nname = \"tB\"\n", "give one or the other"),
+            ("[[tools]]\nname = \"tA\"\n[[tools]]\nname = \"TA\"\n", "tools: TA is given twice"),
+            ("[[tools]]\nname = \"t;A\"\n", "tools: "),
+            ("[[tools]]\nname = \"tA\"\nposition_mm = 0\n", "tA's position_mm = 0"),
+            ("[[tools]]\nname = \"tA\"\nmass = 3\n", "mass"),
+            ("[tool]\nid_signal = \"giToolId\"\n", "tool.id_signal = \"giToolId\""),
+            (
+                "[tool]\nid_signal = \"L/D/gi\"\n[[tools]]\nname = \"tA\"\n",
+                "tA has no changer_id",
+            ),
+            (
+                "[tool]\nid_signal = \"L/D/gi\"\n[[tools]]\nname = \"tA\"\nchanger_id = 1\n[[tools]]\nname = \"tB\"\nchanger_id = 1\n",
+                "changer_id 1 is given to tA and tB",
+            ),
+        ];
+        for (text, want) in bad {
+            let e = CellConfig::from_toml(text, "cell.toml", Path::new(".")).unwrap_err();
+            assert!(e.to_string().contains(want), "{text:?}: {e}");
         }
     }
 

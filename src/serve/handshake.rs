@@ -4,7 +4,7 @@
 //! reading `tcReply` back. An answer whose reply cannot be confirmed is
 //! written again in full (the same answer: the robot sees one reply).
 
-use super::rules::Answer;
+use super::rules::{Answer, Named};
 use crate::rws::client::{RwsClient, RwsError};
 
 /// Where the handshake's data live.
@@ -54,6 +54,22 @@ pub async fn read(client: &RwsClient, place: &Place) -> Result<(i64, i64), Strin
         request_number(&v)
     };
     Ok((get("tcRequest").await?, get("tcReply").await?))
+}
+
+/// Read `tcTool`, the tool the robot says it mounted.
+///
+/// # Errors
+/// The controller cannot be read (a module without `tcTool` is
+/// [`Named::NoSymbol`], not an error).
+pub async fn read_tool(client: &RwsClient, place: &Place) -> Result<Named, String> {
+    match client.symbol_value(&place.task, Some(&place.module), "tcTool").await {
+        Ok(v) => Ok(Named::from_value(&v)),
+        // The controller's "no such symbol" (an old TcExchange.mod).
+        Err(
+            RwsError::Controller { http_status: 400 | 404, .. } | RwsError::Http { status: 400 | 404, .. },
+        ) => Ok(Named::NoSymbol),
+        Err(e) => Err(format!("tcTool cannot be read: {e}")),
+    }
 }
 
 /// Write `answer` under mastership once and confirm `tcReply` by reading

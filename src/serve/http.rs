@@ -153,10 +153,16 @@ async fn page(State(sh): Sh) -> Response {
         Ok(r) => r,
         Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
     };
-    let all = sh.sessions(Some(sh.tool()), 10_000).unwrap_or_default();
     let cfg = sh.config();
-    let hist = history(&all, cfg.jump_position_mm, cfg.jump_angle_deg);
-    Html(render(&PageView { status: &status, sessions: &rows, history: &hist, csrf: sh.csrf() }))
+    let histories: Vec<(String, Vec<_>)> = sh
+        .tools()
+        .iter()
+        .map(|t| {
+            let all = sh.sessions(Some(&t.name), 10_000).unwrap_or_default();
+            (t.name.clone(), history(&all, cfg.jump_position_mm, cfg.jump_angle_deg))
+        })
+        .collect();
+    Html(render(&PageView { status: &status, sessions: &rows, histories: &histories, csrf: sh.csrf() }))
         .into_response()
 }
 
@@ -177,9 +183,9 @@ async fn status(State(sh): Sh) -> Response {
         "controller": {"url": st.controller, "link": st.link},
         "handshake": {"tc_request": st.tc_request, "last_answered": st.last_answered,
                       "robot_waiting": st.tc_request > st.last_answered},
-        "tool": st.tool,
+        "tools": st.tools,
         "tool_locked": st.tool_locked,
-        "current": st.current.map(|id| json!({"id": id, "stage": st.stage})),
+        "current": st.current.map(|id| json!({"id": id, "stage": st.stage, "tool": st.tool})),
         "held": held,
         "uploads_receiving": MAX_UPLOADS - sh.uploads.available_permits(),
     }))
@@ -504,7 +510,17 @@ pub async fn serve_api(
 }
 
 async fn history_json(State(sh): Sh, Query(q): Query<ListQuery>) -> Response {
-    let tool = q.tool.unwrap_or_else(|| sh.tool().to_string());
+    let tool = match (q.tool, sh.tools()) {
+        (Some(t), _) => t,
+        (None, [one]) => one.name.clone(),
+        (None, many) => {
+            let names = many.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ");
+            return error(
+                StatusCode::BAD_REQUEST,
+                format!("name the tool: ?tool=NAME (this service serves {names})"),
+            );
+        }
+    };
     match sh.sessions(Some(&tool), 10_000) {
         Ok(rows) => {
             let c = sh.config();

@@ -144,7 +144,7 @@ impl Verdict {
 #[derive(Debug)]
 pub struct Shared {
     opts: ServeOptions,
-    tool: String,
+    tools: Vec<config::ServedTool>,
     inbox: PathBuf,
     state_dir: PathBuf,
     place: Place,
@@ -223,10 +223,16 @@ impl Shared {
         })
     }
 
-    /// The served tool.
+    /// The tools served.
     #[must_use]
-    pub fn tool(&self) -> &str {
-        &self.tool
+    pub fn tools(&self) -> &[config::ServedTool] {
+        &self.tools
+    }
+
+    /// The served tool of that name (RAPID names ignore case).
+    #[must_use]
+    pub fn served(&self, name: &str) -> Option<&config::ServedTool> {
+        self.tools.iter().find(|t| t.name.eq_ignore_ascii_case(name))
     }
 
     /// The cell's settings.
@@ -322,10 +328,7 @@ impl Shared {
 /// Missing settings, the state directory, the listen address.
 pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
     let cfg = &opts.config;
-    let tool = cfg
-        .tool
-        .clone()
-        .ok_or_else(|| ServeError::Usage("serve needs --tool NAME (or [tool] name)".into()))?;
+    let tools = cfg.served_tools().map_err(ServeError::Usage)?;
     let inbox = cfg
         .inbox
         .clone()
@@ -387,7 +390,8 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
         status: Mutex::new(Status {
             controller: opts.controller.url.clone(),
             link: Link::Connecting,
-            tool: tool.clone(),
+            tools: tools.iter().map(|t| t.name.clone()).collect(),
+            tool: None,
             tc_request: last,
             last_answered: last,
             current: None,
@@ -395,7 +399,7 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
             tool_locked: None,
         }),
         opts,
-        tool,
+        tools,
         inbox,
         state_dir,
         place,
@@ -427,7 +431,8 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
         }
         worker::worker(sh).await;
     }));
-    tracing::info!(url = %base_url, tool = %shared.tool, controller = %shared.opts.controller.url, "toolcal serve ready");
+    let names = shared.tools.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ");
+    tracing::info!(url = %base_url, tools = %names, controller = %shared.opts.controller.url, "toolcal serve ready");
     Ok(Running { base_url, shared, tasks })
 }
 

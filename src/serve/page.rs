@@ -129,8 +129,8 @@ pub struct PageView<'a> {
     pub status: &'a Status,
     /// Recent sessions, newest first.
     pub sessions: &'a [SessionRow],
-    /// The tool's history.
-    pub history: &'a [HistoryPoint],
+    /// Each served tool's history.
+    pub histories: &'a [(String, Vec<HistoryPoint>)],
     /// The CSRF token the page's forms carry.
     pub csrf: &'a str,
 }
@@ -172,9 +172,9 @@ pub fn render(v: &PageView<'_>) -> String {
          .held{{background:#fff4d6;border:2px solid #e0a000;padding:1em;margin:1em 0}}\
          .jump{{color:#c05000;font-weight:bold}}button{{font-size:110%;padding:.4em 1.2em;margin-right:1em}}\
          code{{font-size:85%}}</style></head><body>",
-        esc(&s.tool)
+        esc(&s.tools.join(", "))
     ));
-    h.push_str(&format!("<h1>toolcal · {}</h1>", esc(&s.tool)));
+    h.push_str(&format!("<h1>toolcal · {}</h1>", esc(&s.tools.join(", "))));
     h.push_str("<table id=\"cell\">");
     let row = |k: &str, v: String| format!("<tr><th>{k}</th><td>{v}</td></tr>");
     h.push_str(&row("controller", format!("<code>{}</code> — {}", esc(&s.controller), esc(&link_text(s)))));
@@ -193,7 +193,10 @@ pub fn render(v: &PageView<'_>) -> String {
     h.push_str(&row(
         "session",
         match (s.current, &s.stage) {
-            (Some(id), Some(st)) => format!("#{id}: {}", esc(st)),
+            (Some(id), Some(st)) => match &s.tool {
+                Some(t) => format!("#{id} ({}): {}", esc(t), esc(st)),
+                None => format!("#{id}: {}", esc(st)),
+            },
             _ => "idle".into(),
         },
     ));
@@ -201,8 +204,11 @@ pub fn render(v: &PageView<'_>) -> String {
 
     for r in v.sessions.iter().filter(|r| r.state == SessionState::Held) {
         h.push_str(&format!(
-            "<div class=\"held\" id=\"held-{}\"><h2>Held for an operator: session #{} (request {})</h2>",
-            r.id, r.id, r.request
+            "<div class=\"held\" id=\"held-{}\"><h2>Held for an operator: session #{} (request {}, tool {})</h2>",
+            r.id,
+            r.id,
+            r.request,
+            esc(&r.tool)
         ));
         h.push_str(&format!("<p>{}</p>", esc(r.message.as_deref().unwrap_or(""))));
         if let (Some(p), Some(a)) = (r.change_mm, r.change_deg) {
@@ -243,12 +249,16 @@ pub fn render(v: &PageView<'_>) -> String {
         ));
     }
 
-    h.push_str("<h2>TCP history</h2>");
-    if v.history.is_empty() {
-        h.push_str("<p>No verified change yet.</p>");
-    } else {
-        h.push_str(&format!("<div id=\"history-chart\">{}</div>", history_svg(&s.tool, v.history)));
-        let jumps: Vec<&HistoryPoint> = v.history.iter().filter(|p| p.jump).collect();
+    for (i, (tool, history)) in v.histories.iter().enumerate() {
+        h.push_str(&format!("<h2>TCP history · {}</h2>", esc(tool)));
+        if history.is_empty() {
+            h.push_str("<p>No verified change yet.</p>");
+            continue;
+        }
+        // The first chart keeps the id it always had.
+        let id = if i == 0 { "history-chart".to_string() } else { format!("history-chart-{i}") };
+        h.push_str(&format!("<div id=\"{id}\">{}</div>", history_svg(tool, history)));
+        let jumps: Vec<&HistoryPoint> = history.iter().filter(|p| p.jump).collect();
         if !jumps.is_empty() {
             h.push_str("<p class=\"jump\">Jumps (a change from the previous exchange above the threshold: check the tool for a crash or a bad seat): ");
             h.push_str(&jumps.iter().map(|p| format!("#{}", p.id)).collect::<Vec<_>>().join(", "));
@@ -256,7 +266,7 @@ pub fn render(v: &PageView<'_>) -> String {
         }
     }
 
-    h.push_str("<h2>Sessions</h2><table id=\"sessions\"><tr><th>#</th><th>request</th><th>time</th><th>state</th><th>outcome</th><th>tcStatus</th><th>change</th><th>message</th><th>report</th></tr>");
+    h.push_str("<h2>Sessions</h2><table id=\"sessions\"><tr><th>#</th><th>tool</th><th>request</th><th>time</th><th>state</th><th>outcome</th><th>tcStatus</th><th>change</th><th>message</th><th>report</th></tr>");
     for r in v.sessions {
         let change = match (r.change_mm, r.change_deg) {
             (Some(p), Some(a)) => format!("{p:.3} mm, {a:.3}°"),
@@ -268,8 +278,9 @@ pub fn render(v: &PageView<'_>) -> String {
             String::new()
         };
         h.push_str(&format!(
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
             r.id,
+            esc(&r.tool),
             r.request,
             esc(&r.updated),
             match r.state {
@@ -369,7 +380,8 @@ mod tests {
         let st = Status {
             controller: "http://x".into(),
             link: Link::Subscription,
-            tool: "t<script>".into(),
+            tools: vec!["t<script>".into()],
+            tool: None,
             tc_request: 3,
             last_answered: 2,
             current: None,
@@ -380,7 +392,7 @@ mod tests {
         held.state = SessionState::Held;
         held.message = Some("<b>out</b>".into());
         held.before = Some("[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]".into());
-        let p = render(&PageView { status: &st, sessions: &[held], history: &[], csrf: "t0k" });
+        let p = render(&PageView { status: &st, sessions: &[held], histories: &[], csrf: "t0k" });
         assert!(!p.contains("<b>out</b>"), "the message is escaped");
         assert_eq!(p.matches("<script>").count(), 1, "only the page's own status poll");
         assert!(!p.contains("http-equiv=\"refresh\""), "no timed reload");

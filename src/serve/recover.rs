@@ -50,9 +50,9 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
         tracing::warn!(session = id, request = n, stage = %row.stage, "settling a session a previous run left open");
         let mut log = SessionLog::start(
             &sh.state_dir.join("sessions"),
-            &crate::service::session::log_label("recover", &sh.tool),
+            &crate::service::session::log_label("recover", &row.tool),
             crate::audit::Durability::Disk,
-            &format!("serve recover request {n} session {id} tool {}", sh.tool),
+            &format!("serve recover request {n} session {id} tool {}", row.tool),
             None,
         )
         .ok();
@@ -119,8 +119,10 @@ async fn settle_write(
             return ("unknown".into(), a, why, None);
         }
     };
-    let (task, module, tool) =
-        (sh.opts.config.task.as_str(), sh.opts.config.module.as_deref(), sh.tool.as_str());
+    // The session's own tool, declared where this service finds it (a tool
+    // no longer configured is looked for wherever the task has it).
+    let module = sh.served(&row.tool).map_or(sh.opts.config.module.as_deref(), |t| t.module.as_deref());
+    let (task, tool) = (sh.opts.config.task.as_str(), row.tool.as_str());
     let backup = before.to_string();
     // A controller restarting with the service gets 30 s to come back.
     let stage = Stage::parse_journal(&row.stage).map_or(Stage::Writing, |(s, _)| s);

@@ -219,6 +219,100 @@ pub fn renumbered(tc_request: i64, last_answered: i64) -> bool {
     tc_request < last_answered
 }
 
+/// What the robot said of the tool it mounted (`PERS string tcTool`, set
+/// by `TcAfterToolChange` from `ArgName(tool)` before it raises the request).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Named {
+    /// The module has no `tcTool` (a `TcExchange.mod` older than it).
+    NoSymbol,
+    /// `tcTool` is empty (an old robot program that does not set it).
+    Empty,
+    /// The tool's name.
+    Tool(String),
+}
+
+impl Named {
+    /// From `tcTool`'s value as RWS gives it (a RAPID string literal,
+    /// `"tRivetGun"`).
+    #[must_use]
+    pub fn from_value(value: &str) -> Self {
+        let t = value.trim();
+        let inner = t.strip_prefix('"').and_then(|x| x.strip_suffix('"')).unwrap_or(t);
+        let inner = inner.replace("\"\"", "\"").replace("\\\\", "\\");
+        match inner.trim() {
+            "" => Self::Empty,
+            name => Self::Tool(name.to_string()),
+        }
+    }
+}
+
+/// The served tool a request is for, by what the robot named
+/// (`docs/HANDSHAKE.md`, "Several tools"): the named tool if this service
+/// serves it (RAPID names ignore case); with no name, the single tool
+/// configured. Never a guess between several.
+///
+/// # Errors
+/// The reason, for `tcMessage` and the journal: a tool not served, or no
+/// name while several are served.
+pub fn tool_for_request<'a>(
+    named: &Named,
+    served: &'a [super::config::ServedTool],
+) -> Result<&'a super::config::ServedTool, String> {
+    let names = || served.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ");
+    match named {
+        Named::Tool(n) => served.iter().find(|t| t.name.eq_ignore_ascii_case(n)).ok_or_else(|| {
+            format!("tcTool names {}, which this service does not serve (it serves {})", shown(n), names())
+        }),
+        Named::NoSymbol | Named::Empty if served.len() == 1 => Ok(&served[0]),
+        Named::NoSymbol => Err(format!(
+            "TcExchange has no tcTool (an old module), and this service serves {}: load the current TcExchange.mod",
+            names()
+        )),
+        Named::Empty => Err(format!(
+            "tcTool is empty, and this service serves {}: TcAfterToolChange must set it",
+            names()
+        )),
+    }
+}
+
+/// The tool changer's id (`[tool] id_signal`) against the tool the robot
+/// named: the two must agree, or the robot program and the changer
+/// disagree about what is mounted, and nothing is written.
+///
+/// # Errors
+/// The id names another tool, or no tool.
+pub fn check_changer_id(
+    tool: &super::config::ServedTool,
+    id: u32,
+    served: &[super::config::ServedTool],
+) -> Result<(), String> {
+    if tool.changer_id == Some(id) {
+        return Ok(());
+    }
+    match served.iter().find(|t| t.changer_id == Some(id)) {
+        Some(other) => Err(format!(
+            "the tool changer reports id {id} ({}), but the robot names {}",
+            other.name, tool.name
+        )),
+        None => Err(format!(
+            "the tool changer reports id {id}, which no tool of this cell has ({} is {})",
+            tool.name,
+            tool.changer_id.map_or_else(|| "unmapped".to_string(), |i| i.to_string())
+        )),
+    }
+}
+
+/// An untrusted name as shown in a message: printable ASCII, at most 32
+/// characters, quoted when it is not a RAPID identifier.
+fn shown(n: &str) -> String {
+    if crate::rapid::module::check_identifier(n).is_ok() {
+        n.to_string()
+    } else {
+        let s: String = n.chars().filter(char::is_ascii_graphic).take(32).collect();
+        format!("'{s}'")
+    }
+}
+
 /// A tool's change at one session, for its history.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Step {
@@ -249,6 +343,43 @@ pub fn same_token(given: &[u8], expected: &[u8]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::serve::config::ServedTool;
+
+    fn served(names: &[(&str, Option<u32>)]) -> Vec<ServedTool> {
+        names
+            .iter()
+            .map(|(n, id)| ServedTool {
+                name: (*n).into(),
+                module: None,
+                bounds: crate::calibration::pipeline::Bounds::default(),
+                changer_id: *id,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_request_is_for_the_tool_the_robot_named_and_never_a_guess() {
+        assert_eq!(Named::from_value("\"tGripper\""), Named::Tool("tGripper".into()));
+        assert_eq!(Named::from_value("\"\""), Named::Empty);
+        assert_eq!(Named::from_value(" \"  \" "), Named::Empty);
+        let one = served(&[("tRivetGun", None)]);
+        let two = served(&[("tRivetGun", Some(1)), ("tGripper", Some(2))]);
+        for n in [Named::NoSymbol, Named::Empty, Named::Tool("TRIVETGUN".into())] {
+            assert_eq!(tool_for_request(&n, &one).unwrap().name, "tRivetGun", "{n:?}");
+        }
+        assert_eq!(tool_for_request(&Named::Tool("tgripper".into()), &two).unwrap().name, "tGripper");
+        let e = tool_for_request(&Named::Tool("tWelder".into()), &two).unwrap_err();
+        assert!(e.contains("tcTool names tWelder") && e.contains("serves tRivetGun, tGripper"), "{e}");
+        let e = tool_for_request(&Named::Tool("t;x\u{7}/..".into()), &one).unwrap_err();
+        assert!(e.contains("'t;x/..'"), "{e}");
+        assert!(tool_for_request(&Named::Empty, &two).unwrap_err().contains("tcTool is empty"));
+        assert!(tool_for_request(&Named::NoSymbol, &two).unwrap_err().contains("has no tcTool"));
+        // The changer's id must agree with the name.
+        assert!(check_changer_id(&two[1], 2, &two).is_ok());
+        let e = check_changer_id(&two[1], 1, &two).unwrap_err();
+        assert!(e.contains("id 1 (tRivetGun), but the robot names tGripper"), "{e}");
+        assert!(check_changer_id(&two[1], 9, &two).unwrap_err().contains("no tool of this cell has"));
+    }
 
     #[test]
     fn a_request_is_answered_only_in_its_own_numbering() {

@@ -28,8 +28,10 @@ pub struct Status {
     pub controller: String,
     /// The link.
     pub link: Link,
-    /// The tool served.
-    pub tool: String,
+    /// The tools served.
+    pub tools: Vec<String>,
+    /// The tool of the session being worked on.
+    pub tool: Option<String>,
     /// The latest `tcRequest` seen.
     pub tc_request: i64,
     /// The last request answered.

@@ -4,6 +4,7 @@
 //! bounds for an operator or refuses it — and writes the answer of
 //! `docs/HANDSHAKE.md`, journaled before it is written.
 
+use super::config::ServedTool;
 use super::rules::{self, status, Answer};
 use super::state::{Ending, SessionRow, SessionState};
 use super::{handshake, inbox};
@@ -292,9 +293,9 @@ fn hook(sh: &Arc<Shared>, id: i64) -> StageHook {
     }))
 }
 
-fn policy(sh: &Shared) -> WriteBackPolicy {
+fn policy(sh: &Shared, tool: &ServedTool) -> WriteBackPolicy {
     WriteBackPolicy {
-        bounds: sh.opts.config.bounds,
+        bounds: tool.bounds,
         envelope: sh.opts.config.envelope,
         // The robot program waits in WaitUntil: RAPID runs during the write.
         allow_running: true,
@@ -302,9 +303,66 @@ fn policy(sh: &Shared) -> WriteBackPolicy {
     }
 }
 
+/// The tool request `n` is for: the one the robot named in `tcTool`
+/// ([`rules::tool_for_request`]), checked against the tool changer's id
+/// when one is configured. `Err((name journaled, why))`.
+async fn requested_tool(sh: &Shared) -> Result<ServedTool, (String, String)> {
+    let client = sh.opts.controller.client().map_err(|e| (String::new(), e.to_string()));
+    let client = match client {
+        Ok(c) => c,
+        // One tool: what an old module means too; the session itself finds
+        // out whether the controller can be reached.
+        Err(_) if sh.tools.len() == 1 => return Ok(sh.tools[0].clone()),
+        Err(e) => return Err(e),
+    };
+    let named = handshake::read_tool(&client, &sh.place).await;
+    let id = match &sh.opts.config.tool_id_signal {
+        Some(sig) => Some(client.signal(sig).await.map_err(|e| format!("the tool changer's {sig}: {e}"))),
+        None => None,
+    };
+    let _ = crate::service::writeback::logout(&client).await;
+    let journaled = |n: &rules::Named| match n {
+        rules::Named::Tool(t) if crate::rapid::module::check_identifier(t).is_ok() => t.clone(),
+        _ => String::new(),
+    };
+    let named = match named {
+        Ok(n) => n,
+        Err(e) if sh.tools.len() == 1 => {
+            tracing::warn!("{e}; serving the one tool configured");
+            rules::Named::NoSymbol
+        }
+        Err(e) => return Err((String::new(), e)),
+    };
+    let tool = rules::tool_for_request(&named, &sh.tools).map_err(|e| (journaled(&named), e))?.clone();
+    if let Some(id) = id {
+        let sig = sh.opts.config.tool_id_signal.as_deref().unwrap_or_default();
+        let id = id.and_then(|v| {
+            v.trim().parse::<u32>().map_err(|_| format!("the tool changer's {sig} reads {v:?}, not an id"))
+        });
+        id.and_then(|id| rules::check_changer_id(&tool, id, &sh.tools))
+            .map_err(|e| (tool.name.clone(), e))?;
+    }
+    Ok(tool)
+}
+
 async fn handle_request(sh: &Arc<Shared>, n: i64) {
     let seen_ms = inbox::now_ms();
-    let begun = sh.db(|st| st.begin(&sh.tool, n, &now()));
+    let tool = match requested_tool(sh).await {
+        Ok(t) => t,
+        Err((name, why)) => {
+            tracing::warn!(request = n, "request refused: {why}");
+            return match sh.db(|st| st.begin(&name, n, &now())) {
+                Ok(id) => end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await,
+                Err(e) => {
+                    tracing::error!(request = n, "journaling the request: {e}");
+                    let _ = send_answer(sh, None, &Answer::refused(n, status::REFUSED, &why)).await;
+                    let _ = sh.db(|st| st.set_answered(n));
+                }
+            };
+        }
+    };
+    sh.set_status(|s| s.tool = Some(tool.name.clone()));
+    let begun = sh.db(|st| st.begin(&tool.name, n, &now()));
     let id = match begun {
         Ok(id) => id,
         Err(e) => {
@@ -318,7 +376,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
             return;
         }
     };
-    tracing::info!(request = n, session = id, "request seen; waiting for its measurement set");
+    tracing::info!(request = n, session = id, tool = %tool.name, "request seen; waiting for its measurement set");
     stage(sh, id, "waiting_for_set");
     if let Some(sig) = &sh.opts.config.tool_locked_signal {
         if sh.status().tool_locked.as_deref() == Some("0") {
@@ -353,8 +411,8 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
         |f| lookup.get(f).map(|b| Ok((*b).clone())),
         false,
     ) {
-        if let Some(other) = set.config.tool.name.as_deref().filter(|t| !t.eq_ignore_ascii_case(&sh.tool)) {
-            let why = format!("set {name} is for tool {other}, not {}", sh.tool);
+        if let Some(other) = set.config.tool.name.as_deref().filter(|t| !t.eq_ignore_ascii_case(&tool.name)) {
+            let why = format!("set {name} is for tool {other}, not {}", tool.name);
             return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
         }
     }
@@ -365,13 +423,13 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
         source: name.clone(),
         files,
     });
-    req.tool = Some(sh.tool.clone());
+    req.tool = Some(tool.name.clone());
     req.task.clone_from(&sh.opts.config.task);
-    req.module.clone_from(&sh.opts.config.module);
+    req.module.clone_from(&tool.module);
     req.controller = Some(sh.opts.controller.clone());
-    req.bounds = Some(sh.opts.config.bounds);
-    req.write_back = Some(policy(sh));
-    req.audit = Some(sh.audit(format!("serve request {n} session {id} set {name} tool {}", sh.tool)));
+    req.bounds = Some(tool.bounds);
+    req.write_back = Some(policy(sh, &tool));
+    req.audit = Some(sh.audit(format!("serve request {n} session {id} set {name} tool {}", tool.name)));
     req.stage_hook = Some(hook(sh, id));
     let result = session::run(req, &sh.ctx).await;
     let report = match result {
@@ -425,12 +483,12 @@ async fn handle_request(sh: &Arc<Shared>, n: i64) {
                     .await;
                 }
                 OutOfBounds::Hold => {
-                    let b = sh.opts.config.bounds;
+                    let b = tool.bounds;
                     let message = &match &wb.change_from_current {
                         Some(c) => format!(
                             "the change from the controller's current {} is {:.3} mm, {:.3}° (bounds {} mm, {}°): \
                              approve to write it, or reject",
-                            sh.tool, c.position_mm, c.angle_deg, b.position_mm, b.angle_deg
+                            tool.name, c.position_mm, c.angle_deg, b.position_mm, b.angle_deg
                         ),
                         None => message.clone(),
                     };
@@ -535,6 +593,7 @@ pub(super) async fn end_with(
     sh.set_status(|s| {
         s.current = None;
         s.stage = None;
+        s.tool = None;
         s.last_answered = n;
     });
 }
@@ -550,6 +609,7 @@ pub(super) fn close_unanswered(sh: &Shared, id: i64, outcome: &str, message: Str
     sh.set_status(|s| {
         s.current = None;
         s.stage = None;
+        s.tool = None;
     });
 }
 
@@ -568,6 +628,7 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
     sh.set_status(|s| {
         s.current = Some(id);
         s.stage = Some("held".into());
+        s.tool = Some(h.tool.clone());
     });
     let until = h.held_until_ms.unwrap_or(0);
     let mut latest = sh.latest.subscribe();
@@ -596,10 +657,10 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
     match decision {
         Waited::Got(v) if v.decision == Decision::Reject => {
             let why = format!("{} (outside the bounds)", v.describe());
-            record_decision(sh, id, n, &v, &why);
+            record_decision(sh, id, n, &h.tool, &v, &why);
             end(sh, id, n, "rejected", Answer::refused(n, status::OUT_OF_BOUNDS, &why), &why).await;
         }
-        Waited::Got(v) => approve(sh, id, n, &v).await,
+        Waited::Got(v) => approve(sh, id, n, &h.tool, &v).await,
         Waited::Superseded(m) => {
             // Held, never written: refuse it so that nobody approves it later.
             supersede(sh, id, m);
@@ -607,7 +668,7 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
         Waited::TimedOut => {
             let why =
                 format!("held {} s for an operator; nobody answered", sh.opts.config.approval_timeout_s);
-            record_held_end(sh, id, n, "expire", "expired", &why, None);
+            record_held_end(sh, id, n, &h.tool, ("expire", "expired"), &why, None);
             end(sh, id, n, "expired", Answer::refused(n, status::OUT_OF_BOUNDS, &why), &why).await;
         }
         Waited::Stopping => {
@@ -619,18 +680,26 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
 
 /// A rejection writes nothing, so no session log would hold it: it gets a
 /// log of its own, as an approval's write-back does.
-fn record_decision(sh: &Shared, id: i64, n: i64, v: &Verdict, why: &str) {
-    record_held_end(sh, id, n, "reject", "rejected", why, Some(v));
+fn record_decision(sh: &Shared, id: i64, n: i64, tool: &str, v: &Verdict, why: &str) {
+    record_held_end(sh, id, n, tool, ("reject", "rejected"), why, Some(v));
 }
 
 /// The end of a held session that wrote nothing (rejected, expired), in a
 /// log of its own: `history --rebuild` reads it back as the journal had it.
-fn record_held_end(sh: &Shared, id: i64, n: i64, verb: &str, step: &str, detail: &str, v: Option<&Verdict>) {
+fn record_held_end(
+    sh: &Shared,
+    id: i64,
+    n: i64,
+    tool: &str,
+    (verb, step): (&str, &str),
+    detail: &str,
+    v: Option<&Verdict>,
+) {
     let log = crate::service::record::SessionLog::start(
         &sh.state_dir.join("sessions"),
-        &crate::service::session::log_label(verb, &sh.tool),
+        &crate::service::session::log_label(verb, tool),
         crate::audit::Durability::Disk,
-        &format!("serve {verb} request {n} session {id} tool {}", sh.tool),
+        &format!("serve {verb} request {n} session {id} tool {tool}"),
         None,
     );
     let recorded = log.and_then(|mut l| {
@@ -660,8 +729,14 @@ fn take_decision(sh: &Shared, id: i64) -> Option<Verdict> {
     Some(ds.remove(i).1)
 }
 
-async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
+async fn approve(sh: &Arc<Shared>, id: i64, n: i64, tool: &str, verdict: &Verdict) {
     stage(sh, id, "approved");
+    // Held under another configuration that served it, and no longer served.
+    let Some(tool) = sh.served(tool).cloned() else {
+        let why =
+            format!("{}, but this service no longer serves {tool}; nothing written", verdict.describe());
+        return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+    };
     // Does the robot still wait for this request? An approval that comes
     // after the robot gave up (or after a reset) must not write its tool.
     if let Some((req, reply)) = controller_handshake(sh).await {
@@ -670,7 +745,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
                 "{}, but the robot no longer waits for request {n} (tcRequest {req}, tcReply {reply}); nothing written",
                 verdict.describe()
             );
-            record_held_end(sh, id, n, "expire", "expired", &why, Some(verdict));
+            record_held_end(sh, id, n, &tool.name, ("expire", "expired"), &why, Some(verdict));
             return close_unanswered(sh, id, "expired", why, None);
         }
     }
@@ -690,7 +765,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
             "approved, but the held result does not say which change was shown; nothing written".to_string();
         return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
     };
-    let mut policy = policy(sh);
+    let mut policy = policy(sh, &tool);
     policy.approved = Some(digest);
     let req = PushRequest {
         report_bytes: json.clone().into_bytes(),
@@ -699,13 +774,13 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, verdict: &Verdict) {
         controller: sh.opts.controller.clone(),
         target: WriteTarget {
             task: sh.opts.config.task.clone(),
-            module: sh.opts.config.module.clone(),
-            tool: sh.tool.clone(),
+            module: tool.module.clone(),
+            tool: tool.name.clone(),
         },
         policy,
         audit: sh.audit(format!(
             "serve approve request {n} session {id} tool {}: {}",
-            sh.tool,
+            tool.name,
             verdict.describe()
         )),
         stage_hook: Some(hook(sh, id)),

@@ -1403,3 +1403,124 @@ async fn uploads_and_slow_clients_are_bounded_and_the_api_keeps_answering() {
     drop(s);
     h.stop().await;
 }
+
+/// A set of the virtual cell whose `measurement.toml` names `tool`.
+fn drop_set_for(inbox: &Path, name: &str, tool: &str, seed: u64) {
+    drop_set(inbox, name, &Scene::thesis_like(), seed);
+    let m = inbox.join(name).join("measurement.toml");
+    let text =
+        std::fs::read_to_string(&m).unwrap().replace("name = \"tRivetGun\"", &format!("name = \"{tool}\""));
+    std::fs::write(m, text).unwrap();
+}
+
+/// The robot names the tool it mounted (`tcTool`, set by
+/// `TcAfterToolChange` from `ArgName(tool)`), then raises the request.
+async fn raise_for(c: &RwsClient, tool: &str, n: i64) {
+    robot_sets(c, &[("tcTool", &format!("\"{tool}\"")), ("tcStatus", "0"), ("tcRequest", &n.to_string())])
+        .await;
+}
+
+/// One service serves the tools of its cell: it writes the tool the robot
+/// names in `tcTool`, with that tool's own bounds, takes only a set for
+/// that tool, and refuses (tcStatus 2, the cause named, nothing written) a
+/// tool it does not serve, an empty `tcTool` while it serves several, a
+/// set for another tool, and a tool changer whose id disagrees with the
+/// name.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn one_service_serves_the_tool_the_robot_names_and_refuses_any_other() {
+    const GRIPPER: &str = "tGripper";
+    let grippers = "MODULE Grippers\n  PERS tooldata tGripper:=[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]];\n  \
+                    PERS tooldata tGripperPrev:=[TRUE,[[0,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]];\nENDMODULE\n";
+    let mut modules: Vec<&str> = DEFAULT_MODULES.to_vec();
+    modules.push(grippers);
+    let mut c = Controller::new("IRB4400-toolcal", &modules).unwrap();
+    c.running = true;
+    let h = Handle::start(c, ServerConfig::default()).await.unwrap();
+    let dir = temp("tools");
+    let inbox = dir.join("inbox");
+    std::fs::create_dir_all(&inbox).unwrap();
+    // tRivetGun's own bounds are far below any real change: its results are
+    // out of bounds (and refused), while tGripper's take the cell's.
+    let cell = dir.join("cell.toml");
+    std::fs::write(
+        &cell,
+        "[policy]\nout_of_bounds = \"refuse\"\n[tool]\nid_signal = \"Local/IO_TC/giToolId\"\n\
+         [[tools]]\nname = \"tRivetGun\"\nposition_mm = 0.0001\nangle_deg = 0.0001\nchanger_id = 1\n\
+         [[tools]]\nname = \"tGripper\"\nmodule = \"Grippers\"\nchanger_id = 2\n",
+    )
+    .unwrap();
+    let cfg = cell.display().to_string();
+    let s =
+        spawn(&h.base_url, &inbox, &dir.join("state"), &["--config", &cfg, "--tool", GRIPPER], &[]).unwrap();
+    let robot = client(&h.base_url);
+    let writes =
+        |h: &Handle| (h.with_controller(|c| c.writes_of(TOOL)), h.with_controller(|c| c.writes_of(GRIPPER)));
+    let before = (sym(&h, TOOL), sym(&h, GRIPPER));
+    let status = get_json(&format!("{}/api/status", s.url)).await;
+    assert_eq!(status["tools"], serde_json::json!([TOOL, GRIPPER]), "{status}");
+
+    // 1. The changer reports tool 1 (tRivetGun) and the robot names
+    // tGripper: they disagree about what is mounted; nothing is written.
+    drop_set_for(&inbox, "set-g1", GRIPPER, 91);
+    raise_for(&robot, GRIPPER, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 2, "{}", s.stderr());
+    assert!(
+        sym(&h, "tcMessage").contains("reports id 1 (tRivetGun), but the robot names tGripper"),
+        "{}",
+        sym(&h, "tcMessage")
+    );
+    assert_eq!(writes(&h), (0, 0));
+    assert_eq!((sym(&h, TOOL), sym(&h, GRIPPER)), before);
+
+    // 2. The changer agrees: tGripper is calibrated and written, with its
+    // backup in tGripperPrev; tRivetGun is untouched.
+    h.with_controller(|c| c.set_input("Local/IO_TC/giToolId", 2)).unwrap();
+    raise_for(&robot, GRIPPER, 2).await;
+    wait_reply(&h, 2, 60, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
+    let e = ended(&s, 2).await;
+    assert_eq!((e["tool"].as_str(), e["set_name"].as_str()), (Some(GRIPPER), Some("set-g1")), "{e}");
+    assert_eq!(writes(&h), (0, 1));
+    assert_ne!(sym(&h, GRIPPER), before.1, "the gripper holds its calibrated value");
+    assert_eq!(sym(&h, "tGripperPrev"), before.1, "its backup is its old value");
+    assert_eq!(sym(&h, TOOL), before.0);
+    assert_eq!(sym(&h, "tcNewTool"), sym(&h, GRIPPER), "the robot is handed what the controller holds");
+
+    // 3. A tool this service does not serve; 4. no name while it serves two.
+    for (n, named, want) in [(3, "tWelder", "tcTool names tWelder"), (4, "", "tcTool is empty")] {
+        raise_for(&robot, named, n).await;
+        wait_reply(&h, n, 30, &s).await;
+        assert_eq!(num(&h, "tcStatus"), 2, "{}", s.stderr());
+        assert!(sym(&h, "tcMessage").contains(want), "{n}: {}", sym(&h, "tcMessage"));
+        assert_eq!(ended(&s, n).await["outcome"], "refused");
+    }
+    assert_eq!(writes(&h), (0, 1));
+
+    // 5. tRivetGun is named (and mounted), but the only set is the gripper's.
+    h.with_controller(|c| c.set_input("Local/IO_TC/giToolId", 1)).unwrap();
+    drop_set_for(&inbox, "set-g2", GRIPPER, 92);
+    raise_for(&robot, TOOL, 5).await;
+    wait_reply(&h, 5, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 2, "{}", s.stderr());
+    assert!(sym(&h, "tcMessage").contains("is for tool tGripper, not tRivetGun"), "{}", sym(&h, "tcMessage"));
+    assert_eq!(writes(&h), (0, 1));
+
+    // 6. tRivetGun's own set: measured against tRivetGun's own bounds (0.0001
+    // mm), out of bounds and refused (tcStatus 3); nothing written.
+    drop_set_for(&inbox, "set-r1", TOOL, 93);
+    raise_for(&robot, TOOL, 6).await;
+    wait_reply(&h, 6, 60, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 3, "{}", s.stderr());
+    assert_eq!(ended(&s, 6).await["tool"], TOOL);
+    assert_eq!(writes(&h), (0, 1));
+    assert_eq!(sym(&h, TOOL), before.0);
+    assert!(nobody_holds_mastership(&h).await);
+    // The history is per tool: /api/history must be told which.
+    let r = reqwest::get(format!("{}/api/history", s.url)).await.unwrap();
+    assert_eq!(r.status(), 400);
+    let hist = get_json(&format!("{}/api/history?tool={GRIPPER}", s.url)).await;
+    assert_eq!(hist.as_array().map(Vec::len), Some(1), "{hist}");
+    drop(s);
+    h.stop().await;
+}
