@@ -81,6 +81,13 @@ pub async fn read_tool(client: &RwsClient, place: &Place) -> Result<Named, Strin
 /// # Errors
 /// The answer could not be written or `tcReply` does not confirm it.
 pub async fn answer(client: &RwsClient, place: &Place, answer: &Answer) -> Result<(), String> {
+    // Still the robot's request? An answer is never written into another
+    // numbering (a reset) or over a newer request: the robot would read it
+    // as the answer to a request it has not made yet.
+    let (req, _) = read(client, place).await?;
+    if req != answer.request {
+        return Err(format!("tcRequest is {req}, not {}: not answered", answer.request));
+    }
     let wrote = write_once(client, place, answer).await.map_err(|e| e.to_string());
     if let Err(e) = &wrote {
         tracing::warn!(request = answer.request, "writing the answer failed: {e}");

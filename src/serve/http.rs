@@ -48,7 +48,7 @@ pub fn router(sh: Arc<Shared>) -> Router {
         // Forms (sign-in, approve, reject) are small: a client that has not
         // signed in cannot make the service hold megabytes per connection.
         // Uploads read their body themselves, under MAX_UPLOAD_BYTES.
-        .layer(DefaultBodyLimit::max(64 << 10))
+        .layer(DefaultBodyLimit::max(MAX_FORM_BYTES))
         .with_state(sh)
 }
 
@@ -116,7 +116,11 @@ struct LoginForm {
     csrf: String,
 }
 
-async fn login(State(sh): Sh, body: axum::body::Bytes) -> Response {
+async fn login(State(sh): Sh, req: Request) -> Response {
+    let body = match small_body(&sh, req).await {
+        Ok((_, b)) => b,
+        Err(r) => return r,
+    };
     let Ok(f) = serde_urlencoded_form::<LoginForm>(&body) else {
         return error(StatusCode::BAD_REQUEST, "expected a form with token and csrf");
     };
@@ -247,16 +251,28 @@ async fn decide(sh: Arc<Shared>, id: String, headers: HeaderMap, body: &[u8], d:
     // form must carry the page's CSRF token; any other body is refused.
     let content_type = header_str(&headers, header::CONTENT_TYPE);
     let from_form = super::origin::is_content_type(content_type, "application/x-www-form-urlencoded");
+    // A person at the page gets a page back, errors included (an approval
+    // that comes after the session ended, a missing name); a client, JSON.
+    let error = |status: StatusCode, message: String| {
+        if from_form {
+            (status, Html(super::page::notice(&format!("session {id}"), &message))).into_response()
+        } else {
+            error(status, message)
+        }
+    };
     // Who decides, and why: the page's form fields, or a JSON body
     // {"operator": "…", "reason": "…"} from an API client.
     let (operator, reason) = if from_form {
         let field =
             |name: &str| form_urlencoded::parse(body).find(|(k, _)| k == name).map(|(_, v)| v.into_owned());
         if !field("csrf").is_some_and(|c| super::rules::same_token(c.as_bytes(), sh.csrf().as_bytes())) {
-            return error(StatusCode::FORBIDDEN, "the form's CSRF token is missing or not this page's");
+            return error(
+                StatusCode::FORBIDDEN,
+                "the form's CSRF token is missing or not this page's: reload the page".into(),
+            );
         }
         if field("operator").is_none_or(|o| o.trim().is_empty()) {
-            return error(StatusCode::BAD_REQUEST, "the form needs the operator's name");
+            return error(StatusCode::BAD_REQUEST, "the form needs the operator's name".into());
         }
         (field("operator"), field("reason"))
     } else if body.is_empty() {
@@ -280,7 +296,7 @@ async fn decide(sh: Arc<Shared>, id: String, headers: HeaderMap, body: &[u8], d:
     } else {
         return error(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "approve and reject take no body, a JSON body or the page's form",
+            "approve and reject take no body, a JSON body or the page's form".into(),
         );
     };
     let verdict = match super::Verdict::new(d, operator.as_deref(), reason.as_deref()) {
@@ -299,22 +315,42 @@ async fn decide(sh: Arc<Shared>, id: String, headers: HeaderMap, body: &[u8], d:
     }
 }
 
-async fn approve(
-    State(sh): Sh,
-    Path(id): Path<String>,
-    headers: HeaderMap,
-    body: axum::body::Bytes,
-) -> Response {
+async fn approve(State(sh): Sh, Path(id): Path<String>, req: Request) -> Response {
+    let (headers, body) = match small_body(&sh, req).await {
+        Ok(x) => x,
+        Err(r) => return r,
+    };
     decide(sh, id, headers, &body, Decision::Approve).await
 }
 
-async fn reject(
-    State(sh): Sh,
-    Path(id): Path<String>,
-    headers: HeaderMap,
-    body: axum::body::Bytes,
-) -> Response {
+async fn reject(State(sh): Sh, Path(id): Path<String>, req: Request) -> Response {
+    let (headers, body) = match small_body(&sh, req).await {
+        Ok(x) => x,
+        Err(r) => return r,
+    };
     decide(sh, id, headers, &body, Decision::Reject).await
+}
+
+/// Largest form or decision body, bytes.
+pub const MAX_FORM_BYTES: usize = 64 << 10;
+
+/// A form's or a decision's body: at most [`MAX_FORM_BYTES`], arrived
+/// within `[http] body_timeout_s` (a client that sends it a byte at a time
+/// is cut off with 408, as an upload is).
+async fn small_body(sh: &Shared, req: Request) -> Result<(HeaderMap, axum::body::Bytes), Response> {
+    let (parts, body) = req.into_parts();
+    let timeout = std::time::Duration::from_secs_f64(sh.config().body_timeout_s);
+    match tokio::time::timeout(timeout, axum::body::to_bytes(body, MAX_FORM_BYTES)).await {
+        Err(_) => Err(error(
+            StatusCode::REQUEST_TIMEOUT,
+            format!("the body did not arrive within {} s", timeout.as_secs_f64()),
+        )),
+        Ok(Err(e)) if is_length_limit(&e) => {
+            Err(error(StatusCode::PAYLOAD_TOO_LARGE, format!("a form is at most {MAX_FORM_BYTES} bytes")))
+        }
+        Ok(Err(e)) => Err(error(StatusCode::BAD_REQUEST, format!("reading the body: {e}"))),
+        Ok(Ok(b)) => Ok((parts.headers, b)),
+    }
 }
 
 #[derive(Debug, Deserialize)]

@@ -159,6 +159,20 @@ pub fn login(csrf: &str, problem: Option<&str>) -> String {
     )
 }
 
+/// A page that says one thing and leads back to the operator's page: the
+/// answer to a form that could not be acted on (an approval that came after
+/// the session ended, a stale form).
+#[must_use]
+pub fn notice(title: &str, message: &str) -> String {
+    format!(
+        "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>toolcal · {t}</title></head>\
+         <body style=\"font-family:sans-serif;margin:2em\"><h1>toolcal · {t}</h1>\
+         <p id=\"notice\">{m}</p><p>Nothing was done. <a href=\"/\">Back to the cell</a></p></body></html>",
+        t = esc(title),
+        m = esc(message)
+    )
+}
+
 /// The operator's page.
 #[must_use]
 pub fn render(v: &PageView<'_>) -> String {

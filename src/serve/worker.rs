@@ -582,6 +582,22 @@ pub(super) async fn end_with(
                     );
                 }
                 tokio::time::sleep(Duration::from_millis(500)).await;
+                // The controller may have come back reset (a restart that
+                // reloaded TcExchange, tcRequest 0): the answer owed to the
+                // old numbering is dropped, never written into the new one.
+                if let Some((req, reply)) = controller_handshake(sh).await {
+                    if req == n && reply == n {
+                        // The last try landed; only its confirmation was lost.
+                        break;
+                    }
+                    if req < n || rules::answered_on_controller(n, req, reply) {
+                        let why = format!(
+                            "{why} (not answered: the controller's handshake moved on while the answer was owed:                              tcRequest {req}, tcReply {reply})"
+                        );
+                        tracing::warn!(request = n, "{why}");
+                        return close_unanswered(sh, id, outcome, why, result);
+                    }
+                }
             }
         }
     }

@@ -1034,6 +1034,9 @@ async fn a_held_result_expires_is_superseded_or_survives_a_kill() {
     assert!(held_of(&s2, 4).await, "held across the restart");
     assert_eq!(sym(&h, TOOL), verified, "not written while held");
     let id = session_of(&s2, 4).await.unwrap()["id"].as_i64().unwrap();
+    let page = reqwest::get(format!("{}/", s2.url)).await.unwrap().text().await.unwrap();
+    let held_csrf =
+        page.split("name=\"csrf\" value=\"").nth(1).unwrap().split('"').next().unwrap().to_string();
     let r =
         reqwest::Client::new().post(format!("{}/api/sessions/{id}/approve", s2.url)).send().await.unwrap();
     assert_eq!(r.status(), 202);
@@ -1045,6 +1048,20 @@ async fn a_held_result_expires_is_superseded_or_survives_a_kill() {
         (now.tframe.trans.0[0] - ToolData::parse(&verified).unwrap().tframe.trans.0[0] - 8.0).abs() < 0.5
     );
     assert!(nobody_holds_mastership(&h).await);
+    // A late approval from the page's form, opened while it was held (the
+    // session has ended since): a page that says so, not JSON; nothing written.
+    let writes = h.with_controller(|c| c.writes_of(TOOL));
+    let r = reqwest::Client::new()
+        .post(format!("{}/api/sessions/{id}/approve", s2.url))
+        .form(&[("csrf", held_csrf.as_str()), ("operator", "late")])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    assert!(r.headers()[reqwest::header::CONTENT_TYPE].to_str().unwrap().starts_with("text/html"));
+    let body = r.text().await.unwrap();
+    assert!(body.contains("is not held") && body.contains("Nothing was done"), "{body}");
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), writes);
     drop(s2);
     h.stop().await;
 }
@@ -1339,6 +1356,18 @@ async fn uploads_and_slow_clients_are_bounded_and_the_api_keeps_answering() {
     // A body that stops arriving: 408 at the body deadline.
     let (code, text) = raw(&addr, &post_head(&addr, 1000), b"{\"name\":", 5).await;
     assert_eq!(code, Some(408), "{text}");
+    // So is a form's (a decision's, the sign-in's), and one over 64 KiB is 413.
+    for path in ["/api/sessions/1/reject", "/login"] {
+        let head = format!(
+            "POST {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/x-www-form-urlencoded\r\n\
+             Content-Length: 1000\r\nConnection: close\r\n\r\n"
+        );
+        let (code, text) = raw(&addr, &head, b"csrf=", 5).await;
+        assert_eq!(code, Some(408), "{path}: {text}");
+        let big = head.replace("Content-Length: 1000", "Content-Length: 70000");
+        let (code, text) = raw(&addr, &big, &[b'a'; 70000], 5).await;
+        assert_eq!(code, Some(413), "{path}: {text}");
+    }
 
     // Two bodies that stop arriving hold both upload slots; a third upload
     // is 503 with Retry-After, until their deadline frees them.
@@ -1521,6 +1550,55 @@ async fn one_service_serves_the_tool_the_robot_names_and_refuses_any_other() {
     assert_eq!(r.status(), 400);
     let hist = get_json(&format!("{}/api/history?tool={GRIPPER}", s.url)).await;
     assert_eq!(hist.as_array().map(Vec::len), Some(1), "{hist}");
+    drop(s);
+    h.stop().await;
+}
+
+/// A handshake reset while an answer is owed (the controller came back
+/// with `TcExchange` reloaded, `tcRequest` 0): the old answer is dropped,
+/// never written into the new numbering, and the new numbering's request
+/// 1 is served on its own set.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_answer_owed_to_a_reset_handshake_is_dropped_never_written_into_the_new_numbering() {
+    let h = vc().await;
+    let (inbox, state) = (temp("reset-inbox"), temp("reset-state"));
+    let robot = client(&h.base_url);
+    // Every write of tcReply fails: the answer to request 1 stays owed.
+    h.with_controller(|c| {
+        c.faults.push(FaultRule {
+            path_contains: "tcReply?action=set".into(),
+            method: Some(Method::Post),
+            fault: Fault::Status(500),
+            probability: 1.0,
+            remaining: None,
+        })
+    });
+    let s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
+    drop_set(&inbox, "set-1", &Scene::thesis_like(), 61);
+    raise(&robot, 1).await;
+    wait_for("the answer owed", 30, &s, async || s.stderr().contains("answer not confirmed")).await;
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 1, "the tool was written and verified");
+    // The module is reloaded: tcRequest and tcReply are 0 again.
+    h.with_controller(|c| c.edit_at_pendant("tcRequest", "0")).unwrap();
+    let one = ended(&s, 1).await;
+    assert_eq!((one["outcome"].as_str(), one["status"].as_i64()), (Some("verified"), None), "{one}");
+    assert!(one["message"].as_str().unwrap().contains("not answered"), "{one}");
+    assert_eq!(num(&h, "tcReply"), 0, "nothing written into the new numbering");
+    h.with_controller(|c| c.faults.clear());
+    assert_eq!(num(&h, "tcReply"), 0);
+    // Request 1 of the new numbering: served on its own set.
+    drop_set(&inbox, "set-2", &Scene::thesis_like(), 62);
+    raise(&robot, 1).await;
+    wait_reply(&h, 1, 30, &s).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
+    let newest = sessions(&s).await.into_iter().next().unwrap();
+    assert_eq!(
+        (newest["request"].as_i64(), newest["set_name"].as_str()),
+        (Some(1), Some("set-2")),
+        "{newest}"
+    );
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 2);
+    assert!(nobody_holds_mastership(&h).await);
     drop(s);
     h.stop().await;
 }
