@@ -5,6 +5,8 @@
 //! mastership with read-back, MCAP synced), the answer written and
 //! confirmed. Target ≤ 200 ms. Then the CPU an idle `serve` process uses
 //! over 10 s with its subscription up (target: none worth measuring).
+//! Then that process's peak memory while 40 clients send maximum-size
+//! uploads at once and the robot asks for an exchange (target < 400 MiB).
 //! A bench binary (not criterion): percentiles and a CPU reading are the
 //! targets. Results: docs/BENCHMARKS.md.
 
@@ -44,6 +46,15 @@ async fn raise(c: &RwsClient, n: i64) {
             Err(toolcal::rws::client::RwsError::Controller { code: -1073445862, .. }) => {
                 tokio::time::sleep(Duration::from_millis(5)).await;
             }
+            // The controller closes a kept-alive connection every 400
+            // requests and the mastership taken on it goes with it: the
+            // release answers "not held"; the value read back settles it.
+            Err(toolcal::rws::client::RwsError::Controller { code: -1073445880, .. })
+                if c.symbol_value("T_ROB1", Some("TcExchange"), "tcRequest").await.ok().as_deref()
+                    == Some(&v) =>
+            {
+                return
+            }
             Err(e) => panic!("raising {n}: {e}"),
         }
     }
@@ -56,6 +67,13 @@ fn cpu_ticks(pid: u32) -> Option<u64> {
     let rest = &s[s.rfind(')')? + 2..];
     let f: Vec<&str> = rest.split_whitespace().collect();
     Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
+}
+
+/// A `/proc/PID/status` field in KiB (`VmHWM`: the peak resident set).
+fn vm_kib(pid: u32, field: &str) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = s.lines().find(|l| l.starts_with(field))?;
+    line.split_whitespace().nth(1)?.parse().ok()
 }
 
 fn main() {
@@ -139,6 +157,75 @@ fn main() {
             "serve idle: {cpu_s:.2} s of CPU in {dt:.1} s ({:.2}% of one core; /proc ticks of 10 ms)",
             100.0 * cpu_s / dt
         );
+        // The same process under load: 40 clients each send a
+        // maximum-size upload at once (retrying on 503 as told), while the
+        // robot asks for an exchange; peak RSS from /proc/PID/status (VmHWM).
+        let url = line.trim().to_string();
+        let rss0 = vm_kib(child.id(), "VmHWM").unwrap_or(0);
+        drop_set(&inbox, "set-load", 99);
+        let max = toolcal::serve::http::MAX_UPLOAD_BYTES;
+        let http = reqwest::Client::new();
+        let t = Instant::now();
+        let uploads: Vec<_> = (0..40)
+            .map(|i| {
+                let (http, url) = (http.clone(), url.clone());
+                tokio::spawn(async move {
+                    let head = format!("{{\"name\": \"big-{i:02}\", \"files\": {{\"barrel_cylinder.csv\": \"");
+                    let tail = "\"}}";
+                    let mut body = head.into_bytes();
+                    body.resize(max - tail.len(), b'7');
+                    body.extend_from_slice(tail.as_bytes());
+                    let body = axum::body::Bytes::from(body);
+                    let mut codes = Vec::new();
+                    for _ in 0..60 {
+                        let r = http
+                            .post(format!("{url}/api/measurements"))
+                            .header("content-type", "application/json")
+                            .body(body.clone())
+                            .send()
+                            .await;
+                        let code = r.map(|r| r.status().as_u16()).unwrap_or(0);
+                        codes.push(code);
+                        // 503 before the body is read: hyper then closes the
+                        // connection, and a client still sending its body
+                        // may see the reset (0) instead of the answer.
+                        if code != 503 && code != 0 {
+                            break;
+                        }
+                        tokio::time::sleep(Duration::from_secs(1)).await;
+                    }
+                    codes
+                })
+            })
+            .collect();
+        let robot = RwsClient::new(&h.base_url, Credentials::default(), Format::Xhtml, Duration::from_secs(5)).unwrap();
+        let n = n_runs + 1;
+        let te = Instant::now();
+        raise(&robot, n).await;
+        while reply(&h) != n {
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        let exchange_ms = te.elapsed().as_secs_f64() * 1e3;
+        let st = h.with_controller(|c| c.symbol("tcStatus").map(String::from)).unwrap_or_default();
+        let mut finals = std::collections::BTreeMap::<u16, usize>::new();
+        let (mut busy, mut reset) = (0, 0);
+        for u in uploads {
+            let codes = u.await.unwrap();
+            busy += codes.iter().filter(|c| **c == 503).count();
+            reset += codes.iter().filter(|c| **c == 0).count();
+            *finals.entry(*codes.last().unwrap_or(&0)).or_default() += 1;
+        }
+        let rss1 = vm_kib(child.id(), "VmHWM").unwrap_or(0);
+        println!(
+            "serve under load: 40 concurrent {} MiB uploads (each retried on 503 or a reset: {busy} 503s, {reset} resets; final answers {finals:?}) \
+             in {:.1} s, with an exchange meanwhile (tcStatus {st}, {exchange_ms:.0} ms): peak RSS {:.0} MiB \
+             (idle peak before: {:.0} MiB; target < 400 MiB)",
+            max >> 20,
+            t.elapsed().as_secs_f64(),
+            rss1 as f64 / 1024.0,
+            rss0 as f64 / 1024.0
+        );
+        let _ = robot.logout().await;
         let _ = child.kill();
         let _ = child.wait();
         h.stop().await;

@@ -16,8 +16,9 @@ MODULE TcExchange
   ! 1 = new tooldata verified, 2 = refused, 3 = outside the bounds.
   PERS num tcStatus:=0;
   ! The tool the robot mounted, by name: set by TcAfterToolChange before it
-  ! raises tcRequest; toolcal calibrates and writes that tool, and refuses a
-  ! tool it does not serve (docs/HANDSHAKE.md, "Several tools").
+  ! raises tcRequest; toolcal calibrates and writes that tool, refuses a
+  ! tool it does not serve, and clears it with its answer
+  ! (docs/HANDSHAKE.md, "Several tools").
   PERS string tcTool:="";
   ! Why toolcal refused (empty on success).
   PERS string tcMessage:="";

@@ -128,6 +128,18 @@ fn resolve(args: &ServeArgs) -> Result<CellConfig, Failure> {
     set!(set_timeout_s, args.set_timeout);
     set!(bounds.position_mm, args.bounds_mm);
     set!(bounds.angle_deg, args.bounds_deg);
+    // The option wins for every tool, over what [[tools]] says of each.
+    for e in &mut c.tools {
+        if args.bounds_mm.is_some() {
+            e.position_mm = None;
+        }
+        if args.bounds_deg.is_some() {
+            e.angle_deg = None;
+        }
+        if args.module.is_some() {
+            e.module = None;
+        }
+    }
     if args.rws2 {
         c.rws2 = true;
     }
@@ -257,14 +269,16 @@ pub(crate) fn run_history(args: &HistoryArgs) -> Result<Outcome, Failure> {
     let conn = Store::open_read_only(&state).map_err(|e| Failure::Input(anyhow!(e)))?;
     let rows = toolcal::serve::state::list(&conn, args.tool.as_deref(), 100_000)
         .map_err(|e| Failure::Input(anyhow!("{}: {e}", state.display())))?;
+    // RAPID names ignore case: one history per tool however it was spelled.
     let mut tools: Vec<String> = rows.iter().map(|r| r.tool.clone()).collect();
-    tools.sort();
-    tools.dedup();
+    tools.sort_by_key(|t| t.to_ascii_lowercase());
+    tools.dedup_by(|a, b| a.eq_ignore_ascii_case(b));
     if args.json {
         let per: Vec<_> = tools
             .iter()
             .map(|t| {
-                let mine: Vec<SessionRow> = rows.iter().filter(|r| &r.tool == t).cloned().collect();
+                let mine: Vec<SessionRow> =
+                    rows.iter().filter(|r| r.tool.eq_ignore_ascii_case(t)).cloned().collect();
                 json!({"tool": t, "history": history(&mine, jmm, jdeg), "sessions": mine})
             })
             .collect();
@@ -280,7 +294,7 @@ pub(crate) fn run_history(args: &HistoryArgs) -> Result<Outcome, Failure> {
         println!("no sessions in {}", state.display());
     }
     for t in &tools {
-        let mine: Vec<SessionRow> = rows.iter().filter(|r| &r.tool == t).cloned().collect();
+        let mine: Vec<SessionRow> = rows.iter().filter(|r| r.tool.eq_ignore_ascii_case(t)).cloned().collect();
         let h = history(&mine, jmm, jdeg);
         println!(
             "{t}: {} session(s), {} verified change(s); jumps flagged above {jmm} mm or {jdeg}°",

@@ -104,6 +104,19 @@ pub fn not_rws(e: &RwsError) -> bool {
     }
 }
 
+/// The controller's "no such symbol" (`SYS_CTRL_E_UNKNOWN_SYMBOL`-style,
+/// rws.md §8): a 404, or its code on any status. One predicate for every
+/// caller that tells a missing declaration from a failed read.
+pub const UNKNOWN_SYMBOL: i64 = -1073442816;
+
+/// Whether `e` says the symbol is not declared (rather than that it could
+/// not be read).
+#[must_use]
+pub fn unknown_symbol(e: &RwsError) -> bool {
+    matches!(e, RwsError::Controller { http_status: 404, .. } | RwsError::Http { status: 404, .. })
+        || matches!(e, RwsError::Controller { code: UNKNOWN_SYMBOL, .. })
+}
+
 /// Whether a failed read may be asked again: the answer was lost, garbled
 /// or a 5xx. A refusal (4xx, credentials, a URL) is final.
 #[must_use]

@@ -123,10 +123,7 @@ pub enum ClaimError {
 async fn read(client: &RwsClient, place: &Place) -> Result<Option<Claim>, Option<RwsError>> {
     match client.symbol_value(&place.task, Some(&place.module), SYMBOL).await {
         Ok(v) => Ok(parse(&v)),
-        Err(
-            e @ (RwsError::Controller { http_status: 400 | 404, .. }
-            | RwsError::Http { status: 400 | 404, .. }),
-        ) => {
+        Err(e) if crate::rws::error::unknown_symbol(&e) => {
             tracing::debug!("no {SYMBOL}: {e}");
             Err(None)
         }

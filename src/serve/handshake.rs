@@ -64,10 +64,9 @@ pub async fn read(client: &RwsClient, place: &Place) -> Result<(i64, i64), Strin
 pub async fn read_tool(client: &RwsClient, place: &Place) -> Result<Named, String> {
     match client.symbol_value(&place.task, Some(&place.module), "tcTool").await {
         Ok(v) => Ok(Named::from_value(&v)),
-        // The controller's "no such symbol" (an old TcExchange.mod).
-        Err(
-            RwsError::Controller { http_status: 400 | 404, .. } | RwsError::Http { status: 400 | 404, .. },
-        ) => Ok(Named::NoSymbol),
+        // The controller's "no such symbol" (an old TcExchange.mod); any
+        // other failure is a failed read, never taken for "no name".
+        Err(e) if crate::rws::error::unknown_symbol(&e) => Ok(Named::NoSymbol),
         Err(e) => Err(format!("tcTool cannot be read: {e}")),
     }
 }
@@ -80,15 +79,34 @@ pub async fn read_tool(client: &RwsClient, place: &Place) -> Result<Named, Strin
 ///
 /// # Errors
 /// The answer could not be written or `tcReply` does not confirm it.
-pub async fn answer(client: &RwsClient, place: &Place, answer: &Answer) -> Result<(), String> {
+pub async fn answer(
+    client: &RwsClient,
+    place: &Place,
+    answer: &Answer,
+    tool: Option<&str>,
+) -> Result<(), String> {
     // Still the robot's request? An answer is never written into another
     // numbering (a reset) or over a newer request: the robot would read it
-    // as the answer to a request it has not made yet.
+    // as the answer to a request it has not made yet. Nor to a request for
+    // another tool (a reset numbering that reached n again with another
+    // tool mounted): `tool := tcNewTool` would give it this tool's data.
     let (req, _) = read(client, place).await?;
     if req != answer.request {
         return Err(format!("tcRequest is {req}, not {}: not answered", answer.request));
     }
-    let wrote = write_once(client, place, answer).await.map_err(|e| e.to_string());
+    let named = read_tool(client, place).await?;
+    if let (Named::Tool(now), Some(tool)) = (&named, tool) {
+        if !now.eq_ignore_ascii_case(tool) {
+            return Err(format!(
+                "tcTool names {now:?} now, not {tool}: the request is another tool's; not answered"
+            ));
+        }
+    }
+    // The name is cleared with the answer, so that a routine that raises
+    // the next request without naming its tool is seen as naming none,
+    // never taken for this one (a PERS keeps its last value).
+    let clear_tool = named != Named::NoSymbol;
+    let wrote = write_once(client, place, answer, clear_tool).await.map_err(|e| e.to_string());
     if let Err(e) = &wrote {
         tracing::warn!(request = answer.request, "writing the answer failed: {e}");
     }
@@ -103,7 +121,12 @@ pub async fn answer(client: &RwsClient, place: &Place, answer: &Answer) -> Resul
     }
 }
 
-async fn write_once(client: &RwsClient, place: &Place, answer: &Answer) -> Result<(), RwsError> {
+async fn write_once(
+    client: &RwsClient,
+    place: &Place,
+    answer: &Answer,
+    clear_tool: bool,
+) -> Result<(), RwsError> {
     let (task, module) = (place.task.as_str(), Some(place.module.as_str()));
     client
         .with_mastership("rapid", || async move {
@@ -111,6 +134,9 @@ async fn write_once(client: &RwsClient, place: &Place, answer: &Answer) -> Resul
             client.set_symbol(task, module, "tcMessage", &string_literal(&answer.message)).await?;
             if let Some(t) = &answer.new_tool {
                 client.set_symbol(task, module, "tcNewTool", t).await?;
+            }
+            if clear_tool {
+                client.set_symbol(task, module, "tcTool", "\"\"").await?;
             }
             // Last: the robot reads the others only once this matches.
             client.set_symbol(task, module, "tcReply", &answer.request.to_string()).await

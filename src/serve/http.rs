@@ -339,6 +339,14 @@ pub const MAX_FORM_BYTES: usize = 64 << 10;
 /// is cut off with 408, as an upload is).
 async fn small_body(sh: &Shared, req: Request) -> Result<(HeaderMap, axum::body::Bytes), Response> {
     let (parts, body) = req.into_parts();
+    let declared = header_str(&parts.headers, header::CONTENT_LENGTH).and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > MAX_FORM_BYTES as u64) {
+        // Refused before a byte of it is read.
+        return Err(error(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("a form is at most {MAX_FORM_BYTES} bytes"),
+        ));
+    }
     let timeout = std::time::Duration::from_secs_f64(sh.config().body_timeout_s);
     match tokio::time::timeout(timeout, axum::body::to_bytes(body, MAX_FORM_BYTES)).await {
         Err(_) => Err(error(

@@ -121,7 +121,7 @@ async fn settle_write(
     };
     // The session's own tool, declared where this service finds it (a tool
     // no longer configured is looked for wherever the task has it).
-    let module = sh.served(&row.tool).map_or(sh.opts.config.module.as_deref(), |t| t.module.as_deref());
+    let module = sh.served(&row.tool).and_then(|t| t.module.as_deref());
     let (task, tool) = (sh.opts.config.task.as_str(), row.tool.as_str());
     let backup = before.to_string();
     // A controller restarting with the service gets 30 s to come back.

@@ -593,7 +593,7 @@ fn sessions_where(
 pub fn list(conn: &Connection, tool: Option<&str>, limit: usize) -> rusqlite::Result<Vec<SessionRow>> {
     let limit = i64::try_from(limit).unwrap_or(i64::MAX);
     let mut st = conn.prepare(&format!(
-        "SELECT {COLUMNS} FROM sessions WHERE (?1 IS NULL OR tool = ?1) ORDER BY id DESC LIMIT ?2"
+        "SELECT {COLUMNS} FROM sessions WHERE (?1 IS NULL OR tool = ?1 COLLATE NOCASE) ORDER BY id DESC LIMIT ?2"
     ))?;
     let rows = st.query_map(params![tool, limit], row)?;
     rows.collect()

@@ -1,4 +1,4 @@
-//! The worker: one session at a time per tool. It answers the robot's
+//! The worker: one session at a time, for every tool of the cell. It answers the robot's
 //! latest request — waits for its measurement set, runs the library
 //! session with a stage hook into the journal, holds a result outside the
 //! bounds for an operator or refuses it — and writes the answer of
@@ -33,7 +33,7 @@ pub(super) async fn worker(sh: Arc<Shared>) {
         if sh.stopping() {
             break;
         }
-        // Held sessions first (at most one: one session at a time per tool).
+        // Held sessions first (at most one: one session at a time).
         let held = sh
             .db(|st| st.open_sessions())
             .unwrap_or_default()
@@ -60,7 +60,27 @@ pub(super) async fn worker(sh: Arc<Shared>) {
             // (tcReply ≥ n) was answered — by an earlier run on another
             // state directory, or before this journal was lost — and is
             // never answered (nor its tool written) again.
-            if let Some((req, reply)) = controller_handshake(&sh).await {
+            let Some(seen) = look(&sh).await else {
+                // The controller cannot be read now (restarting, the link
+                // down): the request stays owed and is looked at again; it
+                // is never served on a guess of its tool.
+                tokio::select! {
+                    _ = stop.wait_for(|s| *s) => break,
+                    () = tokio::time::sleep(Duration::from_secs(1)) => continue,
+                }
+            };
+            {
+                let &Look { request: req, reply, .. } = &seen;
+                if req > n {
+                    // A newer request than the watcher has published: the
+                    // tool read is that one's. Serve it (n is superseded).
+                    sh.latest.send_if_modified(|v| {
+                        let newer = *v < req;
+                        *v = (*v).max(req);
+                        newer
+                    });
+                    continue;
+                }
                 if req < n {
                     // The handshake was reset (the watcher will tell us
                     // too): count from the controller's request again, and
@@ -89,7 +109,7 @@ pub(super) async fn worker(sh: Arc<Shared>) {
                     continue;
                 }
             }
-            handle_request(&sh, n).await;
+            handle_request(&sh, n, seen).await;
             continue;
         }
         tokio::select! {
@@ -260,6 +280,51 @@ fn consumed(sh: &Shared, name: &str, note: &str) {
     }
 }
 
+/// What the controller says of a request about to be served, read on one
+/// RWS session: the handshake, the tool the robot named, and the tool
+/// changer's id when one is configured.
+struct Look {
+    request: i64,
+    reply: i64,
+    named: Result<rules::Named, String>,
+    changer_id: Option<Result<String, String>>,
+}
+
+/// `tcTool` is read between two readings of `tcRequest`: the robot sets it
+/// before it raises the request, so a name read while the request stood
+/// still is that request's (a newer request meanwhile: read again).
+async fn look(sh: &Shared) -> Option<Look> {
+    let client = sh.opts.controller.client().ok()?;
+    let mut out = None;
+    for _ in 0..3 {
+        let (request, reply) = match handshake::read(&client, &sh.place).await {
+            Ok(v) => v,
+            Err(e) => {
+                tracing::warn!("reading the handshake: {e}");
+                break;
+            }
+        };
+        let named = handshake::read_tool(&client, &sh.place).await;
+        let changer_id = match &sh.opts.config.tool_id_signal {
+            Some(sig) => Some(client.signal(sig).await.map_err(|e| format!("the tool changer's {sig}: {e}"))),
+            None => None,
+        };
+        let again = handshake::read(&client, &sh.place).await.map(|(r, _)| r);
+        let settled = again.as_ref().is_ok_and(|r| *r == request);
+        out = Some(Look {
+            request,
+            reply,
+            named: if settled { named } else { Err("tcRequest moved while tcTool was read".into()) },
+            changer_id,
+        });
+        if settled {
+            break;
+        }
+    }
+    let _ = crate::service::writeback::logout(&client).await;
+    out
+}
+
 /// The controller's `(tcRequest, tcReply)`, read now (the truth of the
 /// handshake: the journal may be new, or another service's).
 async fn controller_handshake(sh: &Shared) -> Option<(i64, i64)> {
@@ -306,35 +371,17 @@ fn policy(sh: &Shared, tool: &ServedTool) -> WriteBackPolicy {
 /// The tool request `n` is for: the one the robot named in `tcTool`
 /// ([`rules::tool_for_request`]), checked against the tool changer's id
 /// when one is configured. `Err((name journaled, why))`.
-async fn requested_tool(sh: &Shared) -> Result<ServedTool, (String, String)> {
-    let client = sh.opts.controller.client().map_err(|e| (String::new(), e.to_string()));
-    let client = match client {
-        Ok(c) => c,
-        // One tool: what an old module means too; the session itself finds
-        // out whether the controller can be reached.
-        Err(_) if sh.tools.len() == 1 => return Ok(sh.tools[0].clone()),
-        Err(e) => return Err(e),
-    };
-    let named = handshake::read_tool(&client, &sh.place).await;
-    let id = match &sh.opts.config.tool_id_signal {
-        Some(sig) => Some(client.signal(sig).await.map_err(|e| format!("the tool changer's {sig}: {e}"))),
-        None => None,
-    };
-    let _ = crate::service::writeback::logout(&client).await;
+fn requested_tool(sh: &Shared, look: Look) -> Result<ServedTool, (String, String)> {
+    // A failed read is never taken for "no name": even with one tool
+    // served, the robot may have mounted another (only a module without
+    // tcTool means the one tool).
     let journaled = |n: &rules::Named| match n {
         rules::Named::Tool(t) if crate::rapid::module::check_identifier(t).is_ok() => t.clone(),
         _ => String::new(),
     };
-    let named = match named {
-        Ok(n) => n,
-        Err(e) if sh.tools.len() == 1 => {
-            tracing::warn!("{e}; serving the one tool configured");
-            rules::Named::NoSymbol
-        }
-        Err(e) => return Err((String::new(), e)),
-    };
+    let named = look.named.map_err(|e| (String::new(), e))?;
     let tool = rules::tool_for_request(&named, &sh.tools).map_err(|e| (journaled(&named), e))?.clone();
-    if let Some(id) = id {
+    if let Some(id) = look.changer_id {
         let sig = sh.opts.config.tool_id_signal.as_deref().unwrap_or_default();
         let id = id.and_then(|v| {
             v.trim().parse::<u32>().map_err(|_| format!("the tool changer's {sig} reads {v:?}, not an id"))
@@ -345,9 +392,9 @@ async fn requested_tool(sh: &Shared) -> Result<ServedTool, (String, String)> {
     Ok(tool)
 }
 
-async fn handle_request(sh: &Arc<Shared>, n: i64) {
+async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
     let seen_ms = inbox::now_ms();
-    let tool = match requested_tool(sh).await {
+    let tool = match requested_tool(sh, look) {
         Ok(t) => t,
         Err((name, why)) => {
             tracing::warn!(request = n, "request refused: {why}");
@@ -586,8 +633,9 @@ pub(super) async fn end_with(
                 // reloaded TcExchange, tcRequest 0): the answer owed to the
                 // old numbering is dropped, never written into the new one.
                 if let Some((req, reply)) = controller_handshake(sh).await {
-                    if req == n && reply == n {
-                        // The last try landed; only its confirmation was lost.
+                    if reply == n && req >= n {
+                        // The last try landed; only its confirmation was
+                        // lost (the robot may have asked again since).
                         break;
                     }
                     if req < n || rules::answered_on_controller(n, req, reply) {
@@ -631,7 +679,10 @@ pub(super) fn close_unanswered(sh: &Shared, id: i64, outcome: &str, message: Str
 
 async fn send_answer(sh: &Shared, id: Option<i64>, a: &Answer) -> Result<(), String> {
     let client = sh.opts.controller.client().map_err(|e| e.to_string())?;
-    let r = handshake::answer(&client, &sh.place, a).await;
+    // The session's tool: its answer goes only to a request for that tool.
+    let tool = id.and_then(|id| sh.db(|st| st.session(id)).ok().flatten()).map(|r| r.tool);
+    let tool = tool.filter(|t| !t.is_empty());
+    let r = handshake::answer(&client, &sh.place, a, tool.as_deref()).await;
     let _ = crate::service::writeback::logout(&client).await;
     if let (Ok(()), Some(id)) = (&r, id) {
         tracing::debug!(session = id, "answer confirmed");

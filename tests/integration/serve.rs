@@ -61,9 +61,24 @@ pub(crate) fn spawn(
     extra: &[&str],
     env: &[(&str, &str)],
 ) -> Result<Serve, String> {
+    spawn_serving(vc_url, inbox, state, &["--tool", TOOL], extra, env)
+}
+
+/// Start `toolcal serve` with `tools` (`--tool NAME`… or nothing, for the
+/// tools of a `--config` in `extra`).
+pub(crate) fn spawn_serving(
+    vc_url: &str,
+    inbox: &Path,
+    state: &Path,
+    tools: &[&str],
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> Result<Serve, String> {
     let log = std::env::temp_dir().join(format!("toolcal-serve-{}-{}.log", std::process::id(), rand_tag()));
     let mut cmd = toolcal();
-    cmd.args(["serve", "--controller", vc_url, "--tool", TOOL, "--inbox"])
+    cmd.args(["serve", "--controller", vc_url])
+        .args(tools)
+        .arg("--inbox")
         .arg(inbox)
         .arg("--state")
         .arg(state)
@@ -1364,8 +1379,9 @@ async fn uploads_and_slow_clients_are_bounded_and_the_api_keeps_answering() {
         );
         let (code, text) = raw(&addr, &head, b"csrf=", 5).await;
         assert_eq!(code, Some(408), "{path}: {text}");
+        // Declared over the limit: refused before the body is sent.
         let big = head.replace("Content-Length: 1000", "Content-Length: 70000");
-        let (code, text) = raw(&addr, &big, &[b'a'; 70000], 5).await;
+        let (code, text) = raw(&addr, &big, b"", 5).await;
         assert_eq!(code, Some(413), "{path}: {text}");
     }
 
@@ -1449,12 +1465,13 @@ async fn raise_for(c: &RwsClient, tool: &str, n: i64) {
         .await;
 }
 
-/// One service serves the tools of its cell: it writes the tool the robot
-/// names in `tcTool`, with that tool's own bounds, takes only a set for
-/// that tool, and refuses (tcStatus 2, the cause named, nothing written) a
-/// tool it does not serve, an empty `tcTool` while it serves several, a
-/// set for another tool, and a tool changer whose id disagrees with the
-/// name.
+/// One service serves the tools of its cell (`[[tools]]`): it writes the
+/// tool the robot names in `tcTool`, declared in that tool's own module,
+/// with that tool's own bounds (held for an operator, and the approval
+/// writes that tool), takes only a set for that tool, and refuses
+/// (tcStatus 2, the cause named, nothing written) a tool it does not
+/// serve, an empty `tcTool` while it serves several, a set for another
+/// tool, and a tool changer whose id disagrees with the name.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn one_service_serves_the_tool_the_robot_names_and_refuses_any_other() {
     const GRIPPER: &str = "tGripper";
@@ -1468,19 +1485,20 @@ async fn one_service_serves_the_tool_the_robot_names_and_refuses_any_other() {
     let dir = temp("tools");
     let inbox = dir.join("inbox");
     std::fs::create_dir_all(&inbox).unwrap();
-    // tRivetGun's own bounds are far below any real change: its results are
-    // out of bounds (and refused), while tGripper's take the cell's.
+    // The cell's tools are declared in TcToolData, tGripper in its own
+    // module: looked for in TcToolData it is not found. tGripper's own
+    // bounds are far below any real change: its results are held for an
+    // operator, while tRivetGun's take the cell's and are written at once.
     let cell = dir.join("cell.toml");
     std::fs::write(
         &cell,
-        "[policy]\nout_of_bounds = \"refuse\"\n[tool]\nid_signal = \"Local/IO_TC/giToolId\"\n\
-         [[tools]]\nname = \"tRivetGun\"\nposition_mm = 0.0001\nangle_deg = 0.0001\nchanger_id = 1\n\
-         [[tools]]\nname = \"tGripper\"\nmodule = \"Grippers\"\nchanger_id = 2\n",
+        "[policy]\nout_of_bounds = \"hold\"\n[tool]\nmodule = \"TcToolData\"\nid_signal = \"Local/IO_TC/giToolId\"\n\
+         [[tools]]\nname = \"tRivetGun\"\nchanger_id = 1\n\
+         [[tools]]\nname = \"tGripper\"\nmodule = \"Grippers\"\nposition_mm = 0.0001\nangle_deg = 0.0001\nchanger_id = 2\n",
     )
     .unwrap();
     let cfg = cell.display().to_string();
-    let s =
-        spawn(&h.base_url, &inbox, &dir.join("state"), &["--config", &cfg, "--tool", GRIPPER], &[]).unwrap();
+    let s = spawn_serving(&h.base_url, &inbox, &dir.join("state"), &[], &["--config", &cfg], &[]).unwrap();
     let robot = client(&h.base_url);
     let writes =
         |h: &Handle| (h.with_controller(|c| c.writes_of(TOOL)), h.with_controller(|c| c.writes_of(GRIPPER)));
@@ -1490,6 +1508,7 @@ async fn one_service_serves_the_tool_the_robot_names_and_refuses_any_other() {
 
     // 1. The changer reports tool 1 (tRivetGun) and the robot names
     // tGripper: they disagree about what is mounted; nothing is written.
+    h.with_controller(|c| c.set_input("Local/IO_TC/giToolId", 1)).unwrap();
     drop_set_for(&inbox, "set-g1", GRIPPER, 91);
     raise_for(&robot, GRIPPER, 1).await;
     wait_reply(&h, 1, 30, &s).await;
@@ -1501,15 +1520,29 @@ async fn one_service_serves_the_tool_the_robot_names_and_refuses_any_other() {
     );
     assert_eq!(writes(&h), (0, 0));
     assert_eq!((sym(&h, TOOL), sym(&h, GRIPPER)), before);
+    assert_eq!(sym(&h, "tcTool"), "\"\"", "the answer clears the name");
 
-    // 2. The changer agrees: tGripper is calibrated and written, with its
-    // backup in tGripperPrev; tRivetGun is untouched.
+    // 2. The changer agrees: tGripper's result is outside tGripper's own
+    // bounds and held; the operator approves, and tGripper is written, with
+    // its backup in tGripperPrev; tRivetGun is untouched.
     h.with_controller(|c| c.set_input("Local/IO_TC/giToolId", 2)).unwrap();
     raise_for(&robot, GRIPPER, 2).await;
+    wait_for("held 2", 30, &s, async || session_of(&s, 2).await.is_some_and(|v| v["state"] == "held")).await;
+    let held = session_of(&s, 2).await.unwrap();
+    assert_eq!((held["tool"].as_str(), held["set_name"].as_str()), (Some(GRIPPER), Some("set-g1")), "{held}");
+    assert_eq!(writes(&h), (0, 0), "not written while held");
+    let id = held["id"].as_i64().unwrap();
+    let r = reqwest::Client::new()
+        .post(format!("{}/api/sessions/{id}/approve", s.url))
+        .header("content-type", "application/json")
+        .body(r#"{"operator": "Ana"}"#)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
     wait_reply(&h, 2, 60, &s).await;
     assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
-    let e = ended(&s, 2).await;
-    assert_eq!((e["tool"].as_str(), e["set_name"].as_str()), (Some(GRIPPER), Some("set-g1")), "{e}");
+    assert_eq!(ended(&s, 2).await["tool"], GRIPPER);
     assert_eq!(writes(&h), (0, 1));
     assert_ne!(sym(&h, GRIPPER), before.1, "the gripper holds its calibrated value");
     assert_eq!(sym(&h, "tGripperPrev"), before.1, "its backup is its old value");
@@ -1535,21 +1568,25 @@ async fn one_service_serves_the_tool_the_robot_names_and_refuses_any_other() {
     assert!(sym(&h, "tcMessage").contains("is for tool tGripper, not tRivetGun"), "{}", sym(&h, "tcMessage"));
     assert_eq!(writes(&h), (0, 1));
 
-    // 6. tRivetGun's own set: measured against tRivetGun's own bounds (0.0001
-    // mm), out of bounds and refused (tcStatus 3); nothing written.
+    // 6. tRivetGun's own set, within the cell's bounds: written at once
+    // into TcToolData's tRivetGun; the gripper untouched.
     drop_set_for(&inbox, "set-r1", TOOL, 93);
     raise_for(&robot, TOOL, 6).await;
     wait_reply(&h, 6, 60, &s).await;
-    assert_eq!(num(&h, "tcStatus"), 3, "{}", s.stderr());
+    assert_eq!(num(&h, "tcStatus"), 1, "{}", s.stderr());
     assert_eq!(ended(&s, 6).await["tool"], TOOL);
-    assert_eq!(writes(&h), (0, 1));
-    assert_eq!(sym(&h, TOOL), before.0);
+    assert_eq!(writes(&h), (1, 1));
+    assert_ne!(sym(&h, TOOL), before.0);
+    assert_eq!(sym(&h, "tRivetGunPrev"), before.0);
+    assert_eq!(sym(&h, "tcNewTool"), sym(&h, TOOL));
     assert!(nobody_holds_mastership(&h).await);
     // The history is per tool: /api/history must be told which.
     let r = reqwest::get(format!("{}/api/history", s.url)).await.unwrap();
     assert_eq!(r.status(), 400);
-    let hist = get_json(&format!("{}/api/history?tool={GRIPPER}", s.url)).await;
-    assert_eq!(hist.as_array().map(Vec::len), Some(1), "{hist}");
+    for t in [GRIPPER, "TGRIPPER", TOOL] {
+        let hist = get_json(&format!("{}/api/history?tool={t}", s.url)).await;
+        assert_eq!(hist.as_array().map(Vec::len), Some(1), "{t}: {hist}");
+    }
     drop(s);
     h.stop().await;
 }
@@ -1583,9 +1620,11 @@ async fn an_answer_owed_to_a_reset_handshake_is_dropped_never_written_into_the_n
     let one = ended(&s, 1).await;
     assert_eq!((one["outcome"].as_str(), one["status"].as_i64()), (Some("verified"), None), "{one}");
     assert!(one["message"].as_str().unwrap().contains("not answered"), "{one}");
+    // Nothing reached tcReply (every try failed), and from now on nothing
+    // is tried: the next tcReply written is the new request's own.
     assert_eq!(num(&h, "tcReply"), 0, "nothing written into the new numbering");
+    assert_eq!(h.with_controller(|c| c.writes_of("tcReply")), 0);
     h.with_controller(|c| c.faults.clear());
-    assert_eq!(num(&h, "tcReply"), 0);
     // Request 1 of the new numbering: served on its own set.
     drop_set(&inbox, "set-2", &Scene::thesis_like(), 62);
     raise(&robot, 1).await;
@@ -1598,7 +1637,51 @@ async fn an_answer_owed_to_a_reset_handshake_is_dropped_never_written_into_the_n
         "{newest}"
     );
     assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), 2);
+    assert_eq!(h.with_controller(|c| c.writes_of("tcReply")), 1, "one answer, the new request's");
     assert!(nobody_holds_mastership(&h).await);
     drop(s);
+    h.stop().await;
+}
+
+/// The answer itself goes only to its own request and tool: with
+/// `tcRequest` not its number (a reset, a newer request) or `tcTool`
+/// naming another tool (a reset numbering that reached the same number
+/// with another tool mounted), nothing is written; an answer that is
+/// written clears `tcTool`, so a stale name is never read as the next
+/// request's.
+#[tokio::test]
+async fn an_answer_is_written_only_to_its_own_request_and_tool_and_clears_tctool() {
+    use toolcal::serve::handshake::{answer, Place};
+    use toolcal::serve::rules::{status, Answer};
+    let h = vc().await;
+    let c = client(&h.base_url);
+    let place = Place { task: "T_ROB1".into(), module: "TcExchange".into() };
+    let writes = |h: &Handle| {
+        h.with_controller(|c| {
+            ["tcStatus", "tcMessage", "tcNewTool", "tcTool", "tcReply"].map(|s| c.writes_of(s))
+        })
+    };
+    let a = Answer::refused(1, status::REFUSED, "test");
+    // tcRequest is 0: request 1 is not the robot's.
+    let e = answer(&c, &place, &a, Some(TOOL)).await.unwrap_err();
+    assert!(e.contains("tcRequest is 0, not 1"), "{e}");
+    assert_eq!(writes(&h), [0; 5]);
+    // Request 1, for tGripper: an answer for tRivetGun is not its answer.
+    h.with_controller(|c| {
+        c.edit_at_pendant("tcTool", "\"tGripper\"").unwrap();
+        c.edit_at_pendant("tcRequest", "1").unwrap();
+    });
+    let before = writes(&h);
+    let e = answer(&c, &place, &a, Some(TOOL)).await.unwrap_err();
+    assert!(e.contains("tcTool names \"tGripper\" now, not tRivetGun"), "{e}");
+    assert_eq!(writes(&h), before);
+    assert_eq!(sym(&h, "tcReply"), "0");
+    // Its own tool: written, tcReply last, and tcTool cleared.
+    answer(&c, &place, &a, Some("TGRIPPER")).await.unwrap();
+    assert_eq!(
+        (sym(&h, "tcReply"), sym(&h, "tcStatus"), sym(&h, "tcTool")),
+        ("1".into(), "2".into(), "\"\"".into())
+    );
+    let _ = c.logout().await;
     h.stop().await;
 }

@@ -37,8 +37,6 @@ use std::time::Duration;
 /// The controller's return code for "mastership held by another client"
 /// (`SYS_CTRL_E_MASTERSHIP_HELD`, rws.md §8).
 const MASTERSHIP_HELD: i64 = -1073445862;
-/// `SYS_CTRL_E_UNKNOWN_SYMBOL`-style "no such symbol" (rws.md §8).
-const UNKNOWN_SYMBOL: i64 = -1073442816;
 /// Rollback attempts, each settled by reading: a rollback meets the same
 /// transient faults as the write (a 503, a lost answer, mastership busy
 /// for a moment).
@@ -247,8 +245,7 @@ pub fn certainly_not_applied(e: &RwsError) -> bool {
 }
 
 fn is_unknown_symbol(e: &RwsError) -> bool {
-    matches!(e, RwsError::Controller { http_status: 404, .. } | RwsError::Http { status: 404, .. })
-        || matches!(e, RwsError::Controller { code: UNKNOWN_SYMBOL, .. })
+    crate::rws::error::unknown_symbol(e)
 }
 
 /// The mechanical unit of a task: `T_ROB2` → `ROB_2` (ABB's default
