@@ -88,6 +88,14 @@ pub struct CellConfig {
     /// The longest an upload's body may take to arrive, s (`[http]
     /// body_timeout_s`; 408 after).
     pub body_timeout_s: f64,
+    /// The largest upload body, bytes (`[http] max_upload_mib`; 413 above).
+    pub max_upload_bytes: usize,
+    /// Uploads received at once (`[http] max_uploads`; one more is 503):
+    /// each holds its body in memory until it is in the inbox.
+    pub max_uploads: usize,
+    /// The sets not yet taken that the inbox may hold before an upload is
+    /// refused, bytes (`[inbox] max_pending_mib`; 507 above).
+    pub max_pending_bytes: u64,
     /// Polling interval when the subscription is refused or lost, ms.
     pub poll_ms: u64,
     /// Seconds between the heartbeats of this service's claim on the
@@ -133,6 +141,9 @@ impl Default for CellConfig {
             token_file: None,
             header_timeout_s: 10.0,
             body_timeout_s: 30.0,
+            max_upload_bytes: super::http::MAX_UPLOAD_BYTES,
+            max_uploads: super::http::MAX_UPLOADS,
+            max_pending_bytes: super::inbox::MAX_INBOX_BYTES,
             poll_ms: 200,
             claim_heartbeat_s: 10.0,
             tool_locked_signal: None,
@@ -265,6 +276,7 @@ struct RawPolicy {
 struct RawInbox {
     dir: Option<PathBuf>,
     ready_file: Option<String>,
+    max_pending_mib: Option<u64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -288,6 +300,8 @@ struct RawHttp {
     hosts: Option<Vec<String>>,
     header_timeout_s: Option<f64>,
     body_timeout_s: Option<f64>,
+    max_upload_mib: Option<u64>,
+    max_uploads: Option<u64>,
 }
 
 impl CellConfig {
@@ -401,6 +415,9 @@ impl CellConfig {
         take("http.listen", w.listen.is_some(), format!("{:?} (loopback, a free port)", d.listen));
         take("http.header_timeout_s", w.header_timeout_s.is_some(), format!("{}", d.header_timeout_s));
         take("http.body_timeout_s", w.body_timeout_s.is_some(), format!("{}", d.body_timeout_s));
+        take("http.max_upload_mib", w.max_upload_mib.is_some(), format!("{}", d.max_upload_bytes >> 20));
+        take("http.max_uploads", w.max_uploads.is_some(), format!("{}", d.max_uploads));
+        take("inbox.max_pending_mib", i.max_pending_mib.is_some(), format!("{}", d.max_pending_bytes >> 20));
         take(
             "http.token_file",
             w.token_file.is_some(),
@@ -509,6 +526,25 @@ impl CellConfig {
                 d.header_timeout_s,
             )?,
             body_timeout_s: at_most_an_hour("http.body_timeout_s", w.body_timeout_s, d.body_timeout_s)?,
+            max_upload_bytes: match w.max_upload_mib {
+                Some(m) if !(1..=1024).contains(&m) => {
+                    return Err(err(format!("http.max_upload_mib = {m}: from 1 to 1024")))
+                }
+                Some(m) => (m as usize) << 20,
+                None => d.max_upload_bytes,
+            },
+            max_uploads: match w.max_uploads {
+                Some(m) if !(1..=64).contains(&m) => {
+                    return Err(err(format!("http.max_uploads = {m}: from 1 to 64")))
+                }
+                Some(m) => m as usize,
+                None => d.max_uploads,
+            },
+            max_pending_bytes: match i.max_pending_mib {
+                Some(0) => return Err(err("inbox.max_pending_mib = 0: at least 1".into())),
+                Some(m) => m.saturating_mul(1 << 20),
+                None => d.max_pending_bytes,
+            },
             tool_locked_signal: match t.locked_signal {
                 Some(s) if !is_signal_path(&s) => {
                     return Err(err(format!("tool.locked_signal = {s:?}: expected network/device/signal")))
@@ -639,7 +675,7 @@ mod tests {
         let (c, d) = CellConfig::from_toml("", "cell.toml", Path::new("/etc/toolcal")).unwrap();
         assert_eq!(c, CellConfig::default());
         assert!(d.iter().any(|k| k.key == "policy.out_of_bounds" && k.value == "\"hold\""));
-        assert_eq!(d.len(), 33);
+        assert_eq!(d.len(), 36);
         assert!(d.iter().any(|k| k.key == "envelope.max_tcp_mm" && k.value == "2000"));
     }
 
@@ -690,6 +726,9 @@ token_file = "/etc/toolcal/token"
             ("[http]\nlisten = \"localhost\"\n", "http.listen = \"localhost\""),
             ("[http]\nheader_timeout_s = 1e300\n", "at most 3600 s"),
             ("[http]\nbody_timeout_s = 0\n", "http.body_timeout_s = 0: must be a positive number"),
+            ("[http]\nmax_upload_mib = 0\n", "http.max_upload_mib = 0: from 1 to 1024"),
+            ("[http]\nmax_uploads = 100\n", "http.max_uploads = 100: from 1 to 64"),
+            ("[inbox]\nmax_pending_mib = 0\n", "inbox.max_pending_mib = 0"),
             ("[inbox]\nready_file = \"../x\"\n", "inbox.ready_file"),
             ("\n\n[tool\n", "line 3"),
             ("[controller]\npassword = \"secret\"\n", "password"),

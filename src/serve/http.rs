@@ -47,7 +47,7 @@ pub fn router(sh: Arc<Shared>) -> Router {
         .layer(middleware::from_fn_with_state(sh.clone(), boundary))
         // Forms (sign-in, approve, reject) are small: a client that has not
         // signed in cannot make the service hold megabytes per connection.
-        // Uploads read their body themselves, under MAX_UPLOAD_BYTES.
+        // Uploads read their body themselves, under `[http] max_upload_mib`.
         .layer(DefaultBodyLimit::max(MAX_FORM_BYTES))
         .with_state(sh)
 }
@@ -191,7 +191,7 @@ async fn status(State(sh): Sh) -> Response {
         "tool_locked": st.tool_locked,
         "current": st.current.map(|id| json!({"id": id, "stage": st.stage, "tool": st.tool})),
         "held": held,
-        "uploads_receiving": MAX_UPLOADS - sh.uploads.available_permits(),
+        "uploads_receiving": sh.config().max_uploads - sh.uploads.available_permits(),
     }))
     .into_response()
 }
@@ -370,9 +370,10 @@ struct Upload {
     files: BTreeMap<String, String>,
 }
 
-/// Uploads received at once; one more is answered 503 with `Retry-After`.
+/// Uploads received at once by default (`[http] max_uploads`); one more
+/// is answered 503 with `Retry-After`.
 pub const MAX_UPLOADS: usize = 2;
-/// Largest upload body, bytes (413 above).
+/// Largest upload body by default, bytes (`[http] max_upload_mib`; 413 above).
 pub const MAX_UPLOAD_BYTES: usize = 32 << 20;
 
 async fn upload(State(sh): Sh, req: Request) -> Response {
@@ -381,42 +382,42 @@ async fn upload(State(sh): Sh, req: Request) -> Response {
     if !super::origin::is_content_type(header_str(req.headers(), header::CONTENT_TYPE), "application/json") {
         return error(StatusCode::UNSUPPORTED_MEDIA_TYPE, "an upload is application/json");
     }
+    let (max, uploads) = (sh.config().max_upload_bytes, sh.config().max_uploads);
     let declared = header_str(req.headers(), header::CONTENT_LENGTH).and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > MAX_UPLOAD_BYTES as u64) {
+    if declared.is_some_and(|n| n > max as u64) {
         return error(
             StatusCode::PAYLOAD_TOO_LARGE,
-            format!("an upload is at most {MAX_UPLOAD_BYTES} bytes"),
+            format!("an upload is at most {max} bytes (http.max_upload_mib)"),
         );
     }
-    // The permit before the body: at most MAX_UPLOADS bodies in memory.
+    // The permit before the body: at most `uploads` bodies in memory.
     let Ok(permit) = sh.uploads.clone().try_acquire_owned() else {
         let mut r = error(
             StatusCode::SERVICE_UNAVAILABLE,
-            format!("{MAX_UPLOADS} uploads are being received; send this one again in a moment"),
+            format!(
+                "{uploads} uploads are being received (http.max_uploads); send this one again in a moment"
+            ),
         );
         r.headers_mut().insert(header::RETRY_AFTER, axum::http::HeaderValue::from_static("1"));
         return r;
     };
     let body_timeout = std::time::Duration::from_secs_f64(sh.config().body_timeout_s);
-    let body =
-        match tokio::time::timeout(body_timeout, axum::body::to_bytes(req.into_body(), MAX_UPLOAD_BYTES))
-            .await
-        {
-            Err(_) => {
-                return error(
-                    StatusCode::REQUEST_TIMEOUT,
-                    format!("the body did not arrive within {} s", body_timeout.as_secs_f64()),
-                )
-            }
-            Ok(Err(e)) if is_length_limit(&e) => {
-                return error(
-                    StatusCode::PAYLOAD_TOO_LARGE,
-                    format!("an upload is at most {MAX_UPLOAD_BYTES} bytes"),
-                )
-            }
-            Ok(Err(e)) => return error(StatusCode::BAD_REQUEST, format!("reading the body: {e}")),
-            Ok(Ok(b)) => b,
-        };
+    let body = match tokio::time::timeout(body_timeout, axum::body::to_bytes(req.into_body(), max)).await {
+        Err(_) => {
+            return error(
+                StatusCode::REQUEST_TIMEOUT,
+                format!("the body did not arrive within {} s", body_timeout.as_secs_f64()),
+            )
+        }
+        Ok(Err(e)) if is_length_limit(&e) => {
+            return error(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                format!("an upload is at most {max} bytes (http.max_upload_mib)"),
+            )
+        }
+        Ok(Err(e)) => return error(StatusCode::BAD_REQUEST, format!("reading the body: {e}")),
+        Ok(Ok(b)) => b,
+    };
     let u: Upload = match serde_json::from_slice(&body) {
         Ok(u) => u,
         Err(e) => {

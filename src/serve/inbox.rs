@@ -9,7 +9,7 @@
 //! bounded by their listing, before a byte is read: at most [`MAX_FILES`]
 //! regular files of at most [`MAX_FILE_BYTES`] each and [`MAX_SET_BYTES`]
 //! in all; a set that is a link, sub-directories, links and other entries
-//! are refused by name; uploads stop at [`MAX_INBOX_BYTES`] pending.
+//! are refused by name; uploads stop at `[inbox] max_pending_mib` pending (default [`MAX_INBOX_BYTES`]).
 
 use super::rules::Candidate;
 use sha2::{Digest as _, Sha256};
@@ -432,6 +432,7 @@ pub fn write_set(
     name: &str,
     files: &[(String, Vec<u8>)],
     ready_file: &str,
+    max_pending: u64,
 ) -> Result<PathBuf, InboxError> {
     check_name("set", name).map_err(|m| refused(inbox, m))?;
     if files.is_empty() || files.len() > MAX_FILES {
@@ -452,12 +453,12 @@ pub fn write_set(
         return Err(refused(inbox, format!("{total} bytes in all; a set is at most {MAX_SET_BYTES}")));
     }
     let pending = pending_bytes(inbox)?;
-    if pending + total > MAX_INBOX_BYTES {
+    if pending + total > max_pending {
         return Err(InboxError {
             path: inbox.display().to_string(),
             message: format!(
                 "the inbox holds {pending} bytes of sets not yet taken; with this set's {total} that is over its \
-                 {MAX_INBOX_BYTES}"
+                 {max_pending} (inbox.max_pending_mib)"
             ),
             kind: InboxErrorKind::Full,
         });
@@ -511,7 +512,7 @@ mod tests {
     fn only_ready_sets_are_candidates_and_known_ones_are_skipped() {
         let d = inbox("scan");
         let files = vec![("a.csv".to_string(), b"1,2,3\n".to_vec())];
-        write_set(&d, "s1", &files, "ready").unwrap();
+        write_set(&d, "s1", &files, "ready", MAX_INBOX_BYTES).unwrap();
         std::fs::create_dir_all(d.join("s2")).unwrap(); // no ready yet
         std::fs::write(d.join("s2/a.csv"), b"x").unwrap();
         let mut cache = DigestCache::default();
@@ -524,7 +525,7 @@ mod tests {
         let c = scan(&d, "ready", &[("s1".into(), c[0].candidate.digest.clone())], &mut cache).unwrap();
         assert!(c.is_empty());
         // The same files under another name have the same digest.
-        write_set(&d, "s1-copy", &files, "ready").unwrap();
+        write_set(&d, "s1-copy", &files, "ready", MAX_INBOX_BYTES).unwrap();
         let c = scan(&d, "ready", &[], &mut cache).unwrap();
         assert_eq!(c[0].candidate.digest, c[1].candidate.digest);
         // A file changed after a scan: the cache is keyed by the listing.
@@ -538,10 +539,11 @@ mod tests {
     fn hostile_sets_are_refused_by_name() {
         let d = inbox("hostile");
         for (name, file) in [("../up", "a"), (".hidden", "a"), ("ok", "../a"), ("ok2", "ready"), ("", "a")] {
-            let e = write_set(&d, name, &[(file.into(), b"x".to_vec())], "ready").unwrap_err();
+            let e =
+                write_set(&d, name, &[(file.into(), b"x".to_vec())], "ready", MAX_INBOX_BYTES).unwrap_err();
             assert!(!e.message.is_empty());
         }
-        assert!(write_set(&d, "empty", &[], "ready").is_err());
+        assert!(write_set(&d, "empty", &[], "ready", MAX_INBOX_BYTES).is_err());
         std::fs::create_dir_all(d.join("nested/sub")).unwrap();
         std::fs::write(d.join("nested/ready"), b"").unwrap();
         let c = scan(&d, "ready", &[], &mut DigestCache::default()).unwrap();
@@ -556,7 +558,8 @@ mod tests {
     fn a_linked_set_is_refused_and_nothing_is_written_through_it() {
         let d = inbox("linked");
         let outside = inbox("linked-target");
-        write_set(&outside, "real", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap();
+        write_set(&outside, "real", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready", MAX_INBOX_BYTES)
+            .unwrap();
         std::os::unix::fs::symlink(outside.join("real"), d.join("via-link")).unwrap();
         let c = scan(&d, "ready", &[], &mut DigestCache::default()).unwrap();
         assert_eq!(c.len(), 1);
@@ -579,7 +582,7 @@ mod tests {
     #[test]
     fn a_file_swapped_after_the_listing_is_refused_not_followed_or_waited_on() {
         let d = inbox("swapped");
-        write_set(&d, "s", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap();
+        write_set(&d, "s", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready", MAX_INBOX_BYTES).unwrap();
         let listed = list_set(&d.join("s"), "ready").unwrap();
         let (path, len) = (listed[0].1.clone(), listed[0].2);
         assert_eq!(read_listed(&path, len).unwrap(), b"1,2,3\n");
@@ -605,7 +608,7 @@ mod tests {
     fn a_marker_planted_as_a_link_is_not_followed() {
         let d = inbox("marker-link");
         let target = d.join("planted-target");
-        write_set(&d, "s", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap();
+        write_set(&d, "s", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready", MAX_INBOX_BYTES).unwrap();
         std::os::unix::fs::symlink(&target, d.join("s").join(CONSUMED)).unwrap();
         // Counted as consumed (never taken), and no marker is written through it.
         assert!(scan(&d, "ready", &[], &mut DigestCache::default()).unwrap().is_empty());
@@ -630,13 +633,15 @@ mod tests {
         // Pending bytes count toward the inbox limit (sparse again).
         let f = std::fs::File::create(d.join("big/more.csv")).unwrap();
         f.set_len(MAX_INBOX_BYTES).unwrap();
-        let e = write_set(&d, "next", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap_err();
+        let e = write_set(&d, "next", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready", MAX_INBOX_BYTES)
+            .unwrap_err();
         assert_eq!(e.kind, InboxErrorKind::Full, "{e}");
         assert!(e.message.contains("sets not yet taken"), "{e}");
         // Consumed sets do not count.
         mark_consumed(&d, "big", "passed over").unwrap();
-        write_set(&d, "next", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap();
-        let e = write_set(&d, "next", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready").unwrap_err();
+        write_set(&d, "next", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready", MAX_INBOX_BYTES).unwrap();
+        let e = write_set(&d, "next", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready", MAX_INBOX_BYTES)
+            .unwrap_err();
         assert_eq!(e.kind, InboxErrorKind::Exists);
     }
 }

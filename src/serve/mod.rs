@@ -160,7 +160,7 @@ pub struct Shared {
     /// The page's CSRF token: random per process, put in the page's forms,
     /// required of every form post (a page of another origin cannot read it).
     csrf: String,
-    /// Uploads received at once ([`http::MAX_UPLOADS`]): each holds its
+    /// Uploads received at once (`[http] max_uploads`): each holds its
     /// body in memory until it is in the inbox.
     uploads: Arc<tokio::sync::Semaphore>,
 }
@@ -289,7 +289,8 @@ impl Shared {
     /// # Errors
     /// The set is refused or cannot be written.
     pub fn upload(&self, name: &str, files: &[(String, Vec<u8>)]) -> Result<PathBuf, inbox::InboxError> {
-        let p = inbox::write_set(&self.inbox, name, files, &self.opts.config.ready_file)?;
+        let c = &self.opts.config;
+        let p = inbox::write_set(&self.inbox, name, files, &c.ready_file, c.max_pending_bytes)?;
         self.wake.notify_one();
         Ok(p)
     }
@@ -383,6 +384,7 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
         .local_addr()
         .map_err(|e| ServeError::Listen { addr: addr.to_string(), message: e.to_string() })?;
     let hosts = origin::Hosts::new(local, &cfg.http_hosts);
+    let cfg_uploads = cfg.max_uploads;
     let (latest, _) = watch::channel(last);
     let (shutdown, _) = watch::channel(false);
     let ctx = opts.context.clone();
@@ -414,7 +416,7 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
             let b: [u8; 24] = rand::random();
             b.iter().map(|x| format!("{x:02x}")).collect()
         },
-        uploads: Arc::new(tokio::sync::Semaphore::new(http::MAX_UPLOADS)),
+        uploads: Arc::new(tokio::sync::Semaphore::new(cfg_uploads)),
     });
     let base_url = format!("http://{local}");
     let mut tasks = Vec::new();

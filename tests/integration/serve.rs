@@ -1351,7 +1351,12 @@ async fn uploads_and_slow_clients_are_bounded_and_the_api_keeps_answering() {
     let h = vc().await;
     let (inbox, state, etc) = (temp("res-inbox"), temp("res-state"), temp("res-etc"));
     let cell = etc.join("cell.toml");
-    std::fs::write(&cell, "[http]\nheader_timeout_s = 0.5\nbody_timeout_s = 1.0\n").unwrap();
+    std::fs::write(
+        &cell,
+        "[http]\nheader_timeout_s = 0.5\nbody_timeout_s = 1.0\nmax_upload_mib = 4\nmax_uploads = 2\n\
+         [inbox]\nmax_pending_mib = 8\n",
+    )
+    .unwrap();
     let s = spawn(&h.base_url, &inbox, &state, &["--config", cell.to_str().unwrap()], &[]).unwrap();
     let addr = s.url.trim_start_matches("http://").to_string();
     let inbox_sets = || {
@@ -1366,8 +1371,9 @@ async fn uploads_and_slow_clients_are_bounded_and_the_api_keeps_answering() {
     let (code, _) = raw(&addr, "GET /api/health HTTP/1.1\r\nHo", b"", 5).await;
     assert!(matches!(code, None | Some(408)), "{code:?}");
     // A declared body over the limit: 413 before a byte of it is read.
-    let (code, text) = raw(&addr, &post_head(&addr, 40 << 20), b"", 5).await;
+    let (code, text) = raw(&addr, &post_head(&addr, 5 << 20), b"", 5).await;
     assert_eq!(code, Some(413), "{text}");
+    assert!(text.contains("at most 4194304 bytes (http.max_upload_mib)"), "{text}");
     // A body that stops arriving: 408 at the body deadline.
     let (code, text) = raw(&addr, &post_head(&addr, 1000), b"{\"name\":", 5).await;
     assert_eq!(code, Some(408), "{text}");
@@ -1411,11 +1417,11 @@ async fn uploads_and_slow_clients_are_bounded_and_the_api_keeps_answering() {
     // A full inbox: 507 naming it, nothing written; room again: 201.
     std::fs::create_dir_all(inbox.join("pending")).unwrap();
     let f = std::fs::File::create(inbox.join("pending/scan.ply")).unwrap();
-    f.set_len(toolcal::serve::inbox::MAX_INBOX_BYTES).unwrap(); // sparse
+    f.set_len(8 << 20).unwrap(); // sparse: inbox.max_pending_mib
     let set = serde_json::json!({"name": "s1", "files": {"flange_circle.csv": "1,2,3\n"}}).to_string();
     let (code, text) = raw(&addr, &post_head(&addr, set.len()), set.as_bytes(), 5).await;
     assert_eq!(code, Some(507), "{text}");
-    assert!(text.contains("sets not yet taken"), "{text}");
+    assert!(text.contains("sets not yet taken") && text.contains("inbox.max_pending_mib"), "{text}");
     assert!(!inbox.join("s1").exists());
     std::fs::remove_dir_all(inbox.join("pending")).unwrap();
     let (code, text) = raw(&addr, &post_head(&addr, set.len()), set.as_bytes(), 5).await;
