@@ -2,10 +2,10 @@
 //! set, complete once its `ready` file exists (the digitizer creates it
 //! last). Which set a request takes is [`super::rules::pick_set`]'s.
 //!
-//! A scan lists the sets and hashes each one once (one file at a time,
-//! remembered by its listing); only the set a request takes is read whole,
-//! so what is calibrated and recorded is exactly what was read, whatever
-//! the digitizer does to the directory afterwards. Hostile sets are
+//! A scan reads listings only (names, sizes, times, `ready`); only the set
+//! a request chooses is read, whole and once, so what is calibrated and
+//! recorded is exactly what was read, whatever the digitizer does to the
+//! directory afterwards. Hostile sets are
 //! bounded by their listing, before a byte is read: at most [`MAX_FILES`]
 //! regular files of at most [`MAX_FILE_BYTES`] each and [`MAX_SET_BYTES`]
 //! in all; a set that is a link, sub-directories, links and other entries
@@ -279,32 +279,12 @@ fn digest_one(h: &mut Sha256, name: &str, bytes: &[u8]) {
     h.update(bytes);
 }
 
-/// [`digest`] of a listed set, reading one file at a time: a scan holds
-/// at most one file's bytes, never every set's.
-fn digest_listed(files: &[Listed]) -> Result<String, InboxError> {
-    let mut h = Sha256::new();
-    for (name, path, len, _) in files {
-        let bytes = read_listed(path, *len)?;
-        digest_one(&mut h, name, &bytes);
-    }
-    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
-}
-
-/// Digests of earlier scans, keyed by each set's listing (names, sizes,
-/// modification times): a waiting request scans every 50 ms, and a set is
-/// hashed once, not at every scan.
-#[derive(Debug, Default)]
-pub struct DigestCache(std::collections::HashMap<String, (Listing, String)>);
-
-/// A set's listing as the cache keys it: (name, size, modification time ns).
-type Listing = Vec<(String, u64, i128)>;
-
-/// A complete set the scan found: its candidate (ready time, digest), or
-/// why it cannot be taken. Its bytes are not kept: [`read_set`] reads the
-/// set a request takes.
+/// A complete set the scan found, from its listing: its candidate (name,
+/// ready time), or why it cannot be taken. Nothing of it is read: only the
+/// set a request chooses is, by [`read_set`].
 #[derive(Debug)]
 pub struct Found {
-    /// Name, ready time, digest (empty when the set cannot be read).
+    /// Name and ready time.
     pub candidate: Candidate,
     /// Why the set cannot be taken (it is refused with this, and said,
     /// rather than ignored).
@@ -312,18 +292,13 @@ pub struct Found {
 }
 
 /// The complete sets of the inbox not in `known` (names already taken or
-/// passed over), from listings and digests only.
+/// passed over), from listings only: names, sizes, times and `ready`. A
+/// waiting request scans every 50 ms; no set's bytes are read here.
 ///
 /// # Errors
 /// The inbox itself cannot be listed.
-pub fn scan(
-    inbox: &Path,
-    ready_file: &str,
-    known: &[(String, String)],
-    cache: &mut DigestCache,
-) -> Result<Vec<Found>, InboxError> {
+pub fn scan(inbox: &Path, ready_file: &str, known: &[(String, String)]) -> Result<Vec<Found>, InboxError> {
     let mut out = Vec::new();
-    let mut seen = std::collections::HashSet::new();
     for entry in std::fs::read_dir(inbox).map_err(|e| err(inbox, e))? {
         let Ok(entry) = entry else { continue };
         // A set's name goes into paths, the journal and tcMessage: a name
@@ -342,7 +317,7 @@ pub fn scan(
             // or read through it (no marker is put where it points).
             let ready_ms = std::fs::symlink_metadata(&dir).and_then(|m| m.modified()).map(ms_of).unwrap_or(0);
             let problem = set_dir(inbox, &name).err();
-            out.push(Found { candidate: Candidate { name, ready_ms, digest: String::new() }, problem });
+            out.push(Found { candidate: Candidate { name, ready_ms }, problem });
             continue;
         }
         if !kind.is_dir() || is_consumed(&dir) {
@@ -352,32 +327,20 @@ pub fn scan(
             continue; // incomplete: the digitizer is still writing it
         };
         let ready_ms = ready.modified().map(ms_of).unwrap_or(0);
-        seen.insert(name.clone());
-        let digest = list_set(&dir, ready_file).and_then(|files| {
-            let key: Vec<(String, u64, i128)> =
-                files.iter().map(|(n, _, l, t)| (n.clone(), *l, *t)).collect();
-            match cache.0.get(&name) {
-                Some((k, d)) if *k == key => Ok(d.clone()),
-                _ => {
-                    let d = digest_listed(&files)?;
-                    cache.0.insert(name.clone(), (key, d.clone()));
-                    Ok(d)
-                }
-            }
-        });
-        let (digest, problem) = match digest {
-            Ok(d) => (d, None),
+        // Every rule a set keeps is in its listing: a hostile set is
+        // refused by name here, before a byte of it is read.
+        let problem = match list_set(&dir, ready_file) {
+            Ok(_) => None,
             // The file system failed (EMFILE, EIO): not the set's fault;
             // left for a later scan, never refused for it.
             Err(e) if e.kind == InboxErrorKind::Io => {
                 tracing::debug!(set = %name, "not scanned this time: {e}");
                 continue;
             }
-            Err(e) => (String::new(), Some(e)),
+            Err(e) => Some(e),
         };
-        out.push(Found { candidate: Candidate { name, ready_ms, digest }, problem });
+        out.push(Found { candidate: Candidate { name, ready_ms }, problem });
     }
-    cache.0.retain(|n, _| seen.contains(n));
     Ok(out)
 }
 
@@ -515,24 +478,22 @@ mod tests {
         write_set(&d, "s1", &files, "ready", MAX_INBOX_BYTES).unwrap();
         std::fs::create_dir_all(d.join("s2")).unwrap(); // no ready yet
         std::fs::write(d.join("s2/a.csv"), b"x").unwrap();
-        let mut cache = DigestCache::default();
-        let c = scan(&d, "ready", &[], &mut cache).unwrap();
+        let c = scan(&d, "ready", &[]).unwrap();
         assert_eq!(c.len(), 1);
         assert_eq!(c[0].candidate.name, "s1");
-        assert_eq!(c[0].candidate.digest, digest(&files));
         assert!(c[0].problem.is_none());
         assert_eq!(read_set(&d, "s1", "ready").unwrap(), files);
-        let c = scan(&d, "ready", &[("s1".into(), c[0].candidate.digest.clone())], &mut cache).unwrap();
+        let c = scan(&d, "ready", &[("s1".into(), digest(&files))]).unwrap();
         assert!(c.is_empty());
-        // The same files under another name have the same digest.
+        // The same files under another name have the same digest, once read.
         write_set(&d, "s1-copy", &files, "ready", MAX_INBOX_BYTES).unwrap();
-        let c = scan(&d, "ready", &[], &mut cache).unwrap();
-        assert_eq!(c[0].candidate.digest, c[1].candidate.digest);
-        // A file changed after a scan: the cache is keyed by the listing.
+        assert_eq!(digest(&read_set(&d, "s1-copy", "ready").unwrap()), digest(&files));
+        // A file changed after a scan is read as it is now.
         std::fs::write(d.join("s1/a.csv"), b"1,2,3,4\n").unwrap();
-        let c = scan(&d, "ready", &[], &mut cache).unwrap();
-        let s1 = c.iter().find(|f| f.candidate.name == "s1").unwrap();
-        assert_eq!(s1.candidate.digest, digest(&[("a.csv".into(), b"1,2,3,4\n".to_vec())]));
+        assert_eq!(
+            digest(&read_set(&d, "s1", "ready").unwrap()),
+            digest(&[("a.csv".into(), b"1,2,3,4\n".to_vec())])
+        );
     }
 
     #[test]
@@ -546,11 +507,10 @@ mod tests {
         assert!(write_set(&d, "empty", &[], "ready", MAX_INBOX_BYTES).is_err());
         std::fs::create_dir_all(d.join("nested/sub")).unwrap();
         std::fs::write(d.join("nested/ready"), b"").unwrap();
-        let c = scan(&d, "ready", &[], &mut DigestCache::default()).unwrap();
+        let c = scan(&d, "ready", &[]).unwrap();
         assert_eq!(c.len(), 1);
         let e = c[0].problem.as_ref().unwrap();
         assert!(e.to_string().contains("not a regular file"), "{e}");
-        assert!(c[0].candidate.digest.is_empty());
     }
 
     #[cfg(unix)]
@@ -561,7 +521,7 @@ mod tests {
         write_set(&outside, "real", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready", MAX_INBOX_BYTES)
             .unwrap();
         std::os::unix::fs::symlink(outside.join("real"), d.join("via-link")).unwrap();
-        let c = scan(&d, "ready", &[], &mut DigestCache::default()).unwrap();
+        let c = scan(&d, "ready", &[]).unwrap();
         assert_eq!(c.len(), 1);
         let e = c[0].problem.as_ref().unwrap();
         assert!(e.message.contains("a link") && e.path.ends_with("via-link"), "{e}");
@@ -573,8 +533,7 @@ mod tests {
         std::fs::create_dir_all(d.join("s")).unwrap();
         std::os::unix::fs::symlink(outside.join("real/a.csv"), d.join("s/a.csv")).unwrap();
         std::fs::write(d.join("s/ready"), b"").unwrap();
-        let c =
-            scan(&d, "ready", &[("via-link".into(), String::new())], &mut DigestCache::default()).unwrap();
+        let c = scan(&d, "ready", &[("via-link".into(), String::new())]).unwrap();
         assert!(c[0].problem.as_ref().unwrap().message.contains("a link"), "{:?}", c[0].problem);
     }
 
@@ -611,7 +570,7 @@ mod tests {
         write_set(&d, "s", &[("a.csv".into(), b"1,2,3\n".to_vec())], "ready", MAX_INBOX_BYTES).unwrap();
         std::os::unix::fs::symlink(&target, d.join("s").join(CONSUMED)).unwrap();
         // Counted as consumed (never taken), and no marker is written through it.
-        assert!(scan(&d, "ready", &[], &mut DigestCache::default()).unwrap().is_empty());
+        assert!(scan(&d, "ready", &[]).unwrap().is_empty());
         assert!(mark_consumed(&d, "s", "x").is_err());
         assert!(!target.exists(), "a file created where the link points");
     }
@@ -623,13 +582,12 @@ mod tests {
         let f = std::fs::File::create(d.join("big/barrel.csv")).unwrap();
         f.set_len(MAX_FILE_BYTES + 1).unwrap(); // sparse: no disk used
         std::fs::write(d.join("big/ready"), b"").unwrap();
-        let c = scan(&d, "ready", &[], &mut DigestCache::default()).unwrap();
+        let c = scan(&d, "ready", &[]).unwrap();
         let e = c[0].problem.as_ref().unwrap();
         assert!(
             e.message.contains("bytes; a set's file is at most") && e.path.ends_with("barrel.csv"),
             "{e}"
         );
-        assert!(c[0].candidate.digest.is_empty());
         // Pending bytes count toward the inbox limit (sparse again).
         let f = std::fs::File::create(d.join("big/more.csv")).unwrap();
         f.set_len(MAX_INBOX_BYTES).unwrap();

@@ -5,15 +5,14 @@
 
 use serde::{Deserialize, Serialize};
 
-/// A measurement-set directory of the inbox that has its `ready` file.
+/// A measurement-set directory of the inbox that has its `ready` file, as
+/// its listing shows it (nothing of it has been read).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Candidate {
     /// The directory's name.
     pub name: String,
     /// When its `ready` file was written, ms since the Unix epoch.
     pub ready_ms: i64,
-    /// SHA-256 of its files (names and bytes), hex.
-    pub digest: String,
 }
 
 /// Why a complete set is not taken.
@@ -42,8 +41,9 @@ pub struct Pick {
 
 /// The set a request seen at `seen_ms` takes: the oldest complete set,
 /// not used before, that became ready no earlier than `early_ms` before
-/// the request and whose content is not a used set's. `used` holds
-/// `(name, digest)` of every set taken or skipped before.
+/// the request. `used` holds `(name, digest)` of every set taken or
+/// skipped before. Only the chosen set is read; whether its content
+/// repeats a used set's is [`duplicate_of`], once it is.
 #[must_use]
 pub fn pick_set(candidates: &[Candidate], used: &[(String, String)], seen_ms: i64, early_ms: i64) -> Pick {
     let mut sorted: Vec<&Candidate> = candidates.iter().collect();
@@ -51,12 +51,6 @@ pub fn pick_set(candidates: &[Candidate], used: &[(String, String)], seen_ms: i6
     let mut pick = Pick::default();
     for c in sorted {
         if used.iter().any(|(n, _)| *n == c.name) {
-            continue;
-        }
-        // An unreadable set has no digest: it is never anyone's duplicate,
-        // and is taken to be refused with its own reason.
-        if let Some((of, _)) = used.iter().find(|(_, d)| !c.digest.is_empty() && *d == c.digest) {
-            pick.skipped.push((c.name.clone(), Skip::Duplicate { of: of.clone() }));
             continue;
         }
         if c.ready_ms < seen_ms - early_ms {
@@ -68,6 +62,18 @@ pub fn pick_set(candidates: &[Candidate], used: &[(String, String)], seen_ms: i6
         }
     }
     pick
+}
+
+/// The used set whose content a set with `digest` repeats (a digitizer
+/// that sent one measurement twice): it never calibrates a second
+/// exchange. An unreadable set has no digest and is nobody's duplicate: it
+/// is refused with its own reason.
+#[must_use]
+pub fn duplicate_of<'a>(digest: &str, used: &'a [(String, String)]) -> Option<&'a str> {
+    if digest.is_empty() {
+        return None;
+    }
+    used.iter().find(|(_, d)| d == digest).map(|(n, _)| n.as_str())
 }
 
 /// The journal's outcome and `tcStatus` of a write-back that was not held:
@@ -390,27 +396,37 @@ mod tests {
         assert!(!answered_on_controller(3, 3, 57));
     }
 
-    fn c(name: &str, ready_ms: i64, digest: &str) -> Candidate {
-        Candidate { name: name.into(), ready_ms, digest: digest.into() }
+    fn c(name: &str, ready_ms: i64) -> Candidate {
+        Candidate { name: name.into(), ready_ms }
     }
 
     #[test]
     fn the_oldest_fresh_unused_set_is_taken() {
-        let cands = [c("b", 9_000, "d2"), c("a", 8_000, "d1"), c("old", 1_000, "d0")];
+        let cands = [c("b", 9_000), c("a", 8_000), c("old", 1_000)];
         let p = pick_set(&cands, &[], 10_000, 5_000);
         assert_eq!(p.chosen.as_deref(), Some("a"));
         assert_eq!(p.skipped, vec![("old".to_string(), Skip::Stale)]);
-        // Once `a` is used, `b` is next; a copy of `a` under another name is not taken.
+        // Once `a` is used, `b` is next.
         let used = vec![("a".to_string(), "d1".to_string()), ("old".to_string(), "d0".to_string())];
-        let cands2 = [c("b", 9_000, "d2"), c("a", 8_000, "d1"), c("a-again", 9_500, "d1")];
-        let p = pick_set(&cands2, &used, 10_000, 5_000);
+        let p = pick_set(&cands, &used, 10_000, 5_000);
         assert_eq!(p.chosen.as_deref(), Some("b"));
-        assert_eq!(p.skipped, vec![("a-again".to_string(), Skip::Duplicate { of: "a".into() })]);
+        assert!(p.skipped.is_empty());
         // A set that arrives after the request is taken too (the usual case).
-        let p = pick_set(&[c("late", 12_000, "d9")], &used, 10_000, 0);
+        let p = pick_set(&[c("late", 12_000)], &used, 10_000, 0);
         assert_eq!(p.chosen.as_deref(), Some("late"));
         // Nothing fresh: nothing chosen.
-        assert_eq!(pick_set(&[c("x", 1, "d")], &[], 10_000, 0).chosen, None);
+        assert_eq!(pick_set(&[c("x", 1)], &[], 10_000, 0).chosen, None);
+    }
+
+    #[test]
+    fn a_copy_of_a_used_set_is_its_duplicate_and_an_unreadable_set_is_nobodys() {
+        let used = vec![("a".to_string(), "d1".to_string()), ("set12".to_string(), String::new())];
+        assert_eq!(duplicate_of("d1", &used), Some("a"));
+        assert_eq!(duplicate_of("d2", &used), None);
+        // A set refused for a link was journaled with no digest; the next
+        // unreadable set (a sub-directory, a 68 MB file) is refused with
+        // its own reason, not passed over as its duplicate.
+        assert_eq!(duplicate_of("", &used), None);
     }
 
     #[test]
@@ -423,17 +439,6 @@ mod tests {
         assert_eq!(decision_outcome("reject"), Some(("rejected", 3)));
         assert_eq!(decision_outcome("expire"), Some(("expired", 3)));
         assert_eq!(decision_outcome("request"), None);
-    }
-
-    #[test]
-    fn an_unreadable_set_is_nobodys_duplicate() {
-        // A set refused for a link was journaled with no digest; the next
-        // unreadable set (a sub-directory, a 68 MB file) is taken to be
-        // refused with its own reason, not passed over as its duplicate.
-        let used = vec![("set12".to_string(), String::new())];
-        let p = pick_set(&[c("set13", 9_000, "")], &used, 10_000, 5_000);
-        assert_eq!(p.chosen.as_deref(), Some("set13"));
-        assert!(p.skipped.is_empty());
     }
 
     #[test]

@@ -140,9 +140,7 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
     let early_ms = (cfg.early_s * 1e3) as i64;
     let mut latest = sh.latest.subscribe();
     let mut stop = sh.shutdown.subscribe();
-    // Each set hashed once while the request waits; a failing scan (EMFILE,
-    // a vanished inbox) said once, not 20 times a second.
-    let mut cache = inbox::DigestCache::default();
+    // A failing scan (EMFILE, a vanished inbox) said once, not 20 times a second.
     let mut last_problem: Option<String> = None;
     loop {
         if sh.stopping() {
@@ -152,22 +150,14 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
             return Waited::Superseded(sh.latest());
         }
         let used = sh.db(|st| st.used_sets()).unwrap_or_default();
-        // Directory listing and reads are blocking file I/O: off the async
-        // threads, so the API and the watcher keep answering meanwhile.
+        // Directory listing is blocking file I/O: off the async threads, so
+        // the API and the watcher keep answering meanwhile. The scan reads
+        // listings only; the chosen set alone is read, below.
         let scanned = {
             let (dir, ready) = (sh.inbox.clone(), cfg.ready_file.clone());
             let known = used.clone();
-            let mut c = std::mem::take(&mut cache);
-            let r = tokio::task::spawn_blocking(move || {
-                let r = inbox::scan(&dir, &ready, &known, &mut c);
-                (r, c)
-            })
-            .await;
-            match r {
-                Ok((r, c)) => {
-                    cache = c;
-                    r.map_err(|e| e.to_string())
-                }
+            match tokio::task::spawn_blocking(move || inbox::scan(&dir, &ready, &known)).await {
+                Ok(r) => r.map_err(|e| e.to_string()),
                 Err(e) => Err(format!("{}: the scan failed: {e}", sh.inbox.display())),
             }
         };
@@ -176,62 +166,66 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
                 last_problem = None;
                 let cands: Vec<rules::Candidate> = found.iter().map(|f| f.candidate.clone()).collect();
                 let pick = rules::pick_set(&cands, &used, seen_ms, early_ms);
-                let digest_of = |name: &str| {
-                    cands.iter().find(|c| c.name == name).map(|c| c.digest.clone()).unwrap_or_default()
-                };
                 for (name, why) in &pick.skipped {
-                    let note = match why {
-                        rules::Skip::Stale => "stale: ready before the request's window".to_string(),
-                        rules::Skip::Duplicate { of } => format!("duplicate of {of}"),
-                    };
-                    tracing::warn!(set = %name, "measurement set passed over: {note}");
-                    let _ = sh.db(|st| st.mark_set(name, &digest_of(name), None, &note, &now()));
-                    consumed(sh, name, &format!("passed over by request {n}: {note}"));
+                    pass_over(sh, n, name, "", why);
                 }
-                if let Some(name) = pick.chosen {
-                    // Claimed in the inbox first (created only if absent: of two
-                    // services scanning one inbox, one takes it), then taken in
-                    // the journal before the session starts: a crash never lets
-                    // two sessions use it.
-                    match inbox::claim(
-                        &sh.inbox,
-                        &name,
-                        &format!("taken by request {n}, session {id}, at {}", now()),
-                    ) {
-                        Ok(true) => {}
-                        Ok(false) => {
-                            tracing::warn!(set = %name, "the set was taken by another service meanwhile; passed over");
-                            let _ = sh.db(|st| {
-                                st.mark_set(
-                                    &name,
-                                    &digest_of(&name),
-                                    None,
-                                    "taken by another service",
-                                    &now(),
-                                )
-                            });
-                            continue;
-                        }
-                        Err(e) => {
-                            tracing::warn!(set = %name, "the set could not be marked consumed in the inbox ({e}); this journal still knows it")
-                        }
+                let Some(name) = pick.chosen else {
+                    // Nothing to take yet: wait below.
+                    match wait_a_moment(sh, deadline, &mut latest, &mut stop).await {
+                        Some(w) => return w,
+                        None => continue,
                     }
-                    if let Err(e) =
-                        sh.db(|st| st.mark_set(&name, &digest_of(&name), Some(id), "taken", &now()))
-                    {
-                        tracing::error!("journaling the set: {e}");
-                    }
-                    // Read whole now, and only this set; an unreadable set is
-                    // taken too, and refused with its reason.
-                    let files = match found.into_iter().find(|f| f.candidate.name == name) {
-                        None => Err("vanished from the scan".to_string()),
-                        Some(f) => match f.problem {
-                            Some(e) => Err(e.within(&sh.inbox)),
-                            None => take_files(sh, &name, &f.candidate.digest).await,
-                        },
-                    };
-                    return Waited::Got((name, files));
+                };
+                // Read whole now, and only this set (one set at a time); an
+                // unreadable set is taken too, and refused with its reason.
+                let problem = found.into_iter().find(|f| f.candidate.name == name).and_then(|f| f.problem);
+                let files = match problem {
+                    Some(e) => Err(e.within(&sh.inbox)),
+                    None => match take_files(sh, &name).await {
+                        Ok(f) => Ok(f),
+                        // The file system failed (EMFILE, EIO): not the
+                        // set's fault; left for the next scan.
+                        Err(e) if e.kind == inbox::InboxErrorKind::Io => {
+                            tracing::warn!(set = %name, "not read this time: {e}");
+                            match wait_a_moment(sh, deadline, &mut latest, &mut stop).await {
+                                Some(w) => return w,
+                                None => continue,
+                            }
+                        }
+                        Err(e) => Err(e.within(&sh.inbox)),
+                    },
+                };
+                let digest = files.as_ref().map(|f| inbox::digest(f)).unwrap_or_default();
+                // The same files as a set already used (a digitizer that
+                // sent one measurement twice) never calibrate a second exchange.
+                if let Some(of) = rules::duplicate_of(&digest, &used) {
+                    pass_over(sh, n, &name, &digest, &rules::Skip::Duplicate { of: of.to_string() });
+                    continue;
                 }
+                // Claimed in the inbox (created only if absent: of two
+                // services scanning one inbox, one takes it), then taken in
+                // the journal before the session starts: a crash never lets
+                // two sessions use it.
+                match inbox::claim(
+                    &sh.inbox,
+                    &name,
+                    &format!("taken by request {n}, session {id}, at {}", now()),
+                ) {
+                    Ok(true) => {}
+                    Ok(false) => {
+                        tracing::warn!(set = %name, "the set was taken by another service meanwhile; passed over");
+                        let _ =
+                            sh.db(|st| st.mark_set(&name, &digest, None, "taken by another service", &now()));
+                        continue;
+                    }
+                    Err(e) => {
+                        tracing::warn!(set = %name, "the set could not be marked consumed in the inbox ({e}); this journal still knows it")
+                    }
+                }
+                if let Err(e) = sh.db(|st| st.mark_set(&name, &digest, Some(id), "taken", &now())) {
+                    tracing::error!("journaling the set: {e}");
+                }
+                return Waited::Got((name, files));
             }
             Err(e) => {
                 if last_problem.as_deref() != Some(e.as_str()) {
@@ -240,36 +234,52 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
                 }
             }
         }
-        // Inbox changes are not pushed by the file system here; a request
-        // in progress looks every 50 ms (idle, the worker does not scan).
-        tokio::select! {
-            () = tokio::time::sleep_until(deadline) => return Waited::TimedOut,
-            () = tokio::time::sleep(Duration::from_millis(50)) => {}
-            () = sh.wake.notified() => {}
-            _ = latest.changed() => {}
-            _ = stop.wait_for(|s| *s) => return Waited::Stopping,
+        if let Some(w) = wait_a_moment(sh, deadline, &mut latest, &mut stop).await {
+            return w;
         }
     }
 }
 
-/// The files of the set a request took, read off the async threads; the
-/// digest journaled is the scan's, so a set changed after it was scanned
-/// (after its `ready` marker) is refused rather than calibrated unrecorded.
-async fn take_files(sh: &Shared, name: &str, scanned: &str) -> SetFiles {
-    let (inbox_dir, ready, set) = (sh.inbox.clone(), sh.opts.config.ready_file.clone(), name.to_string());
-    let read = tokio::task::spawn_blocking(move || inbox::read_set(&inbox_dir, &set, &ready))
-        .await
-        .map_err(|e| format!("reading the set: {e}"))?
-        .map_err(|e| e.within(&sh.inbox))?;
-    let digest = inbox::digest(&read);
-    if digest != scanned {
-        return Err(format!(
-            "{name}: the files changed after the set was ready (sha256 {} when scanned, {} when read)",
-            &scanned[..12.min(scanned.len())],
-            &digest[..12]
-        ));
+/// Between two scans. Inbox changes are not pushed by the file system
+/// here; a request in progress looks every 50 ms (idle, the worker does
+/// not scan). `Some` when waiting ended otherwise.
+async fn wait_a_moment<T>(
+    sh: &Shared,
+    deadline: tokio::time::Instant,
+    latest: &mut tokio::sync::watch::Receiver<i64>,
+    stop: &mut tokio::sync::watch::Receiver<bool>,
+) -> Option<Waited<T>> {
+    tokio::select! {
+        () = tokio::time::sleep_until(deadline) => Some(Waited::TimedOut),
+        () = tokio::time::sleep(Duration::from_millis(50)) => None,
+        () = sh.wake.notified() => None,
+        _ = latest.changed() => None,
+        _ = stop.wait_for(|s| *s) => Some(Waited::Stopping),
     }
-    Ok(read)
+}
+
+/// A set not taken, said once and remembered (journal and inbox marker).
+fn pass_over(sh: &Shared, n: i64, name: &str, digest: &str, why: &rules::Skip) {
+    let note = match why {
+        rules::Skip::Stale => "stale: ready before the request's window".to_string(),
+        rules::Skip::Duplicate { of } => format!("duplicate of {of}"),
+    };
+    tracing::warn!(set = %name, "measurement set passed over: {note}");
+    let _ = sh.db(|st| st.mark_set(name, digest, None, &note, &now()));
+    consumed(sh, name, &format!("passed over by request {n}: {note}"));
+}
+
+/// The files of the set a request chose, read off the async threads:
+/// exactly the bytes the session calibrates and the journal's digest is of.
+async fn take_files(sh: &Shared, name: &str) -> Result<Vec<(String, Vec<u8>)>, inbox::InboxError> {
+    let (inbox_dir, ready, set) = (sh.inbox.clone(), sh.opts.config.ready_file.clone(), name.to_string());
+    tokio::task::spawn_blocking(move || inbox::read_set(&inbox_dir, &set, &ready)).await.unwrap_or_else(|e| {
+        Err(inbox::InboxError {
+            path: sh.inbox.join(name).display().to_string(),
+            message: format!("reading the set: {e}"),
+            kind: inbox::InboxErrorKind::Io,
+        })
+    })
 }
 
 /// Mark a set consumed in the inbox too (the journal is this state
