@@ -565,12 +565,31 @@ pub async fn write_back(
     let mut machine = Machine::new(url, client.dialect(), target, proposal, policy);
     let started = Instant::now();
     let mut action = machine.start();
+    // The client's session count when mastership was last granted: a write
+    // or persist under a session opened since (a re-authentication) would
+    // go out without mastership, so it is not sent (rws.md §2.3, §19.1).
+    let mut granted_at: Option<u64> = None;
     loop {
         log_notes(&mut machine, &target.tool);
         if action == Action::Finish {
             return machine.into_report();
         }
-        let event = perform(client, sink, &target.tool, started, action).await;
+        let renewed = granted_at.is_some_and(|n| n != client.logins());
+        let event = match &action {
+            Action::Write { .. } | Action::Persist { .. } if renewed => Event::SessionRenewed,
+            Action::RequestMastership => {
+                let e = perform(client, sink, &target.tool, started, action).await;
+                if matches!(e, Event::Answered(Ok(()))) {
+                    granted_at = Some(client.logins());
+                }
+                e
+            }
+            Action::Release => {
+                granted_at = None;
+                perform(client, sink, &target.tool, started, action).await
+            }
+            _ => perform(client, sink, &target.tool, started, action).await,
+        };
         action = machine.step(event);
     }
 }

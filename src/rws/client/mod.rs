@@ -139,6 +139,16 @@ pub struct RwsClient {
     logins: std::sync::atomic::AtomicU64,
 }
 
+impl RwsClient {
+    /// How many RWS sessions this client has opened (Digest logins) so
+    /// far: a change between two requests means the second ran under a new
+    /// session, which holds none of the first's mastership.
+    #[must_use]
+    pub fn logins(&self) -> u64 {
+        self.logins.load(std::sync::atomic::Ordering::Acquire)
+    }
+}
+
 impl std::fmt::Debug for RwsClient {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("RwsClient")

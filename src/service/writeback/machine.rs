@@ -186,6 +186,11 @@ pub enum Event {
     PersistedCopy(Result<String, String>),
     /// To [`Action::ReadTcp`].
     Tcp(Result<TcpReading, RwsError>),
+    /// Instead of [`Action::Write`] or [`Action::Persist`] inside the
+    /// mastership span: the client's RWS session was renewed (it
+    /// re-authenticated: a new cookie) since mastership was granted, so the
+    /// new session holds none. The shell sends nothing and says so.
+    SessionRenewed,
     /// To [`Action::Pause`].
     Paused,
 }
@@ -395,6 +400,10 @@ pub struct Machine {
     failure: Option<String>,
     released: Result<(), String>,
     rollback: Rollback,
+    /// The write or persist that a renewed session interrupted, resumed
+    /// once mastership is held again (at most once).
+    resume: Option<Phase>,
+    renewed: bool,
 }
 
 impl Machine {
@@ -450,6 +459,8 @@ impl Machine {
             failure: None,
             released: Ok(()),
             rollback: Rollback::default(),
+            resume: None,
+            renewed: false,
         }
     }
 
@@ -535,6 +546,9 @@ impl Machine {
             (Phase::PrevProperties, Event::Properties(r)) => self.on_prev_properties(r),
             (Phase::Mastership { again }, Event::Answered(r)) => self.on_mastership(again, r),
             (Phase::MastershipHeld { again }, Event::Mastership(r)) => self.on_mastership_held(again, r),
+            (phase @ (Phase::WritePrev | Phase::Write | Phase::Persist), Event::SessionRenewed) => {
+                self.on_session_renewed(phase)
+            }
             (Phase::WritePrev, Event::Answered(r)) => self.on_write_prev(r),
             (Phase::Write, Event::Answered(r)) => self.on_write(r),
             (Phase::CheckWritten, Event::Value(r)) => self.on_check_written(r),
@@ -549,6 +563,14 @@ impl Machine {
             (Phase::SettleNotWritten(why), Event::Value(r)) => self.on_settle_not_written(why, r),
             (Phase::LostAnswer(e), Event::Value(r)) => self.on_lost_answer(e, r),
             (Phase::RbMastership, Event::Answered(r)) => self.on_rb_mastership(r),
+            (Phase::RbWrite | Phase::RbPersist, Event::SessionRenewed) => {
+                // Nothing sent: the rollback's read says what the tool holds.
+                self.rollback.problem = Some(
+                    "the RWS session was renewed inside the rollback's mastership span; the rollback was not sent"
+                        .into(),
+                );
+                self.release(After::RollbackRead)
+            }
             (Phase::RbWrite, Event::Answered(r)) => self.on_rb_write(r),
             (Phase::RbPersist, Event::Answered(r)) => {
                 if let Err(e) = r {
@@ -987,13 +1009,43 @@ impl Machine {
         }
     }
 
+    /// The session was renewed inside the mastership span (rws.md §2.3:
+    /// mastership belongs to the session that asked for it): nothing was
+    /// sent. Mastership is asked for again on the new session and the
+    /// interrupted write or persist resumed, once; a second renewal refuses.
+    fn on_session_renewed(&mut self, phase: Phase) -> Action {
+        if self.renewed {
+            return self.release(After::Refuse(
+                Cause::ControllerState,
+                "the RWS session was renewed twice inside the mastership span (the controller keeps ending \
+                 it): nothing more is written"
+                    .into(),
+            ));
+        }
+        self.renewed = true;
+        self.notes.push(Note::Warn(format!(
+            "the RWS session was renewed (re-authenticated) inside the mastership span, before {phase:?}: \
+             the new session holds no mastership; asking for it again"
+        )));
+        self.resume = Some(phase);
+        self.phase = Phase::Mastership { again: true };
+        Action::RequestMastership
+    }
+
     /// Mastership granted is confirmed before any write: a controller that
     /// ties it to the connection (RW6) drops it when a kept-alive
     /// connection closes, and a re-authenticated session never held it
     /// (rws.md §2.3, §19.1). Lost once, it is asked for once more.
     fn on_mastership_held(&mut self, again: bool, r: Result<Mastership, RwsError>) -> Action {
         match r {
-            Ok(m) if m.held_by_me => self.write_prev_or_tool(),
+            Ok(m) if m.held_by_me => match self.resume.take() {
+                Some(Phase::Write) => self.write_tool(),
+                Some(Phase::Persist) => {
+                    self.phase = Phase::Persist;
+                    self.persist_action(self.persist.clone())
+                }
+                _ => self.write_prev_or_tool(),
+            },
             Ok(m) if !again => {
                 self.notes.push(Note::Warn(format!(
                     "mastership was granted but is not held by this session (mastership {:?}); asking again",

@@ -98,6 +98,11 @@ struct Sim {
     conjugates: bool,
     /// Mastership is dropped between the grant and the first check.
     drops_mastership: usize,
+    /// The RWS session is renewed (a re-authentication) just before the
+    /// write or persist of these occurrences (0-based, counted over both):
+    /// the new session holds no mastership, and the shell sends nothing.
+    renew_before: Vec<usize>,
+    writes_seen: usize,
     /// Someone at the FlexPendant sets this value at the first release.
     pendant_at_release: Option<&'static str>,
     fault: Option<(Kind, usize, Fault)>,
@@ -122,6 +127,8 @@ impl Sim {
             alter_writes: false,
             conjugates: false,
             drops_mastership: 0,
+            renew_before: Vec::new(),
+            writes_seen: 0,
             pendant_at_release: None,
             fault: None,
             persistent: false,
@@ -165,6 +172,15 @@ impl Sim {
 
     /// Answer one action; `None` for a fault-free "do it".
     fn answer(&mut self, action: &Action) -> Event {
+        if matches!(action, Action::Write { .. } | Action::Persist { .. }) {
+            let i = self.writes_seen;
+            self.writes_seen += 1;
+            if self.renew_before.contains(&i) {
+                // What the shell does: the new session holds nothing.
+                self.held = false;
+                return Event::SessionRenewed;
+            }
+        }
         self.actions.push(action.clone());
         let k = kind(action);
         let n = *self.counts.entry(k).and_modify(|c| *c += 1).or_insert(0);
@@ -718,4 +734,36 @@ fn a_finished_machine_stays_finished() {
     assert_eq!(m.step(Event::Paused), Action::Finish);
     assert_eq!(m.start(), Action::Finish);
     assert_eq!(m.report().outcome, WriteBackOutcome::Verified);
+}
+
+/// A session renewed inside the mastership span, before each write-class
+/// action in turn: nothing goes out under the new session without
+/// mastership; it is asked for again and the write resumes (the new value
+/// still sent once); a second renewal refuses, and the tool holds a known
+/// value.
+#[test]
+fn a_session_renewed_inside_the_mastership_span_asks_again_once_then_refuses() {
+    for at in 0..3 {
+        let mut sim = Sim { renew_before: vec![at], ..Sim::new() };
+        let r = run(&mut sim);
+        check_invariants(&sim, &r, &format!("renewed before write-class action {at}"));
+        assert_eq!(r.outcome, WriteBackOutcome::Verified, "renewed before {at}: {:?}", r.outcome);
+        assert!(same(&sim.value, &r.new.clone().unwrap()));
+        assert!(same(&sim.persisted, &sim.value), "persisted after the renewal at {at}");
+        assert!(!sim.held, "released");
+    }
+    // Renewed before the tool's write (1), and again before that write
+    // resumed (2): refused, the tool never written.
+    let mut sim = Sim { renew_before: vec![1, 2], ..Sim::new() };
+    let r = run(&mut sim);
+    check_invariants(&sim, &r, "renewed twice");
+    match &r.outcome {
+        WriteBackOutcome::Refused { cause: Cause::ControllerState, message } => {
+            assert!(message.contains("renewed twice"), "{message}");
+        }
+        other => panic!("renewed twice: {other:?}"),
+    }
+    assert!(same(&sim.value, BEFORE), "the tool keeps its value: {}", sim.value);
+    assert!(!sim.actions.iter().any(|a| matches!(a, Action::Write { symbol, .. } if symbol == TOOL)));
+    assert!(!sim.held);
 }
