@@ -400,8 +400,8 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
             result: None,
             change_mm: None,
             change_deg: None,
-            outcome: Some("refused".into()),
-            status: Some(2),
+            outcome: Some(rules::Outcome::Refused.as_str().into()),
+            status: Some(rules::Outcome::Refused.status()),
             message: Some("refused (rebuilt from the log: no report)".into()),
             audit_file: None,
             report_file: None,
@@ -439,10 +439,10 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
             continue;
         }
         // A held session's end that wrote nothing has a log of its own.
-        if let Some((o, st)) = words.get(1).and_then(|v| rules::decision_outcome(v)) {
-            e.outcome = Some(o.into());
-            e.status = Some(st);
-            let said = log.json_on("/events").into_iter().rev().find(|ev| ev["state"] == o);
+        if let Some(o) = words.get(1).and_then(|v| rules::decision_outcome(v)) {
+            e.outcome = Some(o.as_str().into());
+            e.status = Some(o.status());
+            let said = log.json_on("/events").into_iter().rev().find(|ev| ev["state"] == o.as_str());
             e.message = said.and_then(|ev| ev["detail"].as_str().map(str::to_string)).or(e.message.take());
             e.result = None;
             continue;
@@ -458,9 +458,9 @@ fn rows_from_logs(dir: &Path) -> (Vec<SessionRow>, Vec<(String, String)>) {
                     e.change_mm = Some(c.position_mm);
                     e.change_deg = Some(c.angle_deg);
                 }
-                let (o, s) = rules::journal_outcome(&wb.outcome);
-                e.outcome = Some(o.into());
-                e.status = Some(s);
+                let o = rules::journal_outcome(&wb.outcome);
+                e.outcome = Some(o.as_str().into());
+                e.status = Some(o.status());
                 e.message = Some(wb.summary());
                 e.result =
                     if matches!(wb.outcome, WriteBackOutcome::Verified) { wb.new.clone() } else { None };

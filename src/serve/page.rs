@@ -38,7 +38,7 @@ pub fn history(rows_newest_first: &[SessionRow], jump_mm: f64, jump_deg: f64) ->
     let mut pts: Vec<HistoryPoint> = rows_newest_first
         .iter()
         .rev()
-        .filter(|r| r.outcome.as_deref() == Some("verified"))
+        .filter(|r| r.outcome.as_deref() == Some(super::rules::Outcome::Verified.as_str()))
         .filter_map(|r| {
             let t = ToolData::parse(r.result.as_deref()?).ok()?;
             // The step is from the previous session's result, not from the

@@ -8,7 +8,7 @@
 //! seen is answered.
 
 use super::handshake;
-use super::rules::{status, Answer};
+use super::rules::{status, Answer, Outcome};
 use super::state::{SessionRow, SessionState, StateError};
 use super::worker::{end_with, supersede};
 use super::{now, Shared};
@@ -68,19 +68,19 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
             let p = sh.db(|st| st.pending_answer_of(id)).ok().flatten();
             match p {
                 Some(a) => (
-                    row.outcome.clone().unwrap_or_else(|| "answered".into()),
+                    row.outcome.as_deref().and_then(Outcome::parse).unwrap_or(Outcome::Answered),
                     a,
                     "answer re-sent after a restart".to_string(),
                     row.result.clone(),
                 ),
                 None => {
                     let why = "interrupted while answering; the answer was not kept".to_string();
-                    ("interrupted".into(), Answer::refused(n, status::REFUSED, &why), why, None)
+                    (Outcome::Interrupted, Answer::refused(n, status::REFUSED, &why), why, None)
                 }
             }
         } else if !wrote {
             let why = format!("toolcal restarted during {}; nothing was written", row.stage);
-            ("interrupted".into(), Answer::refused(n, status::REFUSED, &why), why, None)
+            (Outcome::Interrupted, Answer::refused(n, status::REFUSED, &why), why, None)
         } else {
             settle_write(sh, &row, &mut step).await
         };
@@ -93,7 +93,7 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
         if latest > n {
             supersede(sh, id, latest);
         } else {
-            end_with(sh, id, n, &outcome, answer, &why, result).await;
+            end_with(sh, id, n, outcome, answer, &why, result).await;
         }
     }
     Ok(())
@@ -104,19 +104,19 @@ async fn settle_write(
     sh: &Shared,
     row: &SessionRow,
     step: &mut impl FnMut(&str, &str),
-) -> (String, Answer, String, Option<String>) {
+) -> (Outcome, Answer, String, Option<String>) {
     let n = row.request;
     let refuse = |why: String| (Answer::refused(n, status::REFUSED, &why), why);
     let parse = |s: &Option<String>| s.as_deref().and_then(|t| ToolData::parse(t).ok());
     let (Some(before), new) = (parse(&row.before), parse(&row.new)) else {
         let (a, why) = refuse("interrupted during the write; no backup was journaled; check the tool".into());
-        return ("unknown".into(), a, why, None);
+        return (Outcome::Unknown, a, why, None);
     };
     let client = match sh.opts.controller.client() {
         Ok(c) => c,
         Err(e) => {
             let (a, why) = refuse(format!("interrupted during the write; controller unusable: {e}"));
-            return ("unknown".into(), a, why, None);
+            return (Outcome::Unknown, a, why, None);
         }
     };
     // The session's own tool, declared where this service finds it (a tool
@@ -141,12 +141,12 @@ async fn settle_write(
     let out = match settled {
         Settlement::Unknown(e) => {
             let (a, why) = refuse(format!("interrupted during the write and {e}; check it"));
-            ("unknown".into(), a, why, None)
+            (Outcome::Unknown, a, why, None)
         }
         Settlement::New(text) => {
             step(Stage::ReadBack.as_str(), &format!("{tool} holds the new value: verified"));
             (
-                "verified".into(),
+                Outcome::Verified,
                 Answer::verified(n, text.clone()),
                 "verified by read-back after a restart".into(),
                 Some(text),
@@ -155,7 +155,7 @@ async fn settle_write(
         Settlement::Old => {
             step(Stage::ReadBack.as_str(), &format!("{tool} holds the old value; nothing to restore"));
             let (a, why) = refuse("interrupted during the write; the old tool is kept".into());
-            ("not_written".into(), a, why, None)
+            (Outcome::NotWritten, a, why, None)
         }
         Settlement::Changed(text) => {
             // Neither the backup nor the value sent: someone else set it
@@ -173,7 +173,7 @@ async fn settle_write(
                 "interrupted during the write; {tool} changed by someone else since: it holds {text} (backup \
                  {backup}); kept, nothing written"
             );
-            ("changed".into(), a, why, Some(text))
+            (Outcome::Changed, a, why, Some(text))
         }
     };
     let _ = crate::service::writeback::logout(&client).await;

@@ -76,19 +76,119 @@ pub fn duplicate_of<'a>(digest: &str, used: &'a [(String, String)]) -> Option<&'
     used.iter().find(|(_, d)| d == digest).map(|(n, _)| n.as_str())
 }
 
-/// The journal's outcome and `tcStatus` of a write-back that was not held:
-/// one mapping for the worker and for `history --rebuild` (which rebuilds
-/// the index from the session logs).
+/// How a session of `serve` ended, as the journal, `history`, the page and
+/// recovery name it (docs/OPERATIONS.md, "Outcomes, and what to do"): one
+/// enum, spelled once, with the `tcStatus` the robot is told for it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// The new tooldata is written and read back.
+    Verified,
+    /// Refused before or by the write-back (a cause named).
+    Refused,
+    /// Refused by a quality gate of the fits.
+    Quality,
+    /// Outside the bounds, refused by policy.
+    OutOfBounds,
+    /// Held, and an operator rejected it.
+    Rejected,
+    /// Held, and nobody answered in time (or the robot stopped waiting).
+    Expired,
+    /// Held when the service stopped.
+    Stopped,
+    /// A newer request came first: never answered.
+    Superseded,
+    /// Written, then rolled back to the backup.
+    RolledBack,
+    /// What the controller holds could not be read.
+    Unknown,
+    /// A previous run stopped before the write.
+    Interrupted,
+    /// A previous run stopped in the write; the old value is kept.
+    NotWritten,
+    /// Someone else changed the tool since; kept, nothing written.
+    Changed,
+    /// An answer re-sent after a restart, its outcome not kept.
+    Answered,
+}
+
+impl Outcome {
+    /// Every outcome.
+    pub const ALL: [Self; 14] = [
+        Self::Verified,
+        Self::Refused,
+        Self::Quality,
+        Self::OutOfBounds,
+        Self::Rejected,
+        Self::Expired,
+        Self::Stopped,
+        Self::Superseded,
+        Self::RolledBack,
+        Self::Unknown,
+        Self::Interrupted,
+        Self::NotWritten,
+        Self::Changed,
+        Self::Answered,
+    ];
+
+    /// The journal's name (`out_of_bounds`).
+    #[must_use]
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Verified => "verified",
+            Self::Refused => "refused",
+            Self::Quality => "quality",
+            Self::OutOfBounds => "out_of_bounds",
+            Self::Rejected => "rejected",
+            Self::Expired => "expired",
+            Self::Stopped => "stopped",
+            Self::Superseded => "superseded",
+            Self::RolledBack => "rolled_back",
+            Self::Unknown => "unknown",
+            Self::Interrupted => "interrupted",
+            Self::NotWritten => "not_written",
+            Self::Changed => "changed",
+            Self::Answered => "answered",
+        }
+    }
+
+    /// The outcome the journal names so.
+    #[must_use]
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|o| o.as_str() == s)
+    }
+
+    /// The `tcStatus` the robot is told: 1 verified, 3 outside the bounds
+    /// (an operator's matter), 2 refused otherwise.
+    #[must_use]
+    pub fn status(self) -> u8 {
+        match self {
+            Self::Verified => status::VERIFIED,
+            Self::OutOfBounds | Self::Rejected | Self::Expired | Self::Stopped => status::OUT_OF_BOUNDS,
+            _ => status::REFUSED,
+        }
+    }
+}
+
+impl std::fmt::Display for Outcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The journal's outcome of a write-back that was not held: one mapping
+/// for the worker and for `history --rebuild` (which rebuilds the index
+/// from the session logs).
 #[must_use]
-pub fn journal_outcome(wb: &crate::service::writeback::WriteBackOutcome) -> (&'static str, u8) {
+pub fn journal_outcome(wb: &crate::service::writeback::WriteBackOutcome) -> Outcome {
     use crate::service::gate::Cause;
     use crate::service::writeback::WriteBackOutcome as W;
     match wb {
-        W::Verified => ("verified", status::VERIFIED),
-        W::Refused { cause: Cause::OutOfBounds, .. } => ("out_of_bounds", status::OUT_OF_BOUNDS),
-        W::RolledBack { .. } => ("rolled_back", status::REFUSED),
-        W::Unknown { .. } => ("unknown", status::REFUSED),
-        _ => ("refused", status::REFUSED),
+        W::Verified => Outcome::Verified,
+        W::Refused { cause: Cause::OutOfBounds, .. } => Outcome::OutOfBounds,
+        W::RolledBack { .. } => Outcome::RolledBack,
+        W::Unknown { .. } => Outcome::Unknown,
+        _ => Outcome::Refused,
     }
 }
 
@@ -96,24 +196,24 @@ pub fn journal_outcome(wb: &crate::service::writeback::WriteBackOutcome) -> (&'s
 /// command's second word (`serve reject …`, `serve expire …`): a held
 /// session's end that no write-back report holds.
 #[must_use]
-pub fn decision_outcome(verb: &str) -> Option<(&'static str, u8)> {
-    let outcome = match verb {
-        "reject" => "rejected",
-        "expire" => "expired",
-        _ => return None,
-    };
-    Some((outcome, status_of(outcome)))
+pub fn decision_outcome(verb: &str) -> Option<Outcome> {
+    HELD_ENDS.iter().find(|(v, _)| *v == verb).map(|(_, o)| *o)
 }
 
-/// The `tcStatus` the robot is told for a journal outcome
-/// (docs/OPERATIONS.md, "Outcomes, and what to do").
+/// The command word of the log a held session's end gets (`serve reject …`).
+#[must_use]
+pub fn held_end_verb(outcome: Outcome) -> Option<&'static str> {
+    HELD_ENDS.iter().find(|(_, o)| *o == outcome).map(|(v, _)| *v)
+}
+
+/// The ends of a held session that wrote nothing, and their logs' command word.
+const HELD_ENDS: [(&str, Outcome); 2] = [("reject", Outcome::Rejected), ("expire", Outcome::Expired)];
+
+/// The `tcStatus` the robot is told for a journal outcome by its name
+/// (an unknown name: refused).
 #[must_use]
 pub fn status_of(outcome: &str) -> u8 {
-    match outcome {
-        "verified" => status::VERIFIED,
-        "out_of_bounds" | "rejected" | "expired" | "stopped" => status::OUT_OF_BOUNDS,
-        _ => status::REFUSED,
-    }
+    Outcome::parse(outcome).map_or(status::REFUSED, Outcome::status)
 }
 
 /// A session log's file stem (`20261218T025021Z_tRivetGun`) as the
@@ -436,8 +536,12 @@ mod tests {
         for bad in ["", "2026121", "20261218X025021Z_x", "2026121aT025021Z", "é0261218T025021Z"] {
             assert_eq!(time_of_stem(bad), None, "{bad}");
         }
-        assert_eq!(decision_outcome("reject"), Some(("rejected", 3)));
-        assert_eq!(decision_outcome("expire"), Some(("expired", 3)));
+        assert_eq!(decision_outcome("reject").map(|o| (o.as_str(), o.status())), Some(("rejected", 3)));
+        assert_eq!(decision_outcome("expire").map(|o| (o.as_str(), o.status())), Some(("expired", 3)));
+        for o in Outcome::ALL {
+            assert_eq!(Outcome::parse(o.as_str()), Some(o));
+            assert_eq!(serde_json::to_value(o).unwrap(), o.as_str(), "serde spells it as the journal does");
+        }
         assert_eq!(decision_outcome("request"), None);
     }
 

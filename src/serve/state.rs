@@ -160,10 +160,10 @@ fn row(r: &rusqlite::Row<'_>) -> rusqlite::Result<SessionRow> {
 }
 
 /// How a session ends, for [`Store::finish`].
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct Ending {
-    /// Outcome word.
-    pub outcome: String,
+    /// How it ended.
+    pub outcome: super::rules::Outcome,
     /// `tcStatus` sent, if an answer was written.
     pub status: Option<u8>,
     /// Why.
@@ -409,7 +409,7 @@ impl Store {
             params![
                 id,
                 if answered.is_some() { "answered" } else { "ended" },
-                end.outcome,
+                end.outcome.as_str(),
                 end.status.map(i64::from),
                 end.message,
                 end.result,
@@ -643,7 +643,7 @@ mod tests {
         assert_eq!(r.set_name.as_deref(), Some("set-1"));
         assert_eq!(s.used_sets().unwrap(), vec![("set-1".to_string(), "abc".to_string())]);
         let end = Ending {
-            outcome: "verified".into(),
+            outcome: crate::serve::rules::Outcome::Verified,
             status: Some(1),
             message: String::new(),
             result: Some("v".into()),

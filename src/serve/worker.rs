@@ -5,7 +5,7 @@
 //! `docs/HANDSHAKE.md`, journaled before it is written.
 
 use super::config::ServedTool;
-use super::rules::{self, status, Answer};
+use super::rules::{self, status, Answer, Outcome};
 use super::state::{Ending, SessionRow, SessionState};
 use super::{handshake, inbox};
 use super::{now, Decision, OutOfBounds, Shared, Verdict};
@@ -409,7 +409,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
         Err((name, why)) => {
             tracing::warn!(request = n, "request refused: {why}");
             return match sh.db(|st| st.begin(&name, n, &now())) {
-                Ok(id) => end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await,
+                Ok(id) => end(sh, id, n, Outcome::Refused, &why).await,
                 Err(e) => {
                     tracing::error!(request = n, "journaling the request: {e}");
                     let _ = send_answer(sh, None, &Answer::refused(n, status::REFUSED, &why)).await;
@@ -438,7 +438,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
     if let Some(sig) = &sh.opts.config.tool_locked_signal {
         if sh.status().tool_locked.as_deref() == Some("0") {
             let why = format!("tool changer: {sig} is 0 (tool not locked)");
-            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+            return end(sh, id, n, Outcome::Refused, &why).await;
         }
     }
     let (name, files) = match wait_for_set(sh, id, n, seen_ms).await {
@@ -446,18 +446,18 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
         Waited::Superseded(m) => return supersede(sh, id, m),
         Waited::TimedOut => {
             let why = format!("no measurement set arrived within {} s", sh.opts.config.set_timeout_s);
-            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+            return end(sh, id, n, Outcome::Refused, &why).await;
         }
         Waited::Stopping => {
             let why = "toolcal stopped before the measurement arrived".to_string();
-            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+            return end(sh, id, n, Outcome::Refused, &why).await;
         }
     };
     let files = match files {
         Ok(f) => f,
         Err(e) => {
             let why = format!("measurement set refused: {e}");
-            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+            return end(sh, id, n, Outcome::Refused, &why).await;
         }
     };
     // A set for another tool is refused, never calibrated into this one.
@@ -470,7 +470,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
     ) {
         if let Some(other) = set.config.tool.name.as_deref().filter(|t| !t.eq_ignore_ascii_case(&tool.name)) {
             let why = format!("set {name} is for tool {other}, not {}", tool.name);
-            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+            return end(sh, id, n, Outcome::Refused, &why).await;
         }
     }
     stage(sh, id, "calibrating");
@@ -492,13 +492,13 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
     let report = match result {
         Ok(r) => r,
         Err(f) => {
-            let (outcome, st) = match &f.error {
+            let outcome = match &f.error {
                 SessionError::Calibration { error, .. }
                     if matches!(**error, crate::calibration::pipeline::CalibrationError::Quality { .. }) =>
                 {
-                    ("quality", status::REFUSED)
+                    Outcome::Quality
                 }
-                _ => ("refused", status::REFUSED),
+                _ => Outcome::Refused,
             };
             let why = f.error.to_string();
             tracing::warn!(request = n, "session refused: {why}");
@@ -513,31 +513,24 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
                 }
                 _ => why.clone(),
             };
-            return end(sh, id, n, outcome, Answer::refused(n, st, &robot), &why).await;
+            return end_with(sh, id, n, outcome, Answer::refused(n, outcome.status(), &robot), &why, None)
+                .await;
         }
     };
     let _ = sh.db(|st| st.report(id, &report, &now()));
     let Some(wb) = report.write_back.clone() else {
         let why = "internal: the session did not write back".to_string();
-        return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        return end(sh, id, n, Outcome::Refused, &why).await;
     };
     match &wb.outcome {
         WriteBackOutcome::Verified => {
             let v = wb.new.clone().unwrap_or_default();
-            end_with(sh, id, n, "verified", Answer::verified(n, v.clone()), "", Some(v)).await;
+            end_with(sh, id, n, Outcome::Verified, Answer::verified(n, v.clone()), "", Some(v)).await;
         }
         WriteBackOutcome::Refused { cause: Cause::OutOfBounds, message } => {
             match sh.opts.config.out_of_bounds {
                 OutOfBounds::Refuse => {
-                    end(
-                        sh,
-                        id,
-                        n,
-                        "out_of_bounds",
-                        Answer::refused(n, status::OUT_OF_BOUNDS, message),
-                        message,
-                    )
-                    .await;
+                    end(sh, id, n, Outcome::OutOfBounds, message).await;
                 }
                 OutOfBounds::Hold => {
                     let b = tool.bounds;
@@ -555,15 +548,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
                     let held = sh.db(|st| st.hold(id, &proposal, change, message, until, &report, &now()));
                     if let Err(e) = held {
                         let why = format!("could not hold for an operator: {e}");
-                        return end(
-                            sh,
-                            id,
-                            n,
-                            "out_of_bounds",
-                            Answer::refused(n, status::OUT_OF_BOUNDS, &why),
-                            &why,
-                        )
-                        .await;
+                        return end(sh, id, n, Outcome::OutOfBounds, &why).await;
                     }
                     tracing::warn!(request = n, session = id, "held for an operator: {message}");
                     sh.set_status(|s| s.stage = Some("held".into()));
@@ -573,8 +558,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
         }
         other => {
             let why = wb.summary();
-            let (outcome, st) = rules::journal_outcome(other);
-            end(sh, id, n, outcome, Answer::refused(n, st, &why), &why).await;
+            end(sh, id, n, rules::journal_outcome(other), &why).await;
         }
     }
 }
@@ -582,11 +566,13 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
 pub(super) fn supersede(sh: &Shared, id: i64, by: i64) {
     let why = format!("superseded by request {by}: the robot no longer waits for this one");
     tracing::warn!(session = id, "{why}");
-    close_unanswered(sh, id, "superseded", why, None);
+    close_unanswered(sh, id, Outcome::Superseded, why, None);
 }
 
-async fn end(sh: &Arc<Shared>, id: i64, n: i64, outcome: &str, a: Answer, why: &str) {
-    end_with(sh, id, n, outcome, a, why, None).await;
+/// End a session that wrote nothing new: the robot is told `outcome`'s
+/// `tcStatus` and why.
+async fn end(sh: &Arc<Shared>, id: i64, n: i64, outcome: Outcome, why: &str) {
+    end_with(sh, id, n, outcome, Answer::refused(n, outcome.status(), why), why, None).await;
 }
 
 /// Answer the robot (unless a newer request overtook this one) and close
@@ -595,7 +581,7 @@ pub(super) async fn end_with(
     sh: &Arc<Shared>,
     id: i64,
     n: i64,
-    outcome: &str,
+    outcome: Outcome,
     a: Answer,
     why: &str,
     result: Option<String>,
@@ -659,11 +645,11 @@ pub(super) async fn end_with(
             }
         }
     }
-    let e = Ending { outcome: outcome.into(), status: Some(a.status), message: why.into(), result };
+    let e = Ending { outcome, status: Some(a.status), message: why.into(), result };
     if let Err(err) = sh.db(|st| st.finish(id, &e, Some(n), &now())) {
         tracing::error!("journaling the answer: {err}");
     }
-    tracing::info!(request = n, status = a.status, outcome, "answered");
+    tracing::info!(request = n, status = a.status, outcome = outcome.as_str(), "answered");
     sh.set_status(|s| {
         s.current = None;
         s.stage = None;
@@ -675,8 +661,14 @@ pub(super) async fn end_with(
 /// End a session without an answer (superseded, or the answer could not be
 /// delivered before a stop): recorded, and the robot is not waiting for it
 /// or will time out.
-pub(super) fn close_unanswered(sh: &Shared, id: i64, outcome: &str, message: String, result: Option<String>) {
-    let e = Ending { outcome: outcome.into(), status: None, message, result };
+pub(super) fn close_unanswered(
+    sh: &Shared,
+    id: i64,
+    outcome: Outcome,
+    message: String,
+    result: Option<String>,
+) {
+    let e = Ending { outcome, status: None, message, result };
     if let Err(err) = sh.db(|st| st.finish(id, &e, None, &now())) {
         tracing::error!("journaling: {err}");
     }
@@ -735,7 +727,7 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
         Waited::Got(v) if v.decision == Decision::Reject => {
             let why = format!("{} (outside the bounds)", v.describe());
             record_decision(sh, id, n, &h.tool, &v, &why);
-            end(sh, id, n, "rejected", Answer::refused(n, status::OUT_OF_BOUNDS, &why), &why).await;
+            end(sh, id, n, Outcome::Rejected, &why).await;
         }
         Waited::Got(v) => approve(sh, id, n, &h.tool, &v).await,
         Waited::Superseded(m) => {
@@ -745,12 +737,12 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
         Waited::TimedOut => {
             let why =
                 format!("held {} s for an operator; nobody answered", sh.opts.config.approval_timeout_s);
-            record_held_end(sh, id, n, &h.tool, ("expire", "expired"), &why, None);
-            end(sh, id, n, "expired", Answer::refused(n, status::OUT_OF_BOUNDS, &why), &why).await;
+            record_held_end(sh, id, n, &h.tool, Outcome::Expired, &why, None);
+            end(sh, id, n, Outcome::Expired, &why).await;
         }
         Waited::Stopping => {
             let why = "toolcal stopped while the result was held for an operator";
-            end(sh, id, n, "stopped", Answer::refused(n, status::OUT_OF_BOUNDS, why), why).await;
+            end(sh, id, n, Outcome::Stopped, why).await;
         }
     }
 }
@@ -758,7 +750,7 @@ async fn handle_held(sh: &Arc<Shared>, h: SessionRow) {
 /// A rejection writes nothing, so no session log would hold it: it gets a
 /// log of its own, as an approval's write-back does.
 fn record_decision(sh: &Shared, id: i64, n: i64, tool: &str, v: &Verdict, why: &str) {
-    record_held_end(sh, id, n, tool, ("reject", "rejected"), why, Some(v));
+    record_held_end(sh, id, n, tool, Outcome::Rejected, why, Some(v));
 }
 
 /// The end of a held session that wrote nothing (rejected, expired), in a
@@ -768,10 +760,13 @@ fn record_held_end(
     id: i64,
     n: i64,
     tool: &str,
-    (verb, step): (&str, &str),
+    outcome: Outcome,
     detail: &str,
     v: Option<&Verdict>,
 ) {
+    // `history --rebuild` reads the outcome back from the command's word
+    // (rules::decision_outcome) and the step of that name.
+    let (verb, step) = (rules::held_end_verb(outcome).unwrap_or("end"), outcome.as_str());
     let log = crate::service::record::SessionLog::start(
         &sh.state_dir.join("sessions"),
         &crate::service::session::log_label(verb, tool),
@@ -812,7 +807,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, tool: &str, verdict: &Verdic
     let Some(tool) = sh.served(tool).cloned() else {
         let why =
             format!("{}, but this service no longer serves {tool}; nothing written", verdict.describe());
-        return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        return end(sh, id, n, Outcome::Refused, &why).await;
     };
     // Does the robot still wait for this request? An approval that comes
     // after the robot gave up (or after a reset) must not write its tool.
@@ -822,8 +817,8 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, tool: &str, verdict: &Verdic
                 "{}, but the robot no longer waits for request {n} (tcRequest {req}, tcReply {reply}); nothing written",
                 verdict.describe()
             );
-            record_held_end(sh, id, n, &tool.name, ("expire", "expired"), &why, Some(verdict));
-            return close_unanswered(sh, id, "expired", why, None);
+            record_held_end(sh, id, n, &tool.name, Outcome::Expired, &why, Some(verdict));
+            return close_unanswered(sh, id, Outcome::Expired, why, None);
         }
     }
     let json = sh.db(|st| st.report_json(id)).ok().flatten().unwrap_or_default();
@@ -831,7 +826,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, tool: &str, verdict: &Verdic
         Ok(r) => r,
         Err(e) => {
             let why = format!("approved, but the held result cannot be read back: {e}");
-            return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+            return end(sh, id, n, Outcome::Refused, &why).await;
         }
     };
     // The approval is of the change the operator was shown: the value read
@@ -840,7 +835,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, tool: &str, verdict: &Verdic
     let Some(digest) = report.write_back.as_ref().and_then(|w| w.change_digest.clone()) else {
         let why =
             "approved, but the held result does not say which change was shown; nothing written".to_string();
-        return end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+        return end(sh, id, n, Outcome::Refused, &why).await;
     };
     let mut policy = policy(sh, &tool);
     policy.approved = Some(digest);
@@ -875,7 +870,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, tool: &str, verdict: &Verdic
                         sh,
                         id,
                         n,
-                        "verified",
+                        Outcome::Verified,
                         Answer::verified(n, new.clone()),
                         &verdict.describe(),
                         Some(new),
@@ -884,13 +879,13 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, tool: &str, verdict: &Verdic
                 }
                 _ => {
                     let why = wb.map(|w| w.summary()).unwrap_or_else(|| "not written".into());
-                    end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+                    end(sh, id, n, Outcome::Refused, &why).await;
                 }
             }
         }
         Err(f) => {
             let why = format!("approved, but the write-back failed: {}", f.error);
-            end(sh, id, n, "refused", Answer::refused(n, status::REFUSED, &why), &why).await;
+            end(sh, id, n, Outcome::Refused, &why).await;
         }
     }
 }
