@@ -699,7 +699,8 @@ async fn the_service_refuses_what_would_make_it_unsafe() {
         &inbox,
         &temp("refuse-state3"),
         &["--listen", "0.0.0.0:0"],
-        &[("TOOLCAL_SERVE_TOKEN", token)],
+        // Every crate at debug: whatever logs requests, logs them here.
+        &[("TOOLCAL_SERVE_TOKEN", token), ("RUST_LOG", "debug")],
     )
     .unwrap();
     let port = s.url.rsplit(':').next().unwrap();
@@ -741,7 +742,20 @@ async fn the_service_refuses_what_would_make_it_unsafe() {
     let page = no_redirect.get(format!("{base}/")).header("cookie", &jar).send().await.unwrap();
     assert_eq!(page.status(), 200);
     assert!(!page.text().await.unwrap().contains(token), "the page never carries the token");
-    assert!(!s.stderr().contains(token));
+    // A request the service logs, with the token in its query and its
+    // header: the log says the request (the positive control), never the token.
+    let r = http
+        .get(format!("{base}/api/health?token={token}"))
+        .header("host", "evil.example")
+        .bearer_auth(token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 421);
+    wait_for("the refusal in the log", 10, &s, async || s.stderr().contains("refused at the boundary")).await;
+    let log = s.stderr();
+    assert!(log.contains("/api/health"), "the refused request is logged by its path");
+    assert!(!log.contains(token), "the token is never logged");
     // The browser boundary, without a browser: a foreign Host (DNS
     // rebinding) on any route, even with the token; a foreign Origin on a
     // state change; an upload that is not JSON.
