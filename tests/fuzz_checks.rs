@@ -68,12 +68,52 @@ pub(crate) fn rapid_module(data: &[u8]) {
     }
 }
 
-/// What a controller sends: RWS 1.0 XHTML, RWS 2.0 JSON, a Digest challenge.
+/// What a controller sends: RWS 1.0 XHTML, RWS 2.0 JSON, a Digest
+/// challenge, on any bytes (a body that is not UTF-8 is read as the client
+/// reads it, lossily). Then the round trip through the virtual controller:
+/// a RAPID string made of the input, written and read back over XHTML and
+/// JSON, reads back exactly as written — or, refused, changes nothing.
 pub(crate) fn rws_wire(data: &[u8]) {
-    let Ok(text) = std::str::from_utf8(data) else { return };
-    let _ = parse_xhtml(text);
-    let _ = parse_json(text);
-    let _ = parse_challenge(text);
+    let text = String::from_utf8_lossy(data);
+    let _ = parse_xhtml(&text);
+    let _ = parse_json(&text);
+    let _ = parse_challenge(&text);
+    let Ok(mut c) = Controller::new("IRB4400-fuzz", &DEFAULT_MODULES) else { return };
+    let req = |method, path: &str, query: &[(&str, &str)], form: &[(&str, &str)], rws2| Request {
+        method,
+        path: path.into(),
+        query: query.iter().map(|(k, v)| ((*k).into(), (*v).into())).collect(),
+        form: form.iter().map(|(k, v)| ((*k).into(), (*v).into())).collect(),
+        body: Vec::new(),
+        now: "2026-12-16 T 12:00:00".into(),
+        session: 1,
+        rws2,
+    };
+    let path = "/rw/rapid/symbol/data/RAPID/T_ROB1/TcExchange/tcMessage";
+    // XHTML, RWS 1.0's JSON (`?json=1`) and RWS 2.0's HAL JSON.
+    let read = |c: &mut Controller, how: u8| {
+        let query: &[(&str, &str)] = if how > 0 { &[("json", "1")] } else { &[] };
+        let r = c.handle(&req(Method::Get, path, query, &[], how == 2));
+        assert_eq!(r.status, 200, "{}", r.body);
+        let body = if how == 0 { parse_xhtml(&r.body) } else { parse_json(&r.body) };
+        match body.expect("the controller's own answer parses") {
+            toolcal::rws::wire::Body::State(items) => {
+                items.iter().find_map(|i| i.field("value").map(str::to_string)).expect("a value")
+            }
+            other => panic!("{other:?}"),
+        }
+    };
+    let before = read(&mut c, 0);
+    // A RAPID string literal of the input (quotes and backslashes doubled).
+    let inner: String = text.chars().filter(|ch| !ch.is_control()).take(90).collect();
+    let literal = format!("\"{}\"", inner.replace('\\', "\\\\").replace('"', "\"\""));
+    let m = c.handle(&req(Method::Post, "/rw/mastership/rapid", &[("action", "request")], &[], false));
+    assert!(m.status < 300, "mastership: {} {}", m.status, m.body);
+    let w = c.handle(&req(Method::Post, path, &[("action", "set")], &[("value", &literal)], false));
+    let expected = if w.status < 300 { literal.clone() } else { before };
+    for how in 0..3 {
+        assert_eq!(read(&mut c, how), expected, "format {how}, after {} for {literal:?}", w.status);
+    }
 }
 
 fn pairs(s: &str) -> Vec<(String, String)> {
@@ -92,7 +132,7 @@ fn pairs(s: &str) -> Vec<(String, String)> {
 /// sequences (load a module, write a symbol, take mastership, …) are
 /// explored. Every request gets an answer with a real HTTP status.
 pub(crate) fn vc_request(data: &[u8]) {
-    let Ok(text) = std::str::from_utf8(data) else { return };
+    let text = String::from_utf8_lossy(data);
     let Ok(mut c) = Controller::new("IRB4400-fuzz", &DEFAULT_MODULES) else { return };
     for (i, line) in text.lines().take(32).enumerate() {
         let split = line.char_indices().nth(1).map_or(line.len(), |(k, _)| k);
