@@ -611,7 +611,7 @@ async fn check_connection(
             ),
         )),
         Ok(n) => out.push((true, format!("tcTool: {n:?}"))),
-        Err(e) => out.push((false, e)),
+        Err(e) => out.push((false, format!("tcTool cannot be read: {e}"))),
     }
     if let Some(sig) = &cfg.tool_id_signal {
         match client.signal(sig).await {

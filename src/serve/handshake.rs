@@ -61,13 +61,13 @@ pub async fn read(client: &RwsClient, place: &Place) -> Result<(i64, i64), Strin
 /// # Errors
 /// The controller cannot be read (a module without `tcTool` is
 /// [`Named::NoSymbol`], not an error).
-pub async fn read_tool(client: &RwsClient, place: &Place) -> Result<Named, String> {
+pub async fn read_tool(client: &RwsClient, place: &Place) -> Result<Named, RwsError> {
     match client.symbol_value(&place.task, Some(&place.module), "tcTool").await {
         Ok(v) => Ok(Named::from_value(&v)),
         // The controller's "no such symbol" (an old TcExchange.mod); any
         // other failure is a failed read, never taken for "no name".
         Err(e) if crate::rws::error::unknown_symbol(&e) => Ok(Named::NoSymbol),
-        Err(e) => Err(format!("tcTool cannot be read: {e}")),
+        Err(e) => Err(e),
     }
 }
 
@@ -94,7 +94,7 @@ pub async fn answer(
     if req != answer.request {
         return Err(format!("tcRequest is {req}, not {}: not answered", answer.request));
     }
-    let named = read_tool(client, place).await?;
+    let named = read_tool(client, place).await.map_err(|e| format!("tcTool cannot be read: {e}"))?;
     if let (Named::Tool(now), Some(tool)) = (&named, tool) {
         if !now.eq_ignore_ascii_case(tool) {
             return Err(format!(

@@ -352,32 +352,72 @@ impl Named {
     }
 }
 
+/// Why a request is not served for any tool: said to the robot
+/// (`tcMessage`) and the journal.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ToolRefusal {
+    /// `tcTool` names a tool this service does not serve.
+    #[error("tcTool names {}, which this service does not serve (it serves {})", shown(.named), .served.join(", "))]
+    NotServed {
+        /// What the robot named (untrusted).
+        named: String,
+        /// The tools served.
+        served: Vec<String>,
+    },
+    /// The module has no `tcTool` and several tools are served.
+    #[error("TcExchange has no tcTool (an old module), and this service serves {}: load the current TcExchange.mod", .served.join(", "))]
+    NoSymbol {
+        /// The tools served.
+        served: Vec<String>,
+    },
+    /// `tcTool` is empty and several tools are served.
+    #[error("tcTool is empty, and this service serves {}: TcAfterToolChange must set it", .served.join(", "))]
+    Unnamed {
+        /// The tools served.
+        served: Vec<String>,
+    },
+    /// The tool changer's id is another tool's.
+    #[error("the tool changer reports id {id} ({other}), but the robot names {named}")]
+    ChangerDisagrees {
+        /// The id read.
+        id: u32,
+        /// The tool with that id.
+        other: String,
+        /// The tool the robot named.
+        named: String,
+    },
+    /// The tool changer's id is no tool's.
+    #[error("the tool changer reports id {id}, which no tool of this cell has ({named} is {})", .named_id.map_or_else(|| "unmapped".to_string(), |i| i.to_string()))]
+    ChangerUnknown {
+        /// The id read.
+        id: u32,
+        /// The tool the robot named.
+        named: String,
+        /// That tool's id.
+        named_id: Option<u32>,
+    },
+}
+
 /// The served tool a request is for, by what the robot named
 /// (`docs/HANDSHAKE.md`, "Several tools"): the named tool if this service
 /// serves it (RAPID names ignore case); with no name, the single tool
 /// configured. Never a guess between several.
 ///
 /// # Errors
-/// The reason, for `tcMessage` and the journal: a tool not served, or no
-/// name while several are served.
+/// A tool not served, or no name while several are served.
 pub fn tool_for_request<'a>(
     named: &Named,
     served: &'a [super::config::ServedTool],
-) -> Result<&'a super::config::ServedTool, String> {
-    let names = || served.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ");
+) -> Result<&'a super::config::ServedTool, ToolRefusal> {
+    let names = || served.iter().map(|t| t.name.clone()).collect::<Vec<_>>();
     match named {
-        Named::Tool(n) => served.iter().find(|t| t.name.eq_ignore_ascii_case(n)).ok_or_else(|| {
-            format!("tcTool names {}, which this service does not serve (it serves {})", shown(n), names())
-        }),
+        Named::Tool(n) => served
+            .iter()
+            .find(|t| t.name.eq_ignore_ascii_case(n))
+            .ok_or_else(|| ToolRefusal::NotServed { named: n.clone(), served: names() }),
         Named::NoSymbol | Named::Empty if served.len() == 1 => Ok(&served[0]),
-        Named::NoSymbol => Err(format!(
-            "TcExchange has no tcTool (an old module), and this service serves {}: load the current TcExchange.mod",
-            names()
-        )),
-        Named::Empty => Err(format!(
-            "tcTool is empty, and this service serves {}: TcAfterToolChange must set it",
-            names()
-        )),
+        Named::NoSymbol => Err(ToolRefusal::NoSymbol { served: names() }),
+        Named::Empty => Err(ToolRefusal::Unnamed { served: names() }),
     }
 }
 
@@ -391,21 +431,16 @@ pub fn check_changer_id(
     tool: &super::config::ServedTool,
     id: u32,
     served: &[super::config::ServedTool],
-) -> Result<(), String> {
+) -> Result<(), ToolRefusal> {
     if tool.changer_id == Some(id) {
         return Ok(());
     }
-    match served.iter().find(|t| t.changer_id == Some(id)) {
-        Some(other) => Err(format!(
-            "the tool changer reports id {id} ({}), but the robot names {}",
-            other.name, tool.name
-        )),
-        None => Err(format!(
-            "the tool changer reports id {id}, which no tool of this cell has ({} is {})",
-            tool.name,
-            tool.changer_id.map_or_else(|| "unmapped".to_string(), |i| i.to_string())
-        )),
-    }
+    Err(match served.iter().find(|t| t.changer_id == Some(id)) {
+        Some(other) => {
+            ToolRefusal::ChangerDisagrees { id, other: other.name.clone(), named: tool.name.clone() }
+        }
+        None => ToolRefusal::ChangerUnknown { id, named: tool.name.clone(), named_id: tool.changer_id },
+    })
 }
 
 /// An untrusted name as shown in a message: printable ASCII, at most 32
@@ -474,17 +509,20 @@ mod tests {
             assert_eq!(tool_for_request(&n, &one).unwrap().name, "tRivetGun", "{n:?}");
         }
         assert_eq!(tool_for_request(&Named::Tool("tgripper".into()), &two).unwrap().name, "tGripper");
-        let e = tool_for_request(&Named::Tool("tWelder".into()), &two).unwrap_err();
+        let e = tool_for_request(&Named::Tool("tWelder".into()), &two).unwrap_err().to_string();
         assert!(e.contains("tcTool names tWelder") && e.contains("serves tRivetGun, tGripper"), "{e}");
-        let e = tool_for_request(&Named::Tool("t;x\u{7}/..".into()), &one).unwrap_err();
+        let e = tool_for_request(&Named::Tool("t;x\u{7}/..".into()), &one).unwrap_err().to_string();
         assert!(e.contains("'t;x/..'"), "{e}");
-        assert!(tool_for_request(&Named::Empty, &two).unwrap_err().contains("tcTool is empty"));
-        assert!(tool_for_request(&Named::NoSymbol, &two).unwrap_err().contains("has no tcTool"));
+        assert!(tool_for_request(&Named::Empty, &two).unwrap_err().to_string().contains("tcTool is empty"));
+        assert!(tool_for_request(&Named::NoSymbol, &two).unwrap_err().to_string().contains("has no tcTool"));
         // The changer's id must agree with the name.
         assert!(check_changer_id(&two[1], 2, &two).is_ok());
-        let e = check_changer_id(&two[1], 1, &two).unwrap_err();
+        let e = check_changer_id(&two[1], 1, &two).unwrap_err().to_string();
         assert!(e.contains("id 1 (tRivetGun), but the robot names tGripper"), "{e}");
-        assert!(check_changer_id(&two[1], 9, &two).unwrap_err().contains("no tool of this cell has"));
+        assert!(check_changer_id(&two[1], 9, &two)
+            .unwrap_err()
+            .to_string()
+            .contains("no tool of this cell has"));
     }
 
     #[test]

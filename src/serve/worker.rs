@@ -314,7 +314,8 @@ async fn look(sh: &Shared) -> Option<Look> {
                 break;
             }
         };
-        let named = handshake::read_tool(&client, &sh.place).await;
+        let named =
+            handshake::read_tool(&client, &sh.place).await.map_err(|e| format!("tcTool cannot be read: {e}"));
         let changer_id = match &sh.opts.config.tool_id_signal {
             Some(sig) => Some(client.signal(sig).await.map_err(|e| format!("the tool changer's {sig}: {e}"))),
             None => None,
@@ -390,13 +391,14 @@ fn requested_tool(sh: &Shared, look: Look) -> Result<ServedTool, (String, String
         _ => String::new(),
     };
     let named = look.named.map_err(|e| (String::new(), e))?;
-    let tool = rules::tool_for_request(&named, &sh.tools).map_err(|e| (journaled(&named), e))?.clone();
+    let tool =
+        rules::tool_for_request(&named, &sh.tools).map_err(|e| (journaled(&named), e.to_string()))?.clone();
     if let Some(id) = look.changer_id {
         let sig = sh.opts.config.tool_id_signal.as_deref().unwrap_or_default();
         let id = id.and_then(|v| {
             v.trim().parse::<u32>().map_err(|_| format!("the tool changer's {sig} reads {v:?}, not an id"))
         });
-        id.and_then(|id| rules::check_changer_id(&tool, id, &sh.tools))
+        id.and_then(|id| rules::check_changer_id(&tool, id, &sh.tools).map_err(|e| e.to_string()))
             .map_err(|e| (tool.name.clone(), e))?;
     }
     Ok(tool)
