@@ -1,20 +1,23 @@
 //! Recovery after a crash (`kill -9`, a power cut): every session the
 //! journal holds open is settled before the service serves again. Before
 //! the write: refused and answered. After the write started (the backup
-//! and the value sent were journaled first): read back — the new value is
-//! verified, the old one kept, and any other value (someone changed it
-//! since) kept too and reported with both values: recovery never writes.
-//! Nothing is written twice; a robot waiting on a request the service has
-//! seen is answered.
+//! and the value sent were journaled first): the write-back machine is
+//! resumed from the journaled stage — the new value found is verified as
+//! after the machine's own read-back (or rolled back when its check fails),
+//! the old one kept, and any other value (someone changed it since) kept
+//! too and reported with both values. The new value is never sent twice;
+//! a robot waiting on a request the service has seen is answered.
 
 use super::handshake;
 use super::rules::{status, Answer, Outcome};
 use super::state::{SessionRow, SessionState, StateError};
-use super::worker::{end_with, supersede};
+use super::worker::{end_with, policy, supersede};
 use super::{now, Shared};
-use crate::rapid::{Record as _, ToolData};
+use crate::rapid::ToolData;
 use crate::service::record::SessionLog;
-use crate::service::writeback::{settle_interrupted, Settlement, Stage};
+use crate::service::writeback::{
+    resume_write_back, Interrupted, Settlement, Stage, StageRecord, StageSink, WriteBackPolicy, WriteTarget,
+};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -99,16 +102,30 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
     Ok(())
 }
 
-/// A session interrupted after its write started: read the controller.
+/// The recovery log takes the resumed write-back's stages (best effort:
+/// recovery goes on if its own log cannot be written).
+struct StepSink<'a, F>(&'a mut F);
+
+impl<F: FnMut(&str, &str) + Send> StageSink for StepSink<'_, F> {
+    fn stage(&mut self, _tool: &str, r: &StageRecord) -> Result<(), String> {
+        (self.0)(&r.stage.journal_name(r.ok), &r.detail);
+        Ok(())
+    }
+    fn backup(&mut self, _: &str, _: &str, _: &ToolData) -> Result<Option<String>, String> {
+        Ok(None)
+    }
+}
+
+/// A session interrupted after its write started: the same write-back
+/// machine, resumed from the journaled stage.
 async fn settle_write(
     sh: &Shared,
     row: &SessionRow,
-    step: &mut impl FnMut(&str, &str),
+    step: &mut (impl FnMut(&str, &str) + Send),
 ) -> (Outcome, Answer, String, Option<String>) {
     let n = row.request;
     let refuse = |why: String| (Answer::refused(n, status::REFUSED, &why), why);
-    let parse = |s: &Option<String>| s.as_deref().and_then(|t| ToolData::parse(t).ok());
-    let (Some(before), new) = (parse(&row.before), parse(&row.new)) else {
+    let (Some(before), Some((stage, _))) = (row.before.clone(), Stage::parse_journal(&row.stage)) else {
         let (a, why) = refuse("interrupted during the write; no backup was journaled; check the tool".into());
         return (Outcome::Unknown, a, why, None);
     };
@@ -120,58 +137,63 @@ async fn settle_write(
         }
     };
     // The session's own tool, declared where this service finds it (a tool
-    // no longer configured is looked for wherever the task has it).
-    let module = sh.served(&row.tool).and_then(|t| t.module.as_deref());
-    let (task, tool) = (sh.opts.config.task.as_str(), row.tool.as_str());
-    let backup = before.to_string();
+    // no longer configured is looked for wherever the task has it), under
+    // the policy it was written with.
+    let served = sh.served(&row.tool);
+    let target = WriteTarget {
+        task: sh.opts.config.task.clone(),
+        module: served.and_then(|t| t.module.clone()),
+        tool: row.tool.clone(),
+    };
+    let policy = served.map_or_else(
+        || WriteBackPolicy {
+            allow_running: true,
+            envelope: sh.opts.config.envelope,
+            ..WriteBackPolicy::default()
+        },
+        |t| policy(sh, t),
+    );
+    let interrupted = Interrupted { stage, before: before.clone(), new: row.new.clone() };
+    let tool = row.tool.as_str();
     // A controller restarting with the service gets 30 s to come back.
-    let stage = Stage::parse_journal(&row.stage).map_or(Stage::Writing, |(s, _)| s);
-    let settled = settle_interrupted(
+    let report = resume_write_back(
         &client,
-        (task, module, tool),
-        stage,
-        &before,
-        &backup,
-        new.as_ref(),
-        75,
-        Duration::from_millis(400),
+        &sh.opts.controller.url,
+        &target,
+        &interrupted,
+        &policy,
+        &mut StepSink(step),
+        (75, Duration::from_millis(400)),
         &|| sh.stopping(),
     )
     .await;
-    let out = match settled {
+    let out = match report.settlement() {
         Settlement::Unknown(e) => {
             let (a, why) = refuse(format!("interrupted during the write and {e}; check it"));
             (Outcome::Unknown, a, why, None)
         }
-        Settlement::New(text) => {
-            step(Stage::ReadBack.as_str(), &format!("{tool} holds the new value: verified"));
-            (
-                Outcome::Verified,
-                Answer::verified(n, text.clone()),
-                "verified by read-back after a restart".into(),
-                Some(text),
-            )
-        }
+        Settlement::New(text) => (
+            Outcome::Verified,
+            Answer::verified(n, text.clone()),
+            "verified by read-back after a restart".into(),
+            Some(text),
+        ),
         Settlement::Old => {
-            step(Stage::ReadBack.as_str(), &format!("{tool} holds the old value; nothing to restore"));
             let (a, why) = refuse("interrupted during the write; the old tool is kept".into());
             (Outcome::NotWritten, a, why, None)
+        }
+        Settlement::RolledBack(why) => {
+            let (a, why) = refuse(format!("interrupted during the write, then rolled back: {why}"));
+            (Outcome::RolledBack, a, why, None)
         }
         Settlement::Changed(text) => {
             // Neither the backup nor the value sent: someone else set it
             // since. Kept as it is, never overwritten; the operator is told
             // both values (the robot gets the short form).
-            step(
-                Stage::ReadBack.as_str(),
-                &format!(
-                    "{tool} holds {text}, neither the backup {backup} nor the value written: changed by someone \
-                     else; kept, nothing written"
-                ),
-            );
             let (a, _) = refuse(format!("{tool} changed by someone else; kept; check it"));
             let why = format!(
                 "interrupted during the write; {tool} changed by someone else since: it holds {text} (backup \
-                 {backup}); kept, nothing written"
+                 {before}); kept, nothing written"
             );
             (Outcome::Changed, a, why, Some(text))
         }

@@ -369,7 +369,7 @@ fn hook(sh: &Arc<Shared>, id: i64) -> StageHook {
     }))
 }
 
-fn policy(sh: &Shared, tool: &ServedTool) -> WriteBackPolicy {
+pub(super) fn policy(sh: &Shared, tool: &ServedTool) -> WriteBackPolicy {
     WriteBackPolicy {
         bounds: tool.bounds,
         envelope: sh.opts.config.envelope,

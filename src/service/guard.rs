@@ -6,17 +6,18 @@
 //! without help it would leave its RWS session open (the IRC5's pool is
 //! about 70, rws.md §18), maybe mastership held, maybe a tooldata written
 //! and not read back. The [`AbortGuard`] is armed for the whole session; on
-//! drop it spawns one task that settles the write the session had reached
-//! (read back; the backup restored if the tool holds anything else:
-//! [`writeback::settle_interrupted`]), releases mastership and logs out.
+//! drop it spawns one task that resumes the write-back the session had
+//! reached from its last stage ([`writeback::resume_write_back`]: the same
+//! machine, read back, verified or rolled back, a value someone else set
+//! kept), releases mastership and logs out.
 //! [`Aborts::settle`] waits for those tasks and says what each found.
 //!
 //! The session log is closed by its recorder's own drop with an
 //! `interrupted` event (audit::writer); the settlement happens after the
 //! log is gone, so it is reported through `tracing` and [`Aborts`].
 
-use super::writeback::{self, Settlement, StageRecord, StageSink};
-use crate::rapid::{Record as _, ToolData};
+use super::writeback::{self, Interrupted, Settlement, StageRecord, StageSink, WriteTarget};
+use crate::rapid::ToolData;
 use crate::rws::client::RwsClient;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -30,6 +31,11 @@ pub(crate) struct Flight {
     backup: Option<String>,
     /// The value about to be sent (`writing`).
     new: Option<String>,
+    /// The last stage recorded.
+    stage: Option<writeback::Stage>,
+    /// The write-back's policy (the resumed machine persists and checks as
+    /// the interrupted one would have).
+    policy: Option<writeback::WriteBackPolicy>,
     /// The write-back returned: what its report said the controller holds
     /// (`new`, `old`, `unknown`).
     ended: Option<writeback::Holds>,
@@ -40,6 +46,11 @@ pub(crate) type SharedFlight = Arc<Mutex<Flight>>;
 
 fn lock(f: &Mutex<Flight>) -> std::sync::MutexGuard<'_, Flight> {
     f.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// The write-back is about to start under `policy`.
+pub(crate) fn starting(f: &Mutex<Flight>, policy: &writeback::WriteBackPolicy) {
+    lock(f).policy = Some(policy.clone());
 }
 
 /// Mark the write-back as returned (its report is the truth from here).
@@ -59,6 +70,7 @@ impl StageSink for Observed<'_> {
         {
             let mut f = lock(self.flight);
             f.tool = Some(tool.to_string());
+            f.stage = Some(record.stage);
             match record.stage {
                 writeback::Stage::ReadBefore if record.ok => f.backup.clone_from(&record.value),
                 writeback::Stage::Writing => f.new.clone_from(&record.value),
@@ -114,6 +126,7 @@ impl Aborts {
 /// Armed for a session's life; settles the controller if dropped armed.
 pub(crate) struct AbortGuard {
     client: Arc<RwsClient>,
+    url: String,
     task: String,
     module: Option<String>,
     flight: SharedFlight,
@@ -124,12 +137,13 @@ pub(crate) struct AbortGuard {
 impl AbortGuard {
     pub(crate) fn new(
         client: Arc<RwsClient>,
+        url: String,
         task: String,
         module: Option<String>,
         flight: SharedFlight,
         aborts: Aborts,
     ) -> Self {
-        Self { client, task, module, flight, aborts, armed: true }
+        Self { client, url, task, module, flight, aborts, armed: true }
     }
 
     /// The session logged out itself: nothing to do on drop.
@@ -150,14 +164,21 @@ impl Drop for AbortGuard {
             tracing::warn!("a cancelled session could not log out: no runtime");
             return;
         };
-        let (client, task, module) = (self.client.clone(), self.task.clone(), self.module.clone());
+        let (client, url) = (self.client.clone(), self.url.clone());
+        let (task, module) = (self.task.clone(), self.module.clone());
         let flight = lock(&self.flight).clone();
-        let h = rt.spawn(async move { settle(&client, &task, module.as_deref(), flight).await });
+        let h = rt.spawn(async move { settle(&client, &url, &task, module, flight).await });
         self.aborts.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(h);
     }
 }
 
-async fn settle(client: &RwsClient, task: &str, module: Option<&str>, f: Flight) -> AbortSettlement {
+async fn settle(
+    client: &RwsClient,
+    url: &str,
+    task: &str,
+    module: Option<String>,
+    f: Flight,
+) -> AbortSettlement {
     let mut out = AbortSettlement {
         tool: f.tool.clone(),
         backup: f.backup.clone(),
@@ -168,37 +189,31 @@ async fn settle(client: &RwsClient, task: &str, module: Option<&str>, f: Flight)
     };
     // Only a write that started and whose write-back had not returned is
     // in doubt; before `writing` nothing was sent.
-    if let (None, Some(tool), Some(backup_text), Some(new_text)) = (&f.ended, &f.tool, &f.backup, &f.new) {
-        match ToolData::parse(backup_text) {
-            Ok(backup) => {
-                let new = ToolData::parse(new_text).ok();
-                // `new` is journaled at `writing`: from there on the
-                // write may have reached the controller.
-                let s = writeback::settle_interrupted(
-                    client,
-                    (task, module, tool),
-                    writeback::Stage::Writing,
-                    &backup,
-                    backup_text,
-                    new.as_ref(),
-                    5,
-                    Duration::from_millis(200),
-                    &|| false,
-                )
-                .await;
-                match &s {
-                    Settlement::Unknown(why) => {
-                        tracing::error!(tool, "a cancelled session left {tool} unknown: {why}; check it")
-                    }
-                    other => tracing::warn!(tool, "a cancelled session's write settled: {other:?}"),
-                }
-                out.settlement = Some(s);
+    if let (None, Some(tool), Some(before), Some(new), Some(stage)) =
+        (&f.ended, &f.tool, &f.backup, &f.new, f.stage)
+    {
+        let target = WriteTarget { task: task.to_string(), module, tool: tool.clone() };
+        let interrupted = Interrupted { stage, before: before.clone(), new: Some(new.clone()) };
+        let policy = f.policy.clone().unwrap_or_default();
+        let report = writeback::resume_write_back(
+            client,
+            url,
+            &target,
+            &interrupted,
+            &policy,
+            &mut writeback::NoSink,
+            (5, Duration::from_millis(200)),
+            &|| false,
+        )
+        .await;
+        let s = report.settlement();
+        match &s {
+            Settlement::Unknown(why) => {
+                tracing::error!(tool, "a cancelled session left {tool} unknown: {why}; check it")
             }
-            Err(e) => {
-                out.settlement =
-                    Some(Settlement::Unknown(format!("the backup {backup_text:?} does not parse: {e}")))
-            }
+            other => tracing::warn!(tool, "a cancelled session's write settled: {other:?}"),
         }
+        out.settlement = Some(s);
     }
     // Mastership first (a real controller frees it with the session too,
     // but a lost logout must not leave it held), then the session itself.

@@ -781,6 +781,7 @@ impl ControllerSide {
         let flight = super::guard::SharedFlight::default();
         let guard = super::guard::AbortGuard::new(
             client.clone(),
+            target.url.clone(),
             task.to_string(),
             module.map(str::to_string),
             flight.clone(),
@@ -817,6 +818,7 @@ async fn recorded_write_back(
     policy: &WriteBackPolicy,
 ) -> (writeback::WriteBackReport, Option<String>) {
     let client = &side.client;
+    super::guard::starting(&side.flight, policy);
     let mut no_log = writeback::NoSink;
     let wb = match log {
         Some(l) => {

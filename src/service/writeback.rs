@@ -39,8 +39,8 @@ use super::gate::{Cause, Envelope, GatePolicy, Identity};
 use crate::calibration::pipeline::Bounds;
 use crate::rapid::ToolData;
 use crate::rws::client::{RwsClient, RwsError};
-pub use machine::Settlement;
 use machine::{Action, ControllerState, Event, Machine, Note, Persist, TcpReading};
+pub use machine::{Interrupted, Settlement};
 use serde::{Deserialize, Serialize};
 use std::time::{Duration, Instant};
 
@@ -325,6 +325,10 @@ pub struct WriteBackReport {
     /// after the read-back; a mismatch rolls back).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tcp_check: Option<TcpCheck>,
+    /// The value the tool was found holding that is neither the backup nor
+    /// the value sent: someone else set it (kept, never written over).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub changed_by_other: Option<String>,
     /// The `…Prev` PERS the backup was also written to.
     pub prev_symbol: Option<String>,
     /// How the value was persisted (or why not).
@@ -357,6 +361,22 @@ impl WriteBackReport {
             self.outcome,
             WriteBackOutcome::Refused { .. } | WriteBackOutcome::DryRun | WriteBackOutcome::NotWritten { .. }
         )
+    }
+
+    /// What a resumed write-back ([`Machine::resume`]) found and left:
+    /// the short form recovery and the session guard report.
+    #[must_use]
+    pub fn settlement(&self) -> Settlement {
+        match &self.outcome {
+            WriteBackOutcome::Verified => Settlement::New(self.new.clone().unwrap_or_default()),
+            WriteBackOutcome::NotWritten { .. } | WriteBackOutcome::DryRun => Settlement::Old,
+            WriteBackOutcome::RolledBack { message } => Settlement::RolledBack(message.clone()),
+            WriteBackOutcome::Unknown { message, .. } => match &self.changed_by_other {
+                Some(v) => Settlement::Changed(v.clone()),
+                None => Settlement::Unknown(message.clone()),
+            },
+            WriteBackOutcome::Refused { message, .. } => Settlement::Unknown(message.clone()),
+        }
     }
 
     /// One line for people.
@@ -562,7 +582,48 @@ pub async fn write_back(
     policy: &WriteBackPolicy,
     sink: &mut dyn StageSink,
 ) -> WriteBackReport {
-    let mut machine = Machine::new(url, client.dialect(), target, proposal, policy);
+    let machine = Machine::new(url, client.dialect(), target, proposal, policy);
+    drive(machine, client, sink, &|| false).await
+}
+
+/// Resume the write-back `interrupted` describes (the process was killed,
+/// the session's task cancelled): the same machine, [`Machine::resume`]d
+/// from the journaled stage, carried out by the same shell. The first read
+/// is asked `reads.0` times, `reads.1` apart, unless `give_up` says stop.
+/// The new value is never sent again; the backup only by the rollback the
+/// uninterrupted write-back would have made.
+#[allow(clippy::too_many_arguments)] // the write-back's five, and how long to wait for the controller
+pub async fn resume_write_back(
+    client: &RwsClient,
+    url: &str,
+    target: &WriteTarget,
+    interrupted: &Interrupted,
+    policy: &WriteBackPolicy,
+    sink: &mut dyn StageSink,
+    reads: (u32, Duration),
+    give_up: &(dyn Fn() -> bool + Send + Sync),
+) -> WriteBackReport {
+    let machine = Machine::resume(url, client.dialect(), target, interrupted, policy, reads);
+    let report = drive(machine, client, sink, give_up).await;
+    if let Some(text) = &report.changed_by_other {
+        tracing::warn!(
+            tool = %target.tool,
+            "{} holds {text}, neither the backup {} nor the value written: changed by someone else; kept",
+            target.tool,
+            interrupted.before
+        );
+    }
+    report
+}
+
+/// The shell: carry out the machine's actions until it finishes.
+async fn drive(
+    mut machine: Machine,
+    client: &RwsClient,
+    sink: &mut dyn StageSink,
+    give_up: &(dyn Fn() -> bool + Send + Sync),
+) -> WriteBackReport {
+    let tool = machine.report().target.tool.clone();
     let started = Instant::now();
     let mut action = machine.start();
     // The client's session count when mastership was last granted: a write
@@ -570,15 +631,16 @@ pub async fn write_back(
     // go out without mastership, so it is not sent (rws.md §2.3, §19.1).
     let mut granted_at: Option<u64> = None;
     loop {
-        log_notes(&mut machine, &target.tool);
+        log_notes(&mut machine, &tool);
         if action == Action::Finish {
             return machine.into_report();
         }
         let renewed = granted_at.is_some_and(|n| n != client.logins());
         let event = match &action {
             Action::Write { .. } | Action::Persist { .. } if renewed => Event::SessionRenewed,
+            Action::Pause(_) if give_up() => Event::Cancelled,
             Action::RequestMastership => {
-                let e = perform(client, sink, &target.tool, started, action).await;
+                let e = perform(client, sink, &tool, started, action).await;
                 if matches!(e, Event::Answered(Ok(()))) {
                     granted_at = Some(client.logins());
                 }
@@ -586,9 +648,9 @@ pub async fn write_back(
             }
             Action::Release => {
                 granted_at = None;
-                perform(client, sink, &target.tool, started, action).await
+                perform(client, sink, &tool, started, action).await
             }
-            _ => perform(client, sink, &target.tool, started, action).await,
+            _ => perform(client, sink, &tool, started, action).await,
         };
         action = machine.step(event);
     }
@@ -603,50 +665,6 @@ pub async fn write_back(
 /// The controller could not be reached in [`crate::rws::error::READ_TRIES`] tries.
 pub async fn logout(client: &RwsClient) -> Result<(), RwsError> {
     client.logout().await
-}
-
-/// Settle a write that was interrupted (the process was killed, the
-/// session's task cancelled) at `stage`, from what the journal holds:
-/// [`machine::settle`] on the tool's value as read now. Reads are asked
-/// `read_attempts` times `pause` apart (a controller restarting with the
-/// service needs tens of seconds) unless `give_up` says stop; each read is
-/// the client's own (retried under its one rule).
-///
-/// Nothing is written here: recovery reads, it never writes twice.
-#[allow(clippy::too_many_arguments)]
-pub async fn settle_interrupted(
-    client: &RwsClient,
-    (task, module, tool): (&str, Option<&str>, &str),
-    stage: Stage,
-    backup: &ToolData,
-    backup_text: &str,
-    new: Option<&ToolData>,
-    read_attempts: u32,
-    pause: Duration,
-    give_up: &(dyn Fn() -> bool + Send + Sync),
-) -> Settlement {
-    let mut tries = 1;
-    let read = loop {
-        if !stage.write_may_have_happened() {
-            break Err("not read: nothing was sent".to_string());
-        }
-        match client.symbol_value(task, module, tool).await {
-            Ok(v) => break Ok(v),
-            Err(e) if tries >= read_attempts.max(1) || give_up() => break Err(e.to_string()),
-            Err(_) => {
-                tries += 1;
-                tokio::time::sleep(pause).await;
-            }
-        }
-    };
-    let settled = machine::settle(stage, tool, backup, new, read);
-    if let Settlement::Changed(text) = &settled {
-        tracing::warn!(
-            tool,
-            "{tool} holds {text}, neither the backup {backup_text} nor the value written: changed by someone else; kept"
-        );
-    }
-    settled
 }
 
 #[cfg(test)]

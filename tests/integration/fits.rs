@@ -177,7 +177,13 @@ proptest! {
             let o = CircleOptions { method, ..Default::default() };
             let (ca, cb) = (fit_circle_3d(&cp, &o).unwrap(), fit_circle_3d(&cm, &o).unwrap());
             prop_assert!((cb.center - m * ca.center).norm() < 1e-6);
-            prop_assert!((cb.radius - ca.radius).abs() < 1e-7);
+            // Kåsa and Hyper are closed forms: equal to rounding. LM stops
+            // where the cost no longer falls by more than its own rounding,
+            // which for points ~5 m from the origin (coordinates rounded at
+            // ~1e-12 mm, the cost at ~1e-11 of itself) leaves ~1e-7 mm of the
+            // radius undetermined (proptest found 1.1e-7): 1e-6 mm is 1e-5 σ.
+            let tol = if method == CircleMethod::Lm { 1e-6 } else { 1e-7 };
+            prop_assert!((cb.radius - ca.radius).abs() < tol, "{method:?} {} {}", ca.radius, cb.radius);
             prop_assert!(line_angle(&cb.normal, &(m.rotation * ca.normal.into_inner())) < 1e-9);
         }
     }

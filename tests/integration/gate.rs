@@ -530,18 +530,24 @@ async fn recovery_keeps_a_value_that_is_neither_the_backup_nor_ours() {
     let by_hand = "[TRUE,[[0.5,0,371],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]";
     h.with_controller(|c| c.edit_at_pendant(TOOL, by_hand).unwrap());
     let client = target(&h).client().unwrap();
-    let s = writeback::settle_interrupted(
+    let wt = writeback::WriteTarget { task: "T_ROB1".into(), module: None, tool: TOOL.into() };
+    let interrupted = writeback::Interrupted {
+        stage: writeback::Stage::Writing,
+        before: backup.to_string(),
+        new: Some(ours.to_string()),
+    };
+    let report = writeback::resume_write_back(
         &client,
-        ("T_ROB1", None, TOOL),
-        writeback::Stage::Writing,
-        &backup,
-        NOMINAL,
-        Some(&ours),
-        3,
-        Duration::from_millis(10),
+        &h.base_url,
+        &wt,
+        &interrupted,
+        &WriteBackPolicy::default(),
+        &mut writeback::NoSink,
+        (3, Duration::from_millis(10)),
         &|| false,
     )
     .await;
+    let s = report.settlement();
     let _ = writeback::logout(&client).await;
     match &s {
         Settlement::Changed(held) => {

@@ -104,6 +104,19 @@ async fn a_session_cancelled_at_any_write_stage_leaves_the_controller_settled() 
                 assert!(!same_at_controller_precision(&now, &backup), "{stage}: a new value");
             }
             (Some(Settlement::Old), _) => assert!(same_at_controller_precision(&now, &backup), "{stage}"),
+            // Written and not yet persisted: the resumed write-back finds the
+            // module copy still old and rolls back, as the uninterrupted one
+            // would have; the tool and its module both hold the backup.
+            (Some(Settlement::RolledBack(why)), _) => {
+                assert!(same_at_controller_precision(&now, &backup), "{stage}: {now}");
+                assert!(why.contains("persisted"), "{stage}: {why}");
+                let module =
+                    h.with_controller(|c| c.persisted_module_text("TcToolData").unwrap().to_string());
+                let m = toolcal::rapid::module::parse_module(&module).unwrap();
+                let v = m.find("tRivetGun").and_then(|d| d.value.as_ref()).unwrap();
+                let persisted = ToolData::from_value(v, "tRivetGun").unwrap();
+                assert!(same_at_controller_precision(&persisted, &backup), "{stage}: {module}");
+            }
             // The read-back was the write-back's last step: it returned
             // verified before the cancellation took effect, and its report
             // stands; the guard only logged out.
@@ -139,9 +152,23 @@ async fn a_session_cancelled_at_any_write_stage_leaves_the_controller_settled() 
             "{stage}: the stage it was cancelled after is recorded: {:?}",
             v.steps
         );
-        if matches!(last_stage, Some("written" | "persisted")) {
-            // The write had been applied: the guard verified the new value.
-            assert!(matches!(s.settlement, Some(Settlement::New(_))), "{stage}: {:?}", s.settlement);
+        match last_stage {
+            // Persisted: the resumed write-back verified the new value.
+            Some("persisted" | "read_back") => {
+                assert!(
+                    matches!(s.settlement, Some(Settlement::New(_)) | None),
+                    "{stage}: {:?}",
+                    s.settlement
+                )
+            }
+            // Applied, and persisted or not by the time the task stopped:
+            // verified, or rolled back because the module copy was old.
+            Some("written") => assert!(
+                matches!(s.settlement, Some(Settlement::New(_) | Settlement::RolledBack(_))),
+                "{stage}: {:?}",
+                s.settlement
+            ),
+            _ => {}
         }
         h.stop().await;
         let _ = std::fs::remove_dir_all(&dir);

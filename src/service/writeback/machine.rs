@@ -193,6 +193,9 @@ pub enum Event {
     SessionRenewed,
     /// To [`Action::Pause`].
     Paused,
+    /// Instead of waiting out an [`Action::Pause`] of a resumed machine's
+    /// first read: the service is stopping.
+    Cancelled,
 }
 
 /// How a value is persisted on this controller.
@@ -363,6 +366,12 @@ enum Phase {
     RbRead,
     RbReadPersisted,
     RbPause,
+    Resume,
+    ResumeProperties { tries: u32 },
+    ResumePause { tries: u32 },
+    ResumeValue,
+    ResumeState(ToolData),
+    ResumeOldPersisted,
     Done,
 }
 
@@ -404,6 +413,10 @@ pub struct Machine {
     /// once mastership is held again (at most once).
     resume: Option<Phase>,
     renewed: bool,
+    /// A resumed machine ([`Machine::resume`]): what the journal kept, and
+    /// how often, how far apart, the first read is asked.
+    interrupted: Option<Interrupted>,
+    reads: (u32, Duration),
 }
 
 impl Machine {
@@ -429,6 +442,7 @@ impl Machine {
             identity: None,
             change_digest: None,
             tcp_check: None,
+            changed_by_other: None,
             allow_out_of_bounds: policy.allow_out_of_bounds,
             prev_symbol: None,
             persisted: None,
@@ -461,7 +475,57 @@ impl Machine {
             rollback: Rollback::default(),
             resume: None,
             renewed: false,
+            interrupted: None,
+            reads: (1, Duration::ZERO),
         }
+    }
+
+    /// The write-back of `interrupted`'s value into `target`, resumed after
+    /// the process was killed or the session's task cancelled at the stage
+    /// the journal kept. It takes up where the interrupted machine stood,
+    /// with what it knew then (the backup, the value it was sending), and
+    /// learns the rest from the controller:
+    ///
+    /// - before `writing` nothing was sent: the old value stands, unread;
+    /// - the tool holds the value sent: the machine goes on as after its own
+    ///   read-back (the persisted copy, the controller's TCP check) and is
+    ///   verified, or rolled back on a failure as the uninterrupted write
+    ///   would have been;
+    /// - it holds the backup: nothing to restore (a persisted copy that
+    ///   holds otherwise is made the backup again, by the rollback);
+    /// - it holds anything else: someone else set it since. That value is
+    ///   kept — nothing is written — and the report names it
+    ///   ([`WriteBackReport::changed_by_other`]).
+    ///
+    /// The new value is never sent again. The first read is asked `reads.0`
+    /// times, `reads.1` apart (a controller restarting with the service
+    /// needs tens of seconds; the shell answers a pause with
+    /// [`Event::Cancelled`] to stop early).
+    #[must_use]
+    pub fn resume(
+        url: &str,
+        dialect: Dialect,
+        target: &WriteTarget,
+        interrupted: &Interrupted,
+        policy: &WriteBackPolicy,
+        reads: (u32, Duration),
+    ) -> Self {
+        let parse = |t: &str| ToolData::parse(t).ok();
+        let before = parse(&interrupted.before);
+        let sent = interrupted.new.as_deref().and_then(parse);
+        let tooldata = sent.or(before).unwrap_or_else(crate::rapid::records::tool0);
+        let proposal = Proposal { calibrated_for: Some(&target.tool), tooldata, position_only: false };
+        let mut m = Self::new(url, dialect, target, &proposal, policy);
+        m.before = before.map(|b| (b, interrupted.before.clone()));
+        m.sent = sent;
+        m.report.before = Some(interrupted.before.clone());
+        m.report.new.clone_from(&interrupted.new);
+        m.report.identity = Some(Identity::Own);
+        m.report.holds = Holds::Unknown;
+        m.interrupted = Some(interrupted.clone());
+        m.reads = (reads.0.max(1), reads.1);
+        m.phase = Phase::Resume;
+        m
     }
 
     /// The report so far (complete once [`Action::Finish`] was returned).
@@ -491,6 +555,9 @@ impl Machine {
     /// (they go into RWS paths and file names), whose result it is, and the
     /// proposed `tframe` ([`gate::check_request`]).
     pub fn start(&mut self) -> Action {
+        if self.phase == Phase::Resume {
+            return self.resume_start();
+        }
         if self.phase != Phase::Start {
             // Started already: the outcome (or the run) is not overwritten.
             return if self.phase == Phase::Done {
@@ -584,6 +651,18 @@ impl Machine {
                 self.rb_attempted()
             }
             (Phase::RbPause, Event::Paused) => self.rb_attempt(),
+            (Phase::ResumeProperties { tries }, Event::Properties(r)) => self.on_resume_properties(tries, r),
+            (Phase::ResumePause { tries }, Event::Paused) => {
+                self.phase = Phase::ResumeProperties { tries: tries + 1 };
+                self.resume_properties_action()
+            }
+            (Phase::ResumePause { .. }, Event::Cancelled) => {
+                let (tool, backup) = (self.tool().to_string(), self.backup_text());
+                self.unknown(format!("the service stopped before {tool} could be read"), &backup, None)
+            }
+            (Phase::ResumeValue, Event::Value(r)) => self.on_resume_value(r),
+            (Phase::ResumeState(v), Event::State(r)) => self.on_resume_state(v, r),
+            (Phase::ResumeOldPersisted, Event::PersistedCopy(r)) => self.on_resume_old_persisted(r),
             (phase, event) => {
                 self.phase = phase.clone();
                 self.protocol(&format!("{event:?} does not answer the action of {phase:?}"))
@@ -604,7 +683,8 @@ impl Machine {
     /// A shell that answers out of turn is a bug: nothing more is sent.
     fn protocol(&mut self, what: &str) -> Action {
         let message = format!("internal: the write-back shell broke the protocol ({what})");
-        if self.report.stages.iter().any(|s| s.stage.write_may_have_happened()) {
+        let resumed = self.interrupted.as_ref().is_some_and(|i| i.stage.write_may_have_happened());
+        if resumed || self.report.stages.iter().any(|s| s.stage.write_may_have_happened()) {
             let backup = self.before.as_ref().map(|b| b.1.clone()).unwrap_or_default();
             self.unknown(message, &backup, None)
         } else {
@@ -694,6 +774,7 @@ impl Machine {
              someone else since the write; kept as it is, nothing written over it"
         );
         self.unknown(message, &backup, Some(v));
+        self.report.changed_by_other = Some(v.to_string());
         self.record(
             Stage::ReadBack,
             false,
@@ -898,19 +979,7 @@ impl Machine {
             return self
                 .refuse(Cause::ControllerState, "the motors are on and the policy requires them off".into());
         }
-        self.persist = if running {
-            Persist::Skip(
-                "not persisted: RAPID is running (set-syncpers and module save wait for a stopped task)"
-                    .into(),
-            )
-        } else if self.dialect == Dialect::Rws2 {
-            Persist::Save {
-                dir: self.policy.save_dir.clone().unwrap_or_else(|| self.dialect.home().into()),
-                name: format!("{}.modx", self.module),
-            }
-        } else {
-            Persist::SyncPers
-        };
+        self.persist = self.persist_for(running);
         if s.opmode != "AUTO" {
             if !self.policy.allow_manual {
                 return self.refuse(
@@ -925,6 +994,23 @@ impl Machine {
             };
         }
         self.keep_backup()
+    }
+
+    /// How a value is persisted on this controller, RAPID running or not.
+    fn persist_for(&self, running: bool) -> Persist {
+        if running {
+            Persist::Skip(
+                "not persisted: RAPID is running (set-syncpers and module save wait for a stopped task)"
+                    .into(),
+            )
+        } else if self.dialect == Dialect::Rws2 {
+            Persist::Save {
+                dir: self.policy.save_dir.clone().unwrap_or_else(|| self.dialect.home().into()),
+                name: format!("{}.modx", self.module),
+            }
+        } else {
+            Persist::SyncPers
+        }
     }
 
     fn on_rmmp(&mut self, r: Result<String, RwsError>) -> Action {
@@ -1431,6 +1517,154 @@ impl Machine {
         }
     }
 
+    // ---- resumed after an interruption ---------------------------------
+
+    fn resume_start(&mut self) -> Action {
+        let Some(i) = self.interrupted.clone() else { return self.protocol("resumed without a journal") };
+        let tool = self.tool().to_string();
+        if !i.stage.write_may_have_happened() {
+            // The `writing` record comes before anything is sent.
+            self.report.holds = Holds::Old;
+            self.report.outcome = WriteBackOutcome::NotWritten {
+                message: format!("interrupted at {}, before anything was sent to {tool}", i.stage),
+            };
+            return self.finish();
+        }
+        if self.before.is_none() {
+            let m = format!("interrupted at {}; the journaled backup {:?} does not parse", i.stage, i.before);
+            return self.unknown(m, &i.before, None);
+        }
+        // The names go into RWS paths; the value was gated when it was sent.
+        let names = gate::check_name("tool", &tool)
+            .and_then(|()| gate::check_name("task", self.task()))
+            .and_then(|()| self.target.module.as_deref().map_or(Ok(()), |m| gate::check_name("module", m)));
+        if let Err(r) = names {
+            let backup = self.backup_text();
+            return self.unknown(format!("the journaled write cannot be resumed: {r}"), &backup, None);
+        }
+        self.notes.push(Note::Warn(format!(
+            "resuming the write-back of {tool} interrupted at {}: reading what the controller holds",
+            i.stage
+        )));
+        self.phase = Phase::ResumeProperties { tries: 1 };
+        self.resume_properties_action()
+    }
+
+    fn resume_properties_action(&self) -> Action {
+        Action::ReadProperties {
+            task: self.task().into(),
+            module: self.target.module.clone(),
+            symbol: self.tool().into(),
+        }
+    }
+
+    /// Which module declares the tool (the value and the persisted copy are
+    /// read there); a controller still starting is asked again.
+    fn on_resume_properties(&mut self, tries: u32, r: Result<Item, RwsError>) -> Action {
+        let (tool, backup) = (self.tool().to_string(), self.backup_text());
+        let props = match r {
+            Ok(p) => p,
+            Err(e) if tries < self.reads.0 && !is_unknown_symbol(&e) => {
+                self.phase = Phase::ResumePause { tries };
+                return Action::Pause(self.reads.1);
+            }
+            Err(e) => return self.unknown(format!("{tool} cannot be read ({e})"), &backup, None),
+        };
+        let url_parts: Vec<&str> = props.field("symburl").unwrap_or("").split('/').collect();
+        let module = match (url_parts.as_slice(), &self.target.module) {
+            ([_, _, m, _], _) => (*m).to_string(),
+            (_, Some(want)) => want.clone(),
+            _ => {
+                return self.unknown(
+                    format!("the controller did not say which module declares {tool}"),
+                    &backup,
+                    None,
+                )
+            }
+        };
+        if let Err(r) = gate::check_name("module", &module) {
+            return self.unknown(r.to_string(), &backup, None);
+        }
+        self.report.module = Some(module.clone());
+        self.module = module;
+        self.phase = Phase::ResumeValue;
+        self.read_value()
+    }
+
+    fn on_resume_value(&mut self, r: Result<String, RwsError>) -> Action {
+        let backup = self.backup_text();
+        let v = match self.parse_value(r) {
+            Ok((v, _)) => v,
+            Err(e) => return self.unknown(format!("{} cannot be read ({e})", self.tool()), &backup, None),
+        };
+        let ours = self.sent.is_some_and(|s| same_at_controller_precision(&v, &s));
+        if !ours && !self.is_backup(&v) {
+            if self.sent.is_none() {
+                let m = format!("{} holds {v}, and the value being written was not journaled", self.tool());
+                return self.unknown(m, &backup, Some(&v));
+            }
+            return self.changed_by_someone_else(&v, "after the interruption,".into());
+        }
+        // The state decides how the value is persisted, and so which copy
+        // the uninterrupted machine would have checked.
+        self.phase = Phase::ResumeState(v);
+        Action::ReadState
+    }
+
+    fn on_resume_state(&mut self, v: ToolData, r: Result<ControllerState, RwsError>) -> Action {
+        let (tool, backup) = (self.tool().to_string(), self.backup_text());
+        match r {
+            Ok(s) => {
+                self.persist = self.persist_for(s.execution == "running");
+                self.state = Some(s);
+            }
+            Err(e) => {
+                let m = format!("{tool} holds {v}, and the controller state cannot be read ({e})");
+                return self.unknown(m, &backup, Some(&v));
+            }
+        }
+        if self.sent.is_some_and(|s| same_at_controller_precision(&v, &s)) {
+            // The write was applied: on as after the machine's own read-back.
+            self.report.written = true;
+            return self.on_read_back(Ok(v.to_string()));
+        }
+        match &self.persist {
+            Persist::Skip(_) => self.resume_not_written(&v),
+            how => {
+                let how = how.clone();
+                self.phase = Phase::ResumeOldPersisted;
+                self.read_persisted_action(how)
+            }
+        }
+    }
+
+    /// The tool holds the backup; so must its persisted copy, or the
+    /// rollback makes it so.
+    fn on_resume_old_persisted(&mut self, r: Result<String, String>) -> Action {
+        let Some((before, backup)) = self.before.clone() else { return self.protocol("no backup") };
+        let module = self.module.clone();
+        match r.and_then(|t| persisted_value(&t, self.tool())) {
+            Ok(p) if same_at_controller_precision(&p, &before) => self.resume_not_written(&before),
+            Ok(p) => {
+                self.failure = Some(format!(
+                    "after the interruption the persisted {module} holds {p}, not the value the tool holds"
+                ));
+                self.rollback_start()
+            }
+            Err(e) => self.unknown(
+                format!("the persisted {module} cannot be checked after the interruption: {e}"),
+                &backup,
+                Some(&before),
+            ),
+        }
+    }
+
+    fn resume_not_written(&mut self, v: &ToolData) -> Action {
+        let stage = self.interrupted.as_ref().map_or(Stage::Writing, |i| i.stage);
+        let why = format!("interrupted at {stage}; {} holds the old value, nothing to restore", self.tool());
+        self.on_settle_not_written(why, Ok(v.to_string()))
+    }
+
     // ---- rollback -------------------------------------------------------
 
     fn rollback_start(&mut self) -> Action {
@@ -1600,45 +1834,24 @@ pub enum Settlement {
     /// literal it holds): someone else changed it since. Nothing is
     /// written: that value is kept, and the operator told both.
     Changed(String),
+    /// It held the value sent, and a check after the interruption failed
+    /// (the persisted copy, the controller's TCP): rolled back to the
+    /// backup, verified; why.
+    RolledBack(String),
     /// It could not be read, or the backup could not be restored: why.
     Unknown(String),
 }
 
-/// Resume a write-back interrupted at `stage` (the process was killed, the
-/// session's task cancelled) from what the journal holds: the backup, the
-/// value it was about to write, and the tool's value as read now. Before
-/// `writing` nothing can have been sent; from `writing` on the value read
-/// decides: the new value is verified by that read, the backup needs
-/// nothing, and any other value was set by someone else since (a
-/// technician at the FlexPendant, another program). That value is kept,
-/// never overwritten with the backup ([`Settlement::Changed`]). Recovery
-/// reads; it never writes twice.
-#[must_use]
-pub fn settle(
-    stage: Stage,
-    tool: &str,
-    backup: &ToolData,
-    new: Option<&ToolData>,
-    read: Result<String, String>,
-) -> Settlement {
-    if !stage.write_may_have_happened() {
-        return Settlement::Old;
-    }
-    let text = match read {
-        Err(e) => return Settlement::Unknown(format!("{tool} cannot be read ({e})")),
-        Ok(t) => t,
-    };
-    let cur = match ToolData::parse(&text) {
-        Ok(c) => c,
-        Err(e) => return Settlement::Unknown(format!("{tool} cannot be read ({text:?}: {e})")),
-    };
-    if new.is_some_and(|nw| same_at_controller_precision(&cur, nw)) {
-        return Settlement::New(text);
-    }
-    if same_at_controller_precision(&cur, backup) {
-        return Settlement::Old;
-    }
-    Settlement::Changed(text)
+/// What the journal kept of a write-back that was interrupted (the process
+/// killed, the session's task cancelled): enough for [`Machine::resume`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Interrupted {
+    /// The last stage recorded.
+    pub stage: Stage,
+    /// The controller's value before (its own literal), from `read_before`.
+    pub before: String,
+    /// The value being written, from `writing`.
+    pub new: Option<String>,
 }
 
 #[cfg(test)]

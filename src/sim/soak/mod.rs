@@ -267,6 +267,7 @@ fn outcome(e: &Ended) -> (String, &'static str) {
             match (a.and_then(|a| a.settlement.as_ref()), a.and_then(|a| a.write_back_holds)) {
                 (Some(Settlement::New(_)), _) => ("aborted:settled_new".into(), "new"),
                 (Some(Settlement::Old), _) => ("aborted:settled_old".into(), "old"),
+                (Some(Settlement::RolledBack(_)), _) => ("aborted:rolled_back".into(), "old"),
                 (Some(Settlement::Changed(_)), _) => ("aborted:changed".into(), "changed"),
                 (Some(Settlement::Unknown(_)), _) => ("aborted:unknown".into(), "new_or_old"),
                 (None, Some(Holds::New)) => ("aborted:after_write_back".into(), "new"),

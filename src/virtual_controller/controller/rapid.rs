@@ -79,6 +79,13 @@ impl Controller {
         self.alter_next_write = true;
     }
 
+    /// A module's text as loaded or last synced (`set-syncpers`): the
+    /// persisted copy, which may hold older PERS values than the task.
+    #[must_use]
+    pub fn persisted_module_text(&self, name: &str) -> Option<&str> {
+        self.modules.get(&name.to_ascii_uppercase()).map(|m| m.1.as_str())
+    }
+
     /// The saved text of a module as a save or `set-syncpers` would write it
     /// now: the module's source with every PERS value replaced by its current
     /// value.

@@ -138,6 +138,20 @@ impl Sim {
         }
     }
 
+    /// The same controller, its history of actions forgotten.
+    fn clone_state(&self) -> Self {
+        Self {
+            value: self.value.clone(),
+            persisted: self.persisted.clone(),
+            prev: self.prev.clone(),
+            renew_before: self.renew_before.clone(),
+            counts: HashMap::new(),
+            actions: Vec::new(),
+            fired: false,
+            ..*self
+        }
+    }
+
     fn with_fault(kind: Kind, nth: usize, fault: Fault) -> Self {
         Self { fault: Some((kind, nth, fault)), ..Self::new() }
     }
@@ -677,29 +691,233 @@ fn names_are_refused_before_any_request() {
     assert!(matches!(m.report().outcome, WriteBackOutcome::Refused { cause: Cause::ToolName, .. }));
 }
 
+/// Run a write-back for `k` actions, then "crash": the answer to the
+/// `k`-th action (already applied by the controller) never reaches the
+/// machine. Returns what the journal kept: the last stage recorded, the
+/// backup and the value being written.
+fn crash_after(sim: &mut Sim, policy: &WriteBackPolicy, k: usize) -> Option<Interrupted> {
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), &proposal(Some(TOOL)), policy);
+    let mut a = m.start();
+    let (mut stage, mut before, mut new) = (None, None, None);
+    for _ in 0..k {
+        if a == Action::Finish {
+            return None; // finished before the crash: nothing to resume
+        }
+        let e = sim.answer(&a);
+        if let Event::Recorded(r, Ok(())) = &e {
+            stage = Some(r.stage);
+            match r.stage {
+                Stage::ReadBefore => before.clone_from(&r.value),
+                Stage::Writing => new.clone_from(&r.value),
+                _ => {}
+            }
+        }
+        a = m.step(e);
+    }
+    if a == Action::Finish {
+        return None;
+    }
+    // The process is gone, and with it its RWS session and mastership.
+    sim.held = false;
+    sim.fault = None;
+    Some(Interrupted { stage: stage?, before: before?, new })
+}
+
+fn resume(sim: &mut Sim, policy: &WriteBackPolicy, i: &Interrupted) -> (WriteBackReport, Vec<Action>) {
+    let mut m = Machine::resume("http://vc", Dialect::Rws1, &target(), i, policy, (3, Duration::ZERO));
+    let from = sim.actions.len();
+    let mut a = m.start();
+    for _ in 0..200 {
+        if a == Action::Finish {
+            assert!(m.is_done());
+            return (m.into_report(), sim.actions[from..].to_vec());
+        }
+        let e = sim.answer(&a);
+        a = m.step(e);
+    }
+    panic!("the resumed machine did not finish in 200 steps: {:?}", &sim.actions[from..]);
+}
+
+/// Crash recovery resumes the same machine: a write-back killed after
+/// every action in turn (of a clean run, of one whose write is stored
+/// otherwise, of one whose controller reads the quaternion otherwise;
+/// RAPID stopped and running) is resumed from its journaled stage, and
+/// ends in what the controller holds, the new value never sent again.
 #[test]
-fn settling_an_interrupted_write_reads_and_never_writes() {
-    let backup = ToolData::parse(BEFORE).unwrap();
-    let new = ToolData::parse("[TRUE,[[1,2,371],[1,0,0,0]],[2.5,[0,0,150],[1,0,0,0],0,0,0]]").unwrap();
-    let other = "[TRUE,[[5,5,380],[1,0,0,0]],[2.5,[0,0,150],[1,0,0,0],0,0,0]]";
-    assert_eq!(settle(Stage::ReadBefore, TOOL, &backup, Some(&new), Err("unread".into())), Settlement::Old);
-    assert_eq!(settle(Stage::Writing, TOOL, &backup, Some(&new), Ok(BEFORE.into())), Settlement::Old);
-    assert!(matches!(
-        settle(Stage::Written, TOOL, &backup, Some(&new), Ok(new.to_string())),
-        Settlement::New(_)
-    ));
-    assert_eq!(
-        settle(Stage::Persisted, TOOL, &backup, Some(&new), Ok(other.into())),
-        Settlement::Changed(other.into())
+fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
+    let mut outcomes = BTreeMap::<String, usize>::new();
+    for base in 0..3 {
+        for running in [false, true] {
+            let policy = WriteBackPolicy { allow_running: true, ..policy() };
+            let mut clean = Sim { alter_writes: base == 1, conjugates: base == 2, ..Sim::new() };
+            if running {
+                clean.execution = "running";
+            }
+            let n = {
+                let mut s = Sim { actions: Vec::new(), ..clean.clone_state() };
+                run_with(&mut s, &policy);
+                s.actions.len()
+            };
+            for k in 0..=n {
+                let mut sim = clean.clone_state();
+                let what = format!("killed after action {k} of run {base} (running {running})");
+                let Some(i) = crash_after(&mut sim, &policy, k) else {
+                    // Killed before `read_before` was journaled, or after the end.
+                    continue;
+                };
+                let (r, actions) = resume(&mut sim, &policy, &i);
+                let new = i.new.clone().unwrap_or_default();
+                assert!(
+                    !actions.iter().any(|a| matches!(a, Action::Write { literal, .. } if *literal == new)),
+                    "{what}: the new value was sent again: {actions:?}"
+                );
+                if !i.stage.write_may_have_happened() {
+                    assert!(actions.is_empty(), "{what}: nothing was sent, nothing is read");
+                    assert!(same(&sim.value, BEFORE), "{what}");
+                }
+                match &r.outcome {
+                    WriteBackOutcome::Verified => {
+                        assert!(same(&sim.value, &new), "{what}: verified, holds {}", sim.value);
+                        if !running {
+                            assert!(same(&sim.persisted, &new), "{what}: verified, module {}", sim.persisted);
+                        }
+                        assert!(r.tcp_check.is_some(), "{what}: verified without the TCP check");
+                    }
+                    WriteBackOutcome::NotWritten { .. } | WriteBackOutcome::RolledBack { .. } => {
+                        assert!(same(&sim.value, BEFORE), "{what}: old, holds {}", sim.value);
+                        if !running {
+                            assert!(same(&sim.persisted, BEFORE), "{what}: old, module {}", sim.persisted);
+                        }
+                        assert_eq!(r.holds, Holds::Old, "{what}");
+                    }
+                    // A write the controller stored otherwise cannot be told
+                    // from someone else's value after a crash: kept, named.
+                    WriteBackOutcome::Unknown { .. } if base == 1 && r.changed_by_other.is_some() => {
+                        assert!(same(&sim.value, r.changed_by_other.as_deref().unwrap()), "{what}");
+                        assert!(!actions.iter().any(|a| matches!(a, Action::Write { .. })), "{what}");
+                    }
+                    other => panic!("{what}: no fault after the crash, yet {other:?}"),
+                }
+                // A write stored otherwise, or read otherwise, is never verified.
+                if base > 0 {
+                    assert!(r.outcome != WriteBackOutcome::Verified, "{what}: {:?}", r.outcome);
+                }
+                assert!(!sim.held, "{what}: mastership held after the resume");
+                *outcomes
+                    .entry(format!("{:?}", r.settlement()).split('(').next().unwrap().to_string())
+                    .or_default() += 1;
+            }
+        }
+    }
+    // The crash points reached every way a resume can end.
+    for k in ["New", "Old", "RolledBack"] {
+        assert!(outcomes.contains_key(k), "no resume ended {k}: {outcomes:?}");
+    }
+}
+
+/// A fault in the resumed machine's own requests ends it in what the
+/// controller holds too.
+#[test]
+fn a_resumed_write_back_meets_every_fault_and_still_says_what_the_controller_holds() {
+    let policy = policy();
+    let mut sim0 = Sim::new();
+    // Killed just after the write was applied (its answer lost with the process).
+    let write = {
+        let mut s = sim0.clone_state();
+        run_with(&mut s, &policy);
+        s.actions.iter().position(|a| matches!(a, Action::Write { symbol, .. } if symbol == TOOL)).unwrap()
+            + 1
+    };
+    let i = crash_after(&mut sim0, &policy, write).expect("interrupted");
+    assert_eq!(i.stage, Stage::Writing);
+    for k in KINDS {
+        for nth in 0..3 {
+            for f in FAULTS {
+                let mut sim = Sim { fault: Some((k, nth, f)), ..sim0.clone_state() };
+                let (r, actions) = resume(&mut sim, &policy, &i);
+                let what = format!("{f:?} at {k:?} #{nth} in the resume");
+                let new = i.new.clone().unwrap();
+                assert!(
+                    !actions.iter().any(|a| matches!(a, Action::Write { literal, .. } if *literal == new)),
+                    "{what}"
+                );
+                match r.holds {
+                    Holds::New => assert!(same(&sim.value, &new), "{what}: holds new, has {}", sim.value),
+                    Holds::Old => assert!(same(&sim.value, BEFORE), "{what}: holds old, has {}", sim.value),
+                    Holds::Unknown => {
+                        assert!(matches!(r.outcome, WriteBackOutcome::Unknown { .. }), "{what}")
+                    }
+                }
+                if r.outcome == WriteBackOutcome::Verified {
+                    assert!(same(&sim.persisted, &new), "{what}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn a_value_someone_else_set_after_the_interruption_is_kept_and_named() {
+    let policy = policy();
+    let mut sim = Sim::new();
+    let k = {
+        let mut s = sim.clone_state();
+        run_with(&mut s, &policy);
+        s.actions.iter().position(|a| matches!(a, Action::Persist { .. })).unwrap()
+    };
+    let i = crash_after(&mut sim, &policy, k).expect("interrupted");
+    sim.value = PENDANT.into();
+    let (r, actions) = resume(&mut sim, &policy, &i);
+    assert_eq!(sim.value, PENDANT, "the technician's value stays");
+    assert!(
+        !actions.iter().any(|a| matches!(a, Action::Write { .. } | Action::Persist { .. })),
+        "{actions:?}"
     );
-    assert!(matches!(
-        settle(Stage::Written, TOOL, &backup, None, Err("timeout".into())),
-        Settlement::Unknown(_)
-    ));
-    assert!(matches!(
-        settle(Stage::Written, TOOL, &backup, None, Ok("garbage".into())),
-        Settlement::Unknown(_)
-    ));
+    assert_eq!(r.settlement(), Settlement::Changed(ToolData::parse(PENDANT).unwrap().to_string()));
+    assert_eq!(r.holds, Holds::Unknown);
+}
+
+#[test]
+fn a_resume_waits_for_a_restarting_controller_and_stops_when_told() {
+    let policy = policy();
+    let mut sim0 = Sim::new();
+    let k = {
+        let mut s = sim0.clone_state();
+        run_with(&mut s, &policy);
+        s.actions.iter().position(|a| matches!(a, Action::Persist { .. })).unwrap() + 1
+    };
+    let i = crash_after(&mut sim0, &policy, k).expect("interrupted");
+    // Unreachable for two tries, then up: verified after two pauses.
+    let mut sim =
+        Sim { fault: Some((Kind::Properties, 0, Fault::Dropped)), persistent: true, ..sim0.clone_state() };
+    let mut m =
+        Machine::resume("http://vc", Dialect::Rws1, &target(), &i, &policy, (3, Duration::from_secs(1)));
+    let mut a = m.start();
+    let mut pauses = 0;
+    while a != Action::Finish {
+        if matches!(a, Action::Pause(_)) {
+            pauses += 1;
+            if pauses == 2 {
+                sim.fault = None;
+            }
+        }
+        let e = sim.answer(&a);
+        a = m.step(e);
+    }
+    assert_eq!(pauses, 2);
+    assert_eq!(m.report().outcome, WriteBackOutcome::Verified, "{}", m.report().summary());
+    // Told to stop while waiting: unknown, nothing sent.
+    let mut m =
+        Machine::resume("http://vc", Dialect::Rws1, &target(), &i, &policy, (3, Duration::from_secs(1)));
+    assert!(matches!(m.start(), Action::ReadProperties { .. }));
+    let e = Event::Properties(Err(RwsError::Transport {
+        method: "GET",
+        path: "/".into(),
+        message: "refused".into(),
+    }));
+    assert!(matches!(m.step(e), Action::Pause(_)));
+    assert_eq!(m.step(Event::Cancelled), Action::Finish);
+    assert!(matches!(m.report().settlement(), Settlement::Unknown(w) if w.contains("stopped")));
 }
 
 const PENDANT: &str = "[TRUE,[[3,3,380],[1,0,0,0]],[2.5,[0,0,150],[1,0,0,0],0,0,0]]";
