@@ -301,7 +301,7 @@ async fn decide(sh: Arc<Shared>, id: String, headers: HeaderMap, body: &[u8], d:
     };
     let verdict = match super::Verdict::new(d, operator.as_deref(), reason.as_deref()) {
         Ok(v) => v,
-        Err(e) => return error(StatusCode::BAD_REQUEST, e),
+        Err(e) => return error(StatusCode::BAD_REQUEST, e.to_string()),
     };
     match sh.decide(id, verdict) {
         Ok(()) if from_form => Redirect::to("/").into_response(),
@@ -310,8 +310,9 @@ async fn decide(sh: Arc<Shared>, id: String, headers: HeaderMap, body: &[u8], d:
             Json(json!({"id": id, "decision": if d == Decision::Approve { "approve" } else { "reject" }})),
         )
             .into_response(),
-        Err(e) if e.starts_with("no session") => error(StatusCode::NOT_FOUND, e),
-        Err(e) => error(StatusCode::CONFLICT, e),
+        Err(e @ super::DecideError::NoSession(_)) => error(StatusCode::NOT_FOUND, e.to_string()),
+        Err(e @ super::DecideError::State(_)) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+        Err(e) => error(StatusCode::CONFLICT, e.to_string()),
     }
 }
 

@@ -367,20 +367,28 @@ pub fn pending_bytes(inbox: &Path) -> Result<u64, InboxError> {
     Ok(total)
 }
 
+/// A set's or file's name that the inbox does not take ([`check_name`]).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{what} {name:?}: a plain name of 1 to 128 characters, not hidden, without / or \\")]
+pub struct NameError {
+    /// `set` or `file`.
+    pub what: &'static str,
+    /// The name as given.
+    pub name: String,
+}
+
 /// Check an uploaded set's name and file names (no paths, no hidden files).
 ///
 /// # Errors
 /// A name that is empty, hidden, too long, or holds a path separator.
-pub fn check_name(what: &str, name: &str) -> Result<(), String> {
+pub fn check_name(what: &'static str, name: &str) -> Result<(), NameError> {
     if name.is_empty()
         || name.len() > 128
         || name.starts_with('.')
         || name.contains(['/', '\\', '\0'])
         || name.chars().any(char::is_control)
     {
-        return Err(format!(
-            "{what} {name:?}: a plain name of 1 to 128 characters, not hidden, without / or \\"
-        ));
+        return Err(NameError { what, name: name.to_string() });
     }
     Ok(())
 }

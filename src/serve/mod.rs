@@ -14,9 +14,10 @@
 //! Every step is journaled in the state database ([`state`]) before it is
 //! taken, so a service killed at any point settles on restart
 //! ([`recover`]): before the write → refused and answered; after the write
-//! started → read back (verified → answered 1; otherwise the backup is
-//! restored and the robot answered 2). The rules (which set, which
-//! request, jumps) are pure, in [`rules`].
+//! started → the write-back resumed from its journaled stage (verified →
+//! answered 1; the old value kept, rolled back, or a value someone else
+//! set kept → answered 2). The rules (which set, which request, jumps) are
+//! pure, in [`rules`].
 
 pub mod claim;
 pub mod config;
@@ -69,6 +70,40 @@ pub enum ServeError {
     },
 }
 
+/// Why an operator's decision was not taken ([`Shared::decide`]).
+#[derive(Debug, thiserror::Error)]
+pub enum DecideError {
+    /// No session of that id.
+    #[error("no session {0}")]
+    NoSession(i64),
+    /// The session is not waiting for a decision.
+    #[error("session {id} is not held (state {state:?}, outcome {outcome:?})")]
+    NotHeld {
+        /// The session.
+        id: i64,
+        /// Its state.
+        state: SessionState,
+        /// Its outcome, if it ended.
+        outcome: Option<String>,
+    },
+    /// Someone decided first.
+    #[error("session {0} has a decision already")]
+    Decided(i64),
+    /// The journal cannot be read.
+    #[error(transparent)]
+    State(#[from] StateError),
+}
+
+/// A name or reason an operator gave that is not kept ([`Verdict::new`]).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: at most {max} printable characters")]
+pub struct VerdictError {
+    /// `operator` or `reason`.
+    pub field: &'static str,
+    /// The longest allowed, characters.
+    pub max: usize,
+}
+
 /// Everything `serve` needs, resolved (config file and command line).
 #[derive(Debug, Clone)]
 pub struct ServeOptions {
@@ -110,11 +145,15 @@ impl Verdict {
     ///
     /// # Errors
     /// A name or reason with control characters or too long.
-    pub fn new(decision: Decision, operator: Option<&str>, reason: Option<&str>) -> Result<Self, String> {
-        let clean = |what: &str, s: &str, max: usize| -> Result<String, String> {
+    pub fn new(
+        decision: Decision,
+        operator: Option<&str>,
+        reason: Option<&str>,
+    ) -> Result<Self, VerdictError> {
+        let clean = |field: &'static str, s: &str, max: usize| -> Result<String, VerdictError> {
             let t = s.trim();
             if t.chars().count() > max || t.chars().any(char::is_control) {
-                return Err(format!("{what}: at most {max} printable characters"));
+                return Err(VerdictError { field, max });
             }
             Ok(t.to_string())
         };
@@ -263,17 +302,17 @@ impl Shared {
     ///
     /// # Errors
     /// The session does not exist or is not held (with its state, for the caller).
-    pub fn decide(&self, id: i64, d: Verdict) -> Result<(), String> {
-        let row = self.db(|st| st.session(id)).map_err(|e| e.to_string())?;
+    pub fn decide(&self, id: i64, d: Verdict) -> Result<(), DecideError> {
+        let row = self.db(|st| st.session(id))?;
         match row {
-            None => Err(format!("no session {id}")),
+            None => Err(DecideError::NoSession(id)),
             Some(r) if r.state != SessionState::Held => {
-                Err(format!("session {id} is not held (state {:?}, outcome {:?})", r.state, r.outcome))
+                Err(DecideError::NotHeld { id, state: r.state, outcome: r.outcome })
             }
             Some(_) => {
                 let mut ds = self.decisions.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
                 if ds.iter().any(|(i, _)| *i == id) {
-                    return Err(format!("session {id} has a decision already"));
+                    return Err(DecideError::Decided(id));
                 }
                 tracing::info!(session = id, "operator decision: {}", d.describe());
                 ds.push((id, d));
@@ -594,16 +633,19 @@ pub fn secrets(cfg: &CellConfig) -> Result<(crate::rws::client::Credentials, Opt
 /// The controller target of `cfg` with `credentials`.
 ///
 /// # Errors
-/// No URL, or a certificate file that cannot be read.
+/// No URL, or a certificate file that cannot be read ([`ServeError::Usage`]).
 pub fn target(
     cfg: &CellConfig,
     credentials: crate::rws::client::Credentials,
-) -> Result<ControllerTarget, String> {
+) -> Result<ControllerTarget, ServeError> {
     use crate::rws::client::{ClientOptions, Format};
     use crate::rws::wire::Dialect;
-    let url = cfg.controller_url.clone().ok_or("serve needs --controller URL (or [controller] url)")?;
+    let url = cfg
+        .controller_url
+        .clone()
+        .ok_or_else(|| ServeError::Usage("serve needs --controller URL (or [controller] url)".into()))?;
     let trusted = match &cfg.trust_cert {
-        Some(p) => Some(std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?),
+        Some(p) => Some(std::fs::read(p).map_err(|e| ServeError::Usage(format!("{}: {e}", p.display())))?),
         None => None,
     };
     Ok(ControllerTarget {

@@ -11,12 +11,13 @@
 use super::handshake;
 use super::rules::{status, Answer, Outcome};
 use super::state::{SessionRow, SessionState, StateError};
-use super::worker::{end_with, policy, supersede};
+use super::worker::{end_with, hook, policy, supersede};
 use super::{now, Shared};
 use crate::rapid::ToolData;
 use crate::service::record::SessionLog;
 use crate::service::writeback::{
-    resume_write_back, Interrupted, Settlement, Stage, StageRecord, StageSink, WriteBackPolicy, WriteTarget,
+    resume_write_back, Interrupted, Settlement, Stage, StageHook, StageRecord, StageSink, WriteBackPolicy,
+    WriteTarget,
 };
 use std::sync::Arc;
 use std::time::Duration;
@@ -44,7 +45,12 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
     for row in open {
         let (id, n) = (row.id, row.request);
         let latest = tc_request.unwrap_or(n).max(sh.latest());
-        if row.state == SessionState::Held {
+        // A held session an operator approved runs its write-back while
+        // still held: from `writing` on it is a write in flight, settled as
+        // any other (else it would wait again, and expire over a value the
+        // controller may hold).
+        let in_write = Stage::parse_journal(&row.stage).is_some_and(|(s, _)| s.write_may_have_happened());
+        if row.state == SessionState::Held && !in_write {
             if latest > n {
                 supersede(sh, id, latest);
             }
@@ -85,7 +91,7 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
             let why = format!("toolcal restarted during {}; nothing was written", row.stage);
             (Outcome::Interrupted, Answer::refused(n, status::REFUSED, &why), why, None)
         } else {
-            settle_write(sh, &row, &mut step).await
+            settle_write(sh, &row, hook(sh, id), &mut step).await
         };
         step("settled", &format!("{outcome}: {why}"));
         if let Some(l) = log.take() {
@@ -102,13 +108,18 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
     Ok(())
 }
 
-/// The recovery log takes the resumed write-back's stages (best effort:
-/// recovery goes on if its own log cannot be written).
-struct StepSink<'a, F>(&'a mut F);
+/// The recovery log and the journal take the resumed write-back's stages
+/// (best effort: recovery goes on if its own log cannot be written; a
+/// journal that cannot be written leaves the session open for the next
+/// start, which resumes it again).
+struct StepSink<'a, F>(&'a mut F, StageHook);
 
 impl<F: FnMut(&str, &str) + Send> StageSink for StepSink<'_, F> {
     fn stage(&mut self, _tool: &str, r: &StageRecord) -> Result<(), String> {
         (self.0)(&r.stage.journal_name(r.ok), &r.detail);
+        if let Err(e) = (self.1 .0)(r) {
+            tracing::warn!("the journal did not take the resumed stage {}: {e}", r.stage);
+        }
         Ok(())
     }
     fn backup(&mut self, _: &str, _: &str, _: &ToolData) -> Result<Option<String>, String> {
@@ -121,6 +132,7 @@ impl<F: FnMut(&str, &str) + Send> StageSink for StepSink<'_, F> {
 async fn settle_write(
     sh: &Shared,
     row: &SessionRow,
+    journal: StageHook,
     step: &mut (impl FnMut(&str, &str) + Send),
 ) -> (Outcome, Answer, String, Option<String>) {
     let n = row.request;
@@ -162,7 +174,7 @@ async fn settle_write(
         &target,
         &interrupted,
         &policy,
-        &mut StepSink(step),
+        &mut StepSink(step, journal),
         (75, Duration::from_millis(400)),
         &|| sh.stopping(),
     )

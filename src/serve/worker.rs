@@ -351,7 +351,7 @@ async fn controller_handshake(sh: &Shared) -> Option<(i64, i64)> {
     }
 }
 
-fn hook(sh: &Arc<Shared>, id: i64) -> StageHook {
+pub(super) fn hook(sh: &Arc<Shared>, id: i64) -> StageHook {
     let sh = sh.clone();
     StageHook(Arc::new(move |r: &StageRecord| {
         let t = now();
@@ -686,7 +686,7 @@ async fn send_answer(sh: &Shared, id: Option<i64>, a: &Answer) -> Result<(), Str
     // The session's tool: its answer goes only to a request for that tool.
     let tool = id.and_then(|id| sh.db(|st| st.session(id)).ok().flatten()).map(|r| r.tool);
     let tool = tool.filter(|t| !t.is_empty());
-    let r = handshake::answer(&client, &sh.place, a, tool.as_deref()).await;
+    let r = handshake::answer(&client, &sh.place, a, tool.as_deref()).await.map_err(|e| e.to_string());
     let _ = crate::service::writeback::logout(&client).await;
     if let (Ok(()), Some(id)) = (&r, id) {
         tracing::debug!(session = id, "answer confirmed");

@@ -638,7 +638,7 @@ async fn drive(
         let renewed = granted_at.is_some_and(|n| n != client.logins());
         let event = match &action {
             Action::Write { .. } | Action::Persist { .. } if renewed => Event::SessionRenewed,
-            Action::Pause(_) if give_up() => Event::Cancelled,
+            Action::Pause(_) if machine.waiting_for_controller() && give_up() => Event::Cancelled,
             Action::RequestMastership => {
                 let e = perform(client, sink, &tool, started, action).await;
                 if matches!(e, Event::Answered(Ok(()))) {

@@ -1021,6 +1021,77 @@ async fn config_check_tests_the_connection() {
     h.stop().await;
 }
 
+/// An operator approves a held result and the service is killed while its
+/// write is in flight (the session is still journaled as held: the
+/// write-back of an approval runs in it). The restarted service resumes the
+/// write-back from the journaled stage instead of waiting for a second
+/// approval: the new value is verified, written once, and the robot
+/// answered 1; nothing expires over a value the controller holds.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_approved_write_killed_in_flight_is_resumed_not_held_again() {
+    let h = vc().await;
+    let (inbox, state) = (temp("approved-kill-inbox"), temp("approved-kill-state"));
+    let robot = client(&h.base_url);
+    let before = tool_of(&h);
+    let s = spawn(&h.base_url, &inbox, &state, &["--approval-timeout", "20"], &[]).unwrap();
+    drop_set(&inbox, "far-1", &shifted(8.0), 61);
+    raise(&robot, 1).await;
+    let mut held = 0;
+    wait_for("a held session", 30, &s, async || match session_of(&s, 1).await {
+        Some(v) if v["state"] == "held" => {
+            held = v["id"].as_i64().unwrap();
+            true
+        }
+        _ => false,
+    })
+    .await;
+    // The write is applied at once and its answer held back 1.5 s.
+    h.with_controller(|c| {
+        c.faults.push(FaultRule {
+            path_contains: format!("TcToolData/{TOOL}?action=set"),
+            method: Some(Method::Post),
+            fault: Fault::Latency(1500),
+            probability: 1.0,
+            remaining: Some(1),
+        })
+    });
+    let writes_before = h.with_controller(|c| c.writes_of(TOOL));
+    let r = reqwest::Client::new()
+        .post(format!("{}/api/sessions/{held}/approve", s.url))
+        .header("content-type", "application/json")
+        .body(serde_json::json!({"operator": "A. Lindqvist"}).to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let mut s = s;
+    wait_for("the approved write applied", 30, &s, async || {
+        h.with_controller(|c| c.writes_of(TOOL)) == writes_before + 1
+    })
+    .await;
+    let v = session_of(&s, 1).await.unwrap();
+    assert_eq!((v["state"].as_str(), v["stage"].as_str()), (Some("held"), Some("writing")), "{v}");
+    s.child.kill().unwrap(); // SIGKILL
+    s.child.wait().unwrap();
+    assert_eq!(num(&h, "tcReply"), 0, "the killed service did not answer");
+    let written = tool_of(&h);
+    assert!(!same_at_controller_precision(&written, &before), "the approved value was applied");
+    wait_for("the killed service's mastership freed", 10, &s, async || nobody_holds_mastership(&h).await)
+        .await;
+    let s2 = spawn(&h.base_url, &inbox, &state, &["--approval-timeout", "20"], &[]).unwrap();
+    wait_reply(&h, 1, 30, &s2).await;
+    assert_eq!(num(&h, "tcStatus"), 1, "verified by the resumed write-back: {}", sym(&h, "tcMessage"));
+    assert!(same_at_controller_precision(&tool_of(&h), &written), "nothing written over it");
+    assert!(same_at_controller_precision(&ToolData::parse(&sym(&h, "tcNewTool")).unwrap(), &written));
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)) - writes_before, 1, "written once, never twice");
+    assert!(nobody_holds_mastership(&h).await);
+    let v = ended(&s2, 1).await;
+    assert_eq!((v["state"].as_str(), v["outcome"].as_str()), (Some("done"), Some("verified")), "{v}");
+    let st = get_json(&format!("{}/api/status", s2.url)).await;
+    assert_eq!(st["held"], serde_json::json!([]), "not held again: {st}");
+    h.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_held_result_expires_is_superseded_or_survives_a_kill() {
     let h = vc().await;
@@ -1683,7 +1754,7 @@ async fn an_answer_is_written_only_to_its_own_request_and_tool_and_clears_tctool
     };
     let a = Answer::refused(1, status::REFUSED, "test");
     // tcRequest is 0: request 1 is not the robot's.
-    let e = answer(&c, &place, &a, Some(TOOL)).await.unwrap_err();
+    let e = answer(&c, &place, &a, Some(TOOL)).await.unwrap_err().to_string();
     assert!(e.contains("tcRequest is 0, not 1"), "{e}");
     assert_eq!(writes(&h), [0; 5]);
     // Request 1, for tGripper: an answer for tRivetGun is not its answer.
@@ -1692,7 +1763,7 @@ async fn an_answer_is_written_only_to_its_own_request_and_tool_and_clears_tctool
         c.edit_at_pendant("tcRequest", "1").unwrap();
     });
     let before = writes(&h);
-    let e = answer(&c, &place, &a, Some(TOOL)).await.unwrap_err();
+    let e = answer(&c, &place, &a, Some(TOOL)).await.unwrap_err().to_string();
     assert!(e.contains("tcTool names \"tGripper\" now, not tRivetGun"), "{e}");
     assert_eq!(writes(&h), before);
     assert_eq!(sym(&h, "tcReply"), "0");

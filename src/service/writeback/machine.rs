@@ -13,6 +13,13 @@
 //!   a write's answer lost    → Release → read: old → SettleNotWritten; other → Rollback
 //!   any failure after writing → Release → Rollback ×3 (mastership, write backup, persist,
 //!                                          release, read, read persisted) → RolledBack | Unknown
+//!
+//!   resumed (Machine::resume, from the journaled stage after a crash or a cancellation):
+//!     before `writing` → NotWritten (nothing was sent, nothing read)
+//!     Properties [Pause while the controller restarts] → ReadValue → State →
+//!       the value sent → [Mastership → Persist, unless RAPID runs] → Release → ReadBack → … → Verified | Rollback
+//!       the backup     → [ReadPersisted, if the write-back had persisted: another copy → Rollback] → NotWritten
+//!       anything else  → kept, changed by someone else (Unknown, nothing written)
 //! ```
 //!
 //! Every refusal happens before the `writing` record; from that record on
@@ -520,7 +527,6 @@ impl Machine {
         m.sent = sent;
         m.report.before = Some(interrupted.before.clone());
         m.report.new.clone_from(&interrupted.new);
-        m.report.identity = Some(Identity::Own);
         m.report.holds = Holds::Unknown;
         m.interrupted = Some(interrupted.clone());
         m.reads = (reads.0.max(1), reads.1);
@@ -544,6 +550,14 @@ impl Machine {
     #[must_use]
     pub fn is_done(&self) -> bool {
         self.phase == Phase::Done
+    }
+
+    /// Whether the pending [`Action::Pause`] is a resumed machine's wait
+    /// for a controller to come back, which the shell may cut short with
+    /// [`Event::Cancelled`] (a service stopping). No other pause is.
+    #[must_use]
+    pub fn waiting_for_controller(&self) -> bool {
+        matches!(self.phase, Phase::ResumePause { .. })
     }
 
     /// The messages for the log since the last call.
@@ -650,7 +664,8 @@ impl Machine {
                 self.rollback.persisted = Some(r.and_then(|t| persisted_value(&t, &self.target.tool)));
                 self.rb_attempted()
             }
-            (Phase::RbPause, Event::Paused) => self.rb_attempt(),
+            // A stop asked while the rollback waits does not abandon it.
+            (Phase::RbPause, Event::Paused | Event::Cancelled) => self.rb_attempt(),
             (Phase::ResumeProperties { tries }, Event::Properties(r)) => self.on_resume_properties(tries, r),
             (Phase::ResumePause { tries }, Event::Paused) => {
                 self.phase = Phase::ResumeProperties { tries: tries + 1 };
@@ -765,7 +780,7 @@ impl Machine {
     /// sent, read when this session did not hold mastership: someone else
     /// (a technician at the FlexPendant, another program) set it since. It
     /// is kept — never overwritten with the backup — and the operator is
-    /// told all three values (the rule recovery follows too, [`settle`]).
+    /// told all three values (the rule a resumed machine follows too, [`Machine::resume`]).
     fn changed_by_someone_else(&mut self, v: &ToolData, when: String) -> Action {
         let (backup, new) = (self.backup_text(), self.new_text());
         let tool = self.tool().to_string();
@@ -1316,6 +1331,14 @@ impl Machine {
 
     fn released(&mut self, r: Result<(), String>, after: After) -> Action {
         match after {
+            // A resumed machine asks for mastership only to persist a value
+            // the controller already holds: not getting it is a failure
+            // after the write, and rolls back (which says what it holds).
+            After::Refuse(_, message) if self.interrupted.is_some() => {
+                self.released = r;
+                self.failure = Some(format!("persisting after the interruption: {message}"));
+                self.rollback_start()
+            }
             After::Refuse(cause, message) => {
                 if let Err(e) = r {
                     self.notes.push(Note::Warn(e));
@@ -1623,13 +1646,30 @@ impl Machine {
                 return self.unknown(m, &backup, Some(&v));
             }
         }
+        let stage = self.interrupted.as_ref().map_or(Stage::Writing, |i| i.stage);
         if self.sent.is_some_and(|s| same_at_controller_precision(&v, &s)) {
-            // The write was applied: on as after the machine's own read-back.
+            // The write was applied. Where the interrupted machine stood
+            // between the write and its persist (or persisted under a state
+            // that is not this one), the module copy is made to hold it now —
+            // `set-syncpers` or the save sends no value — under mastership,
+            // and the machine goes on from its own persist: release, read
+            // back, the persisted copy, the TCP check.
             self.report.written = true;
-            return self.on_read_back(Ok(v.to_string()));
+            if matches!(self.persist, Persist::Skip(_)) {
+                return self.on_read_back(Ok(v.to_string()));
+            }
+            self.resume = Some(Phase::Persist);
+            self.phase = Phase::Mastership { again: false };
+            return Action::RequestMastership;
         }
+        // The backup. Only a write-back that got as far as persisting can
+        // have left the new value in the module copy (a rollback
+        // interrupted before its own persist).
+        let persisted_once =
+            matches!(stage, Stage::Persisted | Stage::ReadBack | Stage::TcpCheck | Stage::RolledBack);
         match &self.persist {
             Persist::Skip(_) => self.resume_not_written(&v),
+            _ if !persisted_once => self.resume_not_written(&v),
             how => {
                 let how = how.clone();
                 self.phase = Phase::ResumeOldPersisted;
@@ -1641,7 +1681,7 @@ impl Machine {
     /// The tool holds the backup; so must its persisted copy, or the
     /// rollback makes it so.
     fn on_resume_old_persisted(&mut self, r: Result<String, String>) -> Action {
-        let Some((before, backup)) = self.before.clone() else { return self.protocol("no backup") };
+        let Some((before, _)) = self.before.clone() else { return self.protocol("no backup") };
         let module = self.module.clone();
         match r.and_then(|t| persisted_value(&t, self.tool())) {
             Ok(p) if same_at_controller_precision(&p, &before) => self.resume_not_written(&before),
@@ -1651,11 +1691,15 @@ impl Machine {
                 ));
                 self.rollback_start()
             }
-            Err(e) => self.unknown(
-                format!("the persisted {module} cannot be checked after the interruption: {e}"),
-                &backup,
-                Some(&before),
-            ),
+            // The tool holds the backup (read): that stands; the copy is
+            // named for the operator, not taken for a doubt about the tool.
+            Err(e) => {
+                self.notes.push(Note::Warn(format!(
+                    "{} holds the old value; the persisted {module} could not be checked ({e})",
+                    self.tool()
+                )));
+                self.resume_not_written(&before)
+            }
         }
     }
 

@@ -746,11 +746,15 @@ fn resume(sim: &mut Sim, policy: &WriteBackPolicy, i: &Interrupted) -> (WriteBac
 #[test]
 fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
     let mut outcomes = BTreeMap::<String, usize>::new();
-    for base in 0..3 {
-        for running in [false, true] {
+    // RAPID running or stopped at the write, and at the resume (a program
+    // stopped, or started, while the service was down).
+    for (base, (ran, running)) in (0..3).flat_map(|b| {
+        [(false, false), (true, true), (true, false), (false, true)].into_iter().map(move |r| (b, r))
+    }) {
+        {
             let policy = WriteBackPolicy { allow_running: true, ..policy() };
             let mut clean = Sim { alter_writes: base == 1, conjugates: base == 2, ..Sim::new() };
-            if running {
+            if ran {
                 clean.execution = "running";
             }
             let n = {
@@ -760,11 +764,13 @@ fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
             };
             for k in 0..=n {
                 let mut sim = clean.clone_state();
-                let what = format!("killed after action {k} of run {base} (running {running})");
+                let what = format!("killed after action {k} of run {base} (running {ran}, then {running})");
                 let Some(i) = crash_after(&mut sim, &policy, k) else {
                     // Killed before `read_before` was journaled, or after the end.
                     continue;
                 };
+                sim.execution = if running { "running" } else { "stopped" };
+                let persisted_before = sim.persisted.clone();
                 let (r, actions) = resume(&mut sim, &policy, &i);
                 let new = i.new.clone().unwrap_or_default();
                 assert!(
@@ -789,6 +795,14 @@ fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
                             assert!(same(&sim.persisted, BEFORE), "{what}: old, module {}", sim.persisted);
                         }
                         assert_eq!(r.holds, Holds::Old, "{what}");
+                        // A clean write found applied is never undone: the
+                        // module copy is made to hold it, as the machine
+                        // would have, and it is verified.
+                        assert!(
+                            !(base == 0 && r.written),
+                            "{what}: a clean applied write ended {:?}",
+                            r.outcome
+                        );
                     }
                     // A write the controller stored otherwise cannot be told
                     // from someone else's value after a crash: kept, named.
@@ -803,6 +817,10 @@ fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
                     assert!(r.outcome != WriteBackOutcome::Verified, "{what}: {:?}", r.outcome);
                 }
                 assert!(!sim.held, "{what}: mastership held after the resume");
+                // Nothing is persisted where RAPID runs.
+                if running {
+                    assert_eq!(sim.persisted, persisted_before, "{what}: persisted while RAPID runs");
+                }
                 *outcomes
                     .entry(format!("{:?}", r.settlement()).split('(').next().unwrap().to_string())
                     .or_default() += 1;
@@ -820,40 +838,98 @@ fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
 #[test]
 fn a_resumed_write_back_meets_every_fault_and_still_says_what_the_controller_holds() {
     let policy = policy();
-    let mut sim0 = Sim::new();
-    // Killed just after the write was applied (its answer lost with the process).
-    let write = {
-        let mut s = sim0.clone_state();
-        run_with(&mut s, &policy);
-        s.actions.iter().position(|a| matches!(a, Action::Write { symbol, .. } if symbol == TOOL)).unwrap()
-            + 1
-    };
-    let i = crash_after(&mut sim0, &policy, write).expect("interrupted");
-    assert_eq!(i.stage, Stage::Writing);
-    for k in KINDS {
-        for nth in 0..3 {
-            for f in FAULTS {
-                let mut sim = Sim { fault: Some((k, nth, f)), ..sim0.clone_state() };
-                let (r, actions) = resume(&mut sim, &policy, &i);
-                let what = format!("{f:?} at {k:?} #{nth} in the resume");
-                let new = i.new.clone().unwrap();
-                assert!(
-                    !actions.iter().any(|a| matches!(a, Action::Write { literal, .. } if *literal == new)),
-                    "{what}"
-                );
-                match r.holds {
-                    Holds::New => assert!(same(&sim.value, &new), "{what}: holds new, has {}", sim.value),
-                    Holds::Old => assert!(same(&sim.value, BEFORE), "{what}: holds old, has {}", sim.value),
-                    Holds::Unknown => {
-                        assert!(matches!(r.outcome, WriteBackOutcome::Unknown { .. }), "{what}")
+    let mut fired = BTreeMap::<Kind, usize>::new();
+    // Killed just after the write was applied (its answer lost with the
+    // process), and just after the persist; and on a controller that reads
+    // the quaternion otherwise, so that the resume rolls back and its
+    // rollback meets the faults too.
+    for (crash_at, stage, conjugates) in [
+        (Kind::Write, Stage::Writing, false),
+        (Kind::Persist, Stage::Written, false),
+        (Kind::Persist, Stage::Written, true),
+    ] {
+        let mut sim0 = Sim { conjugates, ..Sim::new() };
+        let at = {
+            let mut s = sim0.clone_state();
+            run_with(&mut s, &policy);
+            let tool_write = |a: &Action| match a {
+                Action::Write { symbol, .. } => symbol == TOOL,
+                other => kind(other) == crash_at,
+            };
+            s.actions.iter().position(|a| kind(a) == crash_at && tool_write(a)).unwrap() + 1
+        };
+        let i = crash_after(&mut sim0, &policy, at).expect("interrupted");
+        assert_eq!(i.stage, stage);
+        for k in KINDS {
+            for nth in 0..3 {
+                for f in FAULTS {
+                    let mut sim = Sim { fault: Some((k, nth, f)), ..sim0.clone_state() };
+                    let (r, actions) = resume(&mut sim, &policy, &i);
+                    let what = format!(
+                        "{f:?} at {k:?} #{nth} in the resume after {crash_at:?} (conjugates {conjugates})"
+                    );
+                    let new = i.new.clone().unwrap();
+                    assert!(
+                        !actions
+                            .iter()
+                            .any(|a| matches!(a, Action::Write { literal, .. } if *literal == new)),
+                        "{what}"
+                    );
+                    match r.holds {
+                        Holds::New => assert!(same(&sim.value, &new), "{what}: holds new, has {}", sim.value),
+                        Holds::Old => {
+                            assert!(same(&sim.value, BEFORE), "{what}: holds old, has {}", sim.value)
+                        }
+                        Holds::Unknown => {
+                            assert!(matches!(r.outcome, WriteBackOutcome::Unknown { .. }), "{what}")
+                        }
                     }
-                }
-                if r.outcome == WriteBackOutcome::Verified {
-                    assert!(same(&sim.persisted, &new), "{what}");
+                    match &r.outcome {
+                        WriteBackOutcome::Verified => assert!(same(&sim.persisted, &new), "{what}"),
+                        WriteBackOutcome::RolledBack { .. } => {
+                            assert!(same(&sim.persisted, BEFORE), "{what}")
+                        }
+                        _ => {}
+                    }
+                    let release_faulted = matches!(k, Kind::Release | Kind::MasterRead) && sim.fired;
+                    assert!(!sim.held || release_faulted, "{what}: mastership held");
+                    if sim.fired {
+                        *fired.entry(k).or_default() += 1;
+                    }
                 }
             }
         }
     }
+    // The faults met the resume's every kind of request (a resume sends no
+    // probe, keeps no backup and asks no RMMP).
+    for k in KINDS {
+        let expected = !matches!(k, Kind::Probe | Kind::Backup | Kind::Rmmp);
+        assert_eq!(fired.contains_key(&k), expected, "{k:?}: {fired:?}");
+    }
+}
+
+/// A stop asked while a rollback waits between attempts does not abandon
+/// the rollback (only a resumed machine's wait for its controller ends).
+#[test]
+fn a_stop_during_a_rollback_pause_does_not_abandon_the_rollback() {
+    let mut sim = Sim { alter_writes: true, fault: Some((Kind::Write, 2, Fault::Refused)), ..Sim::new() };
+    let mut m = Machine::new("http://vc", Dialect::Rws1, &target(), &proposal(Some(TOOL)), &policy());
+    let mut a = m.start();
+    let mut cancelled = 0;
+    while a != Action::Finish {
+        let e = if matches!(a, Action::Pause(_)) {
+            assert!(!m.waiting_for_controller());
+            cancelled += 1;
+            Event::Cancelled
+        } else {
+            sim.answer(&a)
+        };
+        a = m.step(e);
+    }
+    assert!(cancelled > 0, "the rollback paused");
+    let r = m.into_report();
+    assert!(matches!(r.outcome, WriteBackOutcome::RolledBack { .. }), "{:?}", r.outcome);
+    assert!(same(&sim.value, BEFORE));
 }
 
 #[test]
