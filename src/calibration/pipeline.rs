@@ -29,7 +29,7 @@ use super::error_model::{Frame, ToolError, DOF_NAMES};
 use super::identify::{self, GaIdentifySettings, IdentifyProblem, LinearSettings};
 use super::quality;
 use crate::geometry::circle::{fit_circle_3d_weighted, CircleFit, CircleOptions};
-use crate::geometry::cylinder::{fit_cylinder_weighted, CylinderFit, CylinderOptions};
+use crate::geometry::cylinder::{fit_cylinder_weighted, CylinderFit, CylinderInit, CylinderOptions};
 use crate::geometry::{FitError, FitOptions, FitWarning, RobustLossOption};
 use crate::math::{
     centroid, iso_from_parts, rot_x, rot_y, rotation_from_axes, Dir3, Iso3, Point3, Rot3, Vector3,
@@ -690,6 +690,16 @@ trait RoundFit: Sized {
     /// Fitted parameters.
     const PARAMS: usize;
     fn fit(points: &[Point3], sigma: Option<&[f64]>, fit: FitOptions) -> Result<Self, FitError>;
+    /// The least-squares fit of the kept points, starting where the robust
+    /// fit of (nearly) the same points ended.
+    fn refit(
+        points: &[Point3],
+        sigma: Option<&[f64]>,
+        fit: FitOptions,
+        _from: &Self,
+    ) -> Result<Self, FitError> {
+        Self::fit(points, sigma, fit)
+    }
     fn rejected(&self) -> &[crate::geometry::Rejection];
     fn rms(&self) -> f64;
     fn warnings_mut(&mut self) -> &mut Vec<FitWarning>;
@@ -729,6 +739,19 @@ impl RoundFit for CylinderFit {
     fn fit(points: &[Point3], sigma: Option<&[f64]>, fit: FitOptions) -> Result<Self, FitError> {
         fit_cylinder_weighted(points, sigma, &CylinderOptions { fit, ..Default::default() })
     }
+    /// From the robust fit's axis: its start search (several axes screened,
+    /// fitting.md §2.5) has already been made on the same points, and on a
+    /// 2 M-point scan each LM step is a pass over all of them.
+    fn refit(
+        points: &[Point3],
+        sigma: Option<&[f64]>,
+        fit: FitOptions,
+        from: &Self,
+    ) -> Result<Self, FitError> {
+        let direction = from.axis_direction.into_inner().into();
+        let init = CylinderInit::Axis { direction };
+        fit_cylinder_weighted(points, sigma, &CylinderOptions { fit, init, ..Default::default() })
+    }
     fn rejected(&self) -> &[crate::geometry::Rejection] {
         &self.rejected
     }
@@ -764,8 +787,8 @@ fn gated<F: RoundFit>(
     let fit_err = |source| CalibrationError::Fit { set: set.into(), source };
     let sigma = settings.sigma_mm;
     let noise = crate::geometry::NoiseModel::Sensor { sigma_mm: sigma };
-    let (rejected, threshold_mm) = if matches!(settings.robust, RobustLoss::None) {
-        (Vec::new(), 0.0)
+    let (rejected, threshold_mm, robust) = if matches!(settings.robust, RobustLoss::None) {
+        (Vec::new(), 0.0, None)
     } else {
         let (gross, rest) = gross_outliers(points);
         let sub: Vec<Point3> = rest.iter().map(|i| points[*i]).collect();
@@ -776,16 +799,17 @@ fn gated<F: RoundFit>(
             FitOptions { robust: RobustLossOption(settings.robust), noise },
         )
         .map_err(fit_err)?;
-        stray(set, &gross, &rest, det.rejected(), sigma_i, settings)?
+        let (rejected, threshold_mm) = stray(set, &gross, &rest, det.rejected(), sigma_i, settings)?;
+        (rejected, threshold_mm, Some(det))
     };
     let kept_idx: Vec<usize> = (0..points.len()).filter(|i| !rejected.iter().any(|(r, _)| r == i)).collect();
     let kept: Vec<Point3> = kept_idx.iter().map(|i| points[*i]).collect();
     let kept_sigma = pick(&mut kept_idx.iter().copied());
-    let mut fit = F::fit(
-        &kept,
-        kept_sigma.as_deref(),
-        FitOptions { robust: RobustLossOption(RobustLoss::None), noise },
-    )
+    let plain = FitOptions { robust: RobustLossOption(RobustLoss::None), noise };
+    let mut fit = match &robust {
+        Some(det) => F::refit(&kept, kept_sigma.as_deref(), plain, det),
+        None => F::fit(&kept, kept_sigma.as_deref(), plain),
+    }
     .map_err(fit_err)?;
     check_units(set, fit.warnings_mut())?;
     let point_sigma_mm = kept_sigma

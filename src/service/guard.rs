@@ -97,6 +97,10 @@ pub struct AbortSettlement {
     /// The write settled by reading back (`None`: no write had started, or
     /// the write-back had returned and its report stands).
     pub settlement: Option<Settlement>,
+    /// What the resumed write-back last read the tool holding (`new`
+    /// while unpersisted and not rolled back is still `new`: the
+    /// settlement is then `Unknown`, and this says which value stands).
+    pub holds: Option<writeback::Holds>,
     /// The write-back had returned before the cancellation: what it said
     /// the controller holds.
     pub write_back_holds: Option<writeback::Holds>,
@@ -184,6 +188,7 @@ async fn settle(
         backup: f.backup.clone(),
         new: f.new.clone(),
         settlement: None,
+        holds: None,
         write_back_holds: f.ended,
         logged_out: false,
     };
@@ -207,6 +212,7 @@ async fn settle(
         )
         .await;
         let s = report.settlement();
+        out.holds = Some(report.holds);
         match &s {
             Settlement::Unknown(why) => {
                 tracing::error!(tool, "a cancelled session left {tool} unknown: {why}; check it")

@@ -269,7 +269,16 @@ fn outcome(e: &Ended) -> (String, &'static str) {
                 (Some(Settlement::Old), _) => ("aborted:settled_old".into(), "old"),
                 (Some(Settlement::RolledBack(_)), _) => ("aborted:rolled_back".into(), "old"),
                 (Some(Settlement::Changed(_)), _) => ("aborted:changed".into(), "changed"),
-                (Some(Settlement::Unknown(_)), _) => ("aborted:unknown".into(), "new_or_old"),
+                // Unknown, and yet what the guard's last read showed (a value
+                // it could neither persist nor roll back is still `new`).
+                (Some(Settlement::Unknown(_)), _) => (
+                    "aborted:unknown".into(),
+                    match a.and_then(|a| a.holds) {
+                        Some(Holds::New) => "new",
+                        Some(Holds::Old) => "old",
+                        _ => "new_or_old",
+                    },
+                ),
                 (None, Some(Holds::New)) => ("aborted:after_write_back".into(), "new"),
                 (None, Some(Holds::Old)) => ("aborted:after_write_back".into(), "old"),
                 (None, Some(Holds::Unknown)) => ("aborted:after_write_back".into(), "new_or_old"),
