@@ -224,6 +224,35 @@ async fn session_of(s: &Serve, request: i64) -> Option<serde_json::Value> {
     sessions(s).await.into_iter().find(|v| v["request"] == request)
 }
 
+/// The id of the session of `request`, once it is held for an operator.
+async fn held_session(s: &Serve, request: i64) -> i64 {
+    let mut held = 0;
+    wait_for("a held session", 30, s, async || match session_of(s, request).await {
+        Some(v) if v["state"] == "held" => {
+            held = v["id"].as_i64().unwrap();
+            true
+        }
+        _ => false,
+    })
+    .await;
+    held
+}
+
+/// The controller applies the next write of the tool at once and holds its
+/// answer back 1.5 s: a service killed once the write is applied (an event
+/// to wait for) dies with the write's answer owed.
+fn hold_back_the_answer_to_the_next_tool_write(h: &Handle) {
+    h.with_controller(|c| {
+        c.faults.push(FaultRule {
+            path_contains: format!("TcToolData/{TOOL}?action=set"),
+            method: Some(Method::Post),
+            fault: Fault::Latency(1500),
+            probability: 1.0,
+            remaining: Some(1),
+        })
+    });
+}
+
 /// The session of `request` once it has ended: the journal closes it just
 /// after the robot's `tcReply` is confirmed.
 async fn ended(s: &Serve, request: i64) -> serde_json::Value {
@@ -292,15 +321,7 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     // 2. Outside the bounds (8 mm): held, never written on its own; rejected → status 3.
     drop_set(&inbox, "set-002", &shifted(8.0), 2);
     raise(&robot, 2).await;
-    let mut held = 0;
-    wait_for("a held session", 30, &s, async || match session_of(&s, 2).await {
-        Some(v) if v["state"] == "held" => {
-            held = v["id"].as_i64().unwrap();
-            true
-        }
-        _ => false,
-    })
-    .await;
+    let held = held_session(&s, 2).await;
     assert_eq!(num(&h, "tcReply"), 1, "not answered while held");
     assert!(same_at_controller_precision(&tool_of(&h), &new), "not written while held");
     let st = get_json(&format!("{}/api/status", s.url)).await;
@@ -348,15 +369,7 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     // once the write is applied (an event, not a guess), so there is one
     // right outcome: the restarted service reads the new value back and
     // answers "verified", and nothing is written twice.
-    h.with_controller(|c| {
-        c.faults.push(FaultRule {
-            path_contains: format!("TcToolData/{TOOL}?action=set"),
-            method: Some(Method::Post),
-            fault: Fault::Latency(1500),
-            probability: 1.0,
-            remaining: Some(1),
-        })
-    });
+    hold_back_the_answer_to_the_next_tool_write(&h);
     drop_set(&inbox, "set-003", &Scene::thesis_like(), 3);
     let writes_before = h.with_controller(|c| c.writes_of(TOOL));
     raise(&robot, 3).await;
@@ -1036,25 +1049,9 @@ async fn an_approved_write_killed_in_flight_is_resumed_not_held_again() {
     let s = spawn(&h.base_url, &inbox, &state, &["--approval-timeout", "20"], &[]).unwrap();
     drop_set(&inbox, "far-1", &shifted(8.0), 61);
     raise(&robot, 1).await;
-    let mut held = 0;
-    wait_for("a held session", 30, &s, async || match session_of(&s, 1).await {
-        Some(v) if v["state"] == "held" => {
-            held = v["id"].as_i64().unwrap();
-            true
-        }
-        _ => false,
-    })
-    .await;
+    let held = held_session(&s, 1).await;
     // The write is applied at once and its answer held back 1.5 s.
-    h.with_controller(|c| {
-        c.faults.push(FaultRule {
-            path_contains: format!("TcToolData/{TOOL}?action=set"),
-            method: Some(Method::Post),
-            fault: Fault::Latency(1500),
-            probability: 1.0,
-            remaining: Some(1),
-        })
-    });
+    hold_back_the_answer_to_the_next_tool_write(&h);
     let writes_before = h.with_controller(|c| c.writes_of(TOOL));
     let r = reqwest::Client::new()
         .post(format!("{}/api/sessions/{held}/approve", s.url))

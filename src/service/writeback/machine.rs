@@ -297,6 +297,15 @@ pub fn tcp_check(reading: &TcpReading, sent: &ToolData, tool: &str) -> Result<Tc
 }
 
 /// The tool's value in a persisted module's text.
+/// The module a symbol's properties say declares it (`symburl`
+/// `RAPID/T_ROB1/TcToolData/tRivetGun` → `TcToolData`).
+fn declaring_module(props: &Item) -> Option<&str> {
+    match props.field("symburl")?.split('/').collect::<Vec<_>>().as_slice() {
+        [_, _, m, _] => Some(m),
+        _ => None,
+    }
+}
+
 fn persisted_value(text: &str, tool: &str) -> Result<ToolData, String> {
     let m = parse_module(text).map_err(|e| format!("the persisted module does not parse: {e}"))?;
     let d = m.find(tool).ok_or_else(|| format!("the persisted module has no {tool}"))?;
@@ -879,14 +888,12 @@ impl Machine {
         if props.field("ro") == Some("TRUE") {
             return self.refuse(Cause::ReadOnly, format!("{tool} is read-only on the controller"));
         }
-        // symburl: RAPID/T_ROB1/TcToolData/tRivetGun
-        let url_parts: Vec<&str> = props.field("symburl").unwrap_or("").split('/').collect();
-        let module = match (url_parts.as_slice(), &self.target.module) {
-            ([_, _, m, _], Some(want)) if !m.eq_ignore_ascii_case(want) => {
+        let module = match (declaring_module(&props), &self.target.module) {
+            (Some(m), Some(want)) if !m.eq_ignore_ascii_case(want) => {
                 return self
                     .refuse(Cause::WrongModule, format!("{tool} is declared in module {m}, not {want}"));
             }
-            ([_, _, m, _], _) => (*m).to_string(),
+            (Some(m), _) => m.to_string(),
             (_, Some(want)) => want.clone(),
             _ => {
                 return self.refuse(
@@ -1593,9 +1600,8 @@ impl Machine {
             }
             Err(e) => return self.unknown(format!("{tool} cannot be read ({e})"), &backup, None),
         };
-        let url_parts: Vec<&str> = props.field("symburl").unwrap_or("").split('/').collect();
-        let module = match (url_parts.as_slice(), &self.target.module) {
-            ([_, _, m, _], _) => (*m).to_string(),
+        let module = match (declaring_module(&props), &self.target.module) {
+            (Some(m), _) => m.to_string(),
             (_, Some(want)) => want.clone(),
             _ => {
                 return self.unknown(

@@ -723,6 +723,14 @@ fn crash_after(sim: &mut Sim, policy: &WriteBackPolicy, k: usize) -> Option<Inte
     Some(Interrupted { stage: stage?, before: before?, new })
 }
 
+/// The index of the first action of a clean run of `sim` (its own state,
+/// not consumed) that `is` picks.
+fn position_in_clean_run(sim: &Sim, policy: &WriteBackPolicy, is: impl Fn(&Action) -> bool) -> usize {
+    let mut s = sim.clone_state();
+    run_with(&mut s, policy);
+    s.actions.iter().position(is).expect("the clean run has that action")
+}
+
 fn resume(sim: &mut Sim, policy: &WriteBackPolicy, i: &Interrupted) -> (WriteBackReport, Vec<Action>) {
     let mut m = Machine::resume("http://vc", Dialect::Rws1, &target(), i, policy, (3, Duration::ZERO));
     let from = sim.actions.len();
@@ -849,15 +857,11 @@ fn a_resumed_write_back_meets_every_fault_and_still_says_what_the_controller_hol
         (Kind::Persist, Stage::Written, true),
     ] {
         let mut sim0 = Sim { conjugates, ..Sim::new() };
-        let at = {
-            let mut s = sim0.clone_state();
-            run_with(&mut s, &policy);
-            let tool_write = |a: &Action| match a {
-                Action::Write { symbol, .. } => symbol == TOOL,
-                other => kind(other) == crash_at,
-            };
-            s.actions.iter().position(|a| kind(a) == crash_at && tool_write(a)).unwrap() + 1
+        let tool_write = |a: &Action| match a {
+            Action::Write { symbol, .. } => symbol == TOOL,
+            other => kind(other) == crash_at,
         };
+        let at = position_in_clean_run(&sim0, &policy, |a| kind(a) == crash_at && tool_write(a)) + 1;
         let i = crash_after(&mut sim0, &policy, at).expect("interrupted");
         assert_eq!(i.stage, stage);
         for k in KINDS {
@@ -936,11 +940,7 @@ fn a_stop_during_a_rollback_pause_does_not_abandon_the_rollback() {
 fn a_value_someone_else_set_after_the_interruption_is_kept_and_named() {
     let policy = policy();
     let mut sim = Sim::new();
-    let k = {
-        let mut s = sim.clone_state();
-        run_with(&mut s, &policy);
-        s.actions.iter().position(|a| matches!(a, Action::Persist { .. })).unwrap()
-    };
+    let k = position_in_clean_run(&sim, &policy, |a| matches!(a, Action::Persist { .. }));
     let i = crash_after(&mut sim, &policy, k).expect("interrupted");
     sim.value = PENDANT.into();
     let (r, actions) = resume(&mut sim, &policy, &i);
@@ -957,11 +957,7 @@ fn a_value_someone_else_set_after_the_interruption_is_kept_and_named() {
 fn a_resume_waits_for_a_restarting_controller_and_stops_when_told() {
     let policy = policy();
     let mut sim0 = Sim::new();
-    let k = {
-        let mut s = sim0.clone_state();
-        run_with(&mut s, &policy);
-        s.actions.iter().position(|a| matches!(a, Action::Persist { .. })).unwrap() + 1
-    };
+    let k = position_in_clean_run(&sim0, &policy, |a| matches!(a, Action::Persist { .. })) + 1;
     let i = crash_after(&mut sim0, &policy, k).expect("interrupted");
     // Unreachable for two tries, then up: verified after two pauses.
     let mut sim =
