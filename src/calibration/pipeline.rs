@@ -802,7 +802,13 @@ fn gated<F: RoundFit>(
         let (rejected, threshold_mm) = stray(set, &gross, &rest, det.rejected(), sigma_i, settings)?;
         (rejected, threshold_mm, Some(det))
     };
-    let kept_idx: Vec<usize> = (0..points.len()).filter(|i| !rejected.iter().any(|(r, _)| r == i)).collect();
+    // A mask, not a search of the rejections per point: a big scan's few
+    // hundred stray points would cost N × hundreds of comparisons.
+    let mut is_rejected = vec![false; points.len()];
+    for (i, _) in &rejected {
+        is_rejected[*i] = true;
+    }
+    let kept_idx: Vec<usize> = (0..points.len()).filter(|i| !is_rejected[*i]).collect();
     let kept: Vec<Point3> = kept_idx.iter().map(|i| points[*i]).collect();
     let kept_sigma = pick(&mut kept_idx.iter().copied());
     let plain = FitOptions { robust: RobustLossOption(RobustLoss::None), noise };

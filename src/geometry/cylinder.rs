@@ -181,6 +181,11 @@ const MULTI_START_POINTS: usize = 5000;
 /// Rows at which the residuals are computed on every core.
 const PARALLEL_ROWS: usize = 50_000;
 
+/// Above this many points the robust rounds run on a regular subsample of
+/// about this many (`lm::solve_robust_sampled`), then one weighted solve on
+/// every point.
+const ROBUST_SAMPLE_POINTS: usize = 100_000;
+
 /// Geometric residuals on centred points (fitting.md §2.5 Jacobian),
 /// each scaled by `√wᵢ` when the points carry their own σ.
 struct CylProblem<'a> {
@@ -425,7 +430,20 @@ pub fn fit_cylinder_weighted(
             reason: "no cross-section circle could be fitted".into(),
         });
     };
-    let (sol, scale) = lm::solve_robust(&problem, start, loss, 1, &settings);
+    // A big scan's robust rounds run on every k-th point and end with one
+    // weighted solve on all of them (lm::solve_robust_sampled): the rounds
+    // were over half of a 2-million-point calibration.
+    let stride = points.len().div_ceil(ROBUST_SAMPLE_POINTS);
+    let (sol, scale) = if stride > 1 && !matches!(loss, RobustLoss::None) {
+        let sub: Vec<Vector3> = centred.iter().step_by(stride).copied().collect();
+        let sample = CylProblem {
+            centred: &sub,
+            sqrt_w: problem.sqrt_w.as_ref().map(|w| w.iter().step_by(stride).copied().collect()),
+        };
+        lm::solve_robust_sampled(&problem, &sample, start, loss, 1, &settings)
+    } else {
+        lm::solve_robust(&problem, start, loss, 1, &settings)
+    };
     if !sol.converged {
         let rms = (sol.residuals.iter().map(|r| r * r).sum::<Real>() / points.len() as Real).sqrt();
         return Err(FitError::NotConverged { model: "cylinder", iterations: sol.iterations, rms });
@@ -445,6 +463,9 @@ pub fn fit_cylinder_weighted(
     }
     if relative.is_some() {
         method.push_str("+σᵢ");
+    }
+    if stride > 1 && !matches!(loss, RobustLoss::None) {
+        method.push_str(&format!(", robust rounds on 1 in {stride} points"));
     }
     finish_cylinder(
         points,
@@ -809,6 +830,53 @@ mod tests {
             assert!((truth.distance(&f.axis_point) + 17.44).abs() < 1e-8, "{dir:?}");
             assert!(f.residuals.max_abs < 1e-8);
         }
+    }
+
+    /// A big scan's robust rounds run on a subsample, then every point is
+    /// weighed and one weighted solve on all of them ends the fit: the
+    /// planted stray points are rejected, no more clean points than
+    /// Tukey's tail allows, and the radius is within 4σ of its own
+    /// (all-points) uncertainty.
+    #[test]
+    fn a_big_scans_robust_rounds_on_a_subsample_reject_what_the_full_rounds_would() {
+        use rand::SeedableRng as _;
+        use rand_distr::{Distribution as _, StandardNormal};
+        let truth = Cylinder {
+            axis_point: Point3::new(400.0, -300.0, 1900.0),
+            axis_direction: Dir3::new_normalize(Vector3::new(0.1, 0.2, 1.0)),
+            radius: 17.44,
+        };
+        let (n, sigma) = (3 * ROBUST_SAMPLE_POINTS - 7, 0.1);
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
+        let mut pts = surface(&truth, n, 150.0);
+        for p in &mut pts {
+            let z: Real = StandardNormal.sample(&mut rng);
+            let radial = truth.closest_axis_point(p);
+            *p += (*p - radial).normalize() * (sigma * z);
+        }
+        // 400 stray points 2 mm (20σ) outside the surface, spread over the scan.
+        let planted: Vec<usize> = (0..400).map(|k| k * (n / 400) + 3).collect();
+        for &i in &planted {
+            let radial = truth.closest_axis_point(&pts[i]);
+            let out = (pts[i] - radial).normalize() * 2.0;
+            pts[i] += out;
+        }
+        let opts = CylinderOptions {
+            fit: FitOptions {
+                robust: crate::geometry::RobustLossOption(RobustLoss::Tukey { c: 4.685 }),
+                noise: NoiseModel::Sensor { sigma_mm: sigma },
+            },
+            ..Default::default()
+        };
+        let f = fit_cylinder(&pts, &opts).unwrap();
+        assert!(f.method.contains("1 in 3 points"), "{}", f.method);
+        let rejected: Vec<usize> = f.rejected.iter().map(|r| r.index).collect();
+        assert!(planted.iter().all(|i| rejected.contains(i)), "every stray point rejected");
+        // P(|z| > 4.685) = 2.8e-6: under one clean point in 3·10⁵ expected.
+        assert!(rejected.len() <= planted.len() + 5, "{} rejected", rejected.len());
+        assert!((f.radius - truth.radius).abs() < 4.0 * f.radius_sd(), "{} ± {}", f.radius, f.radius_sd());
+        assert!(crate::math::line_angle(&f.axis_direction, &truth.axis_direction) < 1e-4);
+        assert!((f.residuals.rms - sigma).abs() < 0.01 * sigma, "{}", f.residuals.rms);
     }
 
     #[test]

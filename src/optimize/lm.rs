@@ -354,6 +354,50 @@ pub fn solve_robust<Pb: Problem<P>, const P: usize>(
     (sol, scale)
 }
 
+/// [`solve_robust`] for a big set: the least-squares start, the robust
+/// scale and the IRLS rounds are made on `sample`, a regular subsample of
+/// `problem`'s points with the same state; then every point is weighed at
+/// the sample's solution (its residual against the sample's scale) and one
+/// weighted solve on *every* point ends it, its weights re-evaluated at the
+/// end as [`solve_robust`] reports them.
+///
+/// Why it is sound: the robust scale (a median) and the weights' fixed
+/// point are estimated to well under a percent from 10⁵ points, so the
+/// rounds over all 2·10⁶ points of a scan only re-find the same weights,
+/// at a full pass over the rows per LM step. The final solve is the
+/// weighted fit of every point, so its state and residuals are the full
+/// set's, not the sample's.
+///
+/// Returns the solution (iterations summed over both stages) and the scale.
+#[must_use]
+pub fn solve_robust_sampled<Pb, Sm, const P: usize>(
+    problem: &Pb,
+    sample: &Sm,
+    start: Pb::State,
+    loss: RobustLoss,
+    rows_per_point: usize,
+    settings: &Settings,
+) -> (Solution<Pb::State, P>, f64)
+where
+    Pb: Problem<P>,
+    Sm: Problem<P, State = Pb::State>,
+{
+    let k = rows_per_point.max(1);
+    let (first, scale) = solve_robust(sample, start, loss, k, settings);
+    if matches!(loss, RobustLoss::None) {
+        let mut sol = solve(problem, first.state, None, settings);
+        sol.iterations += first.iterations;
+        return (sol, 0.0);
+    }
+    let mut r = Vec::new();
+    let _ = problem.normal_equations(&first.state, None, &mut r);
+    let w = group_weights(&r, k, loss, scale);
+    let mut sol = solve(problem, first.state, Some(&w), settings);
+    sol.iterations += first.iterations;
+    sol.weights = group_weights(&sol.residuals, k, loss, scale);
+    (sol, scale)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -92,6 +92,8 @@ struct Group {
 struct Shared {
     /// Changes (PERS data, signals) fanned out to WebSocket subscribers.
     events: tokio::sync::broadcast::Sender<Change>,
+    /// Answers held by [`Fault::Hold`] so far, and let go so far.
+    holds: tokio::sync::watch::Sender<Holds>,
     groups: HashMap<u64, Group>,
     controller: Controller,
     config: ServerConfig,
@@ -118,6 +120,29 @@ struct Shared {
 
 type State = Arc<Mutex<Shared>>;
 
+/// Counts of [`Fault::Hold`]: the `k`-th held answer goes out once
+/// `released ≥ k` (first held, first let go).
+#[derive(Debug, Default, Clone, Copy)]
+struct Holds {
+    held: u64,
+    released: u64,
+}
+
+/// Hold this answer until it is let go (its ticket released).
+async fn hold(state: &State) {
+    let (ticket, mut rx) = {
+        let s = lock(state);
+        let mut ticket = 0;
+        s.holds.send_modify(|h| {
+            h.held += 1;
+            ticket = h.held;
+        });
+        (ticket, s.holds.subscribe())
+    };
+    // The sender lives in the shared state as long as the server does.
+    let _ = rx.wait_for(|h| h.released >= ticket).await;
+}
+
 /// The shared state, even after a panicking handler poisoned the lock: every
 /// handler leaves it consistent between statements, and the simulator must
 /// keep answering.
@@ -129,6 +154,7 @@ impl Shared {
     fn new_state(controller: Controller, config: ServerConfig) -> State {
         Arc::new(Mutex::new(Shared {
             events: tokio::sync::broadcast::channel(256).0,
+            holds: tokio::sync::watch::channel(Holds::default()).0,
             groups: HashMap::new(),
             controller,
             config,
@@ -465,6 +491,7 @@ async fn handle(
     }
     match fault {
         Some(Fault::Latency(ms)) => tokio::time::sleep(std::time::Duration::from_millis(ms)).await,
+        Some(Fault::Hold) => hold(&state).await,
         Some(Fault::DropAfter) => return aborted(),
         Some(Fault::Malformed) => {
             response.body = "<html><body><div class=\"state\"><ul><li class=\"rap-".into()
@@ -940,8 +967,23 @@ impl Handle {
         s.sessions.values().filter(|(id, _)| s.unseen.contains(id)).count()
     }
 
-    /// Stop and wait for the server.
+    /// Wait until [`Fault::Hold`] has held `n` answers in all since the
+    /// server started: the `n`-th held request has been handled (a write
+    /// applied) and its answer is owed.
+    pub async fn held(&self, n: u64) {
+        let mut rx = lock(&self.state).holds.subscribe();
+        let _ = rx.wait_for(|h| h.held >= n).await;
+    }
+
+    /// Let the oldest answer still held go out (nothing when none is).
+    pub fn release_held(&self) {
+        lock(&self.state).holds.send_modify(|h| h.released = h.released.saturating_add(1).min(h.held));
+    }
+
+    /// Stop and wait for the server; held answers are let go first, so
+    /// that no request is left waiting on a test that has finished.
     pub async fn stop(mut self) {
+        lock(&self.state).holds.send_modify(|h| h.released = u64::MAX);
         if let Some(tx) = self.stop.take() {
             let _ = tx.send(());
         }

@@ -239,18 +239,26 @@ async fn held_session(s: &Serve, request: i64) -> i64 {
 }
 
 /// The controller applies the next write of the tool at once and holds its
-/// answer back 1.5 s: a service killed once the write is applied (an event
-/// to wait for) dies with the write's answer owed.
-fn hold_back_the_answer_to_the_next_tool_write(h: &Handle) {
+/// answer until the test lets it go: a service killed while it is held
+/// dies with the write's answer owed, however slow the machine.
+fn hold_the_answer_to_the_next_tool_write(h: &Handle) {
     h.with_controller(|c| {
         c.faults.push(FaultRule {
             path_contains: format!("TcToolData/{TOOL}?action=set"),
             method: Some(Method::Post),
-            fault: Fault::Latency(1500),
+            fault: Fault::Hold,
             probability: 1.0,
             remaining: Some(1),
         })
     });
+}
+
+/// Wait until the controller holds its `n`-th answer (since it started):
+/// that request has been handled and its answer is owed.
+async fn answer_held(h: &Handle, n: u64, s: &Serve) {
+    if tokio::time::timeout(Duration::from_secs(30), h.held(n)).await.is_err() {
+        panic!("no answer held within 30 s; service log:\n{}", s.stderr());
+    }
 }
 
 /// The session of `request` once it has ended: the journal closes it just
@@ -365,19 +373,17 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     assert_eq!(ended(&s, 2).await["outcome"], "rejected");
 
     // 3. kill -9 while the write is in flight: the controller applies the
-    // write at once and holds its answer back 1.5 s; the service is killed
-    // once the write is applied (an event, not a guess), so there is one
-    // right outcome: the restarted service reads the new value back and
-    // answers "verified", and nothing is written twice.
-    hold_back_the_answer_to_the_next_tool_write(&h);
+    // write at once and holds its answer until the test lets it go; the
+    // service is killed while it is owed (an event, not a guess), so there
+    // is one right outcome: the restarted service reads the new value back
+    // and answers "verified", and nothing is written twice.
+    hold_the_answer_to_the_next_tool_write(&h);
     drop_set(&inbox, "set-003", &Scene::thesis_like(), 3);
     let writes_before = h.with_controller(|c| c.writes_of(TOOL));
     raise(&robot, 3).await;
     let mut s = s;
-    wait_for("the write applied", 30, &s, async || {
-        h.with_controller(|c| c.writes_of(TOOL)) == writes_before + 1
-    })
-    .await;
+    answer_held(&h, 1, &s).await;
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), writes_before + 1, "the write applied");
     assert_eq!(
         get_json(&format!("{}/api/status", s.url)).await["current"]["stage"],
         "writing",
@@ -385,6 +391,8 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     );
     s.child.kill().unwrap(); // SIGKILL
     s.child.wait().unwrap();
+    // The answer goes out to a closed connection, which then closes.
+    h.release_held();
     assert_eq!(num(&h, "tcReply"), 2, "the killed service did not answer");
     let written = tool_of(&h);
     // The killed service's connections are gone; the controller frees the
@@ -442,12 +450,12 @@ async fn killed_before_the_write_is_refused_and_answered_and_nothing_is_written(
     let (inbox, state) = (temp("prewrite-inbox"), temp("prewrite-state"));
     let robot = client(&h.base_url);
     let before = sym(&h, TOOL);
-    // The flange pose answers after 3 s: the session is calibrating when killed.
+    // The flange pose's answer is held: the session is calibrating when killed.
     h.with_controller(|c| {
         c.faults.push(FaultRule {
             path_contains: "/rw/motionsystem/mechunits/ROB_1/robtarget".into(),
             method: Some(Method::Get),
-            fault: Fault::Latency(3000),
+            fault: Fault::Hold,
             probability: 1.0,
             remaining: Some(1),
         })
@@ -455,12 +463,11 @@ async fn killed_before_the_write_is_refused_and_answered_and_nothing_is_written(
     let mut s = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
     drop_set(&inbox, "set-a", &Scene::thesis_like(), 5);
     raise(&robot, 1).await;
-    wait_for("the calibrating stage", 30, &s, async || {
-        get_json(&format!("{}/api/status", s.url)).await["current"]["stage"] == "calibrating"
-    })
-    .await;
+    answer_held(&h, 1, &s).await;
+    assert_eq!(get_json(&format!("{}/api/status", s.url)).await["current"]["stage"], "calibrating");
     s.child.kill().unwrap();
     s.child.wait().unwrap();
+    h.release_held();
     let s2 = spawn(&h.base_url, &inbox, &state, &[], &[]).unwrap();
     wait_reply(&h, 1, 30, &s2).await;
     assert_eq!(num(&h, "tcStatus"), 2);
@@ -1050,8 +1057,8 @@ async fn an_approved_write_killed_in_flight_is_resumed_not_held_again() {
     drop_set(&inbox, "far-1", &shifted(8.0), 61);
     raise(&robot, 1).await;
     let held = held_session(&s, 1).await;
-    // The write is applied at once and its answer held back 1.5 s.
-    hold_back_the_answer_to_the_next_tool_write(&h);
+    // The write is applied at once and its answer held until let go.
+    hold_the_answer_to_the_next_tool_write(&h);
     let writes_before = h.with_controller(|c| c.writes_of(TOOL));
     let r = reqwest::Client::new()
         .post(format!("{}/api/sessions/{held}/approve", s.url))
@@ -1062,14 +1069,14 @@ async fn an_approved_write_killed_in_flight_is_resumed_not_held_again() {
         .unwrap();
     assert_eq!(r.status(), 202);
     let mut s = s;
-    wait_for("the approved write applied", 30, &s, async || {
-        h.with_controller(|c| c.writes_of(TOOL)) == writes_before + 1
-    })
-    .await;
+    answer_held(&h, 1, &s).await;
+    assert_eq!(h.with_controller(|c| c.writes_of(TOOL)), writes_before + 1, "the approved write applied");
     let v = session_of(&s, 1).await.unwrap();
     assert_eq!((v["state"].as_str(), v["stage"].as_str()), (Some("held"), Some("writing")), "{v}");
     s.child.kill().unwrap(); // SIGKILL
     s.child.wait().unwrap();
+    // The answer goes out to a closed connection, which then closes.
+    h.release_held();
     assert_eq!(num(&h, "tcReply"), 0, "the killed service did not answer");
     let written = tool_of(&h);
     assert!(!same_at_controller_precision(&written, &before), "the approved value was applied");

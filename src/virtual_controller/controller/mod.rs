@@ -174,6 +174,11 @@ pub enum Fault {
     /// The next data write stores a value other than the one sent (a
     /// tooldata's `tframe.trans.x` 0.5 mm off): what a read-back check is for.
     StoreAltered,
+    /// Handle the request (a write is applied), then hold the answer until
+    /// the test lets it go (`Handle::release_held`) or the server stops: a
+    /// fault point a test reaches by an event (`Handle::held`) and leaves
+    /// when it chooses, never by a timer that a loaded machine can outrun.
+    Hold,
 }
 
 /// When a fault applies.
