@@ -56,11 +56,7 @@ pub(crate) fn run_soak(a: &SoakArgs) -> Result<Outcome, Failure> {
     let pb = bar(if a.only.is_some() { 1 } else { a.sessions });
     let progress = |t: &Tally| {
         pb.set_position(t.sessions);
-        pb.set_message(format!(
-            "faults {} · losses {}",
-            t.faults_injected,
-            t.corrupted_tooldata + t.not_logged_out + t.mastership_left_held + t.mcap_unrecoverable
-        ));
+        pb.set_message(format!("faults {} · losses {}", t.faults_injected, t.losses_counted()));
     };
     let started = std::time::Instant::now();
     let tally =
@@ -91,6 +87,7 @@ pub(crate) fn run_soak(a: &SoakArgs) -> Result<Outcome, Failure> {
         }
         println!("  corrupted_tooldata   {}", tally.corrupted_tooldata);
         println!("  not_logged_out       {}", tally.not_logged_out);
+        println!("  orphans_beyond_lost_answers {}", tally.orphans_beyond_lost_answers);
         println!("  mastership_left_held {}", tally.mastership_left_held);
         println!(
             "  (sessions_orphaned_by_lost_answers {}: opened by a request whose answer never arrived)",

@@ -178,12 +178,24 @@ const SCREEN_STEPS: usize = 2;
 /// Up to this many points, the automatic start tries every candidate axis.
 const MULTI_START_POINTS: usize = 5000;
 
+/// Up to this many points (a short barrel digitized by hand), the automatic
+/// start runs LM to the end from each principal axis and from
+/// [`LATTICE_STARTS`] directions over the hemisphere, and keeps the lowest
+/// cost: with a handful of degrees of freedom a short cylinder's cost has
+/// several minima, and the screened start missed the lowest in 3 of 500
+/// seeded 10-point trials of the study's Table 5-2 shape (and left 11
+/// more refused as unconverged or as arcs too short, which the lowest
+/// minimum was not).
+const FULL_MULTI_START_POINTS: usize = 50;
+
+/// Directions of the full multi-start (a Fibonacci lattice).
+const LATTICE_STARTS: usize = 60;
+
 /// Rows at which the residuals are computed on every core.
 const PARALLEL_ROWS: usize = 50_000;
 
-/// Above this many points the robust rounds run on a regular subsample of
-/// about this many (`lm::solve_robust_sampled`), then one weighted solve on
-/// every point.
+/// Above this many points the robust fit starts on a random subsample of
+/// this many (`lm::solve_robust_sampled`), then goes on over every point.
 const ROBUST_SAMPLE_POINTS: usize = 100_000;
 
 /// Geometric residuals on centred points (fitting.md §2.5 Jacobian),
@@ -284,20 +296,22 @@ fn start_for_axis(centred: &[Vector3], w: Dir3) -> Option<CylState> {
     Some(CylState { c: u * c.center.x + v * c.center.y, w, r: c.radius })
 }
 
+/// `count` directions on a Fibonacci lattice of the upper hemisphere.
+fn lattice(count: usize) -> impl Iterator<Item = Dir3> {
+    let golden = std::f64::consts::PI * (3.0 - 5.0_f64.sqrt());
+    (0..count).map(move |i| {
+        let z = 1.0 - (i as Real + 0.5) / count as Real; // (0, 1]
+        let rxy = (1.0 - z * z).sqrt();
+        let t = golden * i as Real;
+        Dir3::new_normalize(Vector3::new(rxy * t.cos(), rxy * t.sin(), z))
+    })
+}
+
 /// Deterministic search over a Fibonacci lattice of the upper hemisphere
 /// (1000 directions), returning the few best by algebraic error.
 fn hemisphere_candidates(centred: &[Vector3], keep: usize) -> Vec<Dir3> {
-    const COUNT: usize = 1000;
-    let golden = std::f64::consts::PI * (3.0 - 5.0_f64.sqrt());
-    let mut scored: Vec<(Real, Dir3)> = (0..COUNT)
-        .filter_map(|i| {
-            let z = 1.0 - (i as Real + 0.5) / COUNT as Real; // (0, 1]
-            let rxy = (1.0 - z * z).sqrt();
-            let t = golden * i as Real;
-            let w = Dir3::new_normalize(Vector3::new(rxy * t.cos(), rxy * t.sin(), z));
-            cross_section(centred, &w).map(|(g, ..)| (g, w))
-        })
-        .collect();
+    let mut scored: Vec<(Real, Dir3)> =
+        lattice(1000).filter_map(|w| cross_section(centred, &w).map(|(g, ..)| (g, w))).collect();
     scored.sort_by(|a, b| a.0.total_cmp(&b.0));
     scored.into_iter().take(keep).map(|(_, w)| w).collect()
 }
@@ -377,6 +391,8 @@ pub fn fit_cylinder_weighted(
         // that is not clearly long adds the hemisphere search's best.
         // Clearly long (a barrel: length 150 mm, radius 17, l1/l2 ≈ 12): its
         // principal axis, alone.
+        // A handful of points: the full multi-start below, no screening.
+        CylinderInit::Auto if points.len() <= FULL_MULTI_START_POINTS => Vec::new(),
         CylinderInit::Auto if l1 >= 4.0 * l2 => vec![pca(2)],
         CylinderInit::Auto if points.len() <= MULTI_START_POINTS => {
             let mut v = vec![pca(2), pca(0), pca(1)];
@@ -409,7 +425,23 @@ pub fn fit_cylinder_weighted(
         .collect();
     scored.sort_by(|a, b| a.0.total_cmp(&b.0));
     let clear = scored.len() == 1 || scored.len() >= 2 && scored[0].0 < CLEAR_AHEAD * scored[1].0;
-    let start = if clear {
+    let small = matches!(options.init, CylinderInit::Auto) && points.len() <= FULL_MULTI_START_POINTS;
+    let start = if small {
+        let mut axes = vec![pca(2), pca(0), pca(1)];
+        axes.extend(lattice(LATTICE_STARTS));
+        let solved: Vec<_> = axes
+            .into_iter()
+            .filter_map(|w| start_for_axis(&centred, w))
+            .map(|s0| lm::solve(&problem, s0, None, &settings))
+            .filter(|sol| sol.cost_trace.last().is_some_and(|c| c.is_finite()))
+            .collect();
+        // The lowest converged minimum; an unconverged run only when none did.
+        let cost = |sol: &lm::Solution<CylState, 5>| *sol.cost_trace.last().unwrap_or(&Real::INFINITY);
+        let best = |it: &mut dyn Iterator<Item = &lm::Solution<CylState, 5>>| {
+            it.min_by(|a, b| cost(a).total_cmp(&cost(b))).map(|sol| sol.state)
+        };
+        best(&mut solved.iter().filter(|s| s.converged)).or_else(|| best(&mut solved.iter()))
+    } else if clear {
         scored.first().and_then(|(_, w)| start_for_axis(&centred, *w))
     } else {
         let screen = lm::Settings { max_iterations: SCREEN_STEPS, ..settings };
@@ -430,15 +462,21 @@ pub fn fit_cylinder_weighted(
             reason: "no cross-section circle could be fitted".into(),
         });
     };
-    // A big scan's robust rounds run on every k-th point and end with one
-    // weighted solve on all of them (lm::solve_robust_sampled): the rounds
-    // were over half of a 2-million-point calibration.
-    let stride = points.len().div_ceil(ROBUST_SAMPLE_POINTS);
-    let (sol, scale) = if stride > 1 && !matches!(loss, RobustLoss::None) {
-        let sub: Vec<Vector3> = centred.iter().step_by(stride).copied().collect();
+    // A big scan's robust fit starts on a random subsample and ends with
+    // IRLS rounds on every point (lm::solve_robust_sampled): the rounds on
+    // all of them from the start were over half of a 2-million-point
+    // calibration.
+    let sampled = points.len() > ROBUST_SAMPLE_POINTS && !matches!(loss, RobustLoss::None);
+    let (sol, scale) = if sampled {
+        use rand::SeedableRng as _;
+        // Seeded by the count: the same file gives the same fit.
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(points.len() as u64);
+        let mut idx = rand::seq::index::sample(&mut rng, points.len(), ROBUST_SAMPLE_POINTS).into_vec();
+        idx.sort_unstable();
+        let sub: Vec<Vector3> = idx.iter().map(|&i| centred[i]).collect();
         let sample = CylProblem {
             centred: &sub,
-            sqrt_w: problem.sqrt_w.as_ref().map(|w| w.iter().step_by(stride).copied().collect()),
+            sqrt_w: problem.sqrt_w.as_ref().map(|w| idx.iter().map(|&i| w[i]).collect()),
         };
         lm::solve_robust_sampled(&problem, &sample, start, loss, 1, &settings)
     } else {
@@ -464,8 +502,8 @@ pub fn fit_cylinder_weighted(
     if relative.is_some() {
         method.push_str("+σᵢ");
     }
-    if stride > 1 && !matches!(loss, RobustLoss::None) {
-        method.push_str(&format!(", robust rounds on 1 in {stride} points"));
+    if sampled {
+        method.push_str(&format!(", started on {ROBUST_SAMPLE_POINTS} points"));
     }
     finish_cylinder(
         points,
@@ -832,13 +870,32 @@ mod tests {
         }
     }
 
-    /// A big scan's robust rounds run on a subsample, then every point is
-    /// weighed and one weighted solve on all of them ends the fit: the
-    /// planted stray points are rejected, no more clean points than
-    /// Tukey's tail allows, and the radius is within 4σ of its own
-    /// (all-points) uncertainty.
+    /// The full path's robust fit of every point (solve_robust from the
+    /// least-squares fit): its rejected indices and radius.
+    fn full_rounds(pts: &[Point3], sigma: Option<&[Real]>, noise: NoiseModel) -> (Vec<usize>, Real) {
+        let plain = fit_cylinder_weighted(pts, sigma, &CylinderOptions::default()).unwrap();
+        let mu = centroid(pts);
+        let centred: Vec<Vector3> = pts.iter().map(|p| p - mu).collect();
+        let relative = sigma.map(|s| relative_weights("cylinder", s, pts.len(), noise).unwrap());
+        let problem =
+            CylProblem { centred: &centred, sqrt_w: relative.map(|w| w.iter().map(|x| x.sqrt()).collect()) };
+        let w = plain.axis_direction;
+        let c = plain.axis_point - mu;
+        let start = CylState { c: c - w.into_inner() * c.dot(&w), w, r: plain.radius };
+        let tukey = RobustLoss::Tukey { c: 4.685 };
+        let (sol, _) = lm::solve_robust(&problem, start, tukey, 1, &lm::Settings::default());
+        let rejected = (0..pts.len()).filter(|i| sol.weights[*i] == 0.0).collect();
+        (rejected, sol.state.r)
+    }
+
+    /// A big scan's robust fit starts on a random subsample and goes on
+    /// over every point: it rejects what the full path's rounds over every
+    /// point reject and finds their radius, with per-point σ, with stray
+    /// points, and with two interleaved scanner heads a little apart (a
+    /// regular subsample with an even stride would see one head only, take
+    /// its scale, and reject the other head whole).
     #[test]
-    fn a_big_scans_robust_rounds_on_a_subsample_reject_what_the_full_rounds_would() {
+    fn a_big_scans_robust_fit_started_on_a_subsample_ends_where_the_full_rounds_do() {
         use rand::SeedableRng as _;
         use rand_distr::{Distribution as _, StandardNormal};
         let truth = Cylinder {
@@ -846,37 +903,48 @@ mod tests {
             axis_direction: Dir3::new_normalize(Vector3::new(0.1, 0.2, 1.0)),
             radius: 17.44,
         };
-        let (n, sigma) = (3 * ROBUST_SAMPLE_POINTS - 7, 0.1);
-        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
-        let mut pts = surface(&truth, n, 150.0);
-        for p in &mut pts {
-            let z: Real = StandardNormal.sample(&mut rng);
-            let radial = truth.closest_axis_point(p);
-            *p += (*p - radial).normalize() * (sigma * z);
-        }
-        // 400 stray points 2 mm (20σ) outside the surface, spread over the scan.
-        let planted: Vec<usize> = (0..400).map(|k| k * (n / 400) + 3).collect();
-        for &i in &planted {
-            let radial = truth.closest_axis_point(&pts[i]);
-            let out = (pts[i] - radial).normalize() * 2.0;
-            pts[i] += out;
-        }
+        let n = 2 * ROBUST_SAMPLE_POINTS + 1000;
+        let noise = NoiseModel::Sensor { sigma_mm: 0.1 };
         let opts = CylinderOptions {
             fit: FitOptions {
                 robust: crate::geometry::RobustLossOption(RobustLoss::Tukey { c: 4.685 }),
-                noise: NoiseModel::Sensor { sigma_mm: sigma },
+                noise,
             },
             ..Default::default()
         };
-        let f = fit_cylinder(&pts, &opts).unwrap();
-        assert!(f.method.contains("1 in 3 points"), "{}", f.method);
-        let rejected: Vec<usize> = f.rejected.iter().map(|r| r.index).collect();
-        assert!(planted.iter().all(|i| rejected.contains(i)), "every stray point rejected");
-        // P(|z| > 4.685) = 2.8e-6: under one clean point in 3·10⁵ expected.
-        assert!(rejected.len() <= planted.len() + 5, "{} rejected", rejected.len());
-        assert!((f.radius - truth.radius).abs() < 4.0 * f.radius_sd(), "{} ± {}", f.radius, f.radius_sd());
-        assert!(crate::math::line_angle(&f.axis_direction, &truth.axis_direction) < 1e-4);
-        assert!((f.residuals.rms - sigma).abs() < 0.01 * sigma, "{}", f.residuals.rms);
+        let out = |p: &Point3| (p - truth.closest_axis_point(p)).normalize();
+        for case in ["stray points, per-point σ", "two heads 0.6 mm apart"] {
+            let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
+            let mut pts = surface(&truth, n, 150.0);
+            // σ 0.1 and 0.15 mm on alternate points, or 0.1 on every one.
+            let sigma: Vec<Real> =
+                (0..n).map(|i| if case.starts_with("stray") && i % 2 == 1 { 0.15 } else { 0.1 }).collect();
+            for (i, p) in pts.iter_mut().enumerate() {
+                let z: Real = StandardNormal.sample(&mut rng);
+                let head = if case.starts_with("two") && i % 2 == 1 { 0.6 } else { 0.0 };
+                *p += out(p) * (sigma[i] * z + head);
+            }
+            let planted: Vec<usize> = if case.starts_with("stray") {
+                (0..400).map(|k| k * (n / 400) + 3).collect()
+            } else {
+                Vec::new()
+            };
+            for &i in &planted {
+                let o = out(&pts[i]) * 2.0;
+                pts[i] += o;
+            }
+            let sig = case.starts_with("stray").then_some(sigma.as_slice());
+            let f = fit_cylinder_weighted(&pts, sig, &opts).unwrap();
+            assert!(f.method.contains("started on 100000 points"), "{case}: {}", f.method);
+            let rejected: Vec<usize> = f.rejected.iter().map(|r| r.index).collect();
+            let (full, full_r) = full_rounds(&pts, sig, noise);
+            assert!(planted.iter().all(|i| rejected.contains(i)), "{case}: every stray point rejected");
+            let differ = rejected.iter().filter(|i| !full.contains(i)).count()
+                + full.iter().filter(|i| !rejected.contains(i)).count();
+            assert!(differ <= 2, "{case}: {} rejected, {} by the full rounds", rejected.len(), full.len());
+            assert!(rejected.len() <= planted.len() + 5, "{case}: {} rejected", rejected.len());
+            assert!((f.radius - full_r).abs() < 0.05 * f.radius_sd(), "{case}: {} vs {full_r}", f.radius);
+        }
     }
 
     #[test]

@@ -333,15 +333,32 @@ pub fn solve_robust<Pb: Problem<P>, const P: usize>(
     settings: &Settings,
 ) -> (Solution<Pb::State, P>, f64) {
     let k = rows_per_point.max(1);
-    let mut sol = solve(problem, start, None, settings);
+    let sol = solve(problem, start, None, settings);
     if matches!(loss, RobustLoss::None) {
         return (sol, 0.0);
     }
     // A floor on the scale keeps noise-free data from rejecting everything.
     let scale = robust_scale(&sol.residuals, k).max(1e-9);
-    for _ in 0..20 {
+    (irls(problem, sol, loss, k, scale, 20, settings).0, scale)
+}
+
+/// IRLS rounds from `sol` at a fixed `scale` until the weights settle (at
+/// most `rounds`), the final weights matching the final residuals; with
+/// the iterations of every round.
+fn irls<Pb: Problem<P>, const P: usize>(
+    problem: &Pb,
+    mut sol: Solution<Pb::State, P>,
+    loss: RobustLoss,
+    k: usize,
+    scale: f64,
+    rounds: usize,
+    settings: &Settings,
+) -> (Solution<Pb::State, P>, usize) {
+    let mut iterations = 0;
+    for _ in 0..rounds {
         let w = group_weights(&sol.residuals, k, loss, scale);
         let next = solve(problem, sol.state.clone(), Some(&w), settings);
+        iterations += next.iterations;
         let settled =
             group_weights(&next.residuals, k, loss, scale).iter().zip(&w).all(|(a, b)| (a - b).abs() < 1e-6);
         sol = next;
@@ -351,24 +368,33 @@ pub fn solve_robust<Pb: Problem<P>, const P: usize>(
     }
     // Report the weights that match the final residuals.
     sol.weights = group_weights(&sol.residuals, k, loss, scale);
-    (sol, scale)
+    (sol, iterations)
 }
 
-/// [`solve_robust`] for a big set: the least-squares start, the robust
-/// scale and the IRLS rounds are made on `sample`, a regular subsample of
-/// `problem`'s points with the same state; then every point is weighed at
-/// the sample's solution (its residual against the sample's scale) and one
-/// weighted solve on *every* point ends it, its weights re-evaluated at the
-/// end as [`solve_robust`] reports them.
+/// IRLS rounds on every point after a sampled start: see
+/// [`solve_robust_sampled`].
+const FULL_ROUNDS: usize = 1;
+
+/// [`solve_robust`] for a big set, started on `sample`: a subsample of
+/// `problem`'s points (same state) drawn at random, so that no scan-line
+/// period aliases with it. The least-squares fit and the IRLS rounds on
+/// the sample give a start; the robust scale is then taken afresh from
+/// *every* point's residual there, every point is weighed by it, and one
+/// weighted solve on every point ends the fit, its weights re-evaluated at
+/// the end as [`solve_robust`] reports them.
 ///
-/// Why it is sound: the robust scale (a median) and the weights' fixed
-/// point are estimated to well under a percent from 10⁵ points, so the
-/// rounds over all 2·10⁶ points of a scan only re-find the same weights,
-/// at a full pass over the rows per LM step. The final solve is the
-/// weighted fit of every point, so its state and residuals are the full
-/// set's, not the sample's.
+/// Why one round: the sample's state is within `σ/√(10⁵)` of the full
+/// fixed point, so a second round over all 2·10⁶ points of a scan would
+/// move the weights by far less than they are known; the full path's
+/// least-squares solve and rounds over every point were over half of a
+/// 2-million-point calibration. The scale and the weights are the whole
+/// set's, so a feature of the data the sample under-represents (two
+/// interleaved scanner heads a little apart) is weighed as the full path
+/// weighs it. `geometry::cylinder`'s test holds the result to the full
+/// path's: the same rejections (±2 points) and radius (to 0.05 σ).
 ///
-/// Returns the solution (iterations summed over both stages) and the scale.
+/// Returns the solution — its `iterations` are the sample's last round's
+/// plus the final solve's — and the scale.
 #[must_use]
 pub fn solve_robust_sampled<Pb, Sm, const P: usize>(
     problem: &Pb,
@@ -383,7 +409,7 @@ where
     Sm: Problem<P, State = Pb::State>,
 {
     let k = rows_per_point.max(1);
-    let (first, scale) = solve_robust(sample, start, loss, k, settings);
+    let (first, _) = solve_robust(sample, start, loss, k, settings);
     if matches!(loss, RobustLoss::None) {
         let mut sol = solve(problem, first.state, None, settings);
         sol.iterations += first.iterations;
@@ -391,10 +417,11 @@ where
     }
     let mut r = Vec::new();
     let _ = problem.normal_equations(&first.state, None, &mut r);
-    let w = group_weights(&r, k, loss, scale);
-    let mut sol = solve(problem, first.state, Some(&w), settings);
-    sol.iterations += first.iterations;
-    sol.weights = group_weights(&sol.residuals, k, loss, scale);
+    let scale = robust_scale(&r, k).max(1e-9);
+    let before = first.iterations;
+    let (mut sol, rounds) =
+        irls(problem, Solution { residuals: r, ..first }, loss, k, scale, FULL_ROUNDS, settings);
+    sol.iterations = before + rounds;
     (sol, scale)
 }
 

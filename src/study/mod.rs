@@ -925,6 +925,27 @@ fn planning(opts: &StudyOptions, tick: &(dyn Fn(u64) + Sync)) -> Study {
 mod tests {
     use super::*;
 
+    /// Three 10-point trials of the study's short cylinder (Table 5-2:
+    /// length = radius = 5 mm) whose screened start ended in a wrong
+    /// minimum 64–78° off the axis, refused by the χ² gate: the full
+    /// multi-start finds the minimum the gate passes, near the true axis.
+    #[test]
+    fn the_short_cylinders_wrong_minima_of_the_study_are_found_right() {
+        let truth = thesis_cylinder();
+        let axis = Dir3::new_normalize(truth.axis_direction());
+        let mid = Point3::new(truth.x_mm, truth.y_mm, 0.0) + truth.axis_direction() * 2.5;
+        for k in [275, 403, 483] {
+            let mut g = rng(2015, 2, 10, k);
+            let pts =
+                cell::cylinder_points(&mut g, mid, axis, 5.0, 5.0, 10, Arc::full(), Noise::Isotropic(SIGMA));
+            let f = fit_cylinder(&pts, &CylinderOptions::default()).unwrap();
+            let t = crate::calibration::quality::residual_test(f.residuals.rms, 10, 1, 5, SIGMA);
+            assert!(t.passed, "trial {k}: rms {} refused", f.residuals.rms);
+            let off = line_angle(&f.axis_direction, &axis).to_degrees();
+            assert!(off < 20.0, "trial {k}: axis {off:.1}° off");
+        }
+    }
+
     #[test]
     fn a_quick_circle_study_is_reproducible_and_near_the_bound() {
         let o = StudyOptions { seed: 3, scale: 0.05 };

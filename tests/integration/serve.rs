@@ -391,7 +391,8 @@ async fn a_whole_exchange_cycle_then_a_held_one_rejected_then_a_kill_mid_session
     );
     s.child.kill().unwrap(); // SIGKILL
     s.child.wait().unwrap();
-    // The answer goes out to a closed connection, which then closes.
+    // Let the held answer go (to a closed connection, or already dropped
+    // with it), so that nothing waits on the test.
     h.release_held();
     assert_eq!(num(&h, "tcReply"), 2, "the killed service did not answer");
     let written = tool_of(&h);
@@ -1075,7 +1076,8 @@ async fn an_approved_write_killed_in_flight_is_resumed_not_held_again() {
     assert_eq!((v["state"].as_str(), v["stage"].as_str()), (Some("held"), Some("writing")), "{v}");
     s.child.kill().unwrap(); // SIGKILL
     s.child.wait().unwrap();
-    // The answer goes out to a closed connection, which then closes.
+    // Let the held answer go (to a closed connection, or already dropped
+    // with it), so that nothing waits on the test.
     h.release_held();
     assert_eq!(num(&h, "tcReply"), 0, "the killed service did not answer");
     let written = tool_of(&h);

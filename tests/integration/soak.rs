@@ -177,26 +177,67 @@ async fn a_session_cancelled_at_any_write_stage_leaves_the_controller_settled() 
 
 #[test]
 fn the_soak_of_200_sessions_finds_no_loss() {
-    let out = toolcal().args(["soak", "--sessions", "200", "--seed", "11", "--json"]).output().unwrap();
+    use toolcal::sim::soak::plan::{Scenario, COVERING, LOSE_THE_ANSWER};
+    let (sessions, seed) = (200u64, 11);
+    let out = toolcal()
+        .args(["soak", "--sessions", &sessions.to_string(), "--seed", &seed.to_string(), "--json"])
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
-    assert_eq!(v["sessions"], 200);
-    assert!(v["faults_injected"].as_u64().unwrap() > 100, "{v}");
-    for loss in ["corrupted_tooldata", "not_logged_out", "mastership_left_held", "mcap_unrecoverable"] {
+    assert_eq!(v["sessions"], sessions);
+    for loss in [
+        "corrupted_tooldata",
+        "not_logged_out",
+        "orphans_beyond_lost_answers",
+        "mastership_left_held",
+        "mcap_unrecoverable",
+    ] {
         assert_eq!(v[loss], 0, "{loss}: {}", v["losses"]);
     }
-    assert_eq!(v["logs_checked"], 200);
+    assert_eq!(v["logs_checked"], sessions);
+    // What fired, against the plan. The first COVERING sessions carry each
+    // fault kind sure to fire once, each condition, and a cancellation
+    // after each write-back stage; no kind can fire more often than the
+    // plan's rules allow.
+    let plan: Vec<Scenario> = (0..sessions).map(|i| Scenario::draw(seed, i)).collect();
+    let fired = |k: &str| v["faults_by_kind"][k].as_u64().unwrap_or(0);
+    let mut most = std::collections::BTreeMap::<&str, u64>::new();
+    for s in &plan {
+        for (k, r) in &s.faults {
+            *most.entry(k).or_default() += u64::from(r.remaining.unwrap_or(u32::MAX));
+        }
+    }
+    for s in &plan[..COVERING as usize] {
+        for (k, _) in &s.faults {
+            assert!(fired(k) >= 1, "{k} planned sure to fire; fired {:?}", v["faults_by_kind"]);
+        }
+        if let Some(c) = s.condition {
+            assert!(fired(c.name()) >= 1, "{}: {:?}", c.name(), v["faults_by_kind"]);
+        }
+    }
+    for (k, n) in v["faults_by_kind"].as_object().unwrap() {
+        if let Some(m) = most.get(k.as_str()) {
+            assert!(n.as_u64().unwrap() <= *m, "{k}: fired {n}, the plan allows {m}");
+        }
+    }
+    assert!(fired("cancelled") >= 1, "{:?}", v["faults_by_kind"]);
+    // Orphans: only a lost answer can hide a session's cookie from the
+    // client, so the run's orphans are bounded by the answers lost (and
+    // session by session, by orphans_beyond_lost_answers above).
+    let lost: u64 = LOSE_THE_ANSWER.iter().map(|k| fired(k)).sum();
+    let orphaned = v["sessions_orphaned_by_lost_answers"].as_u64().unwrap();
+    assert!(orphaned <= lost, "{orphaned} orphaned sessions, {lost} answers lost");
+    // The endings the covering sessions make: a clean write, a rollback
+    // (store_altered on the write), RMMP denied, a cancellation before the
+    // write and one after the persisted write.
     let outcomes = v["outcomes"].as_object().unwrap();
-    // The run met each kind of ending, not only the clean one.
     for kind in
         ["verified", "rolled_back", "refused:rmmp_denied", "aborted:settled_new", "aborted:before_write"]
     {
         assert!(outcomes.contains_key(kind), "{kind} missing from {outcomes:?}");
     }
-    // Every fault kind fired at least once in 200 sessions of seed 11.
-    let kinds = v["faults_by_kind"].as_object().unwrap();
-    assert!(kinds.len() >= 14, "{kinds:?}");
 }
 
 #[test]

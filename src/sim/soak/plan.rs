@@ -74,8 +74,29 @@ const TARGETS: &[(&str, Option<Method>)] = &[
 /// The write-back's stages a cancellation can follow.
 pub const STAGES: &[&str] = &["read_before", "writing", "written", "persisted", "read_back", "rolled_back"];
 
+/// How many fault kinds [`fault_of`] knows.
+const FAULT_KINDS: u64 = 11;
+
+/// The fault kinds whose answer the client may never get (dropped after
+/// handling, or past its timeout): the only way a session can be opened on
+/// the controller without the client learning its cookie, so a run's
+/// orphaned sessions are bounded by how often these fired.
+pub const LOSE_THE_ANSWER: &[&str] = &["drop_after", "latency_beyond_timeout", "slow_drip"];
+
+/// The first sessions of every run, one scenario each: every fault kind
+/// (on every request, sure to fire at the first), every condition, and a
+/// cancellation after every write-back stage (a rollback made to happen
+/// for `rolled_back`) and after a delay. So every kind fires in any run of
+/// at least this many sessions by construction, not by the seed's luck.
+pub const COVERING: u64 = FAULT_KINDS + 3 + STAGES.len() as u64 + 1;
+
 fn fault_kind(rng: &mut impl rand::Rng) -> (&'static str, Fault) {
-    match rng.gen_range(0..11) {
+    let k = rng.gen_range(0..FAULT_KINDS);
+    fault_of(k, rng)
+}
+
+fn fault_of(k: u64, rng: &mut impl rand::Rng) -> (&'static str, Fault) {
+    match k {
         0 => ("latency_beyond_timeout", Fault::Latency(TIMEOUT_MS + rng.gen_range(100..400))),
         1 => ("status_500", Fault::Status(500)),
         2 => ("status_503", Fault::Status(503)),
@@ -109,6 +130,9 @@ impl Scenario {
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(
             seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ index.wrapping_add(1),
         );
+        if index < COVERING {
+            return Self::covering(index, &mut rng);
+        }
         let n = match rng.gen_range(0..10) {
             0..=1 => 0,
             2..=5 => 1,
@@ -142,6 +166,40 @@ impl Scenario {
             _ => None,
         };
         Self { index, faults, condition, abort }
+    }
+
+    /// Scenario `index` of the [`COVERING`] ones.
+    fn covering(index: u64, rng: &mut impl rand::Rng) -> Self {
+        let sure = |fault| FaultRule {
+            path_contains: String::new(),
+            method: None,
+            fault,
+            probability: 1.0,
+            remaining: Some(1),
+        };
+        let mut s = Self { index, faults: Vec::new(), condition: None, abort: None };
+        let conditions = [Condition::RmmpDenied, Condition::RmmpUnanswered, Condition::SessionCap];
+        let stage = FAULT_KINDS + conditions.len() as u64;
+        if index < FAULT_KINDS {
+            let (kind, fault) = fault_of(index, rng);
+            s.faults.push((kind, sure(fault)));
+        } else if index < stage {
+            s.condition = Some(conditions[(index - FAULT_KINDS) as usize]);
+        } else if let Some(st) = STAGES.get((index - stage) as usize) {
+            if *st == "rolled_back" {
+                // A write stored otherwise: the read-back rolls it back.
+                let rule = FaultRule {
+                    path_contains: "tRivetGun?action=set".into(),
+                    method: Some(Method::Post),
+                    ..sure(Fault::StoreAltered)
+                };
+                s.faults.push(("store_altered", rule));
+            }
+            s.abort = Some(Abort::AtStage(st));
+        } else {
+            s.abort = Some(Abort::AfterMs(rng.gen_range(0..400)));
+        }
+        s
     }
 
     /// The RMMP policy and the opmode's manual flag this scenario sets.
@@ -223,6 +281,10 @@ pub struct Tally {
     /// Not a loss of the client's: sessions opened by a request whose answer
     /// was lost before the client learned their cookie ([`Checked::orphaned`]).
     pub sessions_orphaned_by_lost_answers: u64,
+    /// Loss: a session orphaned more controller sessions than it had
+    /// answers lost ([`LOSE_THE_ANSWER`] faults that fired): the client
+    /// opened sessions it then forgot, which no lost answer explains.
+    pub orphans_beyond_lost_answers: u64,
     /// Loss: mastership (or RMMP) left held by a remote session.
     pub mastership_left_held: u64,
     /// Loss: a session log that fails `audit verify` after `audit recover`.
@@ -262,6 +324,11 @@ impl Tally {
         for u in &c.unrecoverable {
             loss(format!("log unrecoverable: {u}"));
         }
+        let lost = c.fired.iter().filter(|f| LOSE_THE_ANSWER.contains(&f.as_str())).count();
+        if c.orphaned > lost {
+            loss(format!("{} orphaned session(s), {lost} answer(s) lost", c.orphaned));
+        }
+        self.orphans_beyond_lost_answers += u64::from(c.orphaned > lost);
         self.corrupted_tooldata += u64::from(c.corrupted.is_some());
         self.not_logged_out += u64::from(c.open_sessions > 0);
         self.sessions_orphaned_by_lost_answers += c.orphaned as u64;
@@ -269,13 +336,20 @@ impl Tally {
         self.mcap_unrecoverable += c.unrecoverable.len() as u64;
     }
 
-    /// The four loss counts are zero.
+    /// Sessions with a loss of each kind, summed.
+    #[must_use]
+    pub fn losses_counted(&self) -> u64 {
+        self.corrupted_tooldata
+            + self.not_logged_out
+            + self.orphans_beyond_lost_answers
+            + self.mastership_left_held
+            + self.mcap_unrecoverable
+    }
+
+    /// The five loss counts are zero.
     #[must_use]
     pub fn clean(&self) -> bool {
-        self.corrupted_tooldata == 0
-            && self.not_logged_out == 0
-            && self.mastership_left_held == 0
-            && self.mcap_unrecoverable == 0
+        self.losses_counted() == 0
     }
 }
 
@@ -284,9 +358,31 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_first_sessions_of_every_run_meet_every_kind_where_it_must_fire() {
+        for seed in [0, 11, 12] {
+            let first: Vec<Scenario> = (0..COVERING).map(|i| Scenario::draw(seed, i)).collect();
+            let kinds: std::collections::BTreeSet<&str> =
+                first.iter().flat_map(|s| s.faults.iter().map(|(k, _)| *k)).collect();
+            assert_eq!(kinds.len() as u64, FAULT_KINDS, "{kinds:?}");
+            for (k, r) in first.iter().flat_map(|s| &s.faults) {
+                assert_eq!((r.probability, r.remaining), (1.0, Some(1)), "{k}: sure to fire, once");
+            }
+            for c in [Condition::RmmpDenied, Condition::RmmpUnanswered, Condition::SessionCap] {
+                assert!(first.iter().any(|s| s.condition == Some(c) && s.faults.is_empty()), "{c:?}");
+            }
+            for st in STAGES {
+                assert!(first.iter().any(|s| s.abort == Some(Abort::AtStage(st))), "{st}");
+            }
+            assert!(first.iter().any(|s| matches!(s.abort, Some(Abort::AfterMs(_)))));
+            assert!(LOSE_THE_ANSWER.iter().all(|k| kinds.contains(k)));
+        }
+    }
+
+    #[test]
     fn scenarios_are_reproducible_and_cover_every_kind() {
-        assert_eq!(Scenario::draw(11, 7), Scenario::draw(11, 7));
-        assert_ne!(Scenario::draw(11, 7), Scenario::draw(12, 7));
+        assert_eq!(Scenario::draw(11, 700), Scenario::draw(11, 700));
+        // Past the covering sessions, which every seed shares.
+        assert_ne!(Scenario::draw(11, 700), Scenario::draw(12, 700));
         let all: Vec<Scenario> = (0..2000).map(|i| Scenario::draw(11, i)).collect();
         let kinds: std::collections::BTreeSet<&str> =
             all.iter().flat_map(|s| s.faults.iter().map(|(k, _)| *k)).collect();
@@ -311,5 +407,15 @@ mod tests {
         assert!(!t.clean());
         assert_eq!((t.sessions, t.not_logged_out, t.outcomes["unknown"]), (2, 1, 1));
         assert!(t.losses[0].starts_with("session 3: 1 session(s) left open"), "{:?}", t.losses);
+        // An orphan is explained by an answer lost in the same session, and
+        // only by one.
+        let mut t = Tally::default();
+        let dropped = Checked { fired: vec!["drop_after".into()], orphaned: 1, ..Default::default() };
+        t.add(&s, &dropped);
+        assert!(t.clean(), "{:?}", t.losses);
+        t.add(&s, &Checked { fired: vec!["status_500".into()], orphaned: 1, ..Default::default() });
+        t.add(&s, &Checked { orphaned: 2, ..dropped });
+        assert_eq!(t.orphans_beyond_lost_answers, 2, "{:?}", t.losses);
+        assert!(t.losses[1].contains("2 orphaned session(s), 1 answer(s) lost"), "{:?}", t.losses);
     }
 }
