@@ -463,9 +463,9 @@ pub fn fit_cylinder_weighted(
         });
     };
     // A big scan's robust fit starts on a random subsample and ends with
-    // IRLS rounds on every point (lm::solve_robust_sampled): the rounds on
-    // all of them from the start were over half of a 2-million-point
-    // calibration.
+    // one weighted solve on every point (lm::solve_robust_sampled): the
+    // rounds on all of them from the start were over half of a
+    // 2-million-point calibration.
     let sampled = points.len() > ROBUST_SAMPLE_POINTS && !matches!(loss, RobustLoss::None);
     let (sol, scale) = if sampled {
         use rand::SeedableRng as _;

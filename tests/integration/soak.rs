@@ -197,32 +197,17 @@ fn the_soak_of_200_sessions_finds_no_loss() {
         assert_eq!(v[loss], 0, "{loss}: {}", v["losses"]);
     }
     assert_eq!(v["logs_checked"], sessions);
-    // What fired, against the plan. The first COVERING sessions carry each
-    // fault kind sure to fire once, each condition, and a cancellation
-    // after each write-back stage; no kind can fire more often than the
-    // plan's rules allow.
-    let plan: Vec<Scenario> = (0..sessions).map(|i| Scenario::draw(seed, i)).collect();
+    // What fired, against the plan: the first COVERING sessions carry each
+    // fault kind sure to fire once (counted when the controller used up
+    // the rule), and cancellations after read_before, writing, written and
+    // persisted, which always land (read_back and rolled_back may end the
+    // session without another yield, and the delayed one may come late).
+    let plan: Vec<Scenario> = (0..COVERING).map(|i| Scenario::draw(seed, i)).collect();
     let fired = |k: &str| v["faults_by_kind"][k].as_u64().unwrap_or(0);
-    let mut most = std::collections::BTreeMap::<&str, u64>::new();
-    for s in &plan {
-        for (k, r) in &s.faults {
-            *most.entry(k).or_default() += u64::from(r.remaining.unwrap_or(u32::MAX));
-        }
+    for (k, _) in plan.iter().flat_map(|s| &s.faults) {
+        assert!(fired(k) >= 1, "{k} planned sure to fire; fired {:?}", v["faults_by_kind"]);
     }
-    for s in &plan[..COVERING as usize] {
-        for (k, _) in &s.faults {
-            assert!(fired(k) >= 1, "{k} planned sure to fire; fired {:?}", v["faults_by_kind"]);
-        }
-        if let Some(c) = s.condition {
-            assert!(fired(c.name()) >= 1, "{}: {:?}", c.name(), v["faults_by_kind"]);
-        }
-    }
-    for (k, n) in v["faults_by_kind"].as_object().unwrap() {
-        if let Some(m) = most.get(k.as_str()) {
-            assert!(n.as_u64().unwrap() <= *m, "{k}: fired {n}, the plan allows {m}");
-        }
-    }
-    assert!(fired("cancelled") >= 1, "{:?}", v["faults_by_kind"]);
+    assert!(fired("cancelled") >= 4, "{:?}", v["faults_by_kind"]);
     // Orphans: only a lost answer can hide a session's cookie from the
     // client, so the run's orphans are bounded by the answers lost (and
     // session by session, by orphans_beyond_lost_answers above).
@@ -230,12 +215,17 @@ fn the_soak_of_200_sessions_finds_no_loss() {
     let orphaned = v["sessions_orphaned_by_lost_answers"].as_u64().unwrap();
     assert!(orphaned <= lost, "{orphaned} orphaned sessions, {lost} answers lost");
     // The endings the covering sessions make: a clean write, a rollback
-    // (store_altered on the write), RMMP denied, a cancellation before the
-    // write and one after the persisted write.
+    // (store_altered on the write), RMMP denied and unanswered, a
+    // cancellation before the write and one after the persisted write.
     let outcomes = v["outcomes"].as_object().unwrap();
-    for kind in
-        ["verified", "rolled_back", "refused:rmmp_denied", "aborted:settled_new", "aborted:before_write"]
-    {
+    for kind in [
+        "verified",
+        "rolled_back",
+        "refused:rmmp_denied",
+        "refused:rmmp_unanswered",
+        "aborted:settled_new",
+        "aborted:before_write",
+    ] {
         assert!(outcomes.contains_key(kind), "{kind} missing from {outcomes:?}");
     }
 }

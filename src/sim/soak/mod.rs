@@ -395,11 +395,7 @@ pub async fn run(opts: &SoakOptions, progress: &(dyn Fn(&Tally) + Send + Sync)) 
             let sc = Scenario::draw(seed, i);
             let (ended, backup) = run_one(&sc, seed, files, &dir).await?;
             let checked = check(&ended, &backup, &new, &dir);
-            let lost = checked.corrupted.is_some()
-                || checked.open_sessions > 0
-                || checked.mastership_held.is_some()
-                || !checked.unrecoverable.is_empty();
-            if !keep && !lost {
+            if !keep && !checked.lost_something() {
                 let _ = std::fs::remove_dir_all(&dir);
             }
             Ok::<_, SoakError>((sc, checked))

@@ -77,11 +77,14 @@ pub const STAGES: &[&str] = &["read_before", "writing", "written", "persisted", 
 /// How many fault kinds [`fault_of`] knows.
 const FAULT_KINDS: u64 = 11;
 
-/// The fault kinds whose answer the client may never get (dropped after
-/// handling, or past its timeout): the only way a session can be opened on
-/// the controller without the client learning its cookie, so a run's
-/// orphaned sessions are bounded by how often these fired.
-pub const LOSE_THE_ANSWER: &[&str] = &["drop_after", "latency_beyond_timeout", "slow_drip"];
+/// What can take an answer from the client: a fault that drops it after
+/// the request was handled or sends it past the client's timeout, and a
+/// cancellation of the session's task (its in-flight request's answer is
+/// dropped with it). Only a lost answer can hide a session's cookie from
+/// the client, so a session's orphaned controller sessions are bounded by
+/// how often these fired in it. Not counted: a machine so stalled that an
+/// ordinary answer misses the 400 ms timeout (none in 10 000 sessions).
+pub const LOSE_THE_ANSWER: &[&str] = &["drop_after", "latency_beyond_timeout", "slow_drip", "cancelled"];
 
 /// The first sessions of every run, one scenario each: every fault kind
 /// (on every request, sure to fire at the first), every condition, and a
@@ -263,6 +266,25 @@ pub struct Checked {
     pub logs: usize,
 }
 
+impl Checked {
+    /// Orphaned controller sessions beyond the answers this session lost.
+    #[must_use]
+    pub fn orphans_unexplained(&self) -> Option<(usize, usize)> {
+        let lost = self.fired.iter().filter(|f| LOSE_THE_ANSWER.contains(&f.as_str())).count();
+        (self.orphaned > lost).then_some((self.orphaned, lost))
+    }
+
+    /// Any of the five losses.
+    #[must_use]
+    pub fn lost_something(&self) -> bool {
+        self.corrupted.is_some()
+            || self.open_sessions > 0
+            || self.orphans_unexplained().is_some()
+            || self.mastership_held.is_some()
+            || !self.unrecoverable.is_empty()
+    }
+}
+
 /// The run's totals, as `toolcal soak` prints them.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
 pub struct Tally {
@@ -324,11 +346,11 @@ impl Tally {
         for u in &c.unrecoverable {
             loss(format!("log unrecoverable: {u}"));
         }
-        let lost = c.fired.iter().filter(|f| LOSE_THE_ANSWER.contains(&f.as_str())).count();
-        if c.orphaned > lost {
-            loss(format!("{} orphaned session(s), {lost} answer(s) lost", c.orphaned));
+        let unexplained = c.orphans_unexplained();
+        if let Some((orphaned, lost)) = unexplained {
+            loss(format!("{orphaned} orphaned session(s), {lost} answer(s) lost"));
         }
-        self.orphans_beyond_lost_answers += u64::from(c.orphaned > lost);
+        self.orphans_beyond_lost_answers += u64::from(unexplained.is_some());
         self.corrupted_tooldata += u64::from(c.corrupted.is_some());
         self.not_logged_out += u64::from(c.open_sessions > 0);
         self.sessions_orphaned_by_lost_answers += c.orphaned as u64;
@@ -374,7 +396,7 @@ mod tests {
                 assert!(first.iter().any(|s| s.abort == Some(Abort::AtStage(st))), "{st}");
             }
             assert!(first.iter().any(|s| matches!(s.abort, Some(Abort::AfterMs(_)))));
-            assert!(LOSE_THE_ANSWER.iter().all(|k| kinds.contains(k)));
+            assert!(LOSE_THE_ANSWER.iter().all(|k| kinds.contains(k) || *k == "cancelled"));
         }
     }
 
