@@ -824,7 +824,7 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, tool: &str, verdict: &Verdic
         }
     }
     let json = sh.db(|st| st.report_json(id)).ok().flatten().unwrap_or_default();
-    let report = match Report::parse(&json, &format!("held session {id}")) {
+    let mut report = match Report::parse(&json, &format!("held session {id}")) {
         Ok(r) => r,
         Err(e) => {
             let why = format!("approved, but the held result cannot be read back: {e}");
@@ -841,6 +841,13 @@ async fn approve(sh: &Arc<Shared>, id: i64, n: i64, tool: &str, verdict: &Verdic
     };
     let mut policy = policy(sh, &tool);
     policy.approved = Some(digest);
+    // The report the engineer files says who approved it (its page too).
+    report.approval = Some(crate::service::report::Approval {
+        operator: verdict.operator.clone(),
+        approved_utc: now(),
+        reason: verdict.reason.clone(),
+        session: id,
+    });
     let req = PushRequest {
         report_bytes: json.clone().into_bytes(),
         result: crate::service::ToolResult::Calibration(Box::new(report)),

@@ -464,6 +464,16 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
         esc(&r.measurement_dir),
         esc(&r.measurement_digest)
     ));
+    if let Some(a) = &r.approval {
+        h.push_str(&format!(
+            "<p class=\"approval\">held for an operator (outside the unattended bounds) and <b>approved by {}</b> at \
+             {} (toolcal serve, session {}){}</p>\n",
+            esc(&a.operator),
+            esc(&a.approved_utc),
+            a.session,
+            a.reason.as_deref().map_or(String::new(), |why| format!(": “{}”", esc(why)))
+        ));
+    }
     if let Some(c) = &r.controller {
         let id = |k: &str| c.identity.get(k).map_or("?", String::as_str);
         h.push_str(&format!(

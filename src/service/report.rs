@@ -256,6 +256,24 @@ pub struct Report {
     /// Who ran it (`$TOOLCAL_OPERATOR`, else the account).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub operator: Option<String>,
+    /// The operator's approval of a result `toolcal serve` held (its
+    /// change was outside the unattended bounds); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub approval: Option<Approval>,
+}
+
+/// Who approved a held result, when, and why.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Approval {
+    /// The name the operator gave.
+    pub operator: String,
+    /// When, UTC (`2026-12-24T10:40:00Z`).
+    pub approved_utc: String,
+    /// The reason given, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// The held session's number in `serve`'s journal.
+    pub session: i64,
 }
 
 impl Report {
@@ -332,6 +350,7 @@ impl Report {
             log_error: None,
             created_utc: None,
             operator: None,
+            approval: None,
         }
     }
 

@@ -295,6 +295,16 @@ impl ToolResult {
     ) {
         macro_rules! set {
             ($r:expr) => {{
+                let mut controller = controller;
+                // The same controller the result was calibrated on (serve's
+                // held result, approved): its identity (name, RobotWare,
+                // system id, mode), which the push itself does not read,
+                // stays on the page beside the push's task and tool.
+                if let Some(prev) = $r.controller.as_ref().filter(|p| p.url == controller.url) {
+                    for (k, v) in &prev.identity {
+                        controller.identity.entry(k.clone()).or_insert_with(|| v.clone());
+                    }
+                }
                 $r.controller = Some(controller);
                 $r.write_back = Some(write_back);
                 $r.timings_ms = timings_ms;

@@ -1645,6 +1645,11 @@ async fn one_service_serves_the_tool_the_robot_names_and_refuses_any_other() {
     assert_eq!(sym(&h, "tGripperPrev"), before.1, "its backup is its old value");
     assert_eq!(sym(&h, TOOL), before.0);
     assert_eq!(sym(&h, "tcNewTool"), sym(&h, GRIPPER), "the robot is handed what the controller holds");
+    // The report the engineer files says who approved it.
+    let page = reqwest::get(format!("{}/sessions/{id}/report", s.url)).await.unwrap().text().await.unwrap();
+    assert!(page.contains("approved by Ana</b>"), "{page}");
+    assert!(page.contains("controller <b>IRB4400-toolcal</b>"), "the controller's identity kept: {page}");
+    assert!(page.contains(&format!("session {id})")), "{page}");
 
     // 3. A tool this service does not serve; 4. no name while it serves two.
     for (n, named, want) in [(3, "tWelder", "tcTool names tWelder"), (4, "", "tcTool is empty")] {
