@@ -200,7 +200,8 @@ fn bad_inputs_are_refused_with_reasons() {
         barrel_cylinder: &m.flange_circle,
         ..set(&m, false, false)
     };
-    assert!(calibrate(&s, &nominal(), &settings).is_err());
+    let e = calibrate(&s, &nominal(), &settings).unwrap_err();
+    assert!(e.to_string().contains("flange_circle"), "the swapped set is named: {e}");
     // Out of bounds: a nominal 8 mm off.
     let off_nominal =
         ToolData::parse("[TRUE,[[8,0,370.5],[1,0,0,0]],[5,[0,0,120],[1,0,0,0],0,0,0]]").unwrap();

@@ -197,7 +197,12 @@ async fn execution_and_motors_with_pushed_changes() {
         matches!(e, RwsError::Controller { http_status: 400, name: Some("SYS_CTRL_E_REJECT"), .. }),
         "{e}"
     );
-    assert!(c.start_rapid(true).await.is_err());
+    let e = c.start_rapid(true).await.unwrap_err();
+    assert!(
+        matches!(e, RwsError::Controller { http_status: 403, name: Some("SYS_CTRL_E_REJECT"), .. }),
+        "manual mode without RMMP: {e}"
+    );
+    assert!(!h.with_controller(|vc| vc.running), "RAPID not started remotely in manual mode");
     c.logout().await.unwrap();
     h.stop().await;
 }
@@ -256,7 +261,7 @@ async fn mastership_held_and_manual_mode() {
     h.with_controller(|vc| vc.opmode = OpMode::Auto);
     let r: Result<(), RwsError> =
         c.with_mastership("rapid", || async { Err(RwsError::Http { path: "/x".into(), status: 500 }) }).await;
-    assert!(r.is_err());
+    assert!(matches!(r, Err(RwsError::Http { status: 500, .. })), "the closure's own error: {r:?}");
     assert_eq!(h.with_controller(|vc| vc.mastership.get("rapid").copied()), None);
     h.stop().await;
 }
@@ -382,7 +387,8 @@ async fn injected_faults() {
     h.with_controller(|vc| vc.faults.push(rule("opmode", None, Fault::DropBefore, Some(1))));
     assert_eq!(c.opmode().await.unwrap(), "AUTO");
     h.with_controller(|vc| vc.faults.push(rule("tcRequest", Some(Method::Post), Fault::DropBefore, Some(1))));
-    assert!(c.set_symbol("T_ROB1", None, "tcRequest", "42").await.is_err());
+    let e = c.set_symbol("T_ROB1", None, "tcRequest", "42").await.unwrap_err();
+    assert!(matches!(e, RwsError::Transport { .. }), "the connection dropped: {e}");
     assert_eq!(c.symbol_value("T_ROB1", None, "tcRequest").await.unwrap(), "41");
     // One truncated, malformed or 5xx answer to a read is asked again
     // (the client's one rule); one that persists through every try is a
@@ -507,7 +513,11 @@ async fn syncpers_files_modules_and_rmmp() {
     c.loadmod("T_ROB1", "$home/Extra.mod", false).await.unwrap();
     assert_eq!(c.symbol_value("T_ROB1", Some("Extra"), "nExtra").await.unwrap(), "3");
     c.unloadmod("T_ROB1", "Extra").await.unwrap();
-    assert!(c.symbol_value("T_ROB1", None, "nExtra").await.is_err());
+    let e = c.symbol_value("T_ROB1", None, "nExtra").await.unwrap_err();
+    assert!(
+        matches!(e, RwsError::Controller { http_status: 404, name: Some("SYS_CTRL_E_NO_SUCH_SYMBOL"), .. }),
+        "unloaded, no such symbol: {e}"
+    );
     let e = c.loadmod("T_ROB1", "$HOME/missing.mod", false).await.unwrap_err();
     assert!(matches!(e, RwsError::Controller { name: Some("SYS_CTRL_E_FILE_NOT_FOUND"), .. }), "{e}");
     c.upload("$HOME/Bad.mod", "MODULE Bad\n  PROC x()\nENDMODULE\n").await.unwrap();
@@ -520,7 +530,10 @@ async fn syncpers_files_modules_and_rmmp() {
     assert!(c.upload("$HOME/../../etc/x", "x").await.is_err(), "no path escapes");
     // Manual mode: a write needs RMMP; the pendant grants, denies or never answers.
     h.with_controller(|vc| vc.opmode = OpMode::Manr);
-    assert!(c.set_symbol("T_ROB1", None, "tcRequest", "9").await.is_err());
+    let before = c.symbol_value("T_ROB1", None, "tcRequest").await.unwrap();
+    let e = c.set_symbol("T_ROB1", None, "tcRequest", "9").await.unwrap_err();
+    assert!(matches!(e, RwsError::Controller { .. }), "no RMMP, no write: {e}");
+    assert_eq!(c.symbol_value("T_ROB1", None, "tcRequest").await.unwrap(), before);
     h.with_controller(|vc| vc.rmmp_policy = RmmpPolicy::Deny);
     assert_eq!(c.request_rmmp(3, Duration::from_millis(1)).await.unwrap(), "DENIED");
     h.with_controller(|vc| vc.rmmp_policy = RmmpPolicy::Pending);
