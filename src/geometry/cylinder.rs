@@ -224,6 +224,41 @@ impl CylProblem<'_> {
     }
 }
 
+impl CylProblem<'_> {
+    /// Rows `i..i + 4` as [`CylProblem::row`] gives them, each quantity
+    /// computed for the four at once (entry-major, for `lm::Normal4`), so
+    /// that the square roots and divisions go four to a vector instruction.
+    #[inline]
+    fn rows4(&self, s: &CylState, (u, v): (Vector3, Vector3), i: usize) -> ([Real; 4], [[Real; 4]; 5]) {
+        use std::array::from_fn;
+        let d: [Vector3; 4] = from_fn(|l| self.centred[i + l] - s.c);
+        let comp = |axis: &Vector3| -> [Real; 4] {
+            from_fn(|l| d[l].x * axis.x + d[l].y * axis.y + d[l].z * axis.z)
+        };
+        let (si, du, dv) = (comp(&s.w), comp(&u), comp(&v));
+        let rho: [Real; 4] = from_fn(|l| (du[l] * du[l] + dv[l] * dv[l]).sqrt().max(1e-300));
+        let inv: [Real; 4] = from_fn(|l| 1.0 / rho[l]);
+        let (a, b): ([Real; 4], [Real; 4]) = (from_fn(|l| du[l] * inv[l]), from_fn(|l| dv[l] * inv[l]));
+        let mut r: [Real; 4] = from_fn(|l| rho[l] - s.r);
+        let mut j: [[Real; 4]; 5] = [
+            from_fn(|l| -si[l] * a[l]),
+            from_fn(|l| -si[l] * b[l]),
+            from_fn(|l| -a[l]),
+            from_fn(|l| -b[l]),
+            [-1.0; 4],
+        ];
+        if let Some(w) = &self.sqrt_w {
+            for l in 0..4 {
+                r[l] *= w[i + l];
+                for row in &mut j {
+                    row[l] *= w[i + l];
+                }
+            }
+        }
+        (r, j)
+    }
+}
+
 impl Problem<5> for CylProblem<'_> {
     type State = CylState;
     fn residuals(&self, s: &CylState, r: &mut Vec<Real>, j: &mut Vec<SVector<Real, 5>>) {
@@ -246,13 +281,25 @@ impl Problem<5> for CylProblem<'_> {
         let basis = perpendicular_basis(&s.w);
         let n = self.centred.len();
         r.resize(n, 0.0);
+        let weight = |i: usize| w.map_or(1.0, |w| w[i]);
         let chunk = |start: usize, out: &mut [Real]| {
-            let mut acc = lm::Normal::<5>::default();
-            for (k, ri) in out.iter_mut().enumerate() {
-                let i = start + k;
+            // Four rows at a time into four lanes (lm::Normal4), the rest
+            // one by one.
+            let mut lanes = lm::Normal4::<5>::default();
+            let mut quads = out.chunks_exact_mut(4);
+            let mut i = start;
+            for q in quads.by_ref() {
+                let (r, j) = self.rows4(s, basis, i);
+                q.copy_from_slice(&r);
+                lanes.add(std::array::from_fn(|l| weight(i + l)), r, &j);
+                i += 4;
+            }
+            let mut acc = lanes.into_normal();
+            for ri in quads.into_remainder() {
                 let (res, jac) = self.row(s, basis, i);
                 *ri = res;
-                acc.add(w.map_or(1.0, |w| w[i]), res, &jac);
+                acc.add(weight(i), res, &jac);
+                i += 1;
             }
             acc
         };
@@ -944,6 +991,45 @@ mod tests {
             assert!(differ <= 2, "{case}: {} rejected, {} by the full rounds", rejected.len(), full.len());
             assert!(rejected.len() <= planted.len() + 5, "{case}: {} rejected", rejected.len());
             assert!((f.radius - full_r).abs() < 0.05 * f.radius_sd(), "{case}: {} vs {full_r}", f.radius);
+        }
+    }
+
+    /// The fused pass, four rows to a lane (`rows4`, `lm::Normal4`), sums
+    /// the same normal equations as the rows one by one, with and without
+    /// per-point weights, for counts that leave a remainder.
+    #[test]
+    fn the_four_lane_pass_sums_what_the_rows_one_by_one_do() {
+        let truth = Cylinder {
+            axis_point: Point3::new(4.0, -3.0, 19.0),
+            axis_direction: Dir3::new_normalize(Vector3::new(0.1, 0.2, 1.0)),
+            radius: 17.44,
+        };
+        for n in [5usize, 7, 549] {
+            let pts = surface(&truth, n, 150.0);
+            let mu = centroid(&pts);
+            let centred: Vec<Vector3> = pts.iter().map(|p| p - mu).collect();
+            let state = CylState {
+                c: Vector3::new(0.3, -0.2, 0.1),
+                w: Dir3::new_normalize(Vector3::new(0.12, 0.18, 1.0)),
+                r: 17.0,
+            };
+            for sqrt_w in [None, Some((0..n).map(|i| 1.0 + (i % 3) as Real * 0.5).collect::<Vec<_>>())] {
+                let problem = CylProblem { centred: &centred, sqrt_w };
+                let lm_w: Vec<Real> = (0..n).map(|i| if i % 5 == 0 { 0.0 } else { 0.7 }).collect();
+                let mut r = Vec::new();
+                let (jtj, jtr, cost) = problem.normal_equations(&state, Some(&lm_w), &mut r);
+                let (mut r1, mut j1) = (Vec::new(), Vec::new());
+                problem.residuals(&state, &mut r1, &mut j1);
+                let mut acc = lm::Normal::<5>::default();
+                for (k, (ri, ji)) in r1.iter().zip(&j1).enumerate() {
+                    acc.add(lm_w[k], *ri, ji);
+                }
+                let (jtj1, jtr1, cost1) = acc.finish();
+                assert_eq!(r, r1, "{n}: the same residuals");
+                assert!((jtj - jtj1).norm() <= 1e-12 * jtj1.norm(), "{n}");
+                assert!((jtr - jtr1).norm() <= 1e-12 * jtr1.norm().max(1e-300), "{n}");
+                assert!((cost - cost1).abs() <= 1e-12 * cost1, "{n}");
+            }
         }
     }
 

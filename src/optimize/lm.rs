@@ -99,6 +99,61 @@ impl<const P: usize> Normal<P> {
     }
 }
 
+/// [`Normal`] summed over four interleaved lanes, so that the compiler
+/// keeps four rows' products in one vector register each (the scalar sum
+/// is a chain of dependent additions per entry, which does not vectorise);
+/// the lanes are added together at the end.
+#[derive(Debug, Clone, Copy)]
+pub struct Normal4<const P: usize> {
+    jtj: [[[f64; 4]; P]; P],
+    jtr: [[f64; 4]; P],
+    cost: [f64; 4],
+}
+
+impl<const P: usize> Default for Normal4<P> {
+    fn default() -> Self {
+        Self { jtj: [[[0.0; 4]; P]; P], jtr: [[0.0; 4]; P], cost: [0.0; 4] }
+    }
+}
+
+impl<const P: usize> Normal4<P> {
+    /// Add four rows with residuals `r` and weights `w`; `j[k][l]` is the
+    /// `k`-th Jacobian entry of row `l` (entry-major, so that each entry's
+    /// four rows sit in one register). A zero weight adds nothing, as in
+    /// [`Normal::add`], for finite rows.
+    #[inline]
+    pub fn add(&mut self, w: [f64; 4], r: [f64; 4], j: &[[f64; 4]; P]) {
+        for a in 0..P {
+            let wja: [f64; 4] = std::array::from_fn(|l| w[l] * j[a][l]);
+            for (acc, jb) in self.jtj[a][a..].iter_mut().zip(&j[a..]) {
+                for l in 0..4 {
+                    acc[l] += wja[l] * jb[l];
+                }
+            }
+            for l in 0..4 {
+                self.jtr[a][l] += wja[l] * r[l];
+            }
+        }
+        for l in 0..4 {
+            self.cost[l] += w[l] * r[l] * r[l];
+        }
+    }
+
+    /// The lanes summed.
+    #[must_use]
+    pub fn into_normal(self) -> Normal<P> {
+        let mut n = Normal::default();
+        for a in 0..P {
+            for b in a..P {
+                n.jtj[(a, b)] = self.jtj[a][b].iter().sum();
+            }
+            n.jtr[a] = self.jtr[a].iter().sum();
+        }
+        n.cost = self.cost.iter().sum();
+        n
+    }
+}
+
 /// Robust loss for iteratively re-weighted least squares.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
