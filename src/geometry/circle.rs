@@ -661,7 +661,7 @@ fn finish_circle(
             let wi = relative.map_or(1.0, |w| w[i]);
             jtj += (j_rho * j_rho.transpose() + j_h * j_h.transpose()) * wi;
             sum_sq += wi * (e_rho * e_rho + h * h);
-            angles.push(qh.dot(&v).atan2(qh.dot(&u)));
+            angles.push(super::diamond_angle(qh.dot(&u), qh.dot(&v)));
         }
     }
     let kept = keep.iter().filter(|k| **k).count();

@@ -609,7 +609,7 @@ pub(crate) fn finish_cylinder(
         sum_sq += wi * per_point[i] * per_point[i];
         t_min = t_min.min(si);
         t_max = t_max.max(si);
-        angles.push(dv.atan2(du));
+        angles.push(super::diamond_angle(du, dv));
     }
     let kept = angles.len();
     let sigma2 = noise.variance(sum_sq, kept.saturating_sub(5));
@@ -1004,7 +1004,9 @@ mod tests {
             axis_direction: Dir3::new_normalize(Vector3::new(0.1, 0.2, 1.0)),
             radius: 17.44,
         };
-        for n in [5usize, 7, 549] {
+        // The last count takes the parallel path (PARALLEL_ROWS), in
+        // chunks that start past zero.
+        for n in [5usize, 7, 549, 3 * 16_384 + PARALLEL_ROWS + 7] {
             let pts = surface(&truth, n, 150.0);
             let mu = centroid(&pts);
             let centred: Vec<Vector3> = pts.iter().map(|p| p - mu).collect();

@@ -328,24 +328,78 @@ pub(crate) fn validate_points(
     Ok((!dups.is_empty()).then_some(FitWarning::DuplicatePoints { indices: dups }))
 }
 
-/// Angular coverage (degrees) of 2-D directions: 360° minus the largest gap
-/// between consecutive angles.
+/// The "diamond angle" of the direction `(x, y)`: a number in `[0, 4)`
+/// that grows with the polar angle as `atan2` does (a quarter turn per
+/// unit), from a division instead of an `atan2` — which was an eighth of a
+/// 549-point cylinder fit. Within a quadrant it is `sin θ/(cos θ + sin θ)`,
+/// whose slope lies in `[1/2, 1]` per radian, and the direction is
+/// recovered from it exactly ([`diamond_direction`]).
+#[inline]
 #[must_use]
-pub(crate) fn angular_coverage_deg(angles: &mut [Real]) -> Real {
-    if angles.len() < 2 {
+pub(crate) fn diamond_angle(x: Real, y: Real) -> Real {
+    let r = x.abs() + y.abs();
+    if r == 0.0 {
         return 0.0;
     }
-    if angles.len() >= 50_000 {
+    match (x >= 0.0, y >= 0.0) {
+        (true, true) => y / r,
+        (false, true) => 1.0 - x / r,
+        (false, false) => 2.0 - y / r,
+        (true, false) => 3.0 + x / r,
+    }
+}
+
+/// A direction (not unit) at diamond angle `p`.
+fn diamond_direction(p: Real) -> (Real, Real) {
+    let k = p.floor().clamp(0.0, 3.0);
+    let f = p - k;
+    match k as u8 {
+        0 => (1.0 - f, f),
+        1 => (-f, 1.0 - f),
+        2 => (f - 1.0, -f),
+        _ => (f, f - 1.0),
+    }
+}
+
+/// Angular coverage (degrees) of 2-D directions given by their
+/// [`diamond_angle`]s: 360° minus the largest gap between consecutive
+/// directions. The diamond angle's slope bounds a true gap by `[Δp, 2Δp]`,
+/// so only the gaps of at least half the largest `Δp` can be the largest
+/// true one (about √N of N for scattered points); their true angles are
+/// taken from the directions, exactly.
+#[must_use]
+pub(crate) fn angular_coverage_deg(diamonds: &mut [Real]) -> Real {
+    let n = diamonds.len();
+    if n < 2 {
+        return 0.0;
+    }
+    if n >= 50_000 {
         use rayon::slice::ParallelSliceMut as _;
-        angles.par_sort_unstable_by(Real::total_cmp);
+        diamonds.par_sort_unstable_by(Real::total_cmp);
     } else {
-        angles.sort_unstable_by(Real::total_cmp);
+        diamonds.sort_unstable_by(Real::total_cmp);
     }
-    let mut gap: Real = angles[0] + std::f64::consts::TAU - angles[angles.len() - 1];
-    for w in angles.windows(2) {
-        gap = gap.max(w[1] - w[0]);
+    // Gap k runs from direction k to k + 1, the last one round to the first.
+    let dp = |k: usize| {
+        if k + 1 < n {
+            diamonds[k + 1] - diamonds[k]
+        } else {
+            diamonds[0] + 4.0 - diamonds[n - 1]
+        }
+    };
+    let largest = (0..n).map(dp).fold(0.0, Real::max);
+    let mut gap: Real = 0.0;
+    for k in (0..n).filter(|k| dp(*k) >= 0.5 * largest) {
+        let (a, b) = (diamond_direction(diamonds[k]), diamond_direction(diamonds[(k + 1) % n]));
+        let mut g = (a.0 * b.1 - a.1 * b.0).atan2(a.0 * b.0 + a.1 * b.1);
+        // atan2 gives (−π, π]; the gap is the turn in [Δp, 2Δp], which may
+        // be past half a turn (or a whole one, for one direction alone).
+        if g < dp(k) - 1e-9 {
+            g += std::f64::consts::TAU;
+        }
+        gap = gap.max(g);
     }
-    (std::f64::consts::TAU - gap).to_degrees()
+    (std::f64::consts::TAU - gap).max(0.0).to_degrees()
 }
 
 /// Warn when a radius suggests metres or inches instead of millimetres.
@@ -433,6 +487,44 @@ pub(crate) fn rejections(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The coverage from diamond angles is the coverage from `atan2`:
+    /// scattered directions, arcs short and long, one direction, two, and
+    /// directions on the quadrant boundaries.
+    #[test]
+    fn the_coverage_from_diamond_angles_is_the_coverage_from_atan2() {
+        use rand::{Rng as _, SeedableRng as _};
+        let exact = |angles: &[Real]| {
+            let mut a: Vec<Real> = angles.iter().map(|t| t.sin().atan2(t.cos())).collect();
+            a.sort_unstable_by(Real::total_cmp);
+            let mut gap: Real = a[0] + std::f64::consts::TAU - a[a.len() - 1];
+            for w in a.windows(2) {
+                gap = gap.max(w[1] - w[0]);
+            }
+            (std::f64::consts::TAU - gap).to_degrees()
+        };
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(9);
+        let mut cases: Vec<Vec<Real>> = vec![
+            vec![0.3],
+            vec![0.3, 0.3],
+            vec![0.0, std::f64::consts::PI],
+            vec![0.0, std::f64::consts::FRAC_PI_2, std::f64::consts::PI, -std::f64::consts::FRAC_PI_2],
+            vec![-0.1, 0.1],
+        ];
+        for arc_deg in [5.0, 45.0, 90.0, 179.0, 181.0, 270.0, 359.0, 360.0] {
+            for n in [3, 58, 549] {
+                let start: Real = rng.gen_range(-3.0..3.0);
+                let arc = f64::to_radians(arc_deg);
+                cases.push((0..n).map(|_| start + rng.gen_range(0.0..arc)).collect());
+            }
+        }
+        for angles in cases {
+            let mut d: Vec<Real> = angles.iter().map(|t| diamond_angle(t.cos(), t.sin())).collect();
+            let (got, want) =
+                (angular_coverage_deg(&mut d), if angles.len() < 2 { 0.0 } else { exact(&angles) });
+            assert!((got - want).abs() < 1e-9, "{} directions: {got} vs {want}", angles.len());
+        }
+    }
 
     #[test]
     fn a_long_duplicate_list_is_summarised() {

@@ -476,13 +476,22 @@ pub fn render(r: &Report, set: Option<&MeasurementSet>) -> String {
     }
     if let Some(c) = &r.controller {
         let id = |k: &str| c.identity.get(k).map_or("?", String::as_str);
+        // A push carries the identity read when the result was calibrated
+        // at the same address (ToolResult::set_push), and says so.
+        let (mode, when) = match c.identity.get("read_at").map(String::as_str) {
+            Some("calibration") => {
+                ("mode not read by the push".to_string(), " (identity read when it calibrated)")
+            }
+            _ => (id("opmode").to_string(), ""),
+        };
         h.push_str(&format!(
-            "<p>controller <b>{}</b> (RobotWare {}, system id <code>{}</code>) at <code>{}</code>, {}</p>\n",
+            "<p>controller <b>{}</b> (RobotWare {}, system id <code>{}</code>){} at <code>{}</code>, {}</p>\n",
             esc(id("name")),
             esc(id("rwversion")),
             esc(id("sysid")),
+            when,
             esc(&c.url),
-            esc(id("opmode"))
+            esc(&mode)
         ));
     }
     if let Some(wb) = &r.write_back {

@@ -296,13 +296,25 @@ impl ToolResult {
         macro_rules! set {
             ($r:expr) => {{
                 let mut controller = controller;
-                // The same controller the result was calibrated on (serve's
-                // held result, approved): its identity (name, RobotWare,
-                // system id, mode), which the push itself does not read,
-                // stays on the page beside the push's task and tool.
+                // At the URL the result was calibrated on (serve's held
+                // result, approved, or a push back to the same cell), the
+                // identity read then (name, RobotWare, system id), which the
+                // push does not read itself, stays on the page — marked as
+                // read at calibration, since the same address may be
+                // another controller now (every service port is
+                // 192.168.125.1). The mode is not carried: it was then's.
                 if let Some(prev) = $r.controller.as_ref().filter(|p| p.url == controller.url) {
-                    for (k, v) in &prev.identity {
-                        controller.identity.entry(k.clone()).or_insert_with(|| v.clone());
+                    let mut carried = false;
+                    for (k, v) in
+                        prev.identity.iter().filter(|(k, _)| !matches!(k.as_str(), "opmode" | "read_at"))
+                    {
+                        if !controller.identity.contains_key(k) {
+                            controller.identity.insert(k.clone(), v.clone());
+                            carried = true;
+                        }
+                    }
+                    if carried {
+                        controller.identity.insert("read_at".into(), "calibration".into());
                     }
                 }
                 $r.controller = Some(controller);
@@ -315,6 +327,13 @@ impl ToolResult {
         match self {
             Self::Calibration(r) => set!(r),
             Self::Pivot(p) => set!(p),
+        }
+    }
+
+    /// Forget an operator's approval (a calibration's; a pivot has none).
+    pub fn clear_approval(&mut self) {
+        if let Self::Calibration(r) = self {
+            r.approval = None;
         }
     }
 

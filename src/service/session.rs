@@ -911,6 +911,12 @@ pub async fn push(req: PushRequest, ctx: &Context) -> Result<ToolResult, Session
         )
         .map_err(&fail)?;
         let mut report = req.result.clone();
+        // A result file is data: an approval it carries is not this push's.
+        // Only a push the operator approved (serve's, with the change's
+        // digest in its policy) keeps the one its caller set.
+        if req.policy.approved.is_none() {
+            report.clear_approval();
+        }
         let proposal = req
             .result
             .proposal()

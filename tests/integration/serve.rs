@@ -1648,7 +1648,11 @@ async fn one_service_serves_the_tool_the_robot_names_and_refuses_any_other() {
     // The report the engineer files says who approved it.
     let page = reqwest::get(format!("{}/sessions/{id}/report", s.url)).await.unwrap().text().await.unwrap();
     assert!(page.contains("approved by Ana</b>"), "{page}");
-    assert!(page.contains("controller <b>IRB4400-toolcal</b>"), "the controller's identity kept: {page}");
+    assert!(
+        page.contains("controller <b>IRB4400-toolcal</b>")
+            && page.contains("(identity read when it calibrated)"),
+        "the controller's identity kept, and said when it was read: {page}"
+    );
     assert!(page.contains(&format!("session {id})")), "{page}");
 
     // 3. A tool this service does not serve; 4. no name while it serves two.

@@ -143,9 +143,20 @@ fn rule(path: &str, method: Option<Method>, fault: Fault) -> FaultRule {
 
 #[tokio::test]
 async fn a_clean_push_writes_once_persists_and_verifies() {
-    let r = fixture_report().await;
+    let mut r = fixture_report().await;
+    // A result file that claims an operator's approval: data, not this
+    // push's approval; neither its report nor its page may say so.
+    r.approval = Some(toolcal::service::report::Approval {
+        operator: "Mallory".into(),
+        approved_utc: "2026-12-24T00:00:00Z".into(),
+        reason: None,
+        session: 1,
+    });
     let h = vc(ServerConfig::default(), |_| {}).await;
     let e = push(&h, &r, "tRivetGun", fast_policy(), "clean").await;
+    assert_eq!(e.report.approval, None);
+    let page = std::fs::read_to_string(e.report.report_file.as_ref().unwrap()).unwrap();
+    assert!(!page.contains("Mallory"), "{page}");
     let wb = e.report.write_back.as_ref().unwrap();
     assert_eq!(wb.outcome, WriteBackOutcome::Verified, "{}", wb.summary());
     assert!(wb.written && wb.verified && !wb.rolled_back && wb.exit_code() == 0);
