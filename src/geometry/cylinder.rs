@@ -222,9 +222,7 @@ impl CylProblem<'_> {
             Some(w) => (w[i] * (rho - s.r), row * w[i]),
         }
     }
-}
 
-impl CylProblem<'_> {
     /// Rows `i..i + 4` as [`CylProblem::row`] gives them, each quantity
     /// computed for the four at once (entry-major, for `lm::Normal4`), so
     /// that the square roots and divisions go four to a vector instruction.
@@ -426,10 +424,13 @@ pub fn fit_cylinder_weighted(
     let settings = lm::Settings::default();
     let loss = options.fit.robust.0;
     let pca = |k: usize| Dir3::new_unchecked(vecs[k]);
+    let small = matches!(options.init, CylinderInit::Auto) && points.len() <= FULL_MULTI_START_POINTS;
     let starts: Vec<Dir3> = match options.init {
         CylinderInit::Pca => vec![pca(2)],
         CylinderInit::Axis { direction } => vec![Dir3::new_normalize(Vector3::from(direction))],
         CylinderInit::Search => hemisphere_candidates(&centred, 3),
+        // A handful of points: the full multi-start below, no screening.
+        CylinderInit::Auto if small => Vec::new(),
         // Up to a few thousand points: every principal axis, screened. The
         // largest covers a long barrel, the smallest a short one whose
         // length is below its diameter (the thesis' Table 5-2 shape, where
@@ -438,8 +439,6 @@ pub fn fit_cylinder_weighted(
         // that is not clearly long adds the hemisphere search's best.
         // Clearly long (a barrel: length 150 mm, radius 17, l1/l2 ≈ 12): its
         // principal axis, alone.
-        // A handful of points: the full multi-start below, no screening.
-        CylinderInit::Auto if points.len() <= FULL_MULTI_START_POINTS => Vec::new(),
         CylinderInit::Auto if l1 >= 4.0 * l2 => vec![pca(2)],
         CylinderInit::Auto if points.len() <= MULTI_START_POINTS => {
             let mut v = vec![pca(2), pca(0), pca(1)];
@@ -472,7 +471,6 @@ pub fn fit_cylinder_weighted(
         .collect();
     scored.sort_by(|a, b| a.0.total_cmp(&b.0));
     let clear = scored.len() == 1 || scored.len() >= 2 && scored[0].0 < CLEAR_AHEAD * scored[1].0;
-    let small = matches!(options.init, CylinderInit::Auto) && points.len() <= FULL_MULTI_START_POINTS;
     let start = if small {
         let mut axes = vec![pca(2), pca(0), pca(1)];
         axes.extend(lattice(LATTICE_STARTS));
@@ -483,11 +481,15 @@ pub fn fit_cylinder_weighted(
             .filter(|sol| sol.cost_trace.last().is_some_and(|c| c.is_finite()))
             .collect();
         // The lowest converged minimum; an unconverged run only when none did.
-        let cost = |sol: &lm::Solution<CylState, 5>| *sol.cost_trace.last().unwrap_or(&Real::INFINITY);
-        let best = |it: &mut dyn Iterator<Item = &lm::Solution<CylState, 5>>| {
-            it.min_by(|a, b| cost(a).total_cmp(&cost(b))).map(|sol| sol.state)
-        };
-        best(&mut solved.iter().filter(|s| s.converged)).or_else(|| best(&mut solved.iter()))
+        let cost = |sol: &&lm::Solution<CylState, 5>| *sol.cost_trace.last().unwrap_or(&Real::INFINITY);
+        let lowest =
+            |a: &&lm::Solution<CylState, 5>, b: &&lm::Solution<CylState, 5>| cost(a).total_cmp(&cost(b));
+        solved
+            .iter()
+            .filter(|s| s.converged)
+            .min_by(lowest)
+            .or_else(|| solved.iter().min_by(lowest))
+            .map(|s| s.state)
     } else if clear {
         scored.first().and_then(|(_, w)| start_for_axis(&centred, *w))
     } else {

@@ -363,6 +363,12 @@ pub fn robust_scale(residuals: &[f64], k: usize) -> f64 {
     *m / chi_median(k.max(1))
 }
 
+/// [`robust_scale`] with a floor, which keeps noise-free data from
+/// rejecting everything.
+fn floored_scale(residuals: &[f64], k: usize) -> f64 {
+    robust_scale(residuals, k).max(1e-9)
+}
+
 fn group_weights(residuals: &[f64], k: usize, loss: RobustLoss, scale: f64) -> Vec<f64> {
     group_norms(residuals, k)
         .into_iter()
@@ -392,8 +398,7 @@ pub fn solve_robust<Pb: Problem<P>, const P: usize>(
     if matches!(loss, RobustLoss::None) {
         return (sol, 0.0);
     }
-    // A floor on the scale keeps noise-free data from rejecting everything.
-    let scale = robust_scale(&sol.residuals, k).max(1e-9);
+    let scale = floored_scale(&sol.residuals, k);
     (irls(problem, sol, loss, k, scale, 20, settings).0, scale)
 }
 
@@ -410,19 +415,20 @@ fn irls<Pb: Problem<P>, const P: usize>(
     settings: &Settings,
 ) -> (Solution<Pb::State, P>, usize) {
     let mut iterations = 0;
+    let mut w = group_weights(&sol.residuals, k, loss, scale);
     for _ in 0..rounds {
-        let w = group_weights(&sol.residuals, k, loss, scale);
-        let next = solve(problem, sol.state.clone(), Some(&w), settings);
-        iterations += next.iterations;
-        let settled =
-            group_weights(&next.residuals, k, loss, scale).iter().zip(&w).all(|(a, b)| (a - b).abs() < 1e-6);
-        sol = next;
+        sol = solve(problem, sol.state.clone(), Some(&w), settings);
+        iterations += sol.iterations;
+        // The weights that match the new residuals: the settling test's,
+        // the next round's and, at the end, the ones reported.
+        let next = group_weights(&sol.residuals, k, loss, scale);
+        let settled = next.iter().zip(&w).all(|(a, b)| (a - b).abs() < 1e-6);
+        w = next;
         if settled {
             break;
         }
     }
-    // Report the weights that match the final residuals.
-    sol.weights = group_weights(&sol.residuals, k, loss, scale);
+    sol.weights = w;
     (sol, iterations)
 }
 
@@ -472,7 +478,7 @@ where
     }
     let mut r = Vec::new();
     let _ = problem.normal_equations(&first.state, None, &mut r);
-    let scale = robust_scale(&r, k).max(1e-9);
+    let scale = floored_scale(&r, k);
     let before = first.iterations;
     let (mut sol, rounds) =
         irls(problem, Solution { residuals: r, ..first }, loss, k, scale, FULL_ROUNDS, settings);

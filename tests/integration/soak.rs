@@ -177,7 +177,7 @@ async fn a_session_cancelled_at_any_write_stage_leaves_the_controller_settled() 
 
 #[test]
 fn the_soak_of_200_sessions_finds_no_loss() {
-    use toolcal::sim::soak::plan::{Scenario, COVERING, LOSE_THE_ANSWER};
+    use toolcal::sim::soak::plan::{Scenario, CANCELLED, COVERING, LOSE_THE_ANSWER};
     let (sessions, seed) = (200u64, 11);
     let out = toolcal()
         .args(["soak", "--sessions", &sessions.to_string(), "--seed", &seed.to_string(), "--json"])
@@ -207,7 +207,7 @@ fn the_soak_of_200_sessions_finds_no_loss() {
     for (k, _) in plan.iter().flat_map(|s| &s.faults) {
         assert!(fired(k) >= 1, "{k} planned sure to fire; fired {:?}", v["faults_by_kind"]);
     }
-    assert!(fired("cancelled") >= 4, "{:?}", v["faults_by_kind"]);
+    assert!(fired(CANCELLED) >= 4, "{:?}", v["faults_by_kind"]);
     // Orphans: only a lost answer can hide a session's cookie from the
     // client, so the run's orphans are bounded by the answers lost (and
     // session by session, by orphans_beyond_lost_answers above).

@@ -209,7 +209,7 @@ async fn run_one(
         fired.push(c.name().into());
     }
     if result.as_ref().is_err_and(tokio::task::JoinError::is_cancelled) {
-        fired.push("cancelled".into());
+        fired.push(plan::CANCELLED.into());
     }
     let ended = Ended {
         result,

@@ -84,7 +84,13 @@ const FAULT_KINDS: u64 = 11;
 /// the client, so a session's orphaned controller sessions are bounded by
 /// how often these fired in it. Not counted: a machine so stalled that an
 /// ordinary answer misses the 400 ms timeout (none in 10 000 sessions).
-pub const LOSE_THE_ANSWER: &[&str] = &["drop_after", "latency_beyond_timeout", "slow_drip", "cancelled"];
+pub const LOSE_THE_ANSWER: &[&str] = &["drop_after", "latency_beyond_timeout", "slow_drip", CANCELLED];
+
+/// The tally's name for a session whose task was cancelled.
+pub const CANCELLED: &str = "cancelled";
+
+/// The kind name of [`Fault::StoreAltered`].
+const STORE_ALTERED: &str = "store_altered";
 
 /// The first sessions of every run, one scenario each: every fault kind
 /// (on every request, sure to fire at the first), every condition, and a
@@ -110,7 +116,7 @@ fn fault_of(k: u64, rng: &mut impl rand::Rng) -> (&'static str, Fault) {
         7 => ("restart", Fault::Restart),
         8 => ("mastership_taken", Fault::MastershipTaken),
         9 => ("slow_drip", Fault::SlowDrip(rng.gen_range(20..120))),
-        _ => ("store_altered", Fault::StoreAltered),
+        _ => (STORE_ALTERED, Fault::StoreAltered),
     }
 }
 
@@ -196,7 +202,7 @@ impl Scenario {
                     method: Some(Method::Post),
                     ..sure(Fault::StoreAltered)
                 };
-                s.faults.push(("store_altered", rule));
+                s.faults.push((STORE_ALTERED, rule));
             }
             s.abort = Some(Abort::AtStage(st));
         } else {
@@ -396,7 +402,7 @@ mod tests {
                 assert!(first.iter().any(|s| s.abort == Some(Abort::AtStage(st))), "{st}");
             }
             assert!(first.iter().any(|s| matches!(s.abort, Some(Abort::AfterMs(_)))));
-            assert!(LOSE_THE_ANSWER.iter().all(|k| kinds.contains(k) || *k == "cancelled"));
+            assert!(LOSE_THE_ANSWER.iter().all(|k| kinds.contains(k) || *k == CANCELLED));
         }
     }
 
