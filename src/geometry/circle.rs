@@ -26,7 +26,7 @@ use super::{
 };
 use crate::math::{perpendicular_basis, Dir3, Matrix3, Point2, Point3, Real, Vector3};
 use crate::optimize::lm::{self, Problem, RobustLoss};
-use nalgebra::{DMatrix, Matrix4, SMatrix, SVector, Vector4};
+use nalgebra::{DMatrix, Matrix4, SVector, Vector4};
 use serde::Serialize;
 
 /// A circle in a plane.
@@ -641,10 +641,8 @@ fn finish_circle(
 ) -> Result<CircleFit, FitError> {
     let (u, v) = perpendicular_basis(&state.normal);
     let mut per_point = Vec::with_capacity(points.len());
-    let mut jtj = SMatrix::<Real, 6, 6>::zeros();
-    let mut sum_sq = 0.0;
+    let mut normal = lm::Normal::<6>::default();
     let mut angles = Vec::with_capacity(points.len());
-    let rows: Vec<_> = points.iter().map(|p| Circle3Problem::rows(&state, (u, v), p)).collect();
     let rejected = if norms.len() == points.len() {
         rejections(norms, &weights, loss, scale, relative)
     } else {
@@ -654,19 +652,28 @@ fn finish_circle(
     for r in &rejected {
         keep[r.index] = false;
     }
-    for (i, &(e_rho, h, j_rho, j_h, qh)) in rows.iter().enumerate() {
-        let dist = e_rho.hypot(h);
+    for (i, p) in points.iter().enumerate() {
+        let (e_rho, h, j_rho, j_h, qh) = Circle3Problem::rows(&state, (u, v), p);
+        // √ rather than hypot: residuals of mm, far from overflow (hypot
+        // was a twentieth of a 58-point fit).
+        let dist = (e_rho * e_rho + h * h).sqrt();
         per_point.push(if e_rho < 0.0 { -dist } else { dist });
         if keep[i] {
+            // The upper triangle of the two rows' products (lm::Normal),
+            // not two full 6 × 6 outer products and their sum.
             let wi = relative.map_or(1.0, |w| w[i]);
-            jtj += (j_rho * j_rho.transpose() + j_h * j_h.transpose()) * wi;
-            sum_sq += wi * (e_rho * e_rho + h * h);
+            normal.add(wi, e_rho, &j_rho);
+            normal.add(wi, h, &j_h);
             angles.push(super::diamond_angle(qh.dot(&u), qh.dot(&v)));
         }
     }
-    let kept = keep.iter().filter(|k| **k).count();
+    let (jtj, _, sum_sq) = normal.finish();
+    let kept = angles.len();
     let sigma2 = options.fit.noise.variance(sum_sq, (2 * kept).saturating_sub(6));
-    let cov = jtj.try_inverse().map(|m| m * sigma2).ok_or_else(|| FitError::Degenerate {
+    // JᵀWJ is symmetric and, for a fit that is determined, positive
+    // definite: its inverse from the Cholesky factor (LU otherwise).
+    let inverse = jtj.cholesky().map(|c| c.inverse()).or_else(|| jtj.try_inverse());
+    let cov = inverse.map(|m| m * sigma2).ok_or_else(|| FitError::Degenerate {
         model: "circle",
         reason: "the fitted circle's information matrix is singular".into(),
     })?;

@@ -36,6 +36,7 @@ use crate::optimize::ga::{self, GaResult, GaSettings};
 use crate::optimize::lm::{self, Problem, RobustLoss};
 use nalgebra::{SMatrix, SVector};
 use serde::Serialize;
+use wide::f64x4;
 
 /// A cylinder: an infinite axis line and a radius.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -199,17 +200,51 @@ const PARALLEL_ROWS: usize = 50_000;
 const ROBUST_SAMPLE_POINTS: usize = 100_000;
 
 /// Geometric residuals on centred points (fitting.md §2.5 Jacobian),
-/// each scaled by `√wᵢ` when the points carry their own σ.
-struct CylProblem<'a> {
-    centred: &'a [Vector3],
+/// each scaled by `√wᵢ` when the points carry their own σ. The points are
+/// held coordinate by coordinate, so that four rows' x, y and z load as
+/// one vector each.
+struct CylProblem {
+    xyz: [Vec<Real>; 3],
     sqrt_w: Option<Vec<Real>>,
 }
 
-impl CylProblem<'_> {
+impl CylProblem {
+    fn new(centred: &[Vector3], sqrt_w: Option<Vec<Real>>) -> Self {
+        let xyz = [0, 1, 2].map(|k| centred.iter().map(|p| p[k]).collect());
+        Self { xyz, sqrt_w }
+    }
+
+    /// `points − mu`, by coordinate, with no point-by-point copy between.
+    fn centred(points: &[Point3], mu: &Point3, sqrt_w: Option<Vec<Real>>) -> Self {
+        let xyz = [0, 1, 2].map(|k| points.iter().map(|p| p[k] - mu[k]).collect());
+        Self { xyz, sqrt_w }
+    }
+
+    /// The points on the plane across `w`, in its basis `(u, v)`.
+    fn across(&self, w: &Dir3) -> ((Vector3, Vector3), Vec<Point2>) {
+        let (u, v) = perpendicular_basis(w);
+        let [x, y, z] = &self.xyz;
+        let pts = x
+            .iter()
+            .zip(y)
+            .zip(z)
+            .map(|((x, y), z)| Point2::new(x * u.x + y * u.y + z * u.z, x * v.x + y * v.y + z * v.z))
+            .collect();
+        ((u, v), pts)
+    }
+
+    fn len(&self) -> usize {
+        self.xyz[0].len()
+    }
+
+    fn point(&self, i: usize) -> Vector3 {
+        Vector3::new(self.xyz[0][i], self.xyz[1][i], self.xyz[2][i])
+    }
+
     /// Row `i` at `s`: the (weighted) residual and its Jacobian row.
-    #[inline]
+    #[inline(always)]
     fn row(&self, s: &CylState, (u, v): (Vector3, Vector3), i: usize) -> (Real, SVector<Real, 5>) {
-        let d = self.centred[i] - s.c;
+        let d = self.point(i) - s.c;
         let (si, du, dv) = (d.dot(&s.w), d.dot(&u), d.dot(&v));
         // √ rather than hypot: coordinates are mm, far from overflow, and
         // hypot was a quarter of a 2-million-point fit's time.
@@ -224,44 +259,63 @@ impl CylProblem<'_> {
     }
 
     /// Rows `i..i + 4` as [`CylProblem::row`] gives them, each quantity
-    /// computed for the four at once (entry-major, for `lm::Normal4`), so
-    /// that the square roots and divisions go four to a vector instruction.
-    #[inline]
-    fn rows4(&self, s: &CylState, (u, v): (Vector3, Vector3), i: usize) -> ([Real; 4], [[Real; 4]; 5]) {
-        use std::array::from_fn;
-        let d: [Vector3; 4] = from_fn(|l| self.centred[i + l] - s.c);
-        let comp = |axis: &Vector3| -> [Real; 4] {
-            from_fn(|l| d[l].x * axis.x + d[l].y * axis.y + d[l].z * axis.z)
-        };
-        let (si, du, dv) = (comp(&s.w), comp(&u), comp(&v));
-        let rho: [Real; 4] = from_fn(|l| (du[l] * du[l] + dv[l] * dv[l]).sqrt().max(1e-300));
-        let inv: [Real; 4] = from_fn(|l| 1.0 / rho[l]);
-        let (a, b): ([Real; 4], [Real; 4]) = (from_fn(|l| du[l] * inv[l]), from_fn(|l| dv[l] * inv[l]));
-        let mut r: [Real; 4] = from_fn(|l| rho[l] - s.r);
-        let mut j: [[Real; 4]; 5] = [
-            from_fn(|l| -si[l] * a[l]),
-            from_fn(|l| -si[l] * b[l]),
-            from_fn(|l| -a[l]),
-            from_fn(|l| -b[l]),
-            [-1.0; 4],
-        ];
+    /// computed for the four at once (lane `l` is row `i + l`, for
+    /// `lm::Normal4`), so that the square roots and divisions go four to a
+    /// vector instruction.
+    #[inline(always)]
+    fn rows4(&self, s: &CylState, basis: (Vector3, Vector3), i: usize) -> (f64x4, [f64x4; 5]) {
+        let load = |c: &[Real]| f64x4::from(<[Real; 4]>::try_from(&c[i..i + 4]).expect("four rows"));
+        let d: [f64x4; 3] = std::array::from_fn(|k| load(&self.xyz[k]) - f64x4::splat(s.c[k]));
+        let Quad { mut r, mut j, .. } = Quad::new(&d, &s.w, basis, s.r);
         if let Some(w) = &self.sqrt_w {
-            for l in 0..4 {
-                r[l] *= w[i + l];
-                for row in &mut j {
-                    row[l] *= w[i + l];
-                }
+            let w = load(w);
+            r *= w;
+            for row in &mut j {
+                *row *= w;
             }
         }
         (r, j)
     }
 }
 
-impl Problem<5> for CylProblem<'_> {
+/// Four points' offsets `d` from an axis point (lane `l` of `d[k]`:
+/// coordinate `k` of point `l`), seen from the axis `w` with the
+/// cross-section basis `(u, v)`: the residuals `ρ − R` and their Jacobian
+/// rows, and the coordinates they came from.
+struct Quad {
+    r: f64x4,
+    j: [f64x4; 5],
+    /// Along the axis.
+    si: f64x4,
+    /// Across it, on `u` and `v`.
+    du: f64x4,
+    dv: f64x4,
+}
+
+impl Quad {
+    // Always: in two callers LLVM kept it a call, and the lanes went
+    // through memory.
+    #[inline(always)]
+    fn new(d: &[f64x4; 3], w: &Vector3, (u, v): (Vector3, Vector3), radius: Real) -> Self {
+        let comp = |axis: &Vector3| {
+            d[0] * f64x4::splat(axis.x) + d[1] * f64x4::splat(axis.y) + d[2] * f64x4::splat(axis.z)
+        };
+        let (si, du, dv) = (comp(w), comp(&u), comp(&v));
+        // As `row`: `(du² + dv²).sqrt().max(1e-300)`, lane by lane.
+        let rho = (du * du + dv * dv).sqrt().max(f64x4::splat(1e-300));
+        let inv = f64x4::ONE / rho;
+        let (a, b) = (du * inv, dv * inv);
+        let r = rho - f64x4::splat(radius);
+        let j = [-si * a, -si * b, -a, -b, f64x4::splat(-1.0)];
+        Self { r, j, si, du, dv }
+    }
+}
+
+impl Problem<5> for CylProblem {
     type State = CylState;
     fn residuals(&self, s: &CylState, r: &mut Vec<Real>, j: &mut Vec<SVector<Real, 5>>) {
         let basis = perpendicular_basis(&s.w);
-        for i in 0..self.centred.len() {
+        for i in 0..self.len() {
             let (ri, ji) = self.row(s, basis, i);
             r.push(ri);
             j.push(ji);
@@ -277,30 +331,9 @@ impl Problem<5> for CylProblem<'_> {
         r: &mut Vec<Real>,
     ) -> (SMatrix<Real, 5, 5>, SVector<Real, 5>, Real) {
         let basis = perpendicular_basis(&s.w);
-        let n = self.centred.len();
+        let n = self.len();
         r.resize(n, 0.0);
-        let weight = |i: usize| w.map_or(1.0, |w| w[i]);
-        let chunk = |start: usize, out: &mut [Real]| {
-            // Four rows at a time into four lanes (lm::Normal4), the rest
-            // one by one.
-            let mut lanes = lm::Normal4::<5>::default();
-            let mut quads = out.chunks_exact_mut(4);
-            let mut i = start;
-            for q in quads.by_ref() {
-                let (r, j) = self.rows4(s, basis, i);
-                q.copy_from_slice(&r);
-                lanes.add(std::array::from_fn(|l| weight(i + l)), r, &j);
-                i += 4;
-            }
-            let mut acc = lanes.into_normal();
-            for ri in quads.into_remainder() {
-                let (res, jac) = self.row(s, basis, i);
-                *ri = res;
-                acc.add(weight(i), res, &jac);
-                i += 1;
-            }
-            acc
-        };
+        let chunk = |start: usize, out: &mut [Real]| sum_rows(self, s, basis, w, start, out);
         let acc = if n >= PARALLEL_ROWS {
             use rayon::prelude::*;
             const CHUNK: usize = 16_384;
@@ -323,20 +356,54 @@ impl Problem<5> for CylProblem<'_> {
     }
 }
 
+/// The normal equations of rows `start..start + out.len()`, their
+/// residuals written to `out`: four rows at a time into four lanes
+/// (`lm::Normal4`), the rest one by one.
+#[inline(always)]
+fn sum_rows(
+    problem: &CylProblem,
+    s: &CylState,
+    basis: (Vector3, Vector3),
+    w: Option<&[Real]>,
+    start: usize,
+    out: &mut [Real],
+) -> lm::Normal<5> {
+    let weight = |i: usize| w.map_or(1.0, |w| w[i]);
+    let mut lanes = lm::Normal4::<5>::default();
+    let mut quads = out.chunks_exact_mut(4);
+    let mut i = start;
+    for q in quads.by_ref() {
+        let (r, j) = problem.rows4(s, basis, i);
+        q.copy_from_slice(&r.to_array());
+        let wq = match w {
+            Some(w) => f64x4::from(<[Real; 4]>::try_from(&w[i..i + 4]).expect("four weights")),
+            None => f64x4::ONE,
+        };
+        lanes.add(wq, r, &j);
+        i += 4;
+    }
+    let mut acc = lanes.into_normal();
+    for ri in quads.into_remainder() {
+        let (res, jac) = problem.row(s, basis, i);
+        *ri = res;
+        acc.add(weight(i), res, &jac);
+        i += 1;
+    }
+    acc
+}
+
 /// Algebraic (Kasa) error of the cross-section for axis `w` (Eberly's
-/// `G(W)`), and the cross-section circle, on centred points.
-fn cross_section(centred: &[Vector3], w: &Dir3) -> Option<(Real, Vector3, Real)> {
-    let (u, v) = perpendicular_basis(w);
-    let pts: Vec<Point2> = centred.iter().map(|x| Point2::new(x.dot(&u), x.dot(&v))).collect();
+/// `G(W)`), and the cross-section circle, on the problem's centred points.
+fn cross_section(problem: &CylProblem, w: &Dir3) -> Option<(Real, Vector3, Real)> {
+    let ((u, v), pts) = problem.across(w);
     let c = fit_circle_2d(&pts, CircleMethod::Kasa).ok()?;
     let g = pts.iter().map(|p| ((p - c.center).norm_squared() - c.radius * c.radius).powi(2)).sum::<Real>();
     Some((g, u * c.center.x + v * c.center.y, c.radius))
 }
 
 /// Start state for a given axis: cross-section circle by Hyper.
-fn start_for_axis(centred: &[Vector3], w: Dir3) -> Option<CylState> {
-    let (u, v) = perpendicular_basis(&w);
-    let pts: Vec<Point2> = centred.iter().map(|x| Point2::new(x.dot(&u), x.dot(&v))).collect();
+fn start_for_axis(problem: &CylProblem, w: Dir3) -> Option<CylState> {
+    let ((u, v), pts) = problem.across(&w);
     let c = fit_circle_2d(&pts, CircleMethod::Hyper).ok()?;
     Some(CylState { c: u * c.center.x + v * c.center.y, w, r: c.radius })
 }
@@ -354,9 +421,9 @@ fn lattice(count: usize) -> impl Iterator<Item = Dir3> {
 
 /// Deterministic search over a Fibonacci lattice of the upper hemisphere
 /// (1000 directions), returning the few best by algebraic error.
-fn hemisphere_candidates(centred: &[Vector3], keep: usize) -> Vec<Dir3> {
+fn hemisphere_candidates(problem: &CylProblem, keep: usize) -> Vec<Dir3> {
     let mut scored: Vec<(Real, Dir3)> =
-        lattice(1000).filter_map(|w| cross_section(centred, &w).map(|(g, ..)| (g, w))).collect();
+        lattice(1000).filter_map(|w| cross_section(problem, &w).map(|(g, ..)| (g, w))).collect();
     scored.sort_by(|a, b| a.0.total_cmp(&b.0));
     scored.into_iter().take(keep).map(|(_, w)| w).collect()
 }
@@ -402,7 +469,6 @@ pub fn fit_cylinder_weighted(
     let relative =
         sigma_mm.map(|s| relative_weights("cylinder", s, points.len(), options.fit.noise)).transpose()?;
     let mu = centroid(points);
-    let centred: Vec<Vector3> = points.iter().map(|p| p - mu).collect();
     let (vals, vecs) = sorted_symmetric_eigen(&scatter(points, &mu));
     let (l3, l2, l1) = (vals[0].max(0.0), vals[1].max(0.0), vals[2].max(0.0));
     if l2 <= 1e-12 * l1 {
@@ -417,10 +483,9 @@ pub fn fit_cylinder_weighted(
             ),
         });
     }
-    let problem = CylProblem {
-        centred: &centred,
-        sqrt_w: relative.as_ref().map(|w| w.iter().map(|x| x.sqrt()).collect()),
-    };
+    // Centred once, by coordinate, for the starts and the solver alike.
+    let problem =
+        CylProblem::centred(points, &mu, relative.as_ref().map(|w| w.iter().map(|x| x.sqrt()).collect()));
     let settings = lm::Settings::default();
     let loss = options.fit.robust.0;
     let pca = |k: usize| Dir3::new_unchecked(vecs[k]);
@@ -428,7 +493,7 @@ pub fn fit_cylinder_weighted(
     let starts: Vec<Dir3> = match options.init {
         CylinderInit::Pca => vec![pca(2)],
         CylinderInit::Axis { direction } => vec![Dir3::new_normalize(Vector3::from(direction))],
-        CylinderInit::Search => hemisphere_candidates(&centred, 3),
+        CylinderInit::Search => hemisphere_candidates(&problem, 3),
         // A handful of points: the full multi-start below, no screening.
         CylinderInit::Auto if small => Vec::new(),
         // Up to a few thousand points: every principal axis, screened. The
@@ -443,7 +508,7 @@ pub fn fit_cylinder_weighted(
         CylinderInit::Auto if points.len() <= MULTI_START_POINTS => {
             let mut v = vec![pca(2), pca(0), pca(1)];
             if l1 < 1.5 * l2 {
-                for w in hemisphere_candidates(&centred, 3) {
+                for w in hemisphere_candidates(&problem, 3) {
                     if v.iter().all(|x| x.dot(&w).abs() < (5f64).to_radians().cos()) {
                         v.push(w);
                     }
@@ -454,7 +519,7 @@ pub fn fit_cylinder_weighted(
         // A big scan: one start when the barrel is clearly long.
         CylinderInit::Auto if l1 >= 1.5 * l2 => vec![pca(2)],
         CylinderInit::Auto => {
-            let mut v = hemisphere_candidates(&centred, 3);
+            let mut v = hemisphere_candidates(&problem, 3);
             v.push(pca(0));
             v
         }
@@ -467,7 +532,7 @@ pub fn fit_cylinder_weighted(
     // the lowest cost goes on to the full (robust) solve.
     let mut scored: Vec<(Real, Dir3)> = starts
         .iter()
-        .filter_map(|w| Some((if starts.len() == 1 { 0.0 } else { cross_section(&centred, w)?.0 }, *w)))
+        .filter_map(|w| Some((if starts.len() == 1 { 0.0 } else { cross_section(&problem, w)?.0 }, *w)))
         .collect();
     scored.sort_by(|a, b| a.0.total_cmp(&b.0));
     let clear = scored.len() == 1 || scored.len() >= 2 && scored[0].0 < CLEAR_AHEAD * scored[1].0;
@@ -476,7 +541,7 @@ pub fn fit_cylinder_weighted(
         axes.extend(lattice(LATTICE_STARTS));
         let solved: Vec<_> = axes
             .into_iter()
-            .filter_map(|w| start_for_axis(&centred, w))
+            .filter_map(|w| start_for_axis(&problem, w))
             .map(|s0| lm::solve(&problem, s0, None, &settings))
             .filter(|sol| sol.cost_trace.last().is_some_and(|c| c.is_finite()))
             .collect();
@@ -491,12 +556,12 @@ pub fn fit_cylinder_weighted(
             .or_else(|| solved.iter().min_by(lowest))
             .map(|s| s.state)
     } else if clear {
-        scored.first().and_then(|(_, w)| start_for_axis(&centred, *w))
+        scored.first().and_then(|(_, w)| start_for_axis(&problem, *w))
     } else {
         let screen = lm::Settings { max_iterations: SCREEN_STEPS, ..settings };
         scored
             .into_iter()
-            .filter_map(|(_, w)| start_for_axis(&centred, w))
+            .filter_map(|(_, w)| start_for_axis(&problem, w))
             .map(|s0| {
                 let sol = lm::solve(&problem, s0, None, &screen);
                 (*sol.cost_trace.last().unwrap_or(&Real::INFINITY), sol.state)
@@ -522,11 +587,9 @@ pub fn fit_cylinder_weighted(
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(points.len() as u64);
         let mut idx = rand::seq::index::sample(&mut rng, points.len(), ROBUST_SAMPLE_POINTS).into_vec();
         idx.sort_unstable();
-        let sub: Vec<Vector3> = idx.iter().map(|&i| centred[i]).collect();
-        let sample = CylProblem {
-            centred: &sub,
-            sqrt_w: problem.sqrt_w.as_ref().map(|w| idx.iter().map(|&i| w[i]).collect()),
-        };
+        let sub: Vec<Vector3> = idx.iter().map(|&i| problem.point(i)).collect();
+        let sample =
+            CylProblem::new(&sub, problem.sqrt_w.as_ref().map(|w| idx.iter().map(|&i| w[i]).collect()));
         lm::solve_robust_sampled(&problem, &sample, start, loss, 1, &settings)
     } else {
         lm::solve_robust(&problem, start, loss, 1, &settings)
@@ -587,32 +650,40 @@ pub(crate) fn finish_cylinder(
     let axis_point = cyl.closest_axis_point(&mu);
     let w = cyl.axis_direction;
     let (u, v) = perpendicular_basis(&w);
-    let per_point: Vec<Real> = points.iter().map(|p| cyl.distance(p)).collect();
-    let weights = if weights.len() == points.len() { weights.to_vec() } else { vec![1.0; points.len()] };
-    let rejected = rejections(&per_point, &weights, loss, scale, relative);
+    let ones;
+    let weights = if weights.len() == points.len() {
+        weights
+    } else {
+        ones = vec![1.0; points.len()];
+        &ones
+    };
+    // One pass over every point, four at a time (`Quad`, as the LM's):
+    // the residuals, directions, axial extent and information matrix; when
+    // the loss rejected some points, a second one with them weighed 0 (and
+    // so left out of the extent), their directions dropped.
+    let mut first = finish_pass(points, &axis_point, &w, (u, v), cyl.radius, relative);
+    let rejected = rejections(&first.residuals, weights, loss, scale, relative);
     let mut keep = vec![true; points.len()];
     for r in &rejected {
         keep[r.index] = false;
     }
-    let mut jtj = SMatrix::<Real, 5, 5>::zeros();
-    let (mut sum_sq, mut t_min, mut t_max) = (0.0, Real::INFINITY, Real::NEG_INFINITY);
-    let mut angles = Vec::with_capacity(points.len());
-    for (i, p) in points.iter().enumerate() {
-        if !keep[i] {
-            continue;
-        }
-        let d = p - axis_point;
-        let (si, du, dv) = (d.dot(&w), d.dot(&u), d.dot(&v));
-        let rho = (du * du + dv * dv).sqrt().max(1e-300);
-        let (a, b) = (du / rho, dv / rho);
-        let row = SVector::<Real, 5>::from_column_slice(&[-si * a, -si * b, -a, -b, -1.0]);
-        let wi = relative.map_or(1.0, |w| w[i]);
-        jtj += row * row.transpose() * wi;
-        sum_sq += wi * per_point[i] * per_point[i];
-        t_min = t_min.min(si);
-        t_max = t_max.max(si);
-        angles.push(super::diamond_angle(du, dv));
-    }
+    let (normal, extent) = if rejected.is_empty() {
+        (first.normal, first.extent)
+    } else {
+        let masked: Vec<Real> = keep
+            .iter()
+            .enumerate()
+            .map(|(i, k)| if *k { relative.map_or(1.0, |w| w[i]) } else { 0.0 })
+            .collect();
+        let mut k = keep.iter();
+        first.diamonds.retain(|_| *k.next().unwrap_or(&false));
+        let kept = finish_pass(points, &axis_point, &w, (u, v), cyl.radius, Some(&masked));
+        (kept.normal, kept.extent)
+    };
+    let (jtj, _, sum_sq) = normal;
+    let [t_min, t_max] = extent;
+    let per_point = first.residuals;
+    let mut angles = first.diamonds;
     let kept = angles.len();
     let sigma2 = noise.variance(sum_sq, kept.saturating_sub(5));
     let cov = jtj.try_inverse().map(|m| m * sigma2).ok_or_else(|| FitError::Degenerate {
@@ -662,6 +733,79 @@ pub(crate) fn finish_cylinder(
         n_points: points.len(),
         warnings,
     })
+}
+
+/// What one pass of [`finish_cylinder`] over the points gives.
+struct FinishSums {
+    /// `(JᵀWJ, JᵀWr, Σ w r²)` with the pass' weights.
+    normal: (SMatrix<Real, 5, 5>, SVector<Real, 5>, Real),
+    /// `ρ − R` of every point, mm.
+    residuals: Vec<Real>,
+    /// Direction of every point about the axis ([`super::diamond_angle`]).
+    diamonds: Vec<Real>,
+    /// Least and greatest coordinate along the axis of the points weighed
+    /// more than 0, mm.
+    extent: [Real; 2],
+}
+
+/// One pass over `points` about the axis through `axis_point` along `w`
+/// (cross-section basis `(u, v)`), the normal equations weighed by
+/// `weights` (all 1 if `None`): four points at a time as the LM's pass
+/// (`Quad`), the rest one by one.
+fn finish_pass(
+    points: &[Point3],
+    axis_point: &Point3,
+    w: &Vector3,
+    basis: (Vector3, Vector3),
+    radius: Real,
+    weights: Option<&[Real]>,
+) -> FinishSums {
+    let n = points.len();
+    let mut out = FinishSums {
+        normal: Default::default(),
+        residuals: Vec::with_capacity(n),
+        diamonds: Vec::with_capacity(n),
+        extent: [Real::INFINITY, Real::NEG_INFINITY],
+    };
+    let mut lanes = lm::Normal4::<5>::default();
+    let (mut lo, mut hi) = (f64x4::splat(Real::INFINITY), f64x4::splat(Real::NEG_INFINITY));
+    let quads = n / 4 * 4;
+    for i in (0..quads).step_by(4) {
+        let p: &[Point3; 4] = points[i..i + 4].try_into().expect("four points");
+        let d: [f64x4; 3] = std::array::from_fn(|k| {
+            f64x4::from(std::array::from_fn::<Real, 4, _>(|l| p[l][k])) - f64x4::splat(axis_point[k])
+        });
+        let q = Quad::new(&d, w, basis, radius);
+        let wq = match weights {
+            Some(w) => f64x4::from(<[Real; 4]>::try_from(&w[i..i + 4]).expect("four weights")),
+            None => f64x4::ONE,
+        };
+        lanes.add(wq, q.r, &q.j);
+        let weighed = wq.simd_gt(f64x4::ZERO);
+        lo = lo.min(weighed.select(q.si, f64x4::splat(Real::INFINITY)));
+        hi = hi.max(weighed.select(q.si, f64x4::splat(Real::NEG_INFINITY)));
+        out.residuals.extend_from_slice(&q.r.to_array());
+        out.diamonds.extend_from_slice(&super::diamond_angles4(q.du, q.dv).to_array());
+    }
+    let mut acc = lanes.into_normal();
+    out.extent = [
+        lo.to_array().into_iter().fold(Real::INFINITY, Real::min),
+        hi.to_array().into_iter().fold(Real::NEG_INFINITY, Real::max),
+    ];
+    for (i, p) in points.iter().enumerate().skip(quads) {
+        let d: [f64x4; 3] = std::array::from_fn(|k| f64x4::splat(p[k] - axis_point[k]));
+        let q = Quad::new(&d, w, basis, radius);
+        let first = |x: f64x4| x.to_array()[0];
+        let (r, wi) = (first(q.r), weights.map_or(1.0, |w| w[i]));
+        acc.add(wi, r, &SVector::from_fn(|k, _| first(q.j[k])));
+        if wi > 0.0 {
+            out.extent = [out.extent[0].min(first(q.si)), out.extent[1].max(first(q.si))];
+        }
+        out.residuals.push(r);
+        out.diamonds.push(super::diamond_angle(first(q.du), first(q.dv)));
+    }
+    out.normal = acc.finish();
+    out
 }
 
 // ---------------------------------------------------------------------------
@@ -926,8 +1070,7 @@ mod tests {
         let mu = centroid(pts);
         let centred: Vec<Vector3> = pts.iter().map(|p| p - mu).collect();
         let relative = sigma.map(|s| relative_weights("cylinder", s, pts.len(), noise).unwrap());
-        let problem =
-            CylProblem { centred: &centred, sqrt_w: relative.map(|w| w.iter().map(|x| x.sqrt()).collect()) };
+        let problem = CylProblem::new(&centred, relative.map(|w| w.iter().map(|x| x.sqrt()).collect()));
         let w = plain.axis_direction;
         let c = plain.axis_point - mu;
         let start = CylState { c: c - w.into_inner() * c.dot(&w), w, r: plain.radius };
@@ -1018,7 +1161,7 @@ mod tests {
                 r: 17.0,
             };
             for sqrt_w in [None, Some((0..n).map(|i| 1.0 + (i % 3) as Real * 0.5).collect::<Vec<_>>())] {
-                let problem = CylProblem { centred: &centred, sqrt_w };
+                let problem = CylProblem::new(&centred, sqrt_w);
                 let lm_w: Vec<Real> = (0..n).map(|i| if i % 5 == 0 { 0.0 } else { 0.7 }).collect();
                 let mut r = Vec::new();
                 let (jtj, jtr, cost) = problem.normal_equations(&state, Some(&lm_w), &mut r);

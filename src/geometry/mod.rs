@@ -305,12 +305,80 @@ pub(crate) fn validate_points(
             return Err(FitError::NonFinite { index, x: p.x, y: p.y, z: p.z });
         }
     }
-    // Exact repeats (bit for bit, −0 = +0): the keys sorted in place, with
-    // their indices beside them. Sorting indices by the points they name
-    // was half of a 2-million-point fit (a random access per comparison),
-    // and a hash set no better (a cache miss per insert).
-    let key = |p: &Point3| [p.x, p.y, p.z].map(|c| if c == 0.0 { 0u64 } else { c.to_bits() });
-    let mut keyed: Vec<([u64; 3], usize)> = points.iter().enumerate().map(|(i, p)| (key(p), i)).collect();
+    let dups = duplicate_indices(points);
+    let distinct = points.len() - dups.len();
+    if distinct < need {
+        return Err(FitError::NotEnoughPoints { model, got: distinct, need });
+    }
+    Ok((!dups.is_empty()).then_some(FitWarning::DuplicatePoints { indices: dups }))
+}
+
+/// The bits of a point, with −0 = +0: equal keys are exact repeats.
+fn point_key(p: &Point3) -> [u64; 3] {
+    // `−0 + 0 = +0`, and `c + 0 = c` for every other finite `c`: no branch.
+    [p.x, p.y, p.z].map(|c| (c + 0.0).to_bits())
+}
+
+/// Below this many points the repeats are found in a hash table, which
+/// fits in the cache; from it, by sorting.
+const HASHED_DUPLICATES: usize = 50_000;
+
+/// Indices of the exact repeats of earlier points, ascending.
+fn duplicate_indices(points: &[Point3]) -> Vec<usize> {
+    if points.len() < HASHED_DUPLICATES {
+        if let Some(dups) = hashed_duplicates(points) {
+            return dups;
+        }
+    }
+    sorted_duplicates(points)
+}
+
+/// [`duplicate_indices`] by open addressing (linear probing) in a table
+/// of twice the points, in index order, so that each repeat is found
+/// after its first occurrence and the list comes out ascending. Sorting
+/// 549 keys of 24 bytes was a sixth of a cylinder fit. `None` when the
+/// probes run long (keys crafted to collide): the sort then decides, in
+/// `O(n log n)` whatever the keys.
+fn hashed_duplicates(points: &[Point3]) -> Option<Vec<usize>> {
+    let n = points.len();
+    let size = (2 * n).next_power_of_two().max(8);
+    let mask = size - 1;
+    let mut table = vec![u32::MAX; size];
+    let mut dups = Vec::new();
+    let mut probes = 0usize;
+    for (i, p) in points.iter().enumerate() {
+        let k = point_key(p);
+        let mut h = k[0].wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        h = (h ^ k[1]).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+        h = (h ^ k[2]).wrapping_mul(0x1656_67B1_9E37_79F9);
+        let mut slot = (h ^ (h >> 32)) as usize & mask;
+        loop {
+            let first = table[slot];
+            if first == u32::MAX {
+                table[slot] = i as u32;
+                break;
+            }
+            if point_key(&points[first as usize]) == k {
+                dups.push(i);
+                break;
+            }
+            probes += 1;
+            if probes > 8 * n {
+                return None;
+            }
+            slot = (slot + 1) & mask;
+        }
+    }
+    Some(dups)
+}
+
+/// [`duplicate_indices`] by sorting: the keys sorted in place, with their
+/// indices beside them. Sorting indices by the points they name was half
+/// of a 2-million-point fit (a random access per comparison), and a hash
+/// set no better (a cache miss per insert).
+fn sorted_duplicates(points: &[Point3]) -> Vec<usize> {
+    let mut keyed: Vec<([u64; 3], usize)> =
+        points.iter().enumerate().map(|(i, p)| (point_key(p), i)).collect();
     if keyed.len() >= 50_000 {
         use rayon::slice::ParallelSliceMut as _;
         keyed.par_sort_unstable();
@@ -321,19 +389,19 @@ pub(crate) fn validate_points(
     // is a repeat.
     let mut dups: Vec<usize> = keyed.windows(2).filter(|w| w[0].0 == w[1].0).map(|w| w[1].1).collect();
     dups.sort_unstable();
-    let distinct = points.len() - dups.len();
-    if distinct < need {
-        return Err(FitError::NotEnoughPoints { model, got: distinct, need });
-    }
-    Ok((!dups.is_empty()).then_some(FitWarning::DuplicatePoints { indices: dups }))
+    dups
 }
 
-/// The "diamond angle" of the direction `(x, y)`: a number in `[0, 4)`
+/// The "diamond angle" of the direction `(x, y)`: a number in `[0, 4]`
 /// that grows with the polar angle as `atan2` does (a quarter turn per
 /// unit), from a division instead of an `atan2` — which was an eighth of a
 /// 549-point cylinder fit. Within a quadrant it is `sin θ/(cos θ + sin θ)`,
 /// whose slope lies in `[1/2, 1]` per radian, and the direction is
-/// recovered from it exactly ([`diamond_direction`]).
+/// recovered from it exactly ([`diamond_direction`]). From the one
+/// quotient `t = y/(|x| + |y|)`: `t` in the first quadrant, `2 − t` in the
+/// second and third, `4 + t` in the fourth (which may round to 4, the
+/// direction of 0), so that [`diamond_angles4`] computes it lane by lane
+/// without a branch, to the bit.
 #[inline]
 #[must_use]
 pub(crate) fn diamond_angle(x: Real, y: Real) -> Real {
@@ -341,19 +409,36 @@ pub(crate) fn diamond_angle(x: Real, y: Real) -> Real {
     if r == 0.0 {
         return 0.0;
     }
-    match (x >= 0.0, y >= 0.0) {
-        (true, true) => y / r,
-        (false, true) => 1.0 - x / r,
-        (false, false) => 2.0 - y / r,
-        (true, false) => 3.0 + x / r,
+    let t = y / r;
+    if x < 0.0 {
+        2.0 - t
+    } else if y < 0.0 {
+        4.0 + t
+    } else {
+        t
     }
+}
+
+/// [`diamond_angle`] of four directions at once.
+#[inline(always)]
+#[must_use]
+pub(crate) fn diamond_angles4(x: wide::f64x4, y: wide::f64x4) -> wide::f64x4 {
+    use wide::f64x4;
+    let r = x.abs() + y.abs();
+    let t = y / r;
+    let zero = f64x4::ZERO;
+    let turned = y.simd_lt(zero).select(f64x4::splat(4.0) + t, t);
+    let d = x.simd_lt(zero).select(f64x4::splat(2.0) - t, turned);
+    r.simd_eq(zero).select(zero, d)
 }
 
 /// A direction (not unit) at diamond angle `p`.
 fn diamond_direction(p: Real) -> (Real, Real) {
-    let k = p.floor().clamp(0.0, 3.0);
-    let f = p - k;
-    match k as u8 {
+    // Truncation is the floor of p ≥ 0 (a cast, where `floor` is a call
+    // into libm on plain x86-64).
+    let k = (p.max(0.0) as u8).min(3);
+    let f = p - Real::from(k);
+    match k {
         0 => (1.0 - f, f),
         1 => (-f, 1.0 - f),
         2 => (f - 1.0, -f),
@@ -364,43 +449,114 @@ fn diamond_direction(p: Real) -> (Real, Real) {
 /// Angular coverage (degrees) of 2-D directions given by their
 /// [`diamond_angle`]s: 360° minus the largest gap between consecutive
 /// directions. The diamond angle's slope bounds a true gap by `[Δp, 2Δp]`,
-/// so only the gaps of at least half the largest `Δp` can be the largest
-/// true one (about √N of N for scattered points); their true angles are
-/// taken from the directions, exactly.
+/// so only the gaps whose `Δp` is at least half the true turn of the
+/// largest `Δp` can be the largest true one (about √N of N for scattered
+/// points, hundreds for an even scan all round); of these the widest is
+/// told by a pseudo-angle and its true turn taken from the directions,
+/// exactly.
+///
+/// Up to [`SORTED_COVERAGE`] directions no sort is needed (the linear-time
+/// maximum-gap method, Gonzalez 1975): the `n` gaps round the circle sum to
+/// 4, so the largest `Δp` is at least `4/n`; in `2n + 2` buckets of width
+/// under `2/n` a gap inside one bucket is under half of that and can be no
+/// candidate, so the candidates are the gaps from each non-empty bucket's
+/// largest value to the next non-empty bucket's smallest — the same pairs,
+/// with the same differences, as the sorted values give. A sort was a
+/// seventh of a 549-point cylinder fit.
 #[must_use]
 pub(crate) fn angular_coverage_deg(diamonds: &mut [Real]) -> Real {
+    let sort = diamonds.len() >= SORTED_COVERAGE;
+    coverage(diamonds, sort)
+}
+
+/// [`angular_coverage_deg`], its gaps from sorted values or from buckets.
+fn coverage(diamonds: &mut [Real], sort: bool) -> Real {
     let n = diamonds.len();
     if n < 2 {
         return 0.0;
     }
-    if n >= 50_000 {
+    // Consecutive directions `(a, b)` and their `Δp` (round to the first
+    // for the last gap, `+ 4`).
+    if sort {
         use rayon::slice::ParallelSliceMut as _;
         diamonds.par_sort_unstable_by(Real::total_cmp);
-    } else {
-        diamonds.sort_unstable_by(Real::total_cmp);
+        // Read from the sorted values, not gathered (24 bytes a point of a
+        // big scan).
+        let wrap = (diamonds[n - 1], diamonds[0], diamonds[0] + 4.0 - diamonds[n - 1]);
+        return widest_gap(
+            diamonds.windows(2).map(|w| (w[0], w[1], w[1] - w[0])).chain(std::iter::once(wrap)),
+        );
     }
-    // Gap k runs from direction k to k + 1, the last one round to the first.
-    let dp = |k: usize| {
-        if k + 1 < n {
-            diamonds[k + 1] - diamonds[k]
+    let mut pairs: Vec<(Real, Real, Real)> = Vec::with_capacity(n);
+    // Two more than 2n: a gap inside a bucket is then short of half the
+    // least largest gap by far more than the rounding of `p · width`.
+    let buckets = 2 * n + 2;
+    let width = buckets as Real / 4.0;
+    let (mut lo, mut hi) = (vec![Real::INFINITY; buckets], vec![Real::NEG_INFINITY; buckets]);
+    for &p in diamonds.iter() {
+        // `p` is in [0, 4]; a rounding to 4 goes in the last bucket.
+        let b = ((p * width) as usize).min(buckets - 1);
+        lo[b] = lo[b].min(p);
+        hi[b] = hi[b].max(p);
+    }
+    // From the first non-empty bucket round to it again (none: every
+    // direction NaN, from a fit that is not finite).
+    let Some(first) = lo.iter().position(|l| *l <= 4.0) else {
+        return 0.0;
+    };
+    let mut last = hi[first];
+    for b in first + 1..buckets {
+        if lo[b] <= 4.0 {
+            pairs.push((last, lo[b], lo[b] - last));
+            last = hi[b];
+        }
+    }
+    pairs.push((last, lo[first], lo[first] + 4.0 - last));
+    widest_gap(pairs.into_iter())
+}
+
+/// The coverage, degrees, from the consecutive directions `(a, b, Δp)`.
+fn widest_gap(pairs: impl Iterator<Item = (Real, Real, Real)> + Clone) -> Real {
+    // The turn from direction a to b: its (cross, dot) products, and its
+    // angle (atan2 gives (−π, π]; the gap is the turn in [Δp, 2Δp], which
+    // may be past half a turn, or a whole one for directions that all
+    // coincide).
+    let turn = |a: Real, b: Real| {
+        let (a, b) = (diamond_direction(a), diamond_direction(b));
+        (a.0 * b.1 - a.1 * b.0, a.0 * b.0 + a.1 * b.1)
+    };
+    let angle = |a: Real, b: Real, dp: Real| {
+        let (cross, dot) = turn(a, b);
+        let g = cross.atan2(dot);
+        if g < dp - 1e-9 {
+            g + std::f64::consts::TAU
         } else {
-            diamonds[0] + 4.0 - diamonds[n - 1]
+            g
         }
     };
-    let largest = (0..n).map(dp).fold(0.0, Real::max);
-    let mut gap: Real = 0.0;
-    for k in (0..n).filter(|k| dp(*k) >= 0.5 * largest) {
-        let (a, b) = (diamond_direction(diamonds[k]), diamond_direction(diamonds[(k + 1) % n]));
-        let mut g = (a.0 * b.1 - a.1 * b.0).atan2(a.0 * b.0 + a.1 * b.1);
-        // atan2 gives (−π, π]; the gap is the turn in [Δp, 2Δp], which may
-        // be past half a turn (or a whole one, for one direction alone).
-        if g < dp(k) - 1e-9 {
-            g += std::f64::consts::TAU;
-        }
-        gap = gap.max(g);
-    }
+    // The largest Δp's turn is at least Δp; a gap under half of that turn
+    // cannot outdo it.
+    let Some((a0, b0, largest)) = pairs.clone().max_by(|x, y| x.2.total_cmp(&y.2)) else {
+        return 0.0;
+    };
+    let least = angle(a0, b0, largest).max(largest);
+    // Of the candidates, the largest turn, told by the diamond angle of
+    // (dot, cross), which orders turns in [0, 2π) as they are ordered (a
+    // division each, where an atan2 each was a tenth of a cylinder fit; a
+    // scan all round has hundreds of candidates); 0 with Δp > 0 is the
+    // whole turn of directions that all coincide.
+    let widest = pairs.filter(|p| p.2 >= 0.5 * least).map(|(a, b, dp)| {
+        let (cross, dot) = turn(a, b);
+        let q = diamond_angle(dot, cross);
+        (if q == 0.0 && dp > 1e-9 { 4.0 } else { q }, a, b, dp)
+    });
+    let gap = widest.max_by(|x, y| x.0.total_cmp(&y.0)).map_or(0.0, |(_, a, b, dp)| angle(a, b, dp));
     (std::f64::consts::TAU - gap).max(0.0).to_degrees()
 }
+
+/// From this many directions the coverage sorts them (on every core): the
+/// buckets of the linear method would be 32 bytes a point of a big scan.
+const SORTED_COVERAGE: usize = 50_000;
 
 /// Warn when a radius suggests metres or inches instead of millimetres.
 /// Robot tools and flanges have radii between about 1 mm and 1 m.
@@ -518,11 +674,73 @@ mod tests {
                 cases.push((0..n).map(|_| start + rng.gen_range(0.0..arc)).collect());
             }
         }
+        // Evenly spaced (every gap a candidate) and clustered directions.
+        for n in [4, 8, 360, 1000] {
+            cases.push((0..n).map(|k| Real::from(k) * std::f64::consts::TAU / Real::from(n)).collect());
+            cases.push((0..n).map(|k| Real::from(k % 3) * 1e-9 + Real::from(k % 2) * 2.0).collect());
+        }
         for angles in cases {
             let mut d: Vec<Real> = angles.iter().map(|t| diamond_angle(t.cos(), t.sin())).collect();
+            let mut sorted = d.clone();
             let (got, want) =
                 (angular_coverage_deg(&mut d), if angles.len() < 2 { 0.0 } else { exact(&angles) });
             assert!((got - want).abs() < 1e-9, "{} directions: {got} vs {want}", angles.len());
+            // The buckets find the gaps the sorted values do, to the bit.
+            let by_sort = coverage(&mut sorted, true);
+            assert_eq!(got.to_bits(), by_sort.to_bits(), "{} directions: {got} vs {by_sort}", angles.len());
+        }
+    }
+
+    /// The hash table finds the repeats the sort does: none, a few, all
+    /// one point, ±0, and keys that differ in one coordinate's last bit.
+    #[test]
+    fn the_hashed_repeats_are_the_sorted_ones() {
+        use rand::{Rng as _, SeedableRng as _};
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(4);
+        let mut sets: Vec<Vec<Point3>> = vec![
+            vec![Point3::new(0.0, -0.0, 1.0), Point3::new(-0.0, 0.0, 1.0)],
+            vec![Point3::new(1.0, 2.0, 3.0); 40],
+        ];
+        for n in [5, 58, 549, 3000] {
+            let mut pts: Vec<Point3> =
+                (0..n).map(|_| Point3::new(rng.gen_range(-1.0..1.0), rng.gen(), rng.gen())).collect();
+            for _ in 0..n / 5 {
+                let (a, b) = (rng.gen_range(0..n), rng.gen_range(0..n));
+                pts[a] = pts[b];
+            }
+            let mut near = pts[0];
+            near.z = f64::from_bits(near.z.to_bits() + 1);
+            pts.push(near);
+            sets.push(pts);
+        }
+        for pts in sets {
+            let hashed = hashed_duplicates(&pts).expect("random keys probe briefly");
+            assert_eq!(hashed, sorted_duplicates(&pts), "{} points", pts.len());
+        }
+    }
+
+    /// The four-lane diamond angles are the scalar ones, to the bit, on
+    /// the axes, the diagonals, ±0 and at random.
+    #[test]
+    fn the_four_lane_diamond_angles_are_the_scalar_ones() {
+        use rand::{Rng as _, SeedableRng as _};
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
+        let mut xy: Vec<(Real, Real)> = vec![(0.0, 0.0), (-0.0, 0.0), (0.0, -0.0), (-0.0, -0.0)];
+        for (x, y) in
+            [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (1.0, 1.0), (-1.0, -1.0), (1.0, -1e-300)]
+        {
+            xy.push((x, y));
+            xy.push((x * 17.4, y * 17.4));
+        }
+        xy.extend((0..4000).map(|_| (rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0))));
+        for q in xy.chunks_exact(4) {
+            let lanes = |f: fn(&(Real, Real)) -> Real| {
+                wide::f64x4::from(std::array::from_fn::<Real, 4, _>(|l| f(&q[l])))
+            };
+            let got = diamond_angles4(lanes(|p| p.0), lanes(|p| p.1)).to_array();
+            for (l, (x, y)) in q.iter().enumerate() {
+                assert_eq!(got[l].to_bits(), diamond_angle(*x, *y).to_bits(), "({x}, {y})");
+            }
         }
     }
 

@@ -11,6 +11,7 @@
 //! divided by 3 on success and multiplied by 4 on failure.
 
 use nalgebra::{SMatrix, SVector};
+use wide::f64x4;
 
 /// A nonlinear least-squares problem with `P` local parameters.
 pub trait Problem<const P: usize> {
@@ -63,7 +64,7 @@ impl<const P: usize> Default for Normal<P> {
 
 impl<const P: usize> Normal<P> {
     /// Add row `j` with residual `r` and weight `w`.
-    #[inline]
+    #[inline(always)]
     pub fn add(&mut self, w: f64, r: f64, j: &SVector<f64, P>) {
         if w == 0.0 {
             return;
@@ -99,57 +100,53 @@ impl<const P: usize> Normal<P> {
     }
 }
 
-/// [`Normal`] summed over four interleaved lanes, so that the compiler
-/// keeps four rows' products in one vector register each (the scalar sum
-/// is a chain of dependent additions per entry, which does not vectorise);
-/// the lanes are added together at the end.
+/// [`Normal`] summed over four interleaved lanes, one four-lane vector
+/// (`wide::f64x4`) per entry, so that four rows' products go to one vector
+/// instruction (two on plain SSE2). The scalar sum is a chain of dependent
+/// additions per entry, which does not vectorise; four lanes of plain
+/// arrays did, but across the entries, with a shuffle per product. The
+/// lanes are added together at the end, in lane order.
 #[derive(Debug, Clone, Copy)]
 pub struct Normal4<const P: usize> {
-    jtj: [[[f64; 4]; P]; P],
-    jtr: [[f64; 4]; P],
-    cost: [f64; 4],
+    jtj: [[f64x4; P]; P],
+    jtr: [f64x4; P],
+    cost: f64x4,
 }
 
 impl<const P: usize> Default for Normal4<P> {
     fn default() -> Self {
-        Self { jtj: [[[0.0; 4]; P]; P], jtr: [[0.0; 4]; P], cost: [0.0; 4] }
+        Self { jtj: [[f64x4::ZERO; P]; P], jtr: [f64x4::ZERO; P], cost: f64x4::ZERO }
     }
 }
 
 impl<const P: usize> Normal4<P> {
-    /// Add four rows with residuals `r` and weights `w`; `j[k][l]` is the
-    /// `k`-th Jacobian entry of row `l` (entry-major, so that each entry's
-    /// four rows sit in one register). A zero weight adds nothing, as in
-    /// [`Normal::add`], for finite rows.
-    #[inline]
-    pub fn add(&mut self, w: [f64; 4], r: [f64; 4], j: &[[f64; 4]; P]) {
+    /// Add four rows with residuals `r` and weights `w`; lane `l` of
+    /// `j[k]` is the `k`-th Jacobian entry of row `l`. A zero weight adds
+    /// nothing, as in [`Normal::add`], for finite rows.
+    #[inline(always)]
+    pub fn add(&mut self, w: f64x4, r: f64x4, j: &[f64x4; P]) {
         for a in 0..P {
-            let wja: [f64; 4] = std::array::from_fn(|l| w[l] * j[a][l]);
+            let wja = w * j[a];
             for (acc, jb) in self.jtj[a][a..].iter_mut().zip(&j[a..]) {
-                for l in 0..4 {
-                    acc[l] += wja[l] * jb[l];
-                }
+                *acc += wja * *jb;
             }
-            for l in 0..4 {
-                self.jtr[a][l] += wja[l] * r[l];
-            }
+            self.jtr[a] += wja * r;
         }
-        for l in 0..4 {
-            self.cost[l] += w[l] * r[l] * r[l];
-        }
+        self.cost += w * r * r;
     }
 
     /// The lanes summed.
     #[must_use]
     pub fn into_normal(self) -> Normal<P> {
+        let sum = |x: f64x4| x.to_array().iter().sum();
         let mut n = Normal::default();
         for a in 0..P {
             for b in a..P {
-                n.jtj[(a, b)] = self.jtj[a][b].iter().sum();
+                n.jtj[(a, b)] = sum(self.jtj[a][b]);
             }
-            n.jtr[a] = self.jtr[a].iter().sum();
+            n.jtr[a] = sum(self.jtr[a]);
         }
-        n.cost = self.cost.iter().sum();
+        n.cost = sum(self.cost);
         n
     }
 }
