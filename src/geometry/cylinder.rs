@@ -33,10 +33,11 @@ use crate::math::{
     Real, Vector3,
 };
 use crate::optimize::ga::{self, GaResult, GaSettings};
+use crate::optimize::lanes::{Lane, Lanes, Portable};
 use crate::optimize::lm::{self, Problem, RobustLoss};
 use nalgebra::{SMatrix, SVector};
 use serde::Serialize;
-use wide::f64x4;
+use wide::{f64x4, CmpGt};
 
 /// A cylinder: an infinite axis line and a radius.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -263,10 +264,10 @@ impl CylProblem {
     /// `lm::Normal4`), so that the square roots and divisions go four to a
     /// vector instruction.
     #[inline(always)]
-    fn rows4(&self, s: &CylState, basis: (Vector3, Vector3), i: usize) -> (f64x4, [f64x4; 5]) {
-        let load = |c: &[Real]| f64x4::from(<[Real; 4]>::try_from(&c[i..i + 4]).expect("four rows"));
-        let d: [f64x4; 3] = std::array::from_fn(|k| load(&self.xyz[k]) - f64x4::splat(s.c[k]));
-        let Quad { mut r, mut j, .. } = Quad::new(&d, &s.w, basis, s.r);
+    fn rows4<L: Lanes>(&self, l: L, s: &CylState, basis: (Vector3, Vector3), i: usize) -> (L::V, [L::V; 5]) {
+        let load = |c: &[Real]| l.load(c[i..i + 4].try_into().expect("four rows"));
+        let d: [L::V; 3] = std::array::from_fn(|k| load(&self.xyz[k]) - l.splat(s.c[k]));
+        let Quad { mut r, mut j, .. } = Quad::new(l, &d, &s.w, basis, s.r);
         if let Some(w) = &self.sqrt_w {
             let w = load(w);
             r *= w;
@@ -282,31 +283,29 @@ impl CylProblem {
 /// coordinate `k` of point `l`), seen from the axis `w` with the
 /// cross-section basis `(u, v)`: the residuals `ρ − R` and their Jacobian
 /// rows, and the coordinates they came from.
-struct Quad {
-    r: f64x4,
-    j: [f64x4; 5],
+struct Quad<V> {
+    r: V,
+    j: [V; 5],
     /// Along the axis.
-    si: f64x4,
+    si: V,
     /// Across it, on `u` and `v`.
-    du: f64x4,
-    dv: f64x4,
+    du: V,
+    dv: V,
 }
 
-impl Quad {
+impl<V: Lane> Quad<V> {
     // Always: in two callers LLVM kept it a call, and the lanes went
     // through memory.
     #[inline(always)]
-    fn new(d: &[f64x4; 3], w: &Vector3, (u, v): (Vector3, Vector3), radius: Real) -> Self {
-        let comp = |axis: &Vector3| {
-            d[0] * f64x4::splat(axis.x) + d[1] * f64x4::splat(axis.y) + d[2] * f64x4::splat(axis.z)
-        };
+    fn new<L: Lanes<V = V>>(l: L, d: &[V; 3], w: &Vector3, (u, v): (Vector3, Vector3), radius: Real) -> Self {
+        let comp = |axis: &Vector3| d[0] * l.splat(axis.x) + d[1] * l.splat(axis.y) + d[2] * l.splat(axis.z);
         let (si, du, dv) = (comp(w), comp(&u), comp(&v));
         // As `row`: `(du² + dv²).sqrt().max(1e-300)`, lane by lane.
-        let rho = (du * du + dv * dv).sqrt().max(f64x4::splat(1e-300));
-        let inv = f64x4::ONE / rho;
+        let rho = (du * du + dv * dv).sqrt().max(l.splat(1e-300));
+        let inv = l.splat(1.0) / rho;
         let (a, b) = (du * inv, dv * inv);
-        let r = rho - f64x4::splat(radius);
-        let j = [-si * a, -si * b, -a, -b, f64x4::splat(-1.0)];
+        let r = rho - l.splat(radius);
+        let j = [-si * a, -si * b, -a, -b, l.splat(-1.0)];
         Self { r, j, si, du, dv }
     }
 }
@@ -333,7 +332,7 @@ impl Problem<5> for CylProblem {
         let basis = perpendicular_basis(&s.w);
         let n = self.len();
         r.resize(n, 0.0);
-        let chunk = |start: usize, out: &mut [Real]| sum_rows(self, s, basis, w, start, out);
+        let chunk = |start: usize, out: &mut [Real]| sum_rows_best(self, s, basis, w, start, out);
         let acc = if n >= PARALLEL_ROWS {
             use rayon::prelude::*;
             const CHUNK: usize = 16_384;
@@ -360,7 +359,8 @@ impl Problem<5> for CylProblem {
 /// residuals written to `out`: four rows at a time into four lanes
 /// (`lm::Normal4`), the rest one by one.
 #[inline(always)]
-fn sum_rows(
+fn sum_rows<L: Lanes>(
+    l: L,
     problem: &CylProblem,
     s: &CylState,
     basis: (Vector3, Vector3),
@@ -369,15 +369,15 @@ fn sum_rows(
     out: &mut [Real],
 ) -> lm::Normal<5> {
     let weight = |i: usize| w.map_or(1.0, |w| w[i]);
-    let mut lanes = lm::Normal4::<5>::default();
+    let mut lanes = lm::Normal4::<5, L::V>::new(l.splat(0.0));
     let mut quads = out.chunks_exact_mut(4);
     let mut i = start;
     for q in quads.by_ref() {
-        let (r, j) = problem.rows4(s, basis, i);
+        let (r, j) = problem.rows4(l, s, basis, i);
         q.copy_from_slice(&r.to_array());
         let wq = match w {
-            Some(w) => f64x4::from(<[Real; 4]>::try_from(&w[i..i + 4]).expect("four weights")),
-            None => f64x4::ONE,
+            Some(w) => l.load(w[i..i + 4].try_into().expect("four weights")),
+            None => l.splat(1.0),
         };
         lanes.add(wq, r, &j);
         i += 4;
@@ -390,6 +390,39 @@ fn sum_rows(
         i += 1;
     }
     acc
+}
+
+/// [`sum_rows`] in one AVX register a lane set where the CPU has AVX (the
+/// passes took a third less time), in two SSE2 ones elsewhere; the same
+/// sums to the bit.
+fn sum_rows_best(
+    problem: &CylProblem,
+    s: &CylState,
+    basis: (Vector3, Vector3),
+    w: Option<&[Real]>,
+    start: usize,
+    out: &mut [Real],
+) -> lm::Normal<5> {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(avx) = crate::optimize::lanes::Avx::detect() {
+        #[target_feature(enable = "avx")]
+        fn with_avx(
+            avx: crate::optimize::lanes::Avx,
+            problem: &CylProblem,
+            s: &CylState,
+            basis: (Vector3, Vector3),
+            w: Option<&[Real]>,
+            start: usize,
+            out: &mut [Real],
+        ) -> lm::Normal<5> {
+            sum_rows(avx, problem, s, basis, w, start, out)
+        }
+        // SAFETY: `avx` proves the CPU has AVX, the one feature `with_avx`
+        // is compiled for.
+        #[allow(unsafe_code)]
+        return unsafe { with_avx(avx, problem, s, basis, w, start, out) };
+    }
+    sum_rows(Portable, problem, s, basis, w, start, out)
 }
 
 /// Algebraic (Kasa) error of the cross-section for axis `w` (Eberly's
@@ -744,7 +777,8 @@ struct FinishSums {
     /// Direction of every point about the axis ([`super::diamond_angle`]).
     diamonds: Vec<Real>,
     /// Least and greatest coordinate along the axis of the points weighed
-    /// more than 0, mm.
+    /// more than 0, mm: the kept ones (a σ weight `(σ_ref/σᵢ)²` is 0 only
+    /// past σᵢ ≈ 1e154 σ_ref).
     extent: [Real; 2],
 }
 
@@ -767,7 +801,7 @@ fn finish_pass(
         diamonds: Vec::with_capacity(n),
         extent: [Real::INFINITY, Real::NEG_INFINITY],
     };
-    let mut lanes = lm::Normal4::<5>::default();
+    let mut lanes = lm::Normal4::<5, f64x4>::new(f64x4::ZERO);
     let (mut lo, mut hi) = (f64x4::splat(Real::INFINITY), f64x4::splat(Real::NEG_INFINITY));
     let quads = n / 4 * 4;
     for i in (0..quads).step_by(4) {
@@ -775,15 +809,15 @@ fn finish_pass(
         let d: [f64x4; 3] = std::array::from_fn(|k| {
             f64x4::from(std::array::from_fn::<Real, 4, _>(|l| p[l][k])) - f64x4::splat(axis_point[k])
         });
-        let q = Quad::new(&d, w, basis, radius);
+        let q = Quad::new(Portable, &d, w, basis, radius);
         let wq = match weights {
             Some(w) => f64x4::from(<[Real; 4]>::try_from(&w[i..i + 4]).expect("four weights")),
             None => f64x4::ONE,
         };
         lanes.add(wq, q.r, &q.j);
-        let weighed = wq.simd_gt(f64x4::ZERO);
-        lo = lo.min(weighed.select(q.si, f64x4::splat(Real::INFINITY)));
-        hi = hi.max(weighed.select(q.si, f64x4::splat(Real::NEG_INFINITY)));
+        let weighed = wq.cmp_gt(f64x4::ZERO);
+        lo = lo.min(weighed.blend(q.si, f64x4::splat(Real::INFINITY)));
+        hi = hi.max(weighed.blend(q.si, f64x4::splat(Real::NEG_INFINITY)));
         out.residuals.extend_from_slice(&q.r.to_array());
         out.diamonds.extend_from_slice(&super::diamond_angles4(q.du, q.dv).to_array());
     }
@@ -794,7 +828,7 @@ fn finish_pass(
     ];
     for (i, p) in points.iter().enumerate().skip(quads) {
         let d: [f64x4; 3] = std::array::from_fn(|k| f64x4::splat(p[k] - axis_point[k]));
-        let q = Quad::new(&d, w, basis, radius);
+        let q = Quad::new(Portable, &d, w, basis, radius);
         let first = |x: f64x4| x.to_array()[0];
         let (r, wi) = (first(q.r), weights.map_or(1.0, |w| w[i]));
         acc.add(wi, r, &SVector::from_fn(|k, _| first(q.j[k])));
@@ -1176,8 +1210,67 @@ mod tests {
                 assert!((jtj - jtj1).norm() <= 1e-12 * jtj1.norm(), "{n}");
                 assert!((jtr - jtr1).norm() <= 1e-12 * jtr1.norm().max(1e-300), "{n}");
                 assert!((cost - cost1).abs() <= 1e-12 * cost1, "{n}");
+                // Both lane kinds: the same residuals and sums, to the bit
+                // (±0 aside: the portable negation is 0 − x).
+                let basis = perpendicular_basis(&state.w);
+                let mut r2 = vec![0.0; n];
+                let portable = sum_rows(Portable, &problem, &state, basis, Some(&lm_w), 0, &mut r2).finish();
+                assert_eq!(r2, r1, "{n}: portable residuals");
+                #[cfg(target_arch = "x86_64")]
+                if let Some(avx) = crate::optimize::lanes::Avx::detect() {
+                    let mut r3 = vec![0.0; n];
+                    let wide = sum_rows(avx, &problem, &state, basis, Some(&lm_w), 0, &mut r3).finish();
+                    assert_eq!(r3, r2, "{n}: AVX residuals");
+                    assert_eq!(wide, portable, "{n}: AVX sums");
+                }
             }
         }
+    }
+
+    /// The finish's four-lane pass gives what the points one by one give,
+    /// with stray points rejected (one past each end of the barrel, where
+    /// the extent would show it) and a remainder (551 = 4·137 + 3): every
+    /// residual, the extent of the kept points and their coverage.
+    #[test]
+    fn the_finish_pass_agrees_with_the_points_one_by_one() {
+        use rand::SeedableRng as _;
+        use rand_distr::Distribution as _;
+        let truth = Cylinder {
+            axis_point: Point3::new(40.0, 200.0, -1900.0),
+            axis_direction: Dir3::new_normalize(Vector3::new(0.0, 0.87, -0.5)),
+            radius: 17.44,
+        };
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(12);
+        let noise = rand_distr::Normal::new(0.0, 0.05).unwrap();
+        let mut pts: Vec<Point3> = surface(&truth, 549, 150.0)
+            .into_iter()
+            .map(|p| p + Vector3::from_fn(|_, _| noise.sample(&mut rng)))
+            .collect();
+        let (u, _) = perpendicular_basis(&truth.axis_direction);
+        let w = truth.axis_direction.into_inner();
+        pts.push(truth.axis_point + w * 200.0 + u * (truth.radius + 4.0));
+        pts.push(truth.axis_point - w * 50.0 + u * (truth.radius - 3.0));
+        let options = CylinderOptions {
+            fit: FitOptions {
+                robust: super::super::RobustLossOption(RobustLoss::Tukey { c: 4.685 }),
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let fit = fit_cylinder(&pts, &options).unwrap();
+        let rejected: Vec<usize> = fit.rejected.iter().map(|r| r.index).collect();
+        assert_eq!(rejected, vec![549, 550], "the two strays, and only they");
+        let cyl = fit.cylinder();
+        let along = |p: &Point3| (p - fit.axis_point).dot(&fit.axis_direction);
+        let kept: Vec<&Point3> = pts.iter().take(549).collect();
+        let lo = kept.iter().map(|p| along(p)).fold(Real::INFINITY, Real::min);
+        let hi = kept.iter().map(|p| along(p)).fold(Real::NEG_INFINITY, Real::max);
+        assert!((fit.axial_extent[0] - lo).abs() < 1e-9 && (fit.axial_extent[1] - hi).abs() < 1e-9);
+        assert!(hi < 80.0, "the stray at +200 mm is not in the extent");
+        for (i, p) in pts.iter().enumerate() {
+            assert!((fit.residuals.per_point[i] - cyl.distance(p)).abs() < 1e-9, "residual {i}");
+        }
+        assert!(fit.arc_deg > 350.0, "{}", fit.arc_deg);
     }
 
     #[test]

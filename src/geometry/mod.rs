@@ -326,7 +326,7 @@ const HASHED_DUPLICATES: usize = 50_000;
 /// Indices of the exact repeats of earlier points, ascending.
 fn duplicate_indices(points: &[Point3]) -> Vec<usize> {
     if points.len() < HASHED_DUPLICATES {
-        if let Some(dups) = hashed_duplicates(points) {
+        if let Some(dups) = hashed_duplicates(points, 8 * points.len()) {
             return dups;
         }
     }
@@ -334,16 +334,17 @@ fn duplicate_indices(points: &[Point3]) -> Vec<usize> {
 }
 
 /// [`duplicate_indices`] by open addressing (linear probing) in a table
-/// of twice the points, in index order, so that each repeat is found
-/// after its first occurrence and the list comes out ascending. Sorting
-/// 549 keys of 24 bytes was a sixth of a cylinder fit. `None` when the
-/// probes run long (keys crafted to collide): the sort then decides, in
-/// `O(n log n)` whatever the keys.
-fn hashed_duplicates(points: &[Point3]) -> Option<Vec<usize>> {
+/// of at least twice the points (a power of two), in index order, so that
+/// each repeat is found after its first occurrence and the list comes out
+/// ascending. Sorting 549 keys of 24 bytes was a sixth of a cylinder fit.
+/// `None` past `max_probes` collisions (keys crafted to collide): the sort
+/// then decides, in `O(n log n)` whatever the keys.
+fn hashed_duplicates(points: &[Point3], max_probes: usize) -> Option<Vec<usize>> {
     let n = points.len();
-    let size = (2 * n).next_power_of_two().max(8);
-    let mask = size - 1;
-    let mut table = vec![u32::MAX; size];
+    debug_assert!(n < u32::MAX as usize, "indices are u32 (HASHED_DUPLICATES)");
+    let bits = (2 * n).next_power_of_two().max(8).trailing_zeros();
+    let mut table = vec![u32::MAX; 1 << bits];
+    let mask = table.len() - 1;
     let mut dups = Vec::new();
     let mut probes = 0usize;
     for (i, p) in points.iter().enumerate() {
@@ -351,7 +352,10 @@ fn hashed_duplicates(points: &[Point3]) -> Option<Vec<usize>> {
         let mut h = k[0].wrapping_mul(0x9E37_79B9_7F4A_7C15);
         h = (h ^ k[1]).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
         h = (h ^ k[2]).wrapping_mul(0x1656_67B1_9E37_79F9);
-        let mut slot = (h ^ (h >> 32)) as usize & mask;
+        // The top bits: a product's bit j depends only on its factors'
+        // bits up to j, so only the top ones see every bit of the keys
+        // (the sign, exponent and leading mantissa of round coordinates).
+        let mut slot = (h >> (64 - bits)) as usize;
         loop {
             let first = table[slot];
             if first == u32::MAX {
@@ -363,7 +367,7 @@ fn hashed_duplicates(points: &[Point3]) -> Option<Vec<usize>> {
                 break;
             }
             probes += 1;
-            if probes > 8 * n {
+            if probes > max_probes {
                 return None;
             }
             slot = (slot + 1) & mask;
@@ -375,7 +379,7 @@ fn hashed_duplicates(points: &[Point3]) -> Option<Vec<usize>> {
 /// [`duplicate_indices`] by sorting: the keys sorted in place, with their
 /// indices beside them. Sorting indices by the points they name was half
 /// of a 2-million-point fit (a random access per comparison), and a hash
-/// set no better (a cache miss per insert).
+/// set of 2 million no better (a cache miss per insert).
 fn sorted_duplicates(points: &[Point3]) -> Vec<usize> {
     let mut keyed: Vec<([u64; 3], usize)> =
         points.iter().enumerate().map(|(i, p)| (point_key(p), i)).collect();
@@ -393,6 +397,7 @@ fn sorted_duplicates(points: &[Point3]) -> Vec<usize> {
 }
 
 /// The "diamond angle" of the direction `(x, y)`: a number in `[0, 4]`
+/// (or −0 for `(x > 0, −0)`, the same direction as 0)
 /// that grows with the polar angle as `atan2` does (a quarter turn per
 /// unit), from a division instead of an `atan2` — which was an eighth of a
 /// 549-point cylinder fit. Within a quadrant it is `sin θ/(cos θ + sin θ)`,
@@ -423,13 +428,13 @@ pub(crate) fn diamond_angle(x: Real, y: Real) -> Real {
 #[inline(always)]
 #[must_use]
 pub(crate) fn diamond_angles4(x: wide::f64x4, y: wide::f64x4) -> wide::f64x4 {
-    use wide::f64x4;
+    use wide::{f64x4, CmpEq as _, CmpLt as _};
     let r = x.abs() + y.abs();
     let t = y / r;
     let zero = f64x4::ZERO;
-    let turned = y.simd_lt(zero).select(f64x4::splat(4.0) + t, t);
-    let d = x.simd_lt(zero).select(f64x4::splat(2.0) - t, turned);
-    r.simd_eq(zero).select(zero, d)
+    let turned = y.cmp_lt(zero).blend(f64x4::splat(4.0) + t, t);
+    let d = x.cmp_lt(zero).blend(f64x4::splat(2.0) - t, turned);
+    r.cmp_eq(zero).blend(zero, d)
 }
 
 /// A direction (not unit) at diamond angle `p`.
@@ -472,7 +477,9 @@ pub(crate) fn angular_coverage_deg(diamonds: &mut [Real]) -> Real {
 /// [`angular_coverage_deg`], its gaps from sorted values or from buckets.
 fn coverage(diamonds: &mut [Real], sort: bool) -> Real {
     let n = diamonds.len();
-    if n < 2 {
+    // A NaN direction is a fit that is not finite: it covers nothing, by
+    // either method.
+    if n < 2 || diamonds.iter().any(|d| d.is_nan()) {
         return 0.0;
     }
     // Consecutive directions `(a, b)` and their `Δp` (round to the first
@@ -499,8 +506,8 @@ fn coverage(diamonds: &mut [Real], sort: bool) -> Real {
         lo[b] = lo[b].min(p);
         hi[b] = hi[b].max(p);
     }
-    // From the first non-empty bucket round to it again (none: every
-    // direction NaN, from a fit that is not finite).
+    // From the first non-empty bucket round to it again (there is one:
+    // n ≥ 2 directions, none NaN).
     let Some(first) = lo.iter().position(|l| *l <= 4.0) else {
         return 0.0;
     };
@@ -689,6 +696,11 @@ mod tests {
             let by_sort = coverage(&mut sorted, true);
             assert_eq!(got.to_bits(), by_sort.to_bits(), "{} directions: {got} vs {by_sort}", angles.len());
         }
+        // A fit that is not finite covers nothing, by either method.
+        for d in [vec![Real::NAN; 5], vec![0.5, Real::NAN, 1.5, 2.5, 3.5]] {
+            assert_eq!(coverage(&mut d.clone(), false), 0.0);
+            assert_eq!(coverage(&mut d.clone(), true), 0.0);
+        }
     }
 
     /// The hash table finds the repeats the sort does: none, a few, all
@@ -713,10 +725,19 @@ mod tests {
             pts.push(near);
             sets.push(pts);
         }
+        // Round coordinates: a 0.5 mm grid, integers along one line.
+        sets.push(
+            (0..1600).map(|k| Point3::new(Real::from(k % 40) * 0.5, Real::from(k / 40) * 0.5, 3.0)).collect(),
+        );
+        sets.push((0..1000).map(|k| Point3::new(1.0, 2.0, Real::from(k))).collect());
         for pts in sets {
-            let hashed = hashed_duplicates(&pts).expect("random keys probe briefly");
+            let hashed = hashed_duplicates(&pts, 8 * pts.len()).expect("these keys probe briefly");
             assert_eq!(hashed, sorted_duplicates(&pts), "{} points", pts.len());
+            assert_eq!(duplicate_indices(&pts), hashed);
         }
+        // Past its probe budget the table gives up (and the sort decides).
+        let crowded: Vec<Point3> = (0..64).map(|k| Point3::new(Real::from(k), 0.0, 0.0)).collect();
+        assert_eq!(hashed_duplicates(&crowded, 0), None, "64 keys in 128 slots collide at least once");
     }
 
     /// The four-lane diamond angles are the scalar ones, to the bit, on

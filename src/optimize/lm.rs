@@ -10,8 +10,8 @@
 //! Damping follows Marquardt (1963): `(JᵀWJ + λ·diag(JᵀWJ)) δ = −JᵀWr`, λ
 //! divided by 3 on success and multiplied by 4 on failure.
 
+use super::lanes::Lane;
 use nalgebra::{SMatrix, SVector};
-use wide::f64x4;
 
 /// A nonlinear least-squares problem with `P` local parameters.
 pub trait Problem<const P: usize> {
@@ -101,30 +101,30 @@ impl<const P: usize> Normal<P> {
 }
 
 /// [`Normal`] summed over four interleaved lanes, one four-lane vector
-/// (`wide::f64x4`) per entry, so that four rows' products go to one vector
-/// instruction (two on plain SSE2). The scalar sum is a chain of dependent
-/// additions per entry, which does not vectorise; four lanes of plain
-/// arrays did, but across the entries, with a shuffle per product. The
-/// lanes are added together at the end, in lane order.
+/// ([`super::lanes::Lane`]) per entry, so that four rows' products go to
+/// one vector instruction (two on plain SSE2). The scalar sum is a chain of
+/// dependent additions per entry, which does not vectorise; four lanes of
+/// plain arrays did, but across the entries, with a shuffle per product.
+/// The lanes are added together at the end, in lane order.
 #[derive(Debug, Clone, Copy)]
-pub struct Normal4<const P: usize> {
-    jtj: [[f64x4; P]; P],
-    jtr: [f64x4; P],
-    cost: f64x4,
+pub struct Normal4<const P: usize, V> {
+    jtj: [[V; P]; P],
+    jtr: [V; P],
+    cost: V,
 }
 
-impl<const P: usize> Default for Normal4<P> {
-    fn default() -> Self {
-        Self { jtj: [[f64x4::ZERO; P]; P], jtr: [f64x4::ZERO; P], cost: f64x4::ZERO }
+impl<const P: usize, V: Lane> Normal4<P, V> {
+    /// Empty sums, from the lanes' zero (made by their [`super::lanes::Lanes`]).
+    #[inline(always)]
+    pub fn new(zero: V) -> Self {
+        Self { jtj: [[zero; P]; P], jtr: [zero; P], cost: zero }
     }
-}
 
-impl<const P: usize> Normal4<P> {
     /// Add four rows with residuals `r` and weights `w`; lane `l` of
     /// `j[k]` is the `k`-th Jacobian entry of row `l`. A zero weight adds
     /// nothing, as in [`Normal::add`], for finite rows.
     #[inline(always)]
-    pub fn add(&mut self, w: f64x4, r: f64x4, j: &[f64x4; P]) {
+    pub fn add(&mut self, w: V, r: V, j: &[V; P]) {
         for a in 0..P {
             let wja = w * j[a];
             for (acc, jb) in self.jtj[a][a..].iter_mut().zip(&j[a..]) {
@@ -137,8 +137,9 @@ impl<const P: usize> Normal4<P> {
 
     /// The lanes summed.
     #[must_use]
+    #[inline(always)]
     pub fn into_normal(self) -> Normal<P> {
-        let sum = |x: f64x4| x.to_array().iter().sum();
+        let sum = |x: V| x.to_array().iter().sum();
         let mut n = Normal::default();
         for a in 0..P {
             for b in a..P {

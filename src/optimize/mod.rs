@@ -5,4 +5,5 @@
 //! Pure: no I/O.
 
 pub mod ga;
+pub mod lanes;
 pub mod lm;
