@@ -332,7 +332,8 @@ impl Problem<5> for CylProblem {
         let basis = perpendicular_basis(&s.w);
         let n = self.len();
         r.resize(n, 0.0);
-        let chunk = |start: usize, out: &mut [Real]| sum_rows_best(self, s, basis, w, start, out);
+        let pass = Pass { problem: self, s, basis, w };
+        let chunk = |start: usize, out: &mut [Real]| pass.sum_best(start, out);
         let acc = if n >= PARALLEL_ROWS {
             use rayon::prelude::*;
             const CHUNK: usize = 16_384;
@@ -355,74 +356,69 @@ impl Problem<5> for CylProblem {
     }
 }
 
-/// The normal equations of rows `start..start + out.len()`, their
-/// residuals written to `out`: four rows at a time into four lanes
-/// (`lm::Normal4`), the rest one by one.
-#[inline(always)]
-fn sum_rows<L: Lanes>(
-    l: L,
-    problem: &CylProblem,
-    s: &CylState,
+/// One LM pass over a problem's rows: at state `s` (cross-section basis
+/// `basis`), with the solver's weights `w` (all 1 if `None`).
+#[derive(Clone, Copy)]
+struct Pass<'a> {
+    problem: &'a CylProblem,
+    s: &'a CylState,
     basis: (Vector3, Vector3),
-    w: Option<&[Real]>,
-    start: usize,
-    out: &mut [Real],
-) -> lm::Normal<5> {
-    let weight = |i: usize| w.map_or(1.0, |w| w[i]);
-    let mut lanes = lm::Normal4::<5, L::V>::new(l.splat(0.0));
-    let mut quads = out.chunks_exact_mut(4);
-    let mut i = start;
-    for q in quads.by_ref() {
-        let (r, j) = problem.rows4(l, s, basis, i);
-        q.copy_from_slice(&r.to_array());
-        let wq = match w {
-            Some(w) => l.load(w[i..i + 4].try_into().expect("four weights")),
-            None => l.splat(1.0),
-        };
-        lanes.add(wq, r, &j);
-        i += 4;
-    }
-    let mut acc = lanes.into_normal();
-    for ri in quads.into_remainder() {
-        let (res, jac) = problem.row(s, basis, i);
-        *ri = res;
-        acc.add(weight(i), res, &jac);
-        i += 1;
-    }
-    acc
+    w: Option<&'a [Real]>,
 }
 
-/// [`sum_rows`] in one AVX register a lane set where the CPU has AVX (the
-/// passes took a third less time), in two SSE2 ones elsewhere; the same
-/// sums to the bit.
-fn sum_rows_best(
-    problem: &CylProblem,
-    s: &CylState,
-    basis: (Vector3, Vector3),
-    w: Option<&[Real]>,
-    start: usize,
-    out: &mut [Real],
-) -> lm::Normal<5> {
-    #[cfg(target_arch = "x86_64")]
-    if let Some(avx) = crate::optimize::lanes::Avx::detect() {
-        #[target_feature(enable = "avx")]
-        fn with_avx(
-            avx: crate::optimize::lanes::Avx,
-            problem: &CylProblem,
-            s: &CylState,
-            basis: (Vector3, Vector3),
-            w: Option<&[Real]>,
-            start: usize,
-            out: &mut [Real],
-        ) -> lm::Normal<5> {
-            sum_rows(avx, problem, s, basis, w, start, out)
+impl Pass<'_> {
+    /// The normal equations of rows `start..start + out.len()`, their
+    /// residuals written to `out`: four rows at a time into four lanes
+    /// (`lm::Normal4`), the rest one by one.
+    #[inline(always)]
+    fn sum<L: Lanes>(self, l: L, start: usize, out: &mut [Real]) -> lm::Normal<5> {
+        let Self { problem, s, basis, w } = self;
+        let weight = |i: usize| w.map_or(1.0, |w| w[i]);
+        let mut lanes = lm::Normal4::<5, L::V>::new(l.splat(0.0));
+        let mut quads = out.chunks_exact_mut(4);
+        let mut i = start;
+        for q in quads.by_ref() {
+            let (r, j) = problem.rows4(l, s, basis, i);
+            q.copy_from_slice(&r.to_array());
+            let wq = match w {
+                Some(w) => l.load(w[i..i + 4].try_into().expect("four weights")),
+                None => l.splat(1.0),
+            };
+            lanes.add(wq, r, &j);
+            i += 4;
         }
-        // SAFETY: `avx` proves the CPU has AVX, the one feature `with_avx`
-        // is compiled for.
-        #[allow(unsafe_code)]
-        return unsafe { with_avx(avx, problem, s, basis, w, start, out) };
+        let mut acc = lanes.into_normal();
+        for ri in quads.into_remainder() {
+            let (res, jac) = problem.row(s, basis, i);
+            *ri = res;
+            acc.add(weight(i), res, &jac);
+            i += 1;
+        }
+        acc
     }
-    sum_rows(Portable, problem, s, basis, w, start, out)
+
+    /// [`Pass::sum`] in one AVX register a lane set where the CPU has AVX
+    /// (the passes took a third less time), in two SSE2 ones elsewhere;
+    /// the same sums to the bit.
+    fn sum_best(self, start: usize, out: &mut [Real]) -> lm::Normal<5> {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(avx) = crate::optimize::lanes::Avx::detect() {
+            #[target_feature(enable = "avx")]
+            fn with_avx(
+                pass: Pass<'_>,
+                avx: crate::optimize::lanes::Avx,
+                start: usize,
+                out: &mut [Real],
+            ) -> lm::Normal<5> {
+                pass.sum(avx, start, out)
+            }
+            // SAFETY: `avx` proves the CPU has AVX, the one feature
+            // `with_avx` is compiled for.
+            #[allow(unsafe_code)]
+            return unsafe { with_avx(self, avx, start, out) };
+        }
+        self.sum(Portable, start, out)
+    }
 }
 
 /// Algebraic (Kasa) error of the cross-section for axis `w` (Eberly's
@@ -1214,12 +1210,13 @@ mod tests {
                 // (±0 aside: the portable negation is 0 − x).
                 let basis = perpendicular_basis(&state.w);
                 let mut r2 = vec![0.0; n];
-                let portable = sum_rows(Portable, &problem, &state, basis, Some(&lm_w), 0, &mut r2).finish();
+                let pass = Pass { problem: &problem, s: &state, basis, w: Some(&lm_w) };
+                let portable = pass.sum(Portable, 0, &mut r2).finish();
                 assert_eq!(r2, r1, "{n}: portable residuals");
                 #[cfg(target_arch = "x86_64")]
                 if let Some(avx) = crate::optimize::lanes::Avx::detect() {
                     let mut r3 = vec![0.0; n];
-                    let wide = sum_rows(avx, &problem, &state, basis, Some(&lm_w), 0, &mut r3).finish();
+                    let wide = pass.sum(avx, 0, &mut r3).finish();
                     assert_eq!(r3, r2, "{n}: AVX residuals");
                     assert_eq!(wide, portable, "{n}: AVX sums");
                 }
