@@ -503,8 +503,13 @@ fn coverage(diamonds: &mut [Real], sort: bool) -> Real {
     for &p in diamonds.iter() {
         // `p` is in [0, 4]; a rounding to 4 goes in the last bucket.
         let b = ((p * width) as usize).min(buckets - 1);
-        lo[b] = lo[b].min(p);
-        hi[b] = hi[b].max(p);
+        // No NaN here (refused above): plain comparisons.
+        if p < lo[b] {
+            lo[b] = p;
+        }
+        if p > hi[b] {
+            hi[b] = p;
+        }
     }
     // From the first non-empty bucket round to it again (there is one:
     // n ≥ 2 directions, none NaN).
@@ -519,7 +524,7 @@ fn coverage(diamonds: &mut [Real], sort: bool) -> Real {
         }
     }
     pairs.push((last, lo[first], lo[first] + 4.0 - last));
-    widest_gap(pairs.into_iter())
+    widest_gap(pairs.iter().copied())
 }
 
 /// The coverage, degrees, from the consecutive directions `(a, b, Δp)`.
