@@ -381,7 +381,9 @@ impl Circle3Problem<'_> {
         let h = n.dot(&d);
         let q = d - n * h;
         let rho = q.norm().max(1e-300);
-        let qh = q / rho;
+        // One division, then products (three divisions were a tenth of a
+        // flange fit's finish).
+        let qh = q * (1.0 / rho);
         let (qu, qv) = (qh.dot(&u), qh.dot(&v));
         let j_rho = SVector::<Real, 6>::from_column_slice(&[-qu, -qv, 0.0, -h * qu, -h * qv, -1.0]);
         let j_h = SVector::<Real, 6>::from_column_slice(&[0.0, 0.0, -1.0, d.dot(&u), d.dot(&v), 0.0]);
@@ -584,7 +586,8 @@ pub fn fit_circle_3d_weighted(
         Circle3State { center: c0 + u * c2.center.x + v * c2.center.y, normal, radius: c2.radius };
     // Per-point norm of what the robust loss saw, the point's weight, and the scale.
     let mut norms: Vec<Real> = Vec::new();
-    let mut weights = vec![1.0; points.len()];
+    // Set with the norms (the 3-D refinement), read only with them.
+    let mut weights: Vec<Real> = Vec::new();
     let mut scale = 0.0;
     if options.method == CircleMethod::Lm3d || robust || relative.is_some() {
         // Robust fits always refine jointly in 3-D, so that a point off the

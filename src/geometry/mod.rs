@@ -184,10 +184,13 @@ impl Residuals {
     /// Statistics over the points whose `keep` flag is set.
     #[must_use]
     pub fn new(per_point: Vec<Real>, keep: &[bool]) -> Self {
-        let kept: Vec<Real> = per_point.iter().zip(keep).filter(|(_, k)| **k).map(|(r, _)| *r).collect();
-        let n = kept.len().max(1) as Real;
-        let rms = (kept.iter().map(|r| r * r).sum::<Real>() / n).sqrt();
-        let max_abs = kept.iter().fold(0.0, |m: Real, r| m.max(r.abs()));
+        let (mut sum, mut n, mut max_abs) = (0.0, 0usize, 0.0);
+        for (r, _) in per_point.iter().zip(keep).filter(|(_, k)| **k) {
+            sum += r * r;
+            n += 1;
+            max_abs = Real::max(max_abs, r.abs());
+        }
+        let rms = (sum / n.max(1) as Real).sqrt();
         Self { per_point, rms, max_abs, weighted_rms: None }
     }
 
@@ -470,8 +473,10 @@ fn diamond_direction(p: Real) -> (Real, Real) {
 /// seventh of a 549-point cylinder fit.
 #[must_use]
 pub(crate) fn angular_coverage_deg(diamonds: &mut [Real]) -> Real {
-    let sort = diamonds.len() >= SORTED_COVERAGE;
-    coverage(diamonds, sort)
+    // A handful sorts in place (no allocation); a big scan sorts on every
+    // core; between, the buckets.
+    let n = diamonds.len();
+    coverage(diamonds, !(BUCKETED_COVERAGE..SORTED_COVERAGE).contains(&n))
 }
 
 /// [`angular_coverage_deg`], its gaps from sorted values or from buckets.
@@ -486,7 +491,11 @@ fn coverage(diamonds: &mut [Real], sort: bool) -> Real {
     // for the last gap, `+ 4`).
     if sort {
         use rayon::slice::ParallelSliceMut as _;
-        diamonds.par_sort_unstable_by(Real::total_cmp);
+        if n >= SORTED_COVERAGE {
+            diamonds.par_sort_unstable_by(Real::total_cmp);
+        } else {
+            diamonds.sort_unstable_by(Real::total_cmp);
+        }
         // Read from the sorted values, not gathered (24 bytes a point of a
         // big scan).
         let wrap = (diamonds[n - 1], diamonds[0], diamonds[0] + 4.0 - diamonds[n - 1]);
@@ -569,6 +578,10 @@ fn widest_gap(pairs: impl Iterator<Item = (Real, Real, Real)> + Clone) -> Real {
 /// From this many directions the coverage sorts them (on every core): the
 /// buckets of the linear method would be 32 bytes a point of a big scan.
 const SORTED_COVERAGE: usize = 50_000;
+
+/// Below this many directions (a flange's rim) the coverage sorts them in
+/// place: three allocations of the buckets cost more than the sort.
+const BUCKETED_COVERAGE: usize = 128;
 
 /// Warn when a radius suggests metres or inches instead of millimetres.
 /// Robot tools and flanges have radii between about 1 mm and 1 m.
