@@ -277,7 +277,19 @@ struct Timing {
 
 /// Run `fit` `n` times on the already-parsed points (parsing and printing
 /// are not timed) and summarise the wall time of each call.
+/// Untimed fits before the timed ones: caches, branch predictors and the
+/// CPU's clock settle (as a criterion warm-up does). Without it, 200 fits
+/// of 25 µs — 5 ms in all — were timed partly at the clock a fresh process
+/// starts at: the first data set of a peers run measured 35–87 µs where
+/// the others measured 23–49 µs.
+const WARM_UP: std::time::Duration = std::time::Duration::from_millis(50);
+
 fn time_fit(n: usize, mut fit: impl FnMut()) -> Timing {
+    let start = std::time::Instant::now();
+    fit();
+    while start.elapsed() < WARM_UP {
+        fit();
+    }
     let mut t: Vec<f64> = (0..n)
         .map(|_| {
             let s = std::time::Instant::now();

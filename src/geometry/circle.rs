@@ -26,7 +26,7 @@ use super::{
 };
 use crate::math::{perpendicular_basis, Dir3, Matrix3, Point2, Point3, Real, Vector3};
 use crate::optimize::lm::{self, Problem, RobustLoss};
-use nalgebra::{DMatrix, Matrix4, SVector, Vector4};
+use nalgebra::{DMatrix, Matrix4, SMatrix, SVector, Vector4};
 use serde::Serialize;
 
 /// A circle in a plane.
@@ -647,7 +647,8 @@ fn finish_circle(
 ) -> Result<CircleFit, FitError> {
     let (u, v) = perpendicular_basis(&state.normal);
     let mut per_point = Vec::with_capacity(points.len());
-    let mut normal = lm::Normal::<6>::default();
+    // The upper triangle of JᵀWJ, and Σ w (e² + h²).
+    let (mut m, mut sum_sq) = ([[0.0; 6]; 6], 0.0);
     let mut angles = Vec::with_capacity(points.len());
     let rejected = if norms.len() == points.len() {
         rejections(norms, &weights, loss, scale, relative)
@@ -665,15 +666,42 @@ fn finish_circle(
         let dist = (e_rho * e_rho + h * h).sqrt();
         per_point.push(if e_rho < 0.0 { -dist } else { dist });
         if keep[i] {
-            // The upper triangle of the two rows' products (lm::Normal),
-            // not two full 6 × 6 outer products and their sum.
-            let wi = relative.map_or(1.0, |w| w[i]);
-            normal.add(wi, e_rho, &j_rho);
-            normal.add(wi, h, &j_h);
+            // The two rows' products, upper triangle, their structural
+            // zeros skipped: j_ρ = (a₀, a₁, 0, a₃, a₄, −1) and
+            // j_h = (0, 0, −1, b₃, b₄, 0) (`rows`) give 18 entries of the
+            // 42 that two general rows would (a sixth of a flange fit).
+            let w = relative.map_or(1.0, |w| w[i]);
+            let [a0, a1, _, a3, a4, _] = j_rho.into();
+            let [_, _, _, b3, b4, _] = j_h.into();
+            let (wa0, wa1, wa3, wa4) = (w * a0, w * a1, w * a3, w * a4);
+            let (wb3, wb4) = (w * b3, w * b4);
+            for (entry, add) in [
+                ((0, 0), wa0 * a0),
+                ((0, 1), wa0 * a1),
+                ((0, 3), wa0 * a3),
+                ((0, 4), wa0 * a4),
+                ((0, 5), -wa0),
+                ((1, 1), wa1 * a1),
+                ((1, 3), wa1 * a3),
+                ((1, 4), wa1 * a4),
+                ((1, 5), -wa1),
+                ((2, 2), w),
+                ((2, 3), -wb3),
+                ((2, 4), -wb4),
+                ((3, 3), wa3 * a3 + wb3 * b3),
+                ((3, 4), wa3 * a4 + wb3 * b4),
+                ((3, 5), -wa3),
+                ((4, 4), wa4 * a4 + wb4 * b4),
+                ((4, 5), -wa4),
+                ((5, 5), w),
+            ] {
+                m[entry.0][entry.1] += add;
+            }
+            sum_sq += w * (e_rho * e_rho + h * h);
             angles.push(super::diamond_angle(qh.dot(&u), qh.dot(&v)));
         }
     }
-    let (jtj, _, sum_sq) = normal.finish();
+    let jtj = SMatrix::<Real, 6, 6>::from_fn(|r, c| m[r.min(c)][r.max(c)]);
     let kept = angles.len();
     let sigma2 = options.fit.noise.variance(sum_sq, (2 * kept).saturating_sub(6));
     // JᵀWJ is symmetric and, for a fit that is determined, positive
@@ -817,6 +845,42 @@ mod tests {
         }
         let p3: Vec<Point3> = (0..10).map(|i| Point3::new(i as Real, 2.0 * i as Real, 1.0)).collect();
         assert!(matches!(fit_circle_3d(&p3, &CircleOptions::default()), Err(FitError::Degenerate { .. })));
+    }
+
+    /// The finish's information matrix, summed entry by entry with the
+    /// rows' structural zeros skipped, is the one two general rows give
+    /// (`lm::Normal`), with and without per-point σ.
+    #[test]
+    fn the_covariance_is_the_rows_information_inverted() {
+        let pts: Vec<Point3> = (0..58)
+            .map(|k| {
+                let a = f64::from(k) * 0.1;
+                let wobble = 0.05 * (f64::from(k) * 1.7).sin();
+                Point3::new(
+                    50.0 + (63.0 + wobble) * a.cos(),
+                    6.0 + 63.0 * a.sin() * 0.94,
+                    -1800.0 + 0.3 * wobble,
+                )
+            })
+            .collect();
+        let sigma: Vec<Real> = (0..58).map(|k| 0.05 + 0.01 * f64::from(k % 4)).collect();
+        for sig in [None, Some(&sigma[..])] {
+            let fit = fit_circle_3d_weighted(&pts, sig, &CircleOptions::default()).unwrap();
+            let state = Circle3State { center: fit.center, normal: fit.normal, radius: fit.radius };
+            let relative =
+                sig.map(|s| super::super::relative_weights("circle", s, 58, NoiseModel::default()).unwrap());
+            let mut normal = lm::Normal::<6>::default();
+            for (i, p) in pts.iter().enumerate() {
+                let (e_rho, h, j_rho, j_h, _) = Circle3Problem::rows(&state, (fit.u, fit.v), p);
+                let w = relative.as_ref().map_or(1.0, |w| w[i]);
+                normal.add(w, e_rho, &j_rho);
+                normal.add(w, h, &j_h);
+            }
+            let (jtj, _, _) = normal.finish();
+            let cov = SMatrix::<Real, 6, 6>::from_fn(|r, c| fit.covariance.matrix[r][c]) / fit.sigma2;
+            let identity = cov * jtj;
+            assert!((identity - SMatrix::<Real, 6, 6>::identity()).norm() < 1e-6, "{identity}");
+        }
     }
 
     #[test]
