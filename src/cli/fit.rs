@@ -275,15 +275,16 @@ struct Timing {
     mean_us: f64,
 }
 
-/// Run `fit` `n` times on the already-parsed points (parsing and printing
-/// are not timed) and summarise the wall time of each call.
-/// Untimed fits before the timed ones: caches, branch predictors and the
-/// CPU's clock settle (as a criterion warm-up does). Without it, 200 fits
-/// of 25 µs — 5 ms in all — were timed partly at the clock a fresh process
-/// starts at: the first data set of a peers run measured 35–87 µs where
-/// the others measured 23–49 µs.
+/// Untimed fits before the timed ones: caches and branch predictors warm,
+/// as a criterion warm-up does, so that a short run (200 fits of 25 µs are
+/// 5 ms) times the steady state the in-process peers are timed in. (It did
+/// not explain the slower first data sets of the peers runs: those stayed,
+/// with the VM's phases.)
 const WARM_UP: std::time::Duration = std::time::Duration::from_millis(50);
 
+/// Run `fit` `n` times on the already-parsed points (parsing and printing
+/// are not timed) and summarise the wall time of each call,
+/// after [`WARM_UP`] of untimed ones (at least one).
 fn time_fit(n: usize, mut fit: impl FnMut()) -> Timing {
     let start = std::time::Instant::now();
     fit();

@@ -127,6 +127,9 @@ pub fn fit_circle_2d(points: &[Point2], method: CircleMethod) -> Result<Circle2,
     // One division, then products: two divisions a point were a twelfth
     // of a cylinder fit's start.
     let inv = 1.0 / rms;
+    if !inv.is_finite() {
+        return Err(FitError::Degenerate { model: "circle", reason: "all points coincide".into() });
+    }
     let xy: Vec<(Real, Real)> = points.iter().map(|p| ((p.x - mean.x) * inv, (p.y - mean.y) * inv)).collect();
     let circle = match method {
         CircleMethod::Kasa => kasa(&xy)?,

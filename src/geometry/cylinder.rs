@@ -374,7 +374,7 @@ impl Pass<'_> {
     fn sum<L: Lanes>(self, l: L, start: usize, out: &mut [Real]) -> lm::Normal<5> {
         let Self { problem, s, basis, w } = self;
         let weight = |i: usize| w.map_or(1.0, |w| w[i]);
-        let mut lanes = lm::Normal4::<5, L::V>::new(l.splat(0.0));
+        let mut lanes = lm::Normal4::<5, L::V>::new(l);
         let mut quads = out.chunks_exact_mut(4);
         let mut i = start;
         for q in quads.by_ref() {
@@ -797,7 +797,7 @@ fn finish_pass(
         diamonds: Vec::with_capacity(n),
         extent: [Real::INFINITY, Real::NEG_INFINITY],
     };
-    let mut lanes = lm::Normal4::<5, f64x4>::new(f64x4::ZERO);
+    let mut lanes = lm::Normal4::<5, f64x4>::new(Portable);
     let (mut lo, mut hi) = (f64x4::splat(Real::INFINITY), f64x4::splat(Real::NEG_INFINITY));
     let quads = n / 4 * 4;
     for i in (0..quads).step_by(4) {

@@ -5,8 +5,11 @@
 //! have).
 //!
 //! Both do the same IEEE operations in the same order (no fused
-//! multiply-add), so their results are the same to the bit;
-//! `geometry::cylinder`'s tests hold them to it.
+//! multiply-add), so their sums are the same to the bit;
+//! `geometry::cylinder`'s tests hold them to it. One difference, which no
+//! sum shows: `wide` negates as `0 − x`, the AVX type flips the sign bit,
+//! so `-(+0)` is `+0` in one and `−0` in the other (and a sum from `+0`
+//! of `−0` is `+0`).
 //!
 //! Pure: no I/O.
 
@@ -161,7 +164,8 @@ mod avx {
 
     impl Neg for AvxF64x4 {
         type Output = Self;
-        /// The sign bit flipped, as `-x` of an `f64`.
+        /// The sign bit flipped, as `-x` of an `f64` (`wide` 0.7 computes
+        /// `0 − x`, which differs only for `+0`: module note).
         #[inline(always)]
         fn neg(self) -> Self {
             // SAFETY: a value proves AVX (module note).

@@ -114,9 +114,10 @@ pub struct Normal4<const P: usize, V> {
 }
 
 impl<const P: usize, V: Lane> Normal4<P, V> {
-    /// Empty sums, from the lanes' zero (made by their [`super::lanes::Lanes`]).
+    /// Empty sums, in the lanes `l` makes.
     #[inline(always)]
-    pub fn new(zero: V) -> Self {
+    pub fn new<L: super::lanes::Lanes<V = V>>(l: L) -> Self {
+        let zero = l.splat(0.0);
         Self { jtj: [[zero; P]; P], jtr: [zero; P], cost: zero }
     }
 
