@@ -210,15 +210,17 @@ struct CylProblem {
 }
 
 impl CylProblem {
-    fn new(centred: &[Vector3], sqrt_w: Option<Vec<Real>>) -> Self {
-        let xyz = [0, 1, 2].map(|k| centred.iter().map(|p| p[k]).collect());
-        Self { xyz, sqrt_w }
-    }
-
     /// `points − mu`, by coordinate, with no point-by-point copy between.
     fn centred(points: &[Point3], mu: &Point3, sqrt_w: Option<Vec<Real>>) -> Self {
         let xyz = [0, 1, 2].map(|k| points.iter().map(|p| p[k] - mu[k]).collect());
         Self { xyz, sqrt_w }
+    }
+
+    /// The rows `idx` (a big scan's sample), by coordinate, with their σ
+    /// weights.
+    fn subset(&self, idx: &[usize]) -> Self {
+        let pick = |v: &Vec<Real>| idx.iter().map(|&i| v[i]).collect();
+        Self { xyz: [0, 1, 2].map(|k| pick(&self.xyz[k])), sqrt_w: self.sqrt_w.as_ref().map(pick) }
     }
 
     /// The points on the plane across `w`, in its basis `(u, v)`.
@@ -616,9 +618,7 @@ pub fn fit_cylinder_weighted(
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(points.len() as u64);
         let mut idx = rand::seq::index::sample(&mut rng, points.len(), ROBUST_SAMPLE_POINTS).into_vec();
         idx.sort_unstable();
-        let sub: Vec<Vector3> = idx.iter().map(|&i| problem.point(i)).collect();
-        let sample =
-            CylProblem::new(&sub, problem.sqrt_w.as_ref().map(|w| idx.iter().map(|&i| w[i]).collect()));
+        let sample = problem.subset(&idx);
         lm::solve_robust_sampled(&problem, &sample, start, loss, 1, &settings)
     } else {
         lm::solve_robust(&problem, start, loss, 1, &settings)
@@ -1098,9 +1098,8 @@ mod tests {
     fn full_rounds(pts: &[Point3], sigma: Option<&[Real]>, noise: NoiseModel) -> (Vec<usize>, Real) {
         let plain = fit_cylinder_weighted(pts, sigma, &CylinderOptions::default()).unwrap();
         let mu = centroid(pts);
-        let centred: Vec<Vector3> = pts.iter().map(|p| p - mu).collect();
         let relative = sigma.map(|s| relative_weights("cylinder", s, pts.len(), noise).unwrap());
-        let problem = CylProblem::new(&centred, relative.map(|w| w.iter().map(|x| x.sqrt()).collect()));
+        let problem = CylProblem::centred(pts, &mu, relative.map(|w| w.iter().map(|x| x.sqrt()).collect()));
         let w = plain.axis_direction;
         let c = plain.axis_point - mu;
         let start = CylState { c: c - w.into_inner() * c.dot(&w), w, r: plain.radius };
@@ -1184,14 +1183,13 @@ mod tests {
         for n in [5usize, 7, 549, 3 * 16_384 + PARALLEL_ROWS + 7] {
             let pts = surface(&truth, n, 150.0);
             let mu = centroid(&pts);
-            let centred: Vec<Vector3> = pts.iter().map(|p| p - mu).collect();
             let state = CylState {
                 c: Vector3::new(0.3, -0.2, 0.1),
                 w: Dir3::new_normalize(Vector3::new(0.12, 0.18, 1.0)),
                 r: 17.0,
             };
             for sqrt_w in [None, Some((0..n).map(|i| 1.0 + (i % 3) as Real * 0.5).collect::<Vec<_>>())] {
-                let problem = CylProblem::new(&centred, sqrt_w);
+                let problem = CylProblem::centred(&pts, &mu, sqrt_w);
                 let lm_w: Vec<Real> = (0..n).map(|i| if i % 5 == 0 { 0.0 } else { 0.7 }).collect();
                 let mut r = Vec::new();
                 let (jtj, jtr, cost) = problem.normal_equations(&state, Some(&lm_w), &mut r);

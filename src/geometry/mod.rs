@@ -386,7 +386,7 @@ fn hashed_duplicates(points: &[Point3], max_probes: usize) -> Option<Vec<usize>>
 fn sorted_duplicates(points: &[Point3]) -> Vec<usize> {
     let mut keyed: Vec<([u64; 3], usize)> =
         points.iter().enumerate().map(|(i, p)| (point_key(p), i)).collect();
-    if keyed.len() >= 50_000 {
+    if keyed.len() >= HASHED_DUPLICATES {
         use rayon::slice::ParallelSliceMut as _;
         keyed.par_sort_unstable();
     } else {
@@ -463,7 +463,8 @@ fn diamond_direction(p: Real) -> (Real, Real) {
 /// told by a pseudo-angle and its true turn taken from the directions,
 /// exactly.
 ///
-/// Up to [`SORTED_COVERAGE`] directions no sort is needed (the linear-time
+/// From [`BUCKETED_COVERAGE`] up to [`SORTED_COVERAGE`] directions no sort
+/// is needed (fewer sort in place, more on every core; the linear-time
 /// maximum-gap method, Gonzalez 1975): the `n` gaps round the circle sum to
 /// 4, so the largest `Δp` is at least `4/n`; in `2n + 2` buckets of width
 /// under `2/n` a gap inside one bucket is under half of that and can be no
