@@ -12,11 +12,26 @@ use serde_json::Value;
 const ANNOTATIONS: &[&str] =
     &["title", "description", "$comment", "contentEncoding", "$schema", "$id", "default"];
 
+/// The first place an instance breaks its schema (or the schema uses a
+/// keyword this validator does not know).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{path}: {what}")]
+pub struct Violation {
+    /// The JSON path of the value (`$.a.b[0]`).
+    pub path: String,
+    /// What is wrong there.
+    pub what: String,
+}
+
+fn violation(path: &str, what: String) -> Violation {
+    Violation { path: path.to_string(), what }
+}
+
 /// Validate `instance` against `schema`; the error names the JSON path.
 ///
 /// # Errors
-/// The first violation, as `"<path>: <what>"`.
-pub fn validate(schema: &Value, instance: &Value) -> Result<(), String> {
+/// The first violation.
+pub fn validate(schema: &Value, instance: &Value) -> Result<(), Violation> {
     check(schema, instance, "$")
 }
 
@@ -33,12 +48,12 @@ fn type_ok(t: &str, v: &Value) -> bool {
     }
 }
 
-fn check(schema: &Value, v: &Value, path: &str) -> Result<(), String> {
+fn check(schema: &Value, v: &Value, path: &str) -> Result<(), Violation> {
     let Some(s) = schema.as_object() else {
         return match schema {
             Value::Bool(true) => Ok(()),
-            Value::Bool(false) => Err(format!("{path}: no value is allowed here")),
-            _ => Err(format!("{path}: schema is not an object")),
+            Value::Bool(false) => Err(violation(path, "no value is allowed here".into())),
+            _ => Err(violation(path, "schema is not an object".into())),
         };
     };
     for (k, rule) in s {
@@ -47,10 +62,10 @@ fn check(schema: &Value, v: &Value, path: &str) -> Result<(), String> {
                 let ok = match rule {
                     Value::String(t) => type_ok(t, v),
                     Value::Array(ts) => ts.iter().filter_map(Value::as_str).any(|t| type_ok(t, v)),
-                    _ => return Err(format!("{path}: bad 'type' in schema")),
+                    _ => return Err(violation(path, "bad 'type' in schema".into())),
                 };
                 if !ok {
-                    return Err(format!("{path}: expected type {rule}, found {}", short(v)));
+                    return Err(violation(path, format!("expected type {rule}, found {}", short(v))));
                 }
             }
             "properties" => {
@@ -67,7 +82,7 @@ fn check(schema: &Value, v: &Value, path: &str) -> Result<(), String> {
                     (rule, v.as_object(), s.get("properties").and_then(Value::as_object))
                 {
                     if let Some(extra) = obj.keys().find(|k| !props.contains_key(*k)) {
-                        return Err(format!("{path}: unexpected property {extra:?}"));
+                        return Err(violation(path, format!("unexpected property {extra:?}")));
                     }
                 }
             }
@@ -75,7 +90,7 @@ fn check(schema: &Value, v: &Value, path: &str) -> Result<(), String> {
                 if let (Some(req), Some(obj)) = (rule.as_array(), v.as_object()) {
                     for r in req.iter().filter_map(Value::as_str) {
                         if !obj.contains_key(r) {
-                            return Err(format!("{path}: missing required property {r:?}"));
+                            return Err(violation(path, format!("missing required property {r:?}")));
                         }
                     }
                 }
@@ -89,39 +104,40 @@ fn check(schema: &Value, v: &Value, path: &str) -> Result<(), String> {
             }
             "const" => {
                 if rule != v {
-                    return Err(format!("{path}: expected {rule}, found {}", short(v)));
+                    return Err(violation(path, format!("expected {rule}, found {}", short(v))));
                 }
             }
             "enum" => {
                 if !rule.as_array().is_some_and(|a| a.contains(v)) {
-                    return Err(format!("{path}: {} is not one of {rule}", short(v)));
+                    return Err(violation(path, format!("{} is not one of {rule}", short(v))));
                 }
             }
             "oneOf" | "anyOf" => {
-                let subs = rule.as_array().ok_or_else(|| format!("{path}: bad '{k}' in schema"))?;
+                let subs = rule.as_array().ok_or_else(|| violation(path, format!("bad '{k}' in schema")))?;
                 let n = subs.iter().filter(|sub| check(sub, v, path).is_ok()).count();
                 if (k == "oneOf" && n != 1) || (k == "anyOf" && n == 0) {
-                    return Err(format!("{path}: {} matches {n} of the {k} alternatives", short(v)));
+                    return Err(violation(path, format!("{} matches {n} of the {k} alternatives", short(v))));
                 }
             }
             "minimum" => {
                 if let (Some(m), Some(x)) = (rule.as_f64(), v.as_f64()) {
                     if x < m {
-                        return Err(format!("{path}: {x} is below the minimum {m}"));
+                        return Err(violation(path, format!("{x} is below the minimum {m}")));
                     }
                 }
             }
             "maximum" => {
                 if let (Some(m), Some(x)) = (rule.as_f64(), v.as_f64()) {
                     if x > m {
-                        return Err(format!("{path}: {x} is above the maximum {m}"));
+                        return Err(violation(path, format!("{x} is above the maximum {m}")));
                     }
                 }
             }
             other if ANNOTATIONS.contains(&other) => {}
             other => {
-                return Err(format!(
-                    "{path}: schema keyword {other:?} is not supported by toolcal's validator"
+                return Err(violation(
+                    path,
+                    format!("schema keyword {other:?} is not supported by toolcal's validator"),
                 ))
             }
         }
@@ -147,13 +163,17 @@ mod tests {
     fn basics() {
         let s = json!({"type": "object", "properties": {"a": {"type": "integer", "minimum": 0}, "b": {"type": "array", "items": {"type": "string"}}}, "required": ["a"]});
         assert!(validate(&s, &json!({"a": 3, "b": ["x"]})).is_ok());
-        assert!(validate(&s, &json!({"a": -1})).unwrap_err().contains("$.a"));
-        assert!(validate(&s, &json!({"b": []})).unwrap_err().contains("missing"));
-        assert!(validate(&s, &json!({"a": 1, "b": [1]})).unwrap_err().contains("$.b[0]"));
+        let e = validate(&s, &json!({"a": -1})).unwrap_err();
+        assert_eq!((e.path.as_str(), e.what.as_str()), ("$.a", "-1 is below the minimum 0"));
+        assert!(validate(&s, &json!({"b": []})).unwrap_err().to_string().contains("missing"));
+        assert!(validate(&s, &json!({"a": 1, "b": [1]})).unwrap_err().to_string().contains("$.b[0]"));
         assert!(validate(&s, &json!({"a": 1.5})).is_err());
         let e = json!({"oneOf": [{"const": 1}, {"const": 2}]});
         assert!(validate(&e, &json!(2)).is_ok());
         assert!(validate(&e, &json!(3)).is_err());
-        assert!(validate(&json!({"pattern": "x"}), &json!("x")).unwrap_err().contains("not supported"));
+        assert!(validate(&json!({"pattern": "x"}), &json!("x"))
+            .unwrap_err()
+            .to_string()
+            .contains("not supported"));
     }
 }

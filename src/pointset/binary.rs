@@ -101,7 +101,7 @@ fn ply_units(comments: &[String]) -> Result<Option<(Units, String)>, PointSetErr
         match super::units_statement(c) {
             None => {}
             Some(Ok(u)) => super::state_units(&mut units, u, format!("header comment {:?}", truncate(c)))?,
-            Some(Err(text)) => {
+            Some(Err(super::UnknownUnit(text))) => {
                 return Err(PointSetError::UnknownUnits {
                     where_: format!("header comment {:?}", truncate(c)),
                     text,

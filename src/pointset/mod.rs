@@ -333,12 +333,17 @@ pub enum PointSetError {
     Empty,
 }
 
+/// A unit's text that toolcal does not read (`µm`); the caller names where
+/// it stood ([`PointSetError::UnknownUnits`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) struct UnknownUnit(pub(crate) String);
+
 /// A comment that states the file's units: `units: mm`, `Unit = m`,
 /// `UNITS in` — the whole comment, the word `unit(s)` first and one unit
 /// after it. `None` for any other comment (a word "unit" in free text is
-/// not a statement); `Some(Err(text))` for a statement of a unit toolcal
+/// not a statement); `Some(Err(_))` for a statement of a unit toolcal
 /// does not read.
-pub(crate) fn units_statement(comment: &str) -> Option<Result<Units, String>> {
+pub(crate) fn units_statement(comment: &str) -> Option<Result<Units, UnknownUnit>> {
     let t = comment.trim();
     let lower = t.to_lowercase();
     let rest = lower.strip_prefix("units").or_else(|| lower.strip_prefix("unit"))?;
@@ -347,7 +352,7 @@ pub(crate) fn units_statement(comment: &str) -> Option<Result<Units, String>> {
     if rest.is_empty() || rest.split_whitespace().count() != 1 {
         return None;
     }
-    Some(Units::parse(rest).ok_or_else(|| rest.to_string()))
+    Some(Units::parse(rest).ok_or_else(|| UnknownUnit(rest.to_string())))
 }
 
 /// Record a units statement; a second one that disagrees is refused.

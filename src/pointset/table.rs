@@ -1,7 +1,9 @@
 //! The text formats: delimited and whitespace-separated tables (`csv`,
 //! `text`), named points (`named`) and Leica PTS (`pts`).
 
-use super::{state_units, truncate, units_statement, ColumnMap, Format, PointSetError, Raw, Units};
+use super::{
+    state_units, truncate, units_statement, ColumnMap, Format, PointSetError, Raw, Units, UnknownUnit,
+};
 use crate::math::Point3;
 
 /// What separates the values of a row.
@@ -116,13 +118,13 @@ enum Role {
 
 /// A header name without decorations (`X [mm]`, `x_mm`, `"x"`), and the
 /// unit the decoration states.
-fn column(field: &str) -> (Role, Option<Result<Units, String>>) {
+fn column(field: &str) -> (Role, Option<Result<Units, UnknownUnit>>) {
     let f = field.trim().trim_matches('"').trim();
     let lower = f.to_lowercase();
     let (base, unit) = match lower.find(['[', '(']) {
         Some(i) => (
             lower[..i].trim().to_string(),
-            Some(Units::parse(&lower[i..]).ok_or_else(|| lower[i..].to_string())),
+            Some(Units::parse(&lower[i..]).ok_or_else(|| UnknownUnit(lower[i..].to_string()))),
         ),
         None => (lower.clone(), None),
     };
@@ -188,7 +190,7 @@ fn header_layout(
     line: usize,
     text: &str,
 ) -> Result<(Layout, Option<Units>, Vec<String>), PointSetError> {
-    let cols: Vec<(Role, Option<Result<Units, String>>)> = fields.iter().map(|f| column(f)).collect();
+    let cols: Vec<(Role, Option<Result<Units, UnknownUnit>>)> = fields.iter().map(|f| column(f)).collect();
     let find = |want: Role, name: &'static str| {
         cols.iter().position(|(r, _)| *r == want).ok_or_else(|| PointSetError::MissingColumn {
             line,
@@ -211,7 +213,7 @@ fn header_layout(
             Some(Ok(u)) if counts => {
                 state_units(&mut unit, *u, format!("line {line}: header column {:?}", truncate(fields[i])))?
             }
-            Some(Err(t)) if counts => {
+            Some(Err(UnknownUnit(t))) if counts => {
                 return Err(PointSetError::UnknownUnits {
                     where_: format!("line {line}: header column {:?}", truncate(fields[i])),
                     text: t.clone(),
@@ -384,7 +386,9 @@ impl Table {
             match units_statement(c) {
                 None => {}
                 Some(Ok(u)) => state_units(units, u, where_())?,
-                Some(Err(text)) => return Err(PointSetError::UnknownUnits { where_: where_(), text }),
+                Some(Err(UnknownUnit(text))) => {
+                    return Err(PointSetError::UnknownUnits { where_: where_(), text })
+                }
             }
             return Ok(None);
         }
@@ -624,7 +628,9 @@ fn parse_pts(text: &str) -> Result<Raw, PointSetError> {
             match units_statement(c) {
                 None => {}
                 Some(Ok(u)) => state_units(&mut raw.units, u, where_())?,
-                Some(Err(text)) => return Err(PointSetError::UnknownUnits { where_: where_(), text }),
+                Some(Err(UnknownUnit(text))) => {
+                    return Err(PointSetError::UnknownUnits { where_: where_(), text })
+                }
             }
             continue;
         }

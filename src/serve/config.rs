@@ -198,6 +198,18 @@ pub struct Defaulted {
     pub value: String,
 }
 
+/// A setting whose value breaks a rule, named by its key.
+#[derive(Debug, Clone, thiserror::Error, PartialEq, Eq)]
+#[error("{key} = {value}: {rule}")]
+pub struct KeyError {
+    /// The key (`http.listen`), or the keys a rule between keys joins.
+    pub key: &'static str,
+    /// Its value as given.
+    pub value: String,
+    /// The rule it breaks.
+    pub rule: String,
+}
+
 /// `cell.toml` could not be used.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 #[error("{path}: {message}")]
@@ -310,7 +322,7 @@ impl CellConfig {
     /// # Errors
     /// `policy.approval_timeout_s` or `policy.set_timeout_s` at or above
     /// the robot's `tcTimeout` (an answer the robot would never read).
-    pub fn check_timeouts(&self) -> Result<(), String> {
+    pub fn check_timeouts(&self) -> Result<(), KeyError> {
         // The robot's wait covers the set's, the session's and the operator's.
         for (key, v) in [
             ("policy.approval_timeout_s", self.approval_timeout_s),
@@ -321,11 +333,15 @@ impl CellConfig {
             ),
         ] {
             if v >= self.robot_timeout_s {
-                return Err(format!(
-                    "{key} = {v}: must be below the robot's tcTimeout ({} s, policy.robot_timeout_s; \
-                     TcExchange.mod's CONST tcTimeout), or the answer arrives after the robot stopped waiting",
-                    self.robot_timeout_s
-                ));
+                return Err(KeyError {
+                    key,
+                    value: v.to_string(),
+                    rule: format!(
+                        "must be below the robot's tcTimeout ({} s, policy.robot_timeout_s; \
+                         TcExchange.mod's CONST tcTimeout), or the answer arrives after the robot stopped waiting",
+                        self.robot_timeout_s
+                    ),
+                });
             }
         }
         Ok(())
@@ -552,8 +568,8 @@ impl CellConfig {
                 other => other,
             },
         };
-        cfg.listen_addr().map_err(err)?;
-        cfg.check_timeouts().map_err(err)?;
+        cfg.listen_addr().map_err(|e| err(e.to_string()))?;
+        cfg.check_timeouts().map_err(|e| err(e.to_string()))?;
         if cfg.tool.is_some() && !cfg.tools.is_empty() {
             return Err(err("[tool] name and [[tools]] both name tools: give one or the other".into()));
         }
@@ -627,10 +643,12 @@ impl CellConfig {
     ///
     /// # Errors
     /// Not an `ip:port`.
-    pub fn listen_addr(&self) -> Result<core::net::SocketAddr, String> {
-        self.listen
-            .parse()
-            .map_err(|_| format!("http.listen = {:?}: expected ip:port, e.g. 127.0.0.1:8088", self.listen))
+    pub fn listen_addr(&self) -> Result<core::net::SocketAddr, KeyError> {
+        self.listen.parse().map_err(|_| KeyError {
+            key: "http.listen",
+            value: format!("{:?}", self.listen),
+            rule: "expected ip:port, e.g. 127.0.0.1:8088".into(),
+        })
     }
 }
 

@@ -143,12 +143,12 @@ async fn login(State(sh): Sh, req: Request) -> Response {
 }
 
 /// A form body, `application/x-www-form-urlencoded`.
-fn serde_urlencoded_form<T: serde::de::DeserializeOwned>(body: &[u8]) -> Result<T, String> {
+fn serde_urlencoded_form<T: serde::de::DeserializeOwned>(body: &[u8]) -> Result<T, serde_json::Error> {
     let pairs: Vec<(String, String)> = form_urlencoded::parse(body).into_owned().collect();
     let v = serde_json::Value::Object(
         pairs.into_iter().map(|(k, v)| (k, serde_json::Value::String(v))).collect(),
     );
-    serde_json::from_value(v).map_err(|e| e.to_string())
+    serde_json::from_value(v)
 }
 
 async fn page(State(sh): Sh) -> Response {

@@ -377,7 +377,7 @@ pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
         .state
         .clone()
         .ok_or_else(|| ServeError::Usage("serve needs --state DIR (or [state] dir)".into()))?;
-    let addr = cfg.listen_addr().map_err(ServeError::Usage)?;
+    let addr = cfg.listen_addr().map_err(|e| ServeError::Usage(e.to_string()))?;
     if !addr.ip().is_loopback() && opts.token.as_deref().is_none_or(str::is_empty) {
         return Err(ServeError::Usage(format!(
             "listening on {addr} (not loopback) needs an API token: set TOOLCAL_SERVE_TOKEN or [http] token_file"

@@ -12,7 +12,7 @@ use super::{now, Decision, OutOfBounds, Shared, Verdict};
 use crate::service::gate::Cause;
 use crate::service::session::{self, MeasurementSource, PushRequest, SessionRequest};
 use crate::service::writeback::{
-    Stage, StageHook, StageRecord, WriteBackOutcome, WriteBackPolicy, WriteTarget,
+    RecordError, Stage, StageHook, StageRecord, WriteBackOutcome, WriteBackPolicy, WriteTarget,
 };
 use crate::service::{Report, SessionError};
 use std::sync::Arc;
@@ -365,7 +365,7 @@ pub(super) fn hook(sh: &Arc<Shared>, id: i64) -> StageHook {
         };
         drop(s);
         sh.set_status(|st| st.stage = Some(r.stage.as_str().to_string()));
-        result.map_err(|e| e.to_string())
+        result.map_err(|e| RecordError::Hook { store: "the state database", source: Box::new(e) })
     }))
 }
 
@@ -681,12 +681,23 @@ pub(super) fn close_unanswered(
     });
 }
 
-async fn send_answer(sh: &Shared, id: Option<i64>, a: &Answer) -> Result<(), String> {
-    let client = sh.opts.controller.client().map_err(|e| e.to_string())?;
+/// Why an answer was not confirmed.
+#[derive(Debug, thiserror::Error)]
+enum AnswerError {
+    /// No client for the controller.
+    #[error(transparent)]
+    Connect(#[from] SessionError),
+    /// The handshake did not take the answer.
+    #[error(transparent)]
+    Handshake(#[from] handshake::HandshakeError),
+}
+
+async fn send_answer(sh: &Shared, id: Option<i64>, a: &Answer) -> Result<(), AnswerError> {
+    let client = sh.opts.controller.client()?;
     // The session's tool: its answer goes only to a request for that tool.
     let tool = id.and_then(|id| sh.db(|st| st.session(id)).ok().flatten()).map(|r| r.tool);
     let tool = tool.filter(|t| !t.is_empty());
-    let r = handshake::answer(&client, &sh.place, a, tool.as_deref()).await.map_err(|e| e.to_string());
+    let r = handshake::answer(&client, &sh.place, a, tool.as_deref()).await.map_err(AnswerError::from);
     let _ = crate::service::writeback::logout(&client).await;
     if let (Ok(()), Some(id)) = (&r, id) {
         tracing::debug!(session = id, "answer confirmed");

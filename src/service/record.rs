@@ -5,7 +5,7 @@
 use super::logcapture::Capture;
 use super::measurement::MeasurementSet;
 use super::report::{ControllerReport, Report};
-use super::writeback::{StageRecord, StageSink};
+use super::writeback::{RecordError, StageRecord, StageSink};
 use crate::audit::schema::{self, LogLevel};
 use crate::audit::{AuditError, Recorder};
 use crate::calibration::Calibration;
@@ -372,29 +372,25 @@ pub struct LogSink<'a> {
 }
 
 impl StageSink for LogSink<'_> {
-    fn stage(&mut self, tool: &str, r: &StageRecord) -> Result<(), String> {
-        let e = |e: AuditError| e.to_string();
+    fn stage(&mut self, tool: &str, r: &StageRecord) -> Result<(), RecordError> {
         if let Some(c) = self.client {
-            self.log.exchanges(&c.take_exchanges()).map_err(e)?;
+            self.log.exchanges(&c.take_exchanges())?;
         }
         if let Some(v) = &r.value {
-            self.log
-                .rec
-                .publish(
-                    schema::TOOLDATA,
-                    &json!({"stage": r.stage, "name": tool, "value": v, "source": "controller"}),
-                )
-                .map_err(e)?;
+            self.log.rec.publish(
+                schema::TOOLDATA,
+                &json!({"stage": r.stage, "name": tool, "value": v, "source": "controller"}),
+            )?;
         }
         let state = r.stage.journal_name(r.ok);
-        self.log.step(&state, &r.detail).map_err(e)?;
+        self.log.step(&state, &r.detail)?;
         match &self.hook {
             Some(h) => (h.0)(r),
             None => Ok(()),
         }
     }
 
-    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, String> {
+    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, RecordError> {
         let text = backup_module(tool, module, value, &self.when);
         let stem = self
             .log
@@ -404,11 +400,8 @@ impl StageSink for LogSink<'_> {
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| "session".into());
         let path = self.log.dir.join(format!("{stem}.backup_{tool}.mod"));
-        crate::service::files::write_atomic(&path, text.as_bytes(), false).map_err(|e| e.to_string())?;
-        self.log
-            .rec
-            .attach(&format!("backup_{tool}.mod"), "text/x-rapid", text.as_bytes())
-            .map_err(|e| e.to_string())?;
+        crate::service::files::write_atomic(&path, text.as_bytes(), false)?;
+        self.log.rec.attach(&format!("backup_{tool}.mod"), "text/x-rapid", text.as_bytes())?;
         Ok(Some(path.display().to_string()))
     }
 }

@@ -420,6 +420,27 @@ impl WriteBackReport {
     }
 }
 
+/// A record the write-back needs was not kept. Before the write this stops
+/// the write-back (nothing is sent); after it the write is rolled back.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    /// The session log (MCAP) did not take the stage or the backup.
+    #[error("the session log: {0}")]
+    Log(#[from] crate::audit::AuditError),
+    /// The backup module file could not be written.
+    #[error("the backup module: {0}")]
+    BackupFile(#[from] super::files::FileError),
+    /// A [`StageHook`]'s own store (the service's state database) did not
+    /// take the stage.
+    #[error("{store}: {source}")]
+    Hook {
+        /// What the hook keeps (`the state database`).
+        store: &'static str,
+        /// Why it did not.
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+}
+
 /// Where stages and the backup are recorded, durably, as they happen.
 pub trait StageSink: Send {
     /// Record a stage (the session log, synced to disk).
@@ -427,14 +448,14 @@ pub trait StageSink: Send {
     /// # Errors
     /// The record could not be written; before the write this stops the
     /// write-back, after it the write is rolled back.
-    fn stage(&mut self, tool: &str, record: &StageRecord) -> Result<(), String>;
+    fn stage(&mut self, tool: &str, record: &StageRecord) -> Result<(), RecordError>;
 
     /// Keep the backup: a module file a technician can load, and the log.
     /// Returns where the file went.
     ///
     /// # Errors
     /// The backup could not be kept; nothing is written then.
-    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, String>;
+    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, RecordError>;
 }
 
 /// Called at every stage after the log has it (the service's state
@@ -445,7 +466,7 @@ pub trait StageSink: Send {
 pub struct StageHook(pub std::sync::Arc<StageFn>);
 
 /// What a [`StageHook`] calls.
-pub type StageFn = dyn Fn(&StageRecord) -> Result<(), String> + Send + Sync;
+pub type StageFn = dyn Fn(&StageRecord) -> Result<(), RecordError> + Send + Sync;
 
 impl std::fmt::Debug for StageHook {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -458,10 +479,10 @@ impl std::fmt::Debug for StageHook {
 pub struct NoSink;
 
 impl StageSink for NoSink {
-    fn stage(&mut self, _: &str, _: &StageRecord) -> Result<(), String> {
+    fn stage(&mut self, _: &str, _: &StageRecord) -> Result<(), RecordError> {
         Ok(())
     }
-    fn backup(&mut self, _: &str, _: &str, _: &ToolData) -> Result<Option<String>, String> {
+    fn backup(&mut self, _: &str, _: &str, _: &ToolData) -> Result<Option<String>, RecordError> {
         Ok(None)
     }
 }
@@ -542,13 +563,13 @@ async fn perform(
             Persist::Skip(_) => Ok(()),
         }),
         Action::ReadPersisted { task, module, how } => Event::PersistedCopy(match how {
-            Persist::SyncPers => client.module_text(&task, &module).await.map_err(|e| e.to_string()),
+            Persist::SyncPers => client.module_text(&task, &module).await,
             Persist::Save { dir, name } => client
                 .download(&format!("{dir}/{name}"))
                 .await
-                .map(|b| String::from_utf8_lossy(&b).into_owned())
-                .map_err(|e| e.to_string()),
-            Persist::Skip(why) => Err(why),
+                .map(|b| String::from_utf8_lossy(&b).into_owned()),
+            // The machine reads no copy of a value it did not persist.
+            Persist::Skip(why) => Err(RwsError::Unsupported { what: format!("a persisted copy ({why})") }),
         }),
         Action::ReadTcp { mechunit, tool } => Event::Tcp(read_tcp(client, &mechunit, &tool).await),
         Action::Pause(d) => {

@@ -97,7 +97,8 @@ pub async fn run(opts: &DemoOptions, ctx: &Context) -> Result<DemoOutcome, Sessi
     let t0 = Instant::now();
     let mut timings = Vec::new();
     let scene = Scene::thesis_like();
-    let controller = Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).map_err(SessionError::Input)?;
+    let controller = Controller::new("IRB4400-toolcal", &DEFAULT_MODULES)
+        .map_err(|e| SessionError::Input(e.to_string()))?;
     // The thesis' flange pose (Appendix D) is the controller's default;
     // check, so that the demo's scene and its controller agree.
     let thesis = pose_from_six(&[1150.8, 28.7, 1324.9, 0.0, 90.0, 0.0]).expect("six numbers");

@@ -67,7 +67,8 @@ pub fn from_toml(text: &str, modules: &[String]) -> Result<(Controller, ServerCo
     let bad = ConfigError;
     let mut all: Vec<&str> = DEFAULT_MODULES.to_vec();
     all.extend(modules.iter().map(String::as_str));
-    let mut vc = Controller::new(c.system_name.as_deref().unwrap_or("IRB4400-toolcal"), &all).map_err(bad)?;
+    let mut vc = Controller::new(c.system_name.as_deref().unwrap_or("IRB4400-toolcal"), &all)
+        .map_err(|e| bad(e.to_string()))?;
     match c.opmode.as_deref().map(str::to_ascii_uppercase).as_deref() {
         None | Some("AUTO") => vc.opmode = OpMode::Auto,
         Some("MANR") => vc.opmode = OpMode::Manr,

@@ -79,10 +79,22 @@ impl Signal {
     ///
     /// # Errors
     /// The text and the allowed range.
-    pub fn parse_value(&self, text: &str) -> Result<u64, String> {
-        text.trim().parse::<u64>().ok().filter(|v| *v <= self.kind.max()).ok_or_else(|| {
-            format!("lvalue {text:?} is not 0..{} for {} {}", self.kind.max(), self.kind.as_str(), self.name)
-        })
+    pub fn parse_value(&self, text: &str) -> Result<u64, super::VcError> {
+        text.trim()
+            .parse::<u64>()
+            .ok()
+            .filter(|v| *v <= self.kind.max())
+            .ok_or_else(|| self.out_of_range(text))
+    }
+
+    /// `text` is not a value this signal holds.
+    pub(crate) fn out_of_range(&self, text: &str) -> super::VcError {
+        super::VcError::SignalValue {
+            signal: self.name.clone(),
+            kind: self.kind.as_str(),
+            max: self.kind.max(),
+            text: text.to_string(),
+        }
     }
 }
 
@@ -224,7 +236,7 @@ mod tests {
     fn values_are_checked_against_the_kind() {
         let sig = &default_signals()[3];
         assert_eq!(sig.parse_value("15"), Ok(15));
-        assert!(sig.parse_value("16").unwrap_err().contains("0..15"));
+        assert!(sig.parse_value("16").unwrap_err().to_string().contains("0..15"));
         assert!(default_signals()[2].parse_value("2").is_err());
         assert!(default_signals()[2].parse_value("-1").is_err());
     }

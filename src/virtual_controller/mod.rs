@@ -16,7 +16,7 @@ pub mod io;
 pub mod rws2;
 pub mod server;
 
-pub use controller::Controller;
+pub use controller::{Controller, VcError};
 pub use server::{Handle, ServerConfig};
 
 /// The robot-side RAPID modules of `rapid/`, loaded into `T_ROB1` by default.

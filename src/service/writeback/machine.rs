@@ -30,8 +30,8 @@
 //! [`RwsClient`]: crate::rws::client::RwsClient
 
 use super::{
-    Holds, Stage, StageRecord, TcpCheck, WriteBackOutcome, WriteBackPolicy, WriteBackReport, WriteTarget,
-    TCP_CHECK_DEG, TCP_CHECK_MM,
+    Holds, RecordError, Stage, StageRecord, TcpCheck, WriteBackOutcome, WriteBackPolicy, WriteBackReport,
+    WriteTarget, TCP_CHECK_DEG, TCP_CHECK_MM,
 };
 use crate::rapid::module::parse_module;
 use crate::rapid::{Record as _, ToolData};
@@ -179,9 +179,9 @@ pub enum Event {
     /// To [`Action::ReadValue`]: the literal.
     Value(Result<String, RwsError>),
     /// To [`Action::Record`]: the record as stamped, and whether it was kept.
-    Recorded(StageRecord, Result<(), String>),
+    Recorded(StageRecord, Result<(), RecordError>),
     /// To [`Action::KeepBackup`]: where the file went.
-    BackedUp(Result<Option<String>, String>),
+    BackedUp(Result<Option<String>, RecordError>),
     /// To [`Action::RequestRmmp`]: the last poll status.
     Rmmp(Result<String, RwsError>),
     /// To [`Action::RequestMastership`], [`Action::Write`],
@@ -190,7 +190,7 @@ pub enum Event {
     /// To [`Action::ReadMastership`].
     Mastership(Result<Mastership, RwsError>),
     /// To [`Action::ReadPersisted`]: the module text.
-    PersistedCopy(Result<String, String>),
+    PersistedCopy(Result<String, RwsError>),
     /// To [`Action::ReadTcp`].
     Tcp(Result<TcpReading, RwsError>),
     /// Instead of [`Action::Write`] or [`Action::Persist`] inside the
@@ -273,15 +273,22 @@ pub fn mechunit_of(task: &str, default: &str) -> String {
     }
 }
 
+/// A tframe whose quaternion gives no rotation (zero or not finite).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("the tframe of {tool} has no usable rotation")]
+pub struct NoRotation {
+    /// The tooldata's name.
+    pub tool: String,
+}
+
 /// Compare the robtarget with the new tool against the flange pose composed
 /// with `sent`'s `tframe` (thesis Eq. 3.12: base_from_tool =
 /// base_from_flange · flange_from_tool).
 ///
 /// # Errors
 /// `sent`'s `tframe` has no usable rotation.
-pub fn tcp_check(reading: &TcpReading, sent: &ToolData, tool: &str) -> Result<TcpCheck, String> {
-    let flange_from_tool =
-        sent.tframe.to_iso().ok_or_else(|| format!("the tframe of {tool} has no usable rotation"))?;
+pub fn tcp_check(reading: &TcpReading, sent: &ToolData, tool: &str) -> Result<TcpCheck, NoRotation> {
+    let flange_from_tool = sent.tframe.to_iso().ok_or_else(|| NoRotation { tool: tool.to_string() })?;
     let expected = reading.flange.to_iso() * flange_from_tool;
     let reported = reading.with_tool.to_iso();
     let d = reported.translation.vector - expected.translation.vector;
@@ -670,7 +677,8 @@ impl Machine {
             }
             (Phase::RbRead, Event::Value(r)) => self.on_rb_read(r),
             (Phase::RbReadPersisted, Event::PersistedCopy(r)) => {
-                self.rollback.persisted = Some(r.and_then(|t| persisted_value(&t, &self.target.tool)));
+                self.rollback.persisted =
+                    Some(r.map_err(|e| e.to_string()).and_then(|t| persisted_value(&t, &self.target.tool)));
                 self.rb_attempted()
             }
             // A stop asked while the rollback waits does not abandon it.
@@ -1067,7 +1075,7 @@ impl Machine {
         Action::KeepBackup { module: self.module.clone(), value: before }
     }
 
-    fn on_backup(&mut self, r: Result<Option<String>, String>) -> Action {
+    fn on_backup(&mut self, r: Result<Option<String>, RecordError>) -> Action {
         match r {
             Ok(path) => self.report.backup_file = path,
             Err(e) => {
@@ -1228,7 +1236,7 @@ impl Machine {
         }
     }
 
-    fn on_recorded(&mut self, then: Then, r: Result<(), String>) -> Action {
+    fn on_recorded(&mut self, then: Then, r: Result<(), RecordError>) -> Action {
         match then {
             Then::Decide => match r {
                 Ok(()) => self.decide(),
@@ -1404,10 +1412,10 @@ impl Machine {
         }
     }
 
-    fn on_read_persisted(&mut self, v: ToolData, r: Result<String, String>) -> Action {
+    fn on_read_persisted(&mut self, v: ToolData, r: Result<String, RwsError>) -> Action {
         let Some(sent) = self.sent else { return self.protocol("nothing sent") };
         let module = self.module.clone();
-        match r.and_then(|t| persisted_value(&t, self.tool())) {
+        match r.map_err(|e| e.to_string()).and_then(|t| persisted_value(&t, self.tool())) {
             Ok(p) if !same_at_controller_precision(&p, &sent) => {
                 self.failure = Some(format!("the persisted {module} holds {p}, not the value written"));
                 self.rollback_start()
@@ -1454,7 +1462,10 @@ impl Machine {
     fn on_tcp(&mut self, r: Result<TcpReading, RwsError>) -> Action {
         let Some(sent) = self.sent else { return self.protocol("nothing sent") };
         let tool = self.tool().to_string();
-        match r.map_err(|e| e.to_string()).and_then(|reading| tcp_check(&reading, &sent, &tool)) {
+        match r
+            .map_err(|e| e.to_string())
+            .and_then(|reading| tcp_check(&reading, &sent, &tool).map_err(|e| e.to_string()))
+        {
             Ok(c) => {
                 let ok = c.position_mm <= TCP_CHECK_MM && c.angle_deg <= TCP_CHECK_DEG;
                 let detail = format!(
@@ -1686,10 +1697,10 @@ impl Machine {
 
     /// The tool holds the backup; so must its persisted copy, or the
     /// rollback makes it so.
-    fn on_resume_old_persisted(&mut self, r: Result<String, String>) -> Action {
+    fn on_resume_old_persisted(&mut self, r: Result<String, RwsError>) -> Action {
         let Some((before, _)) = self.before.clone() else { return self.protocol("no backup") };
         let module = self.module.clone();
-        match r.and_then(|t| persisted_value(&t, self.tool())) {
+        match r.map_err(|e| e.to_string()).and_then(|t| persisted_value(&t, self.tool())) {
             Ok(p) if same_at_controller_precision(&p, &before) => self.resume_not_written(&before),
             Ok(p) => {
                 self.failure = Some(format!(

@@ -89,7 +89,8 @@ fn files(seed: u64) -> Vec<(String, Vec<u8>)> {
 }
 
 async fn start(scenario: Option<&Scenario>, seed: u64) -> Result<(Handle, String), SoakError> {
-    let mut c = Controller::new("IRB4400-toolcal", &DEFAULT_MODULES).map_err(SoakError::Controller)?;
+    let mut c = Controller::new("IRB4400-toolcal", &DEFAULT_MODULES)
+        .map_err(|e| SoakError::Controller(e.to_string()))?;
     let mut config = ServerConfig::default();
     if let Some(sc) = scenario {
         c.seed_faults(seed ^ sc.index.wrapping_mul(0x2545_F491_4F6C_DD1D));

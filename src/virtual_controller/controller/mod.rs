@@ -302,13 +302,51 @@ fn num(x: f64) -> String {
     format_sig(x, 7)
 }
 
+/// What the virtual controller's own API (the test's and the operator's
+/// hands, not its RWS face) refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum VcError {
+    /// A module that does not parse.
+    #[error("module does not parse: {0}")]
+    Module(#[from] crate::rapid::module::ModuleError),
+    /// A value that is not a RAPID literal.
+    #[error("{value:?}: {source}")]
+    Literal {
+        /// The text given.
+        value: String,
+        /// Why it is not a literal.
+        source: crate::rapid::literal::SyntaxError,
+    },
+    /// No data symbol of that name.
+    #[error("no symbol {0}")]
+    NoSymbol(String),
+    /// No signal at that path.
+    #[error("no signal {0}")]
+    NoSignal(String),
+    /// The arm cannot reach its start pose (the thesis' measurement pose).
+    #[error("the thesis pose: {0}")]
+    Pose(KinematicsError),
+    /// A value outside the signal's range.
+    #[error("lvalue {text:?} is not 0..{max} for {kind} {signal}")]
+    SignalValue {
+        /// The signal's name.
+        signal: String,
+        /// Its kind (`DI`, `GI`…).
+        kind: &'static str,
+        /// The largest value it holds.
+        max: u64,
+        /// The value given.
+        text: String,
+    },
+}
+
 impl Controller {
     /// An IRB4400 cell at the thesis' measurement pose (Appendix D), AUTO,
     /// motors on, RAPID stopped, with `modules` loaded into `T_ROB1`.
     ///
     /// # Errors
     /// A module that does not parse (the message names it).
-    pub fn new(system_name: &str, modules: &[&str]) -> Result<Self, String> {
+    pub fn new(system_name: &str, modules: &[&str]) -> Result<Self, VcError> {
         let mut c = Self {
             faults: Vec::new(),
             rng: <rand_xoshiro::Xoshiro256PlusPlus as rand::SeedableRng>::seed_from_u64(0),
@@ -341,7 +379,7 @@ impl Controller {
             c.load_module(m)?;
         }
         let thesis = PoseXyzEulerDeg { xyz_mm: [1150.8, 28.7, 1324.9], ezyx_deg: [0.0, 90.0, 0.0] };
-        c.move_flange_to(&thesis.to_iso()).map_err(|e| format!("the thesis pose: {e}"))?;
+        c.move_flange_to(&thesis.to_iso()).map_err(VcError::Pose)?;
         Ok(c)
     }
 

@@ -27,14 +27,14 @@ impl Controller {
     ///
     /// # Errors
     /// No such signal, or a value out of its range.
-    pub fn set_input(&mut self, path: &str, value: u64) -> Result<(), String> {
+    pub fn set_input(&mut self, path: &str, value: u64) -> Result<(), VcError> {
         let i = self
             .signals
             .iter()
             .position(|s| s.path().eq_ignore_ascii_case(path))
-            .ok_or_else(|| format!("no signal {path}"))?;
+            .ok_or_else(|| VcError::NoSignal(path.to_string()))?;
         if value > self.signals[i].kind.max() {
-            return Err(format!("{value} is out of range for {}", self.signals[i].name));
+            return Err(self.signals[i].out_of_range(&value.to_string()));
         }
         self.write_signal(i, value);
         Ok(())

@@ -9,8 +9,8 @@ impl Controller {
     ///
     /// # Errors
     /// RAPID syntax errors, with line and column.
-    pub fn load_module(&mut self, text: &str) -> Result<String, String> {
-        let m = parse_module(text).map_err(|e| format!("module does not parse: {e}"))?;
+    pub fn load_module(&mut self, text: &str) -> Result<String, VcError> {
+        let m = parse_module(text)?;
         let name = m.name.clone();
         self.symbols.retain(|s| !s.module.eq_ignore_ascii_case(&name));
         for d in &m.declarations {
@@ -57,13 +57,14 @@ impl Controller {
     ///
     /// # Errors
     /// No such symbol, or the value is not a RAPID literal.
-    pub fn edit_at_pendant(&mut self, name: &str, value: &str) -> Result<(), String> {
-        crate::rapid::parse_value(value).map_err(|e| format!("{value:?}: {e}"))?;
+    pub fn edit_at_pendant(&mut self, name: &str, value: &str) -> Result<(), VcError> {
+        crate::rapid::parse_value(value)
+            .map_err(|source| VcError::Literal { value: value.to_string(), source })?;
         let i = self
             .symbols
             .iter()
             .position(|s| s.name.eq_ignore_ascii_case(name))
-            .ok_or_else(|| format!("no symbol {name}"))?;
+            .ok_or_else(|| VcError::NoSymbol(name.to_string()))?;
         *self.writes.entry(self.symbols[i].name.to_ascii_uppercase()).or_insert(0) += 1;
         self.symbols[i].value = value.to_string();
         self.events.push(Change::Data {
@@ -351,7 +352,7 @@ impl Controller {
             ),
             Ok(_) => match self.load_module(&text) {
                 Ok(_) => self.no_content(req),
-                Err(e) => self.error(req, 400, code::FAIL, &e),
+                Err(e) => self.error(req, 400, code::FAIL, &e.to_string()),
             },
             Err(e) => {
                 self.error(req, 400, code::FAIL, &format!("rws_task.cpp[230] RAPID error in {path}: {e}"))

@@ -11,6 +11,11 @@ const BEFORE: &str = "[TRUE,[[0,0,370.5],[1,0,0,0]],[2.5,[0,0,150],[1,0,0,0],0,0
 const TOOL: &str = "tRivetGun";
 const MODULE: &str = "TcToolData";
 
+/// A record the disk did not take.
+fn disk_full() -> RecordError {
+    RecordError::Hook { store: "the session log", source: "No space left on device (os error 28)".into() }
+}
+
 /// The kinds of action, for counting and for aiming faults.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 enum Kind {
@@ -240,15 +245,12 @@ impl Sim {
                     None => Ok(self.value.clone()),
                 })
             }
-            Action::Record(r) => Event::Recorded(
-                r.clone(),
-                if fault.is_some() { Err("No space left on device (os error 28)".into()) } else { Ok(()) },
-            ),
-            Action::KeepBackup { .. } => Event::BackedUp(if fault.is_some() {
-                Err("disk full".into())
-            } else {
-                Ok(Some("b.mod".into()))
-            }),
+            Action::Record(r) => {
+                Event::Recorded(r.clone(), if fault.is_some() { Err(disk_full()) } else { Ok(()) })
+            }
+            Action::KeepBackup { .. } => {
+                Event::BackedUp(if fault.is_some() { Err(disk_full()) } else { Ok(Some("b.mod".into())) })
+            }
             Action::RequestRmmp { .. } => Event::Rmmp(match fault {
                 Some(f) => Err(self.err(f, "/users/rmmp")),
                 None => Ok(self.rmmp.into()),
@@ -297,7 +299,7 @@ impl Sim {
                 Event::Answered(outcome(self))
             }
             Action::ReadPersisted { .. } => Event::PersistedCopy(match fault {
-                Some(f) => Err(self.err(f, "/module").to_string()),
+                Some(f) => Err(self.err(f, "/module")),
                 None => Ok(self.module_text()),
             }),
             Action::Release => {
