@@ -6,7 +6,9 @@ Data: fitting.md §3 (r 17.44 mm, L 150 mm, 549 barrel points; R 63 mm,
 Accuracy: RMS over trials of the error against the truth, divided by the
 closed-form Cramér-Rao bound of fitting.md §1.4 / §2.7 (computed here,
 independently of toolcal). Time: median wall time per fit, in-process for
-everyone (toolcal: `toolcal fit --repeat N --json`, parsing excluded).
+everyone (toolcal: `toolcal fit --repeat N --json` on each data set,
+parsing excluded), every method on the same data sets, interleaved in
+blocks (see `run`).
 """
 
 import argparse
@@ -271,6 +273,12 @@ def rms(v):
     return math.sqrt(sum(x * x for x in v) / len(v)) if v else float("nan")
 
 
+# Fits timed in-process per data set (after toolcal's own 50 ms warm-up).
+TOOLCAL_REPEAT = 20
+# Data sets a method fits in a row before the next method takes them.
+BLOCK = 25
+
+
 def toolcal_fit(exe, shape, path, repeat):
     out = subprocess.run([exe, "fit", shape, path, "--json", "--repeat", str(repeat)],
                          capture_output=True, text=True, check=False)
@@ -336,27 +344,39 @@ def main():
                 w.writerow(["x", "y", "z"])
                 w.writerows(p.tolist())
             paths.append(path)
+        # Interleaved by blocks of data sets: each method fits a block in a
+        # row (warm, as a caller fitting many sets would see it; one set at
+        # a time left the peers' caches cold and made hyperLSQ 6× slower),
+        # then the next method the same block, so a drift of the VM's speed
+        # (30% within an hour here) falls on every method alike.
+        errs = [[] for _ in methods]
+        times = [[] for _ in methods]
+        failed = [{} for _ in methods]
+        for block in range(0, trials, BLOCK):
+            for m, (name, fn, n) in enumerate(methods):
+                for k in range(block, min(block + BLOCK, n)):
+                    if fn == "toolcal":
+                        # Timed on every data set, as the peers are: the median
+                        # over the sets of each set's in-process median.
+                        fit, t = toolcal_fit(a.toolcal, shape, paths[k], TOOLCAL_REPEAT)
+                        if t is not None:
+                            times[m].append(t)
+                        err = None if fit is None else "refused"
+                    else:
+                        fit, t, err = timed(fn, sets[k])
+                        times[m].append(t)
+                    if fit is None:
+                        failed[m][err or "failed"] = failed[m].get(err or "failed", 0) + 1
+                        continue
+                    errs[m].append(errors(fit, *truth))
         tool_time = None
-        for name, fn, n in methods:
-            errs, times, failed = [], [], {}
-            for k in range(n):
-                if fn == "toolcal":
-                    fit, t = toolcal_fit(a.toolcal, shape, paths[k], 200 if k == 0 else 1)
-                    if k == 0:
-                        times.append(t)
-                    err = None if fit is None else "refused"
-                else:
-                    fit, t, err = timed(fn, sets[k])
-                    times.append(t)
-                if fit is None:
-                    failed[err or "failed"] = failed.get(err or "failed", 0) + 1
-                    continue
-                errs.append(errors(fit, *truth))
-            med = statistics.median(times) if times else float("nan")
+        for m, (name, fn, n) in enumerate(methods):
+            med = statistics.median(times[m]) if times[m] else float("nan")
             if fn == "toolcal":
                 tool_time = med
-            ratio = [rms([e[i] for e in errs]) / crlb[i] for i in range(3)]
-            rows.append((shape, label, name, n, ratio, med, med / tool_time if tool_time else float("nan"), failed))
+            ratio = [rms([e[i] for e in errs[m]]) / crlb[i] for i in range(3)]
+            rows.append((shape, label, name, n, ratio, med, med / tool_time if tool_time else float("nan"),
+                         failed[m]))
             print(f"{shape:8} {label:28} {name:44} n={n:3} pos/ang/r = "
                   f"{ratio[0]:.2f}/{ratio[1]:.2f}/{ratio[2]:.2f} × CRLB, {med * 1e3:.3f} ms", file=sys.stderr)
 
@@ -397,8 +417,11 @@ def main():
             if s != shape:
                 continue
             fail = "" if not failed else " (" + ", ".join(f"{v} {k}" for k, v in failed.items()) + ")"
-            t = f"{med * 1e6:.0f} µs" if med < 1e-3 else f"{med * 1e3:.1f} ms" if med < 1 else f"{med:.2f} s"
-            out.append(f"| {label} | {name}{fail} | {n} | {ratio[0]:.2f} | {ratio[1]:.2f} | {ratio[2]:.2f} | {t} | {rel:.0f} |")
+            t = (f"{med * 1e6:.1f} µs" if med < 1e-5 else f"{med * 1e6:.0f} µs" if med < 1e-3
+                 else f"{med * 1e3:.1f} ms" if med < 1 else f"{med:.2f} s")
+            # One decimal where it decides a 15× goal.
+            x = f"{rel:.1f}" if rel < 100 else f"{rel:.0f}"
+            out.append(f"| {label} | {name}{fail} | {n} | {ratio[0]:.2f} | {ratio[1]:.2f} | {ratio[2]:.2f} | {t} | {x} |")
         out.append("")
     text = "\n".join(out)
     print(text)
