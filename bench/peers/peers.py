@@ -275,6 +275,9 @@ def rms(v):
 
 # Fits timed in-process per data set (after toolcal's own 50 ms warm-up).
 TOOLCAL_REPEAT = 20
+# The fast peers (100 sets or more), likewise: one untimed call on the set,
+# then the median of these; the slow ones are timed once per set.
+PEER_REPEAT = 5
 # Data sets a method fits in a row before the next method takes them.
 BLOCK = 25
 
@@ -291,13 +294,21 @@ def toolcal_fit(exe, shape, path, repeat):
     return (np.array(v["center"]), unit(v["normal"]), v["radius"]), t
 
 
-def timed(fn, p):
-    t = time.perf_counter()
+def timed(fn, p, repeat):
+    """A peer's fit of one data set: with `repeat` > 1, one untimed call and
+    then the median of `repeat` timed ones, as toolcal is timed on each set
+    (warm-up, then the median of its repeats); with 1, one timed call."""
+    times = []
     try:
-        r = fn(p)
+        if repeat > 1:
+            fn(p)
+        for _ in range(repeat):
+            t = time.perf_counter()
+            r = fn(p)
+            times.append(time.perf_counter() - t)
     except Exception as e:  # a peer that raises is a failed fit, reported as such
-        return None, time.perf_counter() - t, f"{type(e).__name__}"
-    return r, time.perf_counter() - t, None
+        return None, None, f"{type(e).__name__}"
+    return r, statistics.median(times), None
 
 
 def main():
@@ -356,15 +367,16 @@ def main():
             for m, (name, fn, n) in enumerate(methods):
                 for k in range(block, min(block + BLOCK, n)):
                     if fn == "toolcal":
-                        # Timed on every data set, as the peers are: the median
-                        # over the sets of each set's in-process median.
+                        # Timed on every data set, as the fast peers are: the
+                        # median over the sets of each set's median.
                         fit, t = toolcal_fit(a.toolcal, shape, paths[k], TOOLCAL_REPEAT)
                         if t is not None:
                             times[m].append(t)
-                        err = None if fit is None else "refused"
+                        err = "refused" if fit is None else None
                     else:
-                        fit, t, err = timed(fn, sets[k])
-                        times[m].append(t)
+                        fit, t, err = timed(fn, sets[k], PEER_REPEAT if n >= 100 else 1)
+                        if t is not None:
+                            times[m].append(t)
                     if fit is None:
                         failed[m][err or "failed"] = failed[m].get(err or "failed", 0) + 1
                         continue
