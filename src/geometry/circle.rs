@@ -19,10 +19,9 @@
 //! the solution (`σ̂²(JᵀJ)⁻¹`), so it is the first-order (KCR) covariance
 //! whatever the method.
 
-use super::plane::fit_plane;
+use super::plane::plane_frame;
 use super::{
-    angular_coverage_deg, finish_checks, rejections, FitError, FitOptions, FitWarning, NoiseModel, Rejection,
-    Residuals,
+    angular_coverage_deg, finish_checks, rejections, FitError, FitOptions, FitWarning, Rejection, Residuals,
 };
 use crate::math::{perpendicular_basis, Dir3, Matrix3, Point2, Point3, Real, Vector3};
 use crate::optimize::lm::{self, Problem, RobustLoss};
@@ -563,14 +562,16 @@ pub fn fit_circle_3d_weighted(
         Some(s) => Some(super::relative_weights("circle", s, points.len(), options.fit.noise)?),
         None => None,
     };
-    let plane = fit_plane(points, NoiseModel::FromResiduals).map_err(|e| match e {
+    // The plane's frame only: its residuals and covariance were an eighth
+    // of a flange fit, and the circle's own finish gives both.
+    let plane = plane_frame(points).map_err(|e| match e {
         FitError::NotEnoughPoints { got, need, .. } => {
             FitError::NotEnoughPoints { model: "circle", got, need }
         }
         FitError::Degenerate { reason, .. } => FitError::Degenerate { model: "circle", reason },
         other => other,
     })?;
-    let warnings = plane.warnings.clone();
+    let warnings: Vec<FitWarning> = plane.duplicates.into_iter().collect();
     let (c0, u) = (plane.point, plane.u);
     let mut normal = plane.normal;
     if let Some(h) = options.normal_hint {
@@ -870,8 +871,9 @@ mod tests {
         for sig in [None, Some(&sigma[..])] {
             let fit = fit_circle_3d_weighted(&pts, sig, &CircleOptions::default()).unwrap();
             let state = Circle3State { center: fit.center, normal: fit.normal, radius: fit.radius };
-            let relative =
-                sig.map(|s| super::super::relative_weights("circle", s, 58, NoiseModel::default()).unwrap());
+            let relative = sig.map(|s| {
+                super::super::relative_weights("circle", s, 58, super::super::NoiseModel::default()).unwrap()
+            });
             let mut normal = lm::Normal::<6>::default();
             for (i, p) in pts.iter().enumerate() {
                 let (e_rho, h, j_rho, j_h, _) = Circle3Problem::rows(&state, (fit.u, fit.v), p);

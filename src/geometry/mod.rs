@@ -493,9 +493,12 @@ fn coverage(diamonds: &mut [Real], sort: bool) -> Real {
     if sort {
         use rayon::slice::ParallelSliceMut as _;
         if n >= SORTED_COVERAGE {
-            diamonds.par_sort_unstable_by(Real::total_cmp);
+            diamonds.par_sort_unstable_by_key(|p| (p + 0.0).to_bits());
         } else {
-            diamonds.sort_unstable_by(Real::total_cmp);
+            // Diamond angles are in [0, 4] (−0 made +0): their bits sort as
+            // the numbers do, an integer compare for `total_cmp`'s four
+            // operations on each side.
+            diamonds.sort_unstable_by_key(|p| (p + 0.0).to_bits());
         }
         // Read from the sorted values, not gathered (24 bytes a point of a
         // big scan).
@@ -562,17 +565,34 @@ fn widest_gap(pairs: impl Iterator<Item = (Real, Real, Real)> + Clone) -> Real {
         return 0.0;
     };
     let least = angle(a0, b0, largest).max(largest);
-    // Of the candidates, the largest turn, told by the diamond angle of
-    // (dot, cross), which orders turns in [0, 2π) as they are ordered (a
-    // division each, where an atan2 each was a tenth of a cylinder fit; a
-    // scan all round has hundreds of candidates); 0 with Δp > 0 is the
-    // whole turn of directions that all coincide.
-    let widest = pairs.filter(|p| p.2 >= 0.5 * least).map(|(a, b, dp)| {
+    // Of the candidates, the largest turn, told without a division (an
+    // atan2 each was a tenth of a cylinder fit; a scan all round has
+    // hundreds of candidates): by the half-turn its (dot, cross) falls in,
+    // then by the sign of the cross product of two turns in the same half.
+    // A zero cross with Δp > 0 is the whole turn of directions that all
+    // coincide, above every other. Ties go to the later gap.
+    let half = |cross: Real, dot: Real, dp: Real| -> u8 {
+        if cross > 0.0 || (cross == 0.0 && dot >= 0.0) {
+            if cross == 0.0 && dp > 1e-9 {
+                2
+            } else {
+                0
+            }
+        } else {
+            1
+        }
+    };
+    let mut best: Option<(u8, Real, Real, Real, Real, Real)> = None;
+    for (a, b, dp) in pairs.filter(|p| p.2 >= 0.5 * least) {
         let (cross, dot) = turn(a, b);
-        let q = diamond_angle(dot, cross);
-        (if q == 0.0 && dp > 1e-9 { 4.0 } else { q }, a, b, dp)
-    });
-    let gap = widest.max_by(|x, y| x.0.total_cmp(&y.0)).map_or(0.0, |(_, a, b, dp)| angle(a, b, dp));
+        let h = half(cross, dot, dp);
+        let wider = best
+            .is_none_or(|(bh, bc, bd, ..)| h > bh || (h == bh && (h == 2 || bd * cross - bc * dot >= 0.0)));
+        if wider {
+            best = Some((h, cross, dot, a, b, dp));
+        }
+    }
+    let gap = best.map_or(0.0, |(.., a, b, dp)| angle(a, b, dp));
     (std::f64::consts::TAU - gap).max(0.0).to_degrees()
 }
 

@@ -50,15 +50,30 @@ impl PlaneFit {
     }
 }
 
-/// Orthogonal (total) least-squares plane: centroid and the eigenvector of
-/// the smallest eigenvalue of the centred scatter matrix — the same as the
-/// smallest right singular vector of the centred N×3 data (fitting.md §1.5).
+/// The frame of an orthogonal plane fit, without its residuals and
+/// covariance (what the circle needs of it).
+pub(crate) struct PlaneFrame {
+    /// The centroid, mm.
+    pub(crate) point: Point3,
+    /// Unit normal, toward the sensor origin (as [`PlaneFit::normal`]).
+    pub(crate) normal: Dir3,
+    /// First in-plane principal direction.
+    pub(crate) u: Vector3,
+    /// `normal × u`.
+    pub(crate) v: Vector3,
+    /// The scatter's eigenvalues, largest first (`λ₁ ≥ λ₂ ≥ λ₃ ≥ 0`), mm².
+    pub(crate) moments: [Real; 3],
+    /// The exact repeats among the points, if any.
+    pub(crate) duplicates: Option<FitWarning>,
+}
+
+/// [`fit_plane`]'s frame: the checks, the centroid and the scatter's
+/// eigenvectors.
 ///
 /// # Errors
-/// Fewer than 3 distinct points, non-finite input, or collinear points
-/// (the second in-plane moment is below `(1e-6)²` of the first).
-pub fn fit_plane(points: &[Point3], noise: NoiseModel) -> Result<PlaneFit, FitError> {
-    let dup = validate_points(points, "plane", 3)?;
+/// As [`fit_plane`].
+pub(crate) fn plane_frame(points: &[Point3]) -> Result<PlaneFrame, FitError> {
+    let duplicates = validate_points(points, "plane", 3)?;
     let c = centroid(points);
     let s = scatter(points, &c);
     let (vals, vecs) = sorted_symmetric_eigen(&s);
@@ -79,6 +94,19 @@ pub fn fit_plane(points: &[Point3], noise: NoiseModel) -> Result<PlaneFit, FitEr
     }
     let u = vecs[2];
     let v = n.cross(&u);
+    Ok(PlaneFrame { point: c, normal: Dir3::new_unchecked(n), u, v, moments: [l1, l2, l3], duplicates })
+}
+
+/// Orthogonal (total) least-squares plane: centroid and the eigenvector of
+/// the smallest eigenvalue of the centred scatter matrix — the same as the
+/// smallest right singular vector of the centred N×3 data (fitting.md §1.5).
+///
+/// # Errors
+/// Fewer than 3 distinct points, non-finite input, or collinear points
+/// (the second in-plane moment is below `(1e-6)²` of the first).
+pub fn fit_plane(points: &[Point3], noise: NoiseModel) -> Result<PlaneFit, FitError> {
+    let PlaneFrame { point: c, normal: n, u, v, moments: [l1, l2, l3], duplicates: dup } =
+        plane_frame(points)?;
     let per_point: Vec<Real> = points.iter().map(|p| n.dot(&(p - c))).collect();
     let count = points.len();
     let residuals = Residuals::new(per_point, &vec![true; count]);
@@ -88,7 +116,7 @@ pub fn fit_plane(points: &[Point3], noise: NoiseModel) -> Result<PlaneFit, FitEr
     let normal_covariance = (u * u.transpose() / l1 + v * v.transpose() / l2) * (sigma2 / nn);
     Ok(PlaneFit {
         point: c,
-        normal: Dir3::new_unchecked(n),
+        normal: n,
         u,
         v,
         in_plane_moments: [l1, l2],
