@@ -427,8 +427,9 @@ pub enum RecordError {
     /// The session log (MCAP) did not take the stage or the backup.
     #[error("the session log: {0}")]
     Log(#[from] crate::audit::AuditError),
-    /// The backup module file could not be written.
-    #[error("the backup module: {0}")]
+    /// The backup module file could not be written (the message names the
+    /// file; the machine's refusal says it was the backup).
+    #[error("{0}")]
     BackupFile(#[from] super::files::FileError),
     /// A [`StageHook`]'s own store (the service's state database) did not
     /// take the stage.

@@ -1685,8 +1685,16 @@ impl Machine {
         let persisted_once =
             matches!(stage, Stage::Persisted | Stage::ReadBack | Stage::TcpCheck | Stage::RolledBack);
         match &self.persist {
-            Persist::Skip(_) => self.resume_not_written(&v),
             _ if !persisted_once => self.resume_not_written(&v),
+            // RAPID runs now: the copy cannot be persisted again, but it can
+            // be read where it was persisted (as a stopped task is), so a
+            // module that still holds the new value is named, not passed
+            // over (a review found it was).
+            Persist::Skip(_) => {
+                let how = self.persist_for(false);
+                self.phase = Phase::ResumeOldPersisted;
+                self.read_persisted_action(how)
+            }
             how => {
                 let how = how.clone();
                 self.phase = Phase::ResumeOldPersisted;
@@ -1702,6 +1710,15 @@ impl Machine {
         let module = self.module.clone();
         match r.map_err(|e| e.to_string()).and_then(|t| persisted_value(&t, self.tool())) {
             Ok(p) if same_at_controller_precision(&p, &before) => self.resume_not_written(&before),
+            Ok(p) if matches!(self.persist, Persist::Skip(_)) => {
+                let (tool, backup) = (self.tool().to_string(), self.backup_text());
+                let m = format!(
+                    "{tool} holds the old value, but the persisted {module} holds {p}, and RAPID is running, so it \
+                     cannot be persisted again: stop RAPID and resume, or load the backup module, before a restart \
+                     loads {module}"
+                );
+                self.unknown(m, &backup, Some(&before))
+            }
             Ok(p) => {
                 self.failure = Some(format!(
                     "after the interruption the persisted {module} holds {p}, not the value the tool holds"
@@ -1775,7 +1792,18 @@ impl Machine {
     fn on_rb_read(&mut self, r: Result<String, RwsError>) -> Action {
         self.rollback.value = Some(self.parse_value(r).map(|(v, _)| v));
         self.rollback.persisted = None;
+        // A resumed machine under a running task rolls back without
+        // persisting, but the interrupted run may have persisted the new
+        // value while the task was stopped: that copy is read where it was
+        // kept, so a restored tool over a module still holding the new value
+        // ends unknown, not rolled back.
+        let persisted_before = self.interrupted.as_ref().is_some_and(|i| i.stage.write_may_have_happened());
         match &self.persist {
+            Persist::Skip(_) if persisted_before => {
+                let how = self.persist_for(false);
+                self.phase = Phase::RbReadPersisted;
+                self.read_persisted_action(how)
+            }
             Persist::Skip(_) => self.rb_attempted(),
             how => {
                 let how = how.clone();

@@ -13,7 +13,7 @@ const MODULE: &str = "TcToolData";
 
 /// A record the disk did not take.
 fn disk_full() -> RecordError {
-    RecordError::Hook { store: "the session log", source: "No space left on device (os error 28)".into() }
+    RecordError::Hook { store: "the test's store", source: "No space left on device (os error 28)".into() }
 }
 
 /// The kinds of action, for counting and for aiming faults.
@@ -801,9 +801,9 @@ fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
                     }
                     WriteBackOutcome::NotWritten { .. } | WriteBackOutcome::RolledBack { .. } => {
                         assert!(same(&sim.value, BEFORE), "{what}: old, holds {}", sim.value);
-                        if !running {
-                            assert!(same(&sim.persisted, BEFORE), "{what}: old, module {}", sim.persisted);
-                        }
+                        // Running or not: "old" is said only of a module
+                        // copy that holds the old value too.
+                        assert!(same(&sim.persisted, BEFORE), "{what}: old, module {}", sim.persisted);
                         assert_eq!(r.holds, Holds::Old, "{what}");
                         // A clean write found applied is never undone: the
                         // module copy is made to hold it, as the machine
@@ -819,6 +819,24 @@ fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
                     WriteBackOutcome::Unknown { .. } if base == 1 && r.changed_by_other.is_some() => {
                         assert!(same(&sim.value, r.changed_by_other.as_deref().unwrap()), "{what}");
                         assert!(!actions.iter().any(|a| matches!(a, Action::Write { .. })), "{what}");
+                    }
+                    // The tool holds the old value and the module copy the
+                    // one written, and RAPID runs: nothing can make the copy
+                    // right, so it is named.
+                    WriteBackOutcome::Unknown { message, .. }
+                        if running && same(&sim.value, BEFORE) && !same(&sim.persisted, BEFORE) =>
+                    {
+                        assert!(
+                            message.contains("persisted TcToolData holds")
+                                || message.contains("persisted module TcToolData may still hold"),
+                            "{what}: {message}"
+                        );
+                        let key = if message.contains("may still hold") {
+                            "UnknownModule"
+                        } else {
+                            "OldToolNewModule"
+                        };
+                        *outcomes.entry(key.into()).or_default() += 1;
                     }
                     other => panic!("{what}: no fault after the crash, yet {other:?}"),
                 }
@@ -838,7 +856,7 @@ fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
         }
     }
     // The crash points reached every way a resume can end.
-    for k in ["New", "Old", "RolledBack"] {
+    for k in ["New", "Old", "RolledBack", "UnknownModule", "OldToolNewModule"] {
         assert!(outcomes.contains_key(k), "no resume ended {k}: {outcomes:?}");
     }
 }
