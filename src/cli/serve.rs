@@ -520,7 +520,7 @@ pub(crate) fn run_config(cmd: &ConfigCommand) -> Result<Outcome, Failure> {
     let (credentials, token) = match toolcal::serve::secrets(&cfg) {
         Ok(s) => s,
         Err(e) => {
-            problems.push(e);
+            problems.push(e.to_string());
             (toolcal::rws::client::Credentials::default(), None)
         }
     };

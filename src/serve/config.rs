@@ -198,6 +198,60 @@ pub struct Defaulted {
     pub value: String,
 }
 
+/// Why the served tools (`[[tools]]`, `[tool] name`, `--tool`) cannot be
+/// served.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ToolsError {
+    /// No tool named at all.
+    #[error("serve needs --tool NAME (or [tool] name, or [[tools]])")]
+    NoTool,
+    /// A name that is not a RAPID identifier.
+    #[error("tools: {0}")]
+    Name(crate::rapid::module::IdentifierError),
+    /// A name given twice (RAPID names ignore case).
+    #[error("tools: {tool} is given twice")]
+    Twice {
+        /// The name.
+        tool: String,
+    },
+    /// A bound that is not a positive number.
+    #[error("tools: {tool}'s {key} = {value}: must be a positive number")]
+    Bound {
+        /// The tool.
+        tool: String,
+        /// `position_mm` or `angle_deg`.
+        key: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// A module name that is not a RAPID identifier.
+    #[error("tools: {tool}'s module: {cause}")]
+    Module {
+        /// The tool.
+        tool: String,
+        /// Why.
+        cause: crate::rapid::module::IdentifierError,
+    },
+    /// With `[tool] id_signal`, a tool without its changer id.
+    #[error("tools: {tool} has no changer_id, and tool.id_signal = {signal:?} reports one for every tool")]
+    NoChangerId {
+        /// The tool.
+        tool: String,
+        /// The signal.
+        signal: String,
+    },
+    /// One changer id given to two tools.
+    #[error("tools: changer_id {id} is given to {first} and {then}")]
+    ChangerIdTwice {
+        /// The id.
+        id: u32,
+        /// The tool that has it first.
+        first: String,
+        /// The tool given it again.
+        then: String,
+    },
+}
+
 /// A setting whose value breaks a rule, named by its key.
 #[derive(Debug, Clone, thiserror::Error, PartialEq, Eq)]
 #[error("{key} = {value}: {rule}")]
@@ -574,7 +628,7 @@ impl CellConfig {
             return Err(err("[tool] name and [[tools]] both name tools: give one or the other".into()));
         }
         if cfg.tool.is_some() || !cfg.tools.is_empty() {
-            cfg.served_tools().map_err(err)?;
+            cfg.served_tools().map_err(|e| err(e.to_string()))?;
         }
         Ok((cfg, defaulted))
     }
@@ -587,41 +641,40 @@ impl CellConfig {
     /// No tool; a name that is not a RAPID identifier or is given twice
     /// (RAPID names ignore case); bounds that are not positive; with
     /// `[tool] id_signal`, a tool without a `changer_id` or an id given twice.
-    pub fn served_tools(&self) -> Result<Vec<ServedTool>, String> {
+    pub fn served_tools(&self) -> Result<Vec<ServedTool>, ToolsError> {
         let entries: Vec<ToolEntry> = if self.tools.is_empty() {
             self.tool.iter().map(|n| ToolEntry::named(n)).collect()
         } else {
             self.tools.clone()
         };
         if entries.is_empty() {
-            return Err("serve needs --tool NAME (or [tool] name, or [[tools]])".into());
+            return Err(ToolsError::NoTool);
         }
         let mut out: Vec<ServedTool> = Vec::with_capacity(entries.len());
         for e in entries {
-            crate::rapid::module::check_identifier(&e.name).map_err(|x| format!("tools: {x}"))?;
+            crate::rapid::module::check_identifier(&e.name).map_err(ToolsError::Name)?;
             if out.iter().any(|o| o.name.eq_ignore_ascii_case(&e.name)) {
-                return Err(format!("tools: {} is given twice", e.name));
+                return Err(ToolsError::Twice { tool: e.name });
             }
             for (key, v) in [("position_mm", e.position_mm), ("angle_deg", e.angle_deg)] {
-                if let Some(x) = v.filter(|x| !(x.is_finite() && *x > 0.0)) {
-                    return Err(format!("tools: {}'s {key} = {x}: must be a positive number", e.name));
+                if let Some(value) = v.filter(|x| !(x.is_finite() && *x > 0.0)) {
+                    return Err(ToolsError::Bound { tool: e.name, key, value });
                 }
             }
             if let Some(m) = &e.module {
                 crate::rapid::module::check_identifier(m)
-                    .map_err(|x| format!("tools: {}'s module: {x}", e.name))?;
+                    .map_err(|cause| ToolsError::Module { tool: e.name.clone(), cause })?;
             }
             if let Some(sig) = &self.tool_id_signal {
                 match e.changer_id {
-                    None => {
-                        return Err(format!(
-                            "tools: {} has no changer_id, and tool.id_signal = {sig:?} reports one for every tool",
-                            e.name
-                        ))
-                    }
+                    None => return Err(ToolsError::NoChangerId { tool: e.name, signal: sig.clone() }),
                     Some(id) => {
                         if let Some(o) = out.iter().find(|o| o.changer_id == Some(id)) {
-                            return Err(format!("tools: changer_id {id} is given to {} and {}", o.name, e.name));
+                            return Err(ToolsError::ChangerIdTwice {
+                                id,
+                                first: o.name.clone(),
+                                then: e.name,
+                            });
                         }
                     }
                 }
@@ -788,7 +841,7 @@ changer_id = 2
         // One tool of [tool] name alone.
         let (c, _) = CellConfig::from_toml("[tool]\nname = \"tA\"\n", "c", Path::new(".")).unwrap();
         assert_eq!(c.served_tools().unwrap()[0].name, "tA");
-        assert!(CellConfig::default().served_tools().unwrap_err().contains("--tool NAME"));
+        assert_eq!(CellConfig::default().served_tools().unwrap_err(), ToolsError::NoTool);
         let bad = [
             ("[tool]\nname = \"tA\"\n[[tools]]\nname = \"tB\"\n", "give one or the other"),
             ("[[tools]]\nname = \"tA\"\n[[tools]]\nname = \"TA\"\n", "tools: TA is given twice"),

@@ -34,7 +34,7 @@ mod worker;
 
 use crate::service::session::{self, AuditOptions, ControllerTarget};
 use crate::service::Context;
-use config::{CellConfig, OutOfBounds};
+use config::{CellConfig, ConfigError, OutOfBounds};
 use handshake::Place;
 use state::{SessionRow, SessionState, StateError, Store};
 pub use status::{Link, Status};
@@ -368,7 +368,7 @@ impl Shared {
 /// Missing settings, the state directory, the listen address.
 pub async fn start(opts: ServeOptions) -> Result<Running, ServeError> {
     let cfg = &opts.config;
-    let tools = cfg.served_tools().map_err(ServeError::Usage)?;
+    let tools = cfg.served_tools().map_err(|e| ServeError::Usage(e.to_string()))?;
     let inbox = cfg
         .inbox
         .clone()
@@ -599,33 +599,55 @@ async fn watcher(sh: Arc<Shared>) {
     tracing::info!("watcher stopped");
 }
 
+/// Why `serve`'s secrets could not be had. No message quotes a secret.
+#[derive(Debug, thiserror::Error)]
+pub enum SecretsError {
+    /// A credentials or token file that cannot be read.
+    #[error("{path}: {cause}")]
+    Read {
+        /// The file.
+        path: String,
+        /// Why.
+        cause: std::io::Error,
+    },
+    /// A credentials file that does not parse (only its line is said).
+    #[error(transparent)]
+    Credentials(#[from] ConfigError),
+    /// A token shorter than 16 characters.
+    #[error("{from}: the token must have at least 16 characters")]
+    ShortToken {
+        /// The token file, or `TOOLCAL_SERVE_TOKEN`.
+        from: String,
+    },
+}
+
 /// Resolve `serve`'s settings: read the token and credentials files named
 /// in `cfg` (or the environment).
 ///
 /// # Errors
-/// A file that cannot be read or parsed (never quoting a secret).
-pub fn secrets(cfg: &CellConfig) -> Result<(crate::rws::client::Credentials, Option<String>), String> {
+/// A file that cannot be read or parsed, or a token too short (never
+/// quoting a secret).
+pub fn secrets(cfg: &CellConfig) -> Result<(crate::rws::client::Credentials, Option<String>), SecretsError> {
+    let read = |p: &std::path::Path| {
+        std::fs::read_to_string(p)
+            .map_err(|cause| SecretsError::Read { path: p.display().to_string(), cause })
+    };
     let credentials = match &cfg.credentials_file {
         Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            let (user, password) =
-                config::credentials_from_toml(&text, &p.display().to_string()).map_err(|e| e.to_string())?;
+            let (user, password) = config::credentials_from_toml(&read(p)?, &p.display().to_string())?;
             crate::rws::client::Credentials { user, password }
         }
         None => crate::rws::client::Credentials::from_env(),
     };
     let (token, from) = match (&cfg.token_file, std::env::var("TOOLCAL_SERVE_TOKEN")) {
-        (Some(p), _) => {
-            let t = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            (Some(t), p.display().to_string())
-        }
+        (Some(p), _) => (Some(read(p)?), p.display().to_string()),
         // An empty variable is no token; an empty token file is refused.
         (None, Ok(t)) if !t.trim().is_empty() => (Some(t), "TOOLCAL_SERVE_TOKEN".to_string()),
         (None, _) => (None, String::new()),
     };
     let token = token.map(|t| t.trim().to_string());
     if token.as_ref().is_some_and(|t| t.len() < 16) {
-        return Err(format!("{from}: the token must have at least 16 characters"));
+        return Err(SecretsError::ShortToken { from });
     }
     Ok((credentials, token))
 }

@@ -16,7 +16,7 @@ use super::{now, Shared};
 use crate::rapid::ToolData;
 use crate::service::record::SessionLog;
 use crate::service::writeback::{
-    resume_write_back, Interrupted, RecordError, Settlement, Stage, StageHook, StageRecord, StageSink,
+    resume_write_back, Interrupted, KeepError, Settlement, Stage, StageHook, StageRecord, StageSink,
     WriteBackPolicy, WriteTarget,
 };
 use std::sync::Arc;
@@ -115,14 +115,14 @@ pub async fn recover(sh: &Arc<Shared>) -> Result<(), StateError> {
 struct StepSink<'a, F>(&'a mut F, StageHook);
 
 impl<F: FnMut(&str, &str) + Send> StageSink for StepSink<'_, F> {
-    fn stage(&mut self, _tool: &str, r: &StageRecord) -> Result<(), RecordError> {
+    fn stage(&mut self, _tool: &str, r: &StageRecord) -> Result<(), KeepError> {
         (self.0)(&r.stage.journal_name(r.ok), &r.detail);
         if let Err(e) = (self.1 .0)(r) {
             tracing::warn!("the journal did not take the resumed stage {}: {e}", r.stage);
         }
         Ok(())
     }
-    fn backup(&mut self, _: &str, _: &str, _: &ToolData) -> Result<Option<String>, RecordError> {
+    fn backup(&mut self, _: &str, _: &str, _: &ToolData) -> Result<Option<String>, KeepError> {
         Ok(None)
     }
 }

@@ -12,7 +12,7 @@ use super::{now, Decision, OutOfBounds, Shared, Verdict};
 use crate::service::gate::Cause;
 use crate::service::session::{self, MeasurementSource, PushRequest, SessionRequest};
 use crate::service::writeback::{
-    RecordError, Stage, StageHook, StageRecord, WriteBackOutcome, WriteBackPolicy, WriteTarget,
+    KeepError, Stage, StageHook, StageRecord, WriteBackOutcome, WriteBackPolicy, WriteTarget,
 };
 use crate::service::{Report, SessionError};
 use std::sync::Arc;
@@ -365,7 +365,7 @@ pub(super) fn hook(sh: &Arc<Shared>, id: i64) -> StageHook {
         };
         drop(s);
         sh.set_status(|st| st.stage = Some(r.stage.as_str().to_string()));
-        result.map_err(|e| RecordError::Hook { store: "the state database", source: Box::new(e) })
+        result.map_err(|e| KeepError::Hook { store: "the state database", source: Box::new(e) })
     }))
 }
 

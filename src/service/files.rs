@@ -56,25 +56,45 @@ pub fn write_atomic(path: &Path, content: &[u8], force: bool) -> Result<(), File
 /// end it, a link read what is outside the set) and at most this size.
 pub const MAX_SET_FILE_BYTES: u64 = 2 << 30;
 
+/// Why a measurement set's file was not read (the caller names the file).
+#[derive(Debug, thiserror::Error)]
+pub enum SetFileError {
+    /// The read failed.
+    #[error("{0}")]
+    Io(std::io::Error),
+    /// A symbolic link.
+    #[error("a link; a set's files are read only as regular files of the set")]
+    Link,
+    /// A FIFO, a device, a directory.
+    #[error("not a regular file")]
+    NotRegular,
+    /// Larger than [`MAX_SET_FILE_BYTES`].
+    #[error("{bytes} bytes; a point file is at most {MAX_SET_FILE_BYTES}")]
+    TooLarge {
+        /// Its size.
+        bytes: u64,
+    },
+}
+
 /// A lookup for [`super::measurement::MeasurementSet::from_files`] over a
 /// directory: `None` for a file that does not exist.
-pub fn dir_lookup(dir: &Path) -> impl FnMut(&str) -> Option<Result<Vec<u8>, String>> + '_ {
+pub fn dir_lookup(dir: &Path) -> impl FnMut(&str) -> Option<Result<Vec<u8>, SetFileError>> + '_ {
     move |name| {
         let p = dir.join(name);
         let meta = match std::fs::symlink_metadata(&p) {
             Ok(m) => m,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
-            Err(e) => return Some(Err(e.to_string())),
+            Err(e) => return Some(Err(SetFileError::Io(e))),
         };
         if meta.file_type().is_symlink() {
-            return Some(Err("a link; a set's files are read only as regular files of the set".into()));
+            return Some(Err(SetFileError::Link));
         }
         if !meta.is_file() {
-            return Some(Err("not a regular file".into()));
+            return Some(Err(SetFileError::NotRegular));
         }
         if meta.len() > MAX_SET_FILE_BYTES {
-            return Some(Err(format!("{} bytes; a point file is at most {MAX_SET_FILE_BYTES}", meta.len())));
+            return Some(Err(SetFileError::TooLarge { bytes: meta.len() }));
         }
-        Some(std::fs::read(&p).map_err(|e| e.to_string()))
+        Some(std::fs::read(&p).map_err(SetFileError::Io))
     }
 }

@@ -16,7 +16,7 @@
 //! `interrupted` event (audit::writer); the settlement happens after the
 //! log is gone, so it is reported through `tracing` and [`Aborts`].
 
-use super::writeback::{self, Interrupted, RecordError, Settlement, StageRecord, StageSink, WriteTarget};
+use super::writeback::{self, Interrupted, KeepError, Settlement, StageRecord, StageSink, WriteTarget};
 use crate::rapid::ToolData;
 use crate::rws::client::RwsClient;
 use std::sync::{Arc, Mutex};
@@ -66,7 +66,7 @@ pub(crate) struct Observed<'a> {
 }
 
 impl StageSink for Observed<'_> {
-    fn stage(&mut self, tool: &str, record: &StageRecord) -> Result<(), RecordError> {
+    fn stage(&mut self, tool: &str, record: &StageRecord) -> Result<(), KeepError> {
         {
             let mut f = lock(self.flight);
             f.tool = Some(tool.to_string());
@@ -80,7 +80,7 @@ impl StageSink for Observed<'_> {
         self.inner.stage(tool, record)
     }
 
-    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, RecordError> {
+    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, KeepError> {
         self.inner.backup(tool, module, value)
     }
 }

@@ -256,7 +256,7 @@ impl MeasurementSet {
     /// and line), an invalid `measurement.toml`.
     pub fn from_files(
         source: &str,
-        mut lookup: impl FnMut(&str) -> Option<Result<Vec<u8>, String>>,
+        mut lookup: impl FnMut(&str) -> Option<Result<Vec<u8>, super::files::SetFileError>>,
         no_tip: bool,
     ) -> Result<Self, SessionError> {
         let mut get = |name: &str| -> Result<Option<Vec<u8>>, SessionError> {

@@ -5,7 +5,7 @@
 use super::logcapture::Capture;
 use super::measurement::MeasurementSet;
 use super::report::{ControllerReport, Report};
-use super::writeback::{RecordError, StageRecord, StageSink};
+use super::writeback::{KeepError, StageRecord, StageSink};
 use crate::audit::schema::{self, LogLevel};
 use crate::audit::{AuditError, Recorder};
 use crate::calibration::Calibration;
@@ -372,7 +372,7 @@ pub struct LogSink<'a> {
 }
 
 impl StageSink for LogSink<'_> {
-    fn stage(&mut self, tool: &str, r: &StageRecord) -> Result<(), RecordError> {
+    fn stage(&mut self, tool: &str, r: &StageRecord) -> Result<(), KeepError> {
         if let Some(c) = self.client {
             self.log.exchanges(&c.take_exchanges())?;
         }
@@ -390,7 +390,7 @@ impl StageSink for LogSink<'_> {
         }
     }
 
-    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, RecordError> {
+    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, KeepError> {
         let text = backup_module(tool, module, value, &self.when);
         let stem = self
             .log

@@ -423,7 +423,7 @@ impl WriteBackReport {
 /// A record the write-back needs was not kept. Before the write this stops
 /// the write-back (nothing is sent); after it the write is rolled back.
 #[derive(Debug, thiserror::Error)]
-pub enum RecordError {
+pub enum KeepError {
     /// The session log (MCAP) did not take the stage or the backup.
     #[error("the session log: {0}")]
     Log(#[from] crate::audit::AuditError),
@@ -449,14 +449,14 @@ pub trait StageSink: Send {
     /// # Errors
     /// The record could not be written; before the write this stops the
     /// write-back, after it the write is rolled back.
-    fn stage(&mut self, tool: &str, record: &StageRecord) -> Result<(), RecordError>;
+    fn stage(&mut self, tool: &str, record: &StageRecord) -> Result<(), KeepError>;
 
     /// Keep the backup: a module file a technician can load, and the log.
     /// Returns where the file went.
     ///
     /// # Errors
     /// The backup could not be kept; nothing is written then.
-    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, RecordError>;
+    fn backup(&mut self, tool: &str, module: &str, value: &ToolData) -> Result<Option<String>, KeepError>;
 }
 
 /// Called at every stage after the log has it (the service's state
@@ -467,7 +467,7 @@ pub trait StageSink: Send {
 pub struct StageHook(pub std::sync::Arc<StageFn>);
 
 /// What a [`StageHook`] calls.
-pub type StageFn = dyn Fn(&StageRecord) -> Result<(), RecordError> + Send + Sync;
+pub type StageFn = dyn Fn(&StageRecord) -> Result<(), KeepError> + Send + Sync;
 
 impl std::fmt::Debug for StageHook {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -480,10 +480,10 @@ impl std::fmt::Debug for StageHook {
 pub struct NoSink;
 
 impl StageSink for NoSink {
-    fn stage(&mut self, _: &str, _: &StageRecord) -> Result<(), RecordError> {
+    fn stage(&mut self, _: &str, _: &StageRecord) -> Result<(), KeepError> {
         Ok(())
     }
-    fn backup(&mut self, _: &str, _: &str, _: &ToolData) -> Result<Option<String>, RecordError> {
+    fn backup(&mut self, _: &str, _: &str, _: &ToolData) -> Result<Option<String>, KeepError> {
         Ok(None)
     }
 }
@@ -569,7 +569,8 @@ async fn perform(
                 .download(&format!("{dir}/{name}"))
                 .await
                 .map(|b| String::from_utf8_lossy(&b).into_owned()),
-            // The machine reads no copy of a value it did not persist.
+            // The machine never asks for a Skip copy: under a running task it
+            // reads the copy where a stopped task keeps it.
             Persist::Skip(why) => Err(RwsError::Unsupported { what: format!("a persisted copy ({why})") }),
         }),
         Action::ReadTcp { mechunit, tool } => Event::Tcp(read_tcp(client, &mechunit, &tool).await),

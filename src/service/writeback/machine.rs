@@ -30,7 +30,7 @@
 //! [`RwsClient`]: crate::rws::client::RwsClient
 
 use super::{
-    Holds, RecordError, Stage, StageRecord, TcpCheck, WriteBackOutcome, WriteBackPolicy, WriteBackReport,
+    Holds, KeepError, Stage, StageRecord, TcpCheck, WriteBackOutcome, WriteBackPolicy, WriteBackReport,
     WriteTarget, TCP_CHECK_DEG, TCP_CHECK_MM,
 };
 use crate::rapid::module::parse_module;
@@ -179,9 +179,9 @@ pub enum Event {
     /// To [`Action::ReadValue`]: the literal.
     Value(Result<String, RwsError>),
     /// To [`Action::Record`]: the record as stamped, and whether it was kept.
-    Recorded(StageRecord, Result<(), RecordError>),
+    Recorded(StageRecord, Result<(), KeepError>),
     /// To [`Action::KeepBackup`]: where the file went.
-    BackedUp(Result<Option<String>, RecordError>),
+    BackedUp(Result<Option<String>, KeepError>),
     /// To [`Action::RequestRmmp`]: the last poll status.
     Rmmp(Result<String, RwsError>),
     /// To [`Action::RequestMastership`], [`Action::Write`],
@@ -1075,7 +1075,7 @@ impl Machine {
         Action::KeepBackup { module: self.module.clone(), value: before }
     }
 
-    fn on_backup(&mut self, r: Result<Option<String>, RecordError>) -> Action {
+    fn on_backup(&mut self, r: Result<Option<String>, KeepError>) -> Action {
         match r {
             Ok(path) => self.report.backup_file = path,
             Err(e) => {
@@ -1236,7 +1236,7 @@ impl Machine {
         }
     }
 
-    fn on_recorded(&mut self, then: Then, r: Result<(), RecordError>) -> Action {
+    fn on_recorded(&mut self, then: Then, r: Result<(), KeepError>) -> Action {
         match then {
             Then::Decide => match r {
                 Ok(()) => self.decide(),
@@ -1672,7 +1672,9 @@ impl Machine {
             // and the machine goes on from its own persist: release, read
             // back, the persisted copy, the TCP check.
             self.report.written = true;
-            if matches!(self.persist, Persist::Skip(_)) {
+            if let Persist::Skip(why) = &self.persist {
+                // As the uninterrupted machine says: not persisted here.
+                self.report.persisted = Some(why.clone());
                 return self.on_read_back(Ok(v.to_string()));
             }
             self.resume = Some(Phase::Persist);
@@ -1714,8 +1716,8 @@ impl Machine {
                 let (tool, backup) = (self.tool().to_string(), self.backup_text());
                 let m = format!(
                     "{tool} holds the old value, but the persisted {module} holds {p}, and RAPID is running, so it \
-                     cannot be persisted again: stop RAPID and resume, or load the backup module, before a restart \
-                     loads {module}"
+                     cannot be persisted now: stop RAPID and save {module} from the FlexPendant (its copy then \
+                     takes the value the tool holds) before a restart loads it"
                 );
                 self.unknown(m, &backup, Some(&before))
             }
@@ -1823,7 +1825,11 @@ impl Machine {
             Some(Err(_)) => false,
         };
         self.rollback.attempt += 1;
-        if (value_ok && persisted_ok) || self.rollback.attempt >= ROLLBACK_ATTEMPTS {
+        // Under a running task no attempt can persist: a restored tool over
+        // a copy that is not the backup is concluded at once, not written
+        // again into the running program.
+        let futile = value_ok && matches!(self.persist, Persist::Skip(_));
+        if (value_ok && persisted_ok) || futile || self.rollback.attempt >= ROLLBACK_ATTEMPTS {
             return self.rb_conclude(value_ok, persisted_ok);
         }
         // Another attempt writes the backup again. The read between attempts
@@ -1852,8 +1858,17 @@ impl Machine {
                 self.record(Stage::RolledBack, true, why, Some(v.to_string()), Then::Finish)
             }
             Some(Ok(v)) if value_ok => {
+                let advice = if matches!(self.persist, Persist::Skip(_)) {
+                    format!(
+                        "; RAPID is running: stop RAPID and save {module} from the FlexPendant (its copy then takes \
+                         the value the tool holds) before a restart loads it"
+                    )
+                } else {
+                    String::new()
+                };
                 let m = format!(
-                    "{why}; {tool} was restored but the persisted module {module} may still hold the new value{problem}"
+                    "{why}; {tool} was restored but the persisted module {module} may still hold the new \
+                     value{problem}{advice}"
                 );
                 self.unknown(m, &backup, Some(&v));
                 self.record(

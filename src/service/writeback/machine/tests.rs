@@ -12,8 +12,8 @@ const TOOL: &str = "tRivetGun";
 const MODULE: &str = "TcToolData";
 
 /// A record the disk did not take.
-fn disk_full() -> RecordError {
-    RecordError::Hook { store: "the test's store", source: "No space left on device (os error 28)".into() }
+fn disk_full() -> KeepError {
+    KeepError::Hook { store: "the test's store", source: "No space left on device (os error 28)".into() }
 }
 
 /// The kinds of action, for counting and for aiming faults.
@@ -826,6 +826,17 @@ fn a_write_back_killed_after_any_action_resumes_to_what_the_controller_holds() {
                     WriteBackOutcome::Unknown { message, .. }
                         if running && same(&sim.value, BEFORE) && !same(&sim.persisted, BEFORE) =>
                     {
+                        assert_eq!(r.holds, Holds::Old, "{what}");
+                        assert!(
+                            message.contains("save TcToolData from the FlexPendant"),
+                            "{what}: {message}"
+                        );
+                        // No attempt can persist under a running task: the
+                        // backup is written once at most, not again and again.
+                        let backups = actions
+                            .iter()
+                            .filter(|a| matches!(a, Action::Write { literal, .. } if literal == BEFORE));
+                        assert!(backups.count() <= 1, "{what}: the backup written again: {actions:?}");
                         assert!(
                             message.contains("persisted TcToolData holds")
                                 || message.contains("persisted module TcToolData may still hold"),
