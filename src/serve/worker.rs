@@ -9,6 +9,7 @@ use super::rules::{self, status, Answer, Outcome};
 use super::state::{Ending, SessionRow, SessionState};
 use super::{handshake, inbox};
 use super::{now, Decision, OutOfBounds, Shared, Verdict};
+use crate::rws::error::RwsError;
 use crate::service::gate::Cause;
 use crate::service::session::{self, MeasurementSource, PushRequest, SessionRequest};
 use crate::service::writeback::{
@@ -131,7 +132,7 @@ fn stage(sh: &Shared, id: i64, stage: &str) {
 }
 
 /// A taken set's files, or why it cannot be read.
-type SetFiles = Result<Vec<(String, Vec<u8>)>, String>;
+type SetFiles = Result<Vec<(String, Vec<u8>)>, inbox::InboxError>;
 
 /// Wait for the request's measurement set, a newer request, the timeout or a stop.
 async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(String, SetFiles)> {
@@ -180,7 +181,7 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
                 // unreadable set is taken too, and refused with its reason.
                 let problem = found.into_iter().find(|f| f.candidate.name == name).and_then(|f| f.problem);
                 let files = match problem {
-                    Some(e) => Err(e.within(&sh.inbox)),
+                    Some(e) => Err(e),
                     None => match take_files(sh, &name).await {
                         Ok(f) => Ok(f),
                         // The file system failed (EMFILE, EIO): not the
@@ -192,7 +193,7 @@ async fn wait_for_set(sh: &Shared, id: i64, n: i64, seen_ms: i64) -> Waited<(Str
                                 None => continue,
                             }
                         }
-                        Err(e) => Err(e.within(&sh.inbox)),
+                        Err(e) => Err(e),
                     },
                 };
                 let digest = files.as_ref().map(|f| inbox::digest(f)).unwrap_or_default();
@@ -296,8 +297,20 @@ fn consumed(sh: &Shared, name: &str, note: &str) {
 struct Look {
     request: i64,
     reply: i64,
-    named: Result<rules::Named, String>,
-    changer_id: Option<Result<String, String>>,
+    named: Result<rules::Named, NameUnread>,
+    /// The changer's id signal as read.
+    changer_id: Option<Result<String, RwsError>>,
+}
+
+/// Why the tool the robot named is not known.
+#[derive(Debug, thiserror::Error)]
+enum NameUnread {
+    /// `tcTool` could not be read.
+    #[error("tcTool cannot be read: {0}")]
+    Read(RwsError),
+    /// The request changed while it was read.
+    #[error("tcRequest moved while tcTool was read")]
+    Moved,
 }
 
 /// `tcTool` is read between two readings of `tcRequest`: the robot sets it
@@ -314,10 +327,9 @@ async fn look(sh: &Shared) -> Option<Look> {
                 break;
             }
         };
-        let named =
-            handshake::read_tool(&client, &sh.place).await.map_err(|e| format!("tcTool cannot be read: {e}"));
+        let named = handshake::read_tool(&client, &sh.place).await.map_err(NameUnread::Read);
         let changer_id = match &sh.opts.config.tool_id_signal {
-            Some(sig) => Some(client.signal(sig).await.map_err(|e| format!("the tool changer's {sig}: {e}"))),
+            Some(sig) => Some(client.signal(sig).await),
             None => None,
         };
         let again = handshake::read(&client, &sh.place).await.map(|(r, _)| r);
@@ -325,7 +337,7 @@ async fn look(sh: &Shared) -> Option<Look> {
         out = Some(Look {
             request,
             reply,
-            named: if settled { named } else { Err("tcRequest moved while tcTool was read".into()) },
+            named: if settled { named } else { Err(NameUnread::Moved) },
             changer_id,
         });
         if settled {
@@ -390,12 +402,12 @@ fn requested_tool(sh: &Shared, look: Look) -> Result<ServedTool, (String, String
         rules::Named::Tool(t) if crate::rapid::module::check_identifier(t).is_ok() => t.clone(),
         _ => String::new(),
     };
-    let named = look.named.map_err(|e| (String::new(), e))?;
+    let named = look.named.map_err(|e| (String::new(), e.to_string()))?;
     let tool =
         rules::tool_for_request(&named, &sh.tools).map_err(|e| (journaled(&named), e.to_string()))?.clone();
     if let Some(id) = look.changer_id {
         let sig = sh.opts.config.tool_id_signal.as_deref().unwrap_or_default();
-        let id = id.and_then(|v| {
+        let id = id.map_err(|e| format!("the tool changer's {sig}: {e}")).and_then(|v| {
             v.trim().parse::<u32>().map_err(|_| format!("the tool changer's {sig} reads {v:?}, not an id"))
         });
         id.and_then(|id| rules::check_changer_id(&tool, id, &sh.tools).map_err(|e| e.to_string()))
@@ -458,7 +470,7 @@ async fn handle_request(sh: &Arc<Shared>, n: i64, look: Look) {
     let files = match files {
         Ok(f) => f,
         Err(e) => {
-            let why = format!("measurement set refused: {e}");
+            let why = format!("measurement set refused: {}", e.within(&sh.inbox));
             return end(sh, id, n, Outcome::Refused, &why).await;
         }
     };

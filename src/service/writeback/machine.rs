@@ -313,11 +313,66 @@ fn declaring_module(props: &Item) -> Option<&str> {
     }
 }
 
-fn persisted_value(text: &str, tool: &str) -> Result<ToolData, String> {
-    let m = parse_module(text).map_err(|e| format!("the persisted module does not parse: {e}"))?;
-    let d = m.find(tool).ok_or_else(|| format!("the persisted module has no {tool}"))?;
-    let v = d.value.as_ref().ok_or_else(|| format!("the persisted {tool} has no value"))?;
-    ToolData::from_value(v, tool).map_err(|e| e.to_string())
+/// Why a tool's value could not be taken from what the controller gave:
+/// its current value, or its persisted module copy.
+#[derive(Debug, Clone, thiserror::Error)]
+enum ValueError {
+    /// The read itself failed.
+    #[error(transparent)]
+    Rws(std::sync::Arc<RwsError>),
+    /// The controller's literal is not a tooldata.
+    #[error("the controller's {tool} {text:?} is not a tooldata: {cause}")]
+    NotTooldata {
+        /// The tooldata's name.
+        tool: String,
+        /// The literal.
+        text: String,
+        /// Why (boxed: the error stays small on the common path).
+        cause: Box<crate::rapid::RecordError>,
+    },
+    /// The persisted module does not parse.
+    #[error("the persisted module does not parse: {0}")]
+    Module(crate::rapid::module::ModuleError),
+    /// The persisted module does not declare the tool.
+    #[error("the persisted module has no {0}")]
+    NoTool(String),
+    /// The persisted tool has no value.
+    #[error("the persisted {0} has no value")]
+    NoValue(String),
+    /// The persisted value is not a tooldata.
+    #[error("{0}")]
+    Record(Box<crate::rapid::RecordError>),
+}
+
+impl From<RwsError> for ValueError {
+    fn from(e: RwsError) -> Self {
+        ValueError::Rws(std::sync::Arc::new(e))
+    }
+}
+
+fn persisted_value(text: Result<String, RwsError>, tool: &str) -> Result<ToolData, ValueError> {
+    let m = parse_module(&text?).map_err(ValueError::Module)?;
+    let d = m.find(tool).ok_or_else(|| ValueError::NoTool(tool.to_string()))?;
+    let v = d.value.as_ref().ok_or_else(|| ValueError::NoValue(tool.to_string()))?;
+    ToolData::from_value(v, tool).map_err(|e| ValueError::Record(Box::new(e)))
+}
+
+/// What an operator does about a module copy that a running task keeps
+/// from being persisted.
+fn save_at_pendant(module: &str) -> String {
+    format!(
+        "stop RAPID and save {module} from the FlexPendant (its copy then takes the value the tool holds) \
+         before a restart loads it"
+    )
+}
+
+/// A release whose answer failed and whose check did not show mastership
+/// free (the last error said).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("mastership may still be held by this session ({last}); logging out frees it")]
+struct MaybeHeld {
+    /// The last error of the release or of its check.
+    last: String,
 }
 
 /// Where a recorded stage leads, and whether its record must be kept.
@@ -404,8 +459,8 @@ struct Rollback {
     why: String,
     attempt: u32,
     problem: Option<String>,
-    value: Option<Result<ToolData, String>>,
-    persisted: Option<Result<ToolData, String>>,
+    value: Option<Result<ToolData, ValueError>>,
+    persisted: Option<Result<ToolData, ValueError>>,
 }
 
 /// The write-back of one tooldata. Build with [`Machine::new`], then feed
@@ -430,7 +485,7 @@ pub struct Machine {
     persist: Persist,
     prev_ok: bool,
     failure: Option<String>,
-    released: Result<(), String>,
+    released: Result<(), MaybeHeld>,
     rollback: Rollback,
     /// The write or persist that a renewed session interrupted, resumed
     /// once mastership is held again (at most once).
@@ -677,8 +732,7 @@ impl Machine {
             }
             (Phase::RbRead, Event::Value(r)) => self.on_rb_read(r),
             (Phase::RbReadPersisted, Event::PersistedCopy(r)) => {
-                self.rollback.persisted =
-                    Some(r.map_err(|e| e.to_string()).and_then(|t| persisted_value(&t, &self.target.tool)));
+                self.rollback.persisted = Some(persisted_value(r, &self.target.tool));
                 self.rb_attempted()
             }
             // A stop asked while the rollback waits does not abandon it.
@@ -769,11 +823,14 @@ impl Machine {
         }
     }
 
-    fn parse_value(&self, r: Result<String, RwsError>) -> Result<(ToolData, String), String> {
-        let text = r.map_err(|e| e.to_string())?;
-        ToolData::parse(&text)
-            .map(|t| (t, text.clone()))
-            .map_err(|e| format!("the controller's {} {text:?} is not a tooldata: {e}", self.tool()))
+    fn parse_value(&self, r: Result<String, RwsError>) -> Result<(ToolData, String), ValueError> {
+        let text = r?;
+        match ToolData::parse(&text) {
+            Ok(t) => Ok((t, text)),
+            Err(cause) => {
+                Err(ValueError::NotTooldata { tool: self.tool().to_string(), text, cause: Box::new(cause) })
+            }
+        }
     }
 
     fn release(&mut self, after: After) -> Action {
@@ -831,7 +888,7 @@ impl Machine {
 
     fn warn_released(&mut self) {
         if let Err(e) = std::mem::replace(&mut self.released, Ok(())) {
-            self.notes.push(Note::Warn(e));
+            self.notes.push(Note::Warn(e.to_string()));
         }
     }
 
@@ -1338,13 +1395,10 @@ impl Machine {
             self.phase = Phase::Release { tries: tries + 1, after };
             return Action::Release;
         }
-        self.released(
-            Err(format!("mastership may still be held by this session ({error}); logging out frees it")),
-            after,
-        )
+        self.released(Err(MaybeHeld { last: error }), after)
     }
 
-    fn released(&mut self, r: Result<(), String>, after: After) -> Action {
+    fn released(&mut self, r: Result<(), MaybeHeld>, after: After) -> Action {
         match after {
             // A resumed machine asks for mastership only to persist a value
             // the controller already holds: not getting it is a failure
@@ -1356,7 +1410,7 @@ impl Machine {
             }
             After::Refuse(cause, message) => {
                 if let Err(e) = r {
-                    self.notes.push(Note::Warn(e));
+                    self.notes.push(Note::Warn(e.to_string()));
                 }
                 self.refuse(cause, message)
             }
@@ -1407,7 +1461,7 @@ impl Machine {
             Ok((v, _)) => self.differs(&v, Then::Rollback),
             Err(e) => {
                 self.failure = Some(format!("the read-back failed: {e}"));
-                self.record(Stage::ReadBack, false, e, None, Then::Rollback)
+                self.record(Stage::ReadBack, false, e.to_string(), None, Then::Rollback)
             }
         }
     }
@@ -1415,7 +1469,7 @@ impl Machine {
     fn on_read_persisted(&mut self, v: ToolData, r: Result<String, RwsError>) -> Action {
         let Some(sent) = self.sent else { return self.protocol("nothing sent") };
         let module = self.module.clone();
-        match r.map_err(|e| e.to_string()).and_then(|t| persisted_value(&t, self.tool())) {
+        match persisted_value(r, self.tool()) {
             Ok(p) if !same_at_controller_precision(&p, &sent) => {
                 self.failure = Some(format!("the persisted {module} holds {p}, not the value written"));
                 self.rollback_start()
@@ -1710,14 +1764,14 @@ impl Machine {
     fn on_resume_old_persisted(&mut self, r: Result<String, RwsError>) -> Action {
         let Some((before, _)) = self.before.clone() else { return self.protocol("no backup") };
         let module = self.module.clone();
-        match r.map_err(|e| e.to_string()).and_then(|t| persisted_value(&t, self.tool())) {
+        match persisted_value(r, self.tool()) {
             Ok(p) if same_at_controller_precision(&p, &before) => self.resume_not_written(&before),
             Ok(p) if matches!(self.persist, Persist::Skip(_)) => {
                 let (tool, backup) = (self.tool().to_string(), self.backup_text());
                 let m = format!(
                     "{tool} holds the old value, but the persisted {module} holds {p}, and RAPID is running, so it \
-                     cannot be persisted now: stop RAPID and save {module} from the FlexPendant (its copy then \
-                     takes the value the tool holds) before a restart loads it"
+                     cannot be persisted now: {}",
+                    save_at_pendant(&module)
                 );
                 self.unknown(m, &backup, Some(&before))
             }
@@ -1859,10 +1913,7 @@ impl Machine {
             }
             Some(Ok(v)) if value_ok => {
                 let advice = if matches!(self.persist, Persist::Skip(_)) {
-                    format!(
-                        "; RAPID is running: stop RAPID and save {module} from the FlexPendant (its copy then takes \
-                         the value the tool holds) before a restart loads it"
-                    )
+                    format!("; RAPID is running: {}", save_at_pendant(&module))
                 } else {
                     String::new()
                 };
